@@ -1,0 +1,1 @@
+"""Episodes, observations, point clouds and keyframes."""

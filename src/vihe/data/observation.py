@@ -1,0 +1,74 @@
+"""The observation of one decision: calibrated RGB-D images plus proprioception.
+
+This is the boundary type between data sources (RLBench episodes, simulators, a real robot) and
+the policy; nothing downstream knows where an observation came from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vihe.errors import ShapeError
+from vihe.geometry.cameras import PinholeCamera
+
+
+@dataclass
+class CameraObservation:
+    """One camera's view at one instant.
+
+    Attributes:
+        rgb: ``(H, W, 3)`` uint8.
+        depth: ``(H, W)`` float32 metres along the optical axis; NaN or inf where there is no
+            reading (those pixels are dropped from point clouds).
+        camera: intrinsics, extrinsics (camera-to-world) and the depth range.
+        mask: optional ``(H, W)`` int32 segmentation (RLBench object handles).
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    camera: PinholeCamera
+    mask: np.ndarray | None = None
+    name: str = "camera"
+
+    def __post_init__(self) -> None:
+        h, w = self.camera.height, self.camera.width
+        if self.rgb.shape != (h, w, 3):
+            raise ShapeError(f"{self.name} rgb: expected ({h}, {w}, 3), got {self.rgb.shape}")
+        if self.rgb.dtype != np.uint8:
+            raise ShapeError(f"{self.name} rgb: expected uint8, got {self.rgb.dtype}")
+        if self.depth.shape != (h, w):
+            raise ShapeError(f"{self.name} depth: expected ({h}, {w}), got {self.depth.shape}")
+        if self.mask is not None and self.mask.shape != (h, w):
+            raise ShapeError(f"{self.name} mask: expected ({h}, {w}), got {self.mask.shape}")
+
+
+@dataclass
+class Observation:
+    """Everything the policy sees at a keyframe decision.
+
+    Attributes:
+        cameras: name -> :class:`CameraObservation`.
+        gripper_pose: ``(7,)`` ``[x, y, z, qx, qy, qz, qw]`` in the world frame.
+        gripper_open: 1.0 open, 0.0 closed.
+        gripper_joint_positions: ``(2,)`` finger joint positions (metres).
+        ignore_collisions: the collision flag recorded with this frame (RLBench's convention).
+        joint_positions, joint_velocities: ``(J,)`` arm joints, when known.
+    """
+
+    cameras: dict[str, CameraObservation]
+    gripper_pose: np.ndarray
+    gripper_open: float
+    gripper_joint_positions: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    ignore_collisions: float = 0.0
+    joint_positions: np.ndarray | None = None
+    joint_velocities: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.gripper_pose = np.asarray(self.gripper_pose, dtype=np.float64)
+        if self.gripper_pose.shape != (7,):
+            raise ShapeError(f"gripper_pose: expected (7,) [x, y, z, qx, qy, qz, qw], got {self.gripper_pose.shape}")
+        self.gripper_joint_positions = np.asarray(self.gripper_joint_positions, dtype=np.float64)
+        if self.gripper_joint_positions.shape != (2,):
+            raise ShapeError(f"gripper_joint_positions: expected (2,), got {self.gripper_joint_positions.shape}")

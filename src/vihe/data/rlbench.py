@@ -1,0 +1,304 @@
+"""Reader for RLBench demonstrations in PerAct's on-disk format (no RLBench, PyRep or CoppeliaSim).
+
+Layout of one episode folder::
+
+    episode<N>/
+      low_dim_obs.pkl              pickled rlbench.demo.Demo of Observation objects
+      variation_descriptions.pkl   list of instruction strings
+      variation_number.pkl         int (optional; else taken from a variation<N> folder name)
+      {camera}_rgb/<t>.png         uint8 RGB
+      {camera}_depth/<t>.png       RGB-coded depth: d = (R*65536 + G*256 + B) / (2^24 - 1),
+                                   metres = near + d * (far - near), near/far from misc
+      {camera}_mask/<t>.png        RGB-coded object handles (optional)
+
+Episodes are found under ``<task>/all_variations/episodes/`` and ``<task>/variation<N>/episodes/``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from vihe.data.keyframes import discover_keyframes
+from vihe.data.observation import CameraObservation, Observation
+from vihe.data.safe_pickle import PickledDemo, PickledObservation, load_pickle, load_plain_pickle
+from vihe.errors import EpisodeFormatError
+from vihe.geometry.cameras import PinholeCamera
+
+KNOWN_CAMERAS = ("front", "left_shoulder", "right_shoulder", "overhead", "wrist")
+DEPTH_SCALE = float(2**24 - 1)
+LOW_DIM_FILE = "low_dim_obs.pkl"
+
+
+@dataclass(frozen=True)
+class LowDimState:
+    """The proprioceptive record of one frame (the fields of RLBench's Observation we use)."""
+
+    gripper_pose: np.ndarray  # (7,) xyz + quaternion xyzw
+    gripper_open: float
+    gripper_joint_positions: np.ndarray  # (2,)
+    joint_positions: np.ndarray  # (7,)
+    joint_velocities: np.ndarray  # (7,)
+    ignore_collisions: float
+    misc: dict
+
+
+def _field(record: PickledObservation, name: str, source: str, frame: int, shape: tuple[int, ...] | None):
+    if name not in record.__dict__ or record.__dict__[name] is None:
+        raise EpisodeFormatError(f"{source}: observation {frame} has no field {name!r}")
+    value = record.__dict__[name]
+    if shape is None:
+        return value
+    array = np.asarray(value, dtype=np.float64)
+    if array.shape != shape:
+        raise EpisodeFormatError(f"{source}: observation {frame} field {name!r}: expected shape {shape}, got {array.shape}")
+    return array
+
+
+def _low_dim_states(demo: object, source: str) -> list[LowDimState]:
+    if isinstance(demo, PickledDemo):
+        observations = demo.__dict__.get("_observations")
+    elif isinstance(demo, list):  # some tools pickle the bare list of observations
+        observations = demo
+    else:
+        raise EpisodeFormatError(f"{source}: expected an rlbench Demo, got {type(demo).__name__}")
+    if not isinstance(observations, list) or not observations:
+        raise EpisodeFormatError(f"{source}: the demo holds no observations")
+    states = []
+    for t, obs in enumerate(observations):
+        if not isinstance(obs, PickledObservation):
+            raise EpisodeFormatError(f"{source}: observation {t} is a {type(obs).__name__}, not an rlbench Observation")
+        misc = _field(obs, "misc", source, t, None)
+        if not isinstance(misc, dict):
+            raise EpisodeFormatError(f"{source}: observation {t} field 'misc': expected a dict")
+        states.append(
+            LowDimState(
+                gripper_pose=_field(obs, "gripper_pose", source, t, (7,)),
+                gripper_open=float(_field(obs, "gripper_open", source, t, ())),
+                gripper_joint_positions=_field(obs, "gripper_joint_positions", source, t, (2,)),
+                joint_positions=np.asarray(_field(obs, "joint_positions", source, t, None), np.float64),
+                joint_velocities=np.asarray(_field(obs, "joint_velocities", source, t, None), np.float64),
+                ignore_collisions=float(np.asarray(obs.__dict__.get("ignore_collisions", 0.0) or 0.0)),
+                misc=misc,
+            )
+        )
+    return states
+
+
+def _read_png(path: Path, mode: str) -> np.ndarray:
+    if not path.is_file():
+        raise EpisodeFormatError(f"{path}: image not found")
+    try:
+        with Image.open(path) as image:
+            image.load()
+            if image.mode != mode:
+                image = image.convert(mode)
+            return np.asarray(image)
+    except EpisodeFormatError:
+        raise
+    except Exception as exc:  # PIL raises OSError, SyntaxError, ValueError for broken files
+        raise EpisodeFormatError(f"{path}: cannot decode the PNG ({exc})") from exc
+
+
+def decode_depth(rgb_coded: np.ndarray, near: float, far: float) -> np.ndarray:
+    """RLBench's RGB-coded depth PNG to metres. ``(H, W, 3) uint8 -> (H, W) float32``."""
+    rgb = rgb_coded.astype(np.int64)
+    normalised = (rgb[..., 0] * 65536 + rgb[..., 1] * 256 + rgb[..., 2]) / DEPTH_SCALE
+    return (near + normalised * (far - near)).astype(np.float32)
+
+
+def decode_mask(rgb_coded: np.ndarray) -> np.ndarray:
+    """RLBench's RGB-coded object handles to an int32 handle image. ``(H, W, 3) -> (H, W)``."""
+    rgb = rgb_coded.astype(np.int32)
+    return rgb[..., 0] + rgb[..., 1] * 256 + rgb[..., 2] * 65536
+
+
+class RLBenchEpisode:
+    """One demonstration folder. Images are decoded on demand; the pickles once."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise EpisodeFormatError(f"{self.path}: episode folder not found")
+        if not (self.path / LOW_DIM_FILE).is_file():
+            raise EpisodeFormatError(f"{self.path}: no {LOW_DIM_FILE}; not an RLBench episode folder")
+
+    def __repr__(self) -> str:
+        return f"RLBenchEpisode({str(self.path)!r})"
+
+    # -- metadata
+    @cached_property
+    def states(self) -> list[LowDimState]:
+        source = self.path / LOW_DIM_FILE
+        return _low_dim_states(load_pickle(source), str(source))
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.states)
+
+    @cached_property
+    def instructions(self) -> list[str]:
+        path = self.path / "variation_descriptions.pkl"
+        descriptions = load_plain_pickle(path)
+        if not isinstance(descriptions, (list, tuple)) or not all(isinstance(d, str) for d in descriptions):
+            raise EpisodeFormatError(f"{path}: expected a list of instruction strings")
+        if not descriptions:
+            raise EpisodeFormatError(f"{path}: the list of instructions is empty")
+        return list(descriptions)
+
+    @cached_property
+    def variation(self) -> int | None:
+        path = self.path / "variation_number.pkl"
+        if path.is_file():
+            value = load_plain_pickle(path)
+            try:
+                return int(value)
+            except (TypeError, ValueError):
+                raise EpisodeFormatError(f"{path}: expected an integer, got {type(value).__name__}") from None
+        for parent in self.path.parents:
+            match = re.fullmatch(r"variation(\d+)", parent.name)
+            if match:
+                return int(match.group(1))
+        return None
+
+    @cached_property
+    def cameras(self) -> tuple[str, ...]:
+        """Cameras that have both an rgb and a depth folder, in RLBench's usual order first."""
+        found = [d.name[: -len("_rgb")] for d in self.path.iterdir() if d.is_dir() and d.name.endswith("_rgb")]
+        found = [c for c in found if (self.path / f"{c}_depth").is_dir()]
+        order = {name: i for i, name in enumerate(KNOWN_CAMERAS)}
+        return tuple(sorted(found, key=lambda c: (order.get(c, len(order)), c)))
+
+    @cached_property
+    def keyframes(self) -> list[int]:
+        return self.find_keyframes()
+
+    def find_keyframes(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]:
+        states = self.states
+        velocities = np.stack([s.joint_velocities for s in states])
+        return discover_keyframes(np.array([s.gripper_open for s in states]), velocities, stopping_delta, stopped_buffer)
+
+    # -- per frame
+    def _check(self, camera: str, frame: int) -> None:
+        if camera not in self.cameras:
+            raise EpisodeFormatError(
+                f"{self.path}: unknown camera {camera!r}; this episode has {', '.join(self.cameras) or 'none'}"
+            )
+        if not 0 <= frame < self.num_frames:
+            raise EpisodeFormatError(f"{self.path}: frame {frame} out of range (0..{self.num_frames - 1})")
+
+    def camera(self, name: str, frame: int) -> PinholeCamera:
+        self._check(name, frame)
+        misc = self.states[frame].misc
+        keys = {k: f"{name}_camera_{k}" for k in ("extrinsics", "intrinsics", "near", "far")}
+        missing = [key for key in keys.values() if key not in misc]
+        if missing:
+            raise EpisodeFormatError(f"{self.path / LOW_DIM_FILE}: observation {frame} misc lacks {', '.join(missing)}")
+        height, width = self.image_size(name, frame)
+        try:
+            return PinholeCamera(
+                intrinsics=np.asarray(misc[keys["intrinsics"]], np.float64),
+                extrinsics=np.asarray(misc[keys["extrinsics"]], np.float64),
+                near=float(misc[keys["near"]]),
+                far=float(misc[keys["far"]]),
+                height=height,
+                width=width,
+            )
+        except ValueError as exc:
+            raise EpisodeFormatError(f"{self.path / LOW_DIM_FILE}: observation {frame} camera {name!r}: {exc}") from exc
+
+    def image_size(self, name: str, frame: int) -> tuple[int, int]:
+        path = self.path / f"{name}_rgb" / f"{frame}.png"
+        if not path.is_file():
+            raise EpisodeFormatError(f"{path}: image not found")
+        try:
+            with Image.open(path) as image:
+                return image.height, image.width
+        except Exception as exc:
+            raise EpisodeFormatError(f"{path}: cannot read the PNG ({exc})") from exc
+
+    def rgb(self, name: str, frame: int) -> np.ndarray:
+        """``(H, W, 3)`` uint8."""
+        self._check(name, frame)
+        return _read_png(self.path / f"{name}_rgb" / f"{frame}.png", "RGB")
+
+    def depth(self, name: str, frame: int) -> np.ndarray:
+        """``(H, W)`` float32 metres."""
+        camera = self.camera(name, frame)
+        path = self.path / f"{name}_depth" / f"{frame}.png"
+        coded = _read_png(path, "RGB")
+        if coded.shape[:2] != (camera.height, camera.width):
+            raise EpisodeFormatError(
+                f"{path}: size {coded.shape[1]}x{coded.shape[0]} does not match the rgb image's {camera.width}x{camera.height}"
+            )
+        return decode_depth(coded, camera.near, camera.far)
+
+    def mask(self, name: str, frame: int) -> np.ndarray | None:
+        """``(H, W)`` int32 object handles, or None when the episode has no masks."""
+        self._check(name, frame)
+        path = self.path / f"{name}_mask" / f"{frame}.png"
+        if not path.parent.is_dir():
+            return None
+        return decode_mask(_read_png(path, "RGB"))
+
+    def observation(self, frame: int, cameras: tuple[str, ...] | None = None, with_masks: bool = False) -> Observation:
+        cameras = self.cameras if cameras is None else tuple(cameras)
+        views = {}
+        for name in cameras:
+            camera = self.camera(name, frame)
+            rgb = self.rgb(name, frame)
+            if rgb.shape[:2] != (camera.height, camera.width):  # pragma: no cover - same file
+                raise EpisodeFormatError(f"{self.path}: {name} rgb size changed while reading")
+            mask = self.mask(name, frame) if with_masks else None
+            if mask is not None and mask.shape != rgb.shape[:2]:
+                raise EpisodeFormatError(
+                    f"{self.path / f'{name}_mask' / f'{frame}.png'}: size {mask.shape[::-1]} does not match the rgb image's"
+                )
+            views[name] = CameraObservation(rgb=rgb, depth=self.depth(name, frame), camera=camera, mask=mask, name=name)
+        state = self.states[frame]
+        return Observation(
+            cameras=views,
+            gripper_pose=state.gripper_pose,
+            gripper_open=state.gripper_open,
+            gripper_joint_positions=state.gripper_joint_positions,
+            ignore_collisions=state.ignore_collisions,
+            joint_positions=state.joint_positions,
+            joint_velocities=state.joint_velocities,
+        )
+
+    def describe(self) -> dict:
+        """Summary for ``vihe inspect --json``."""
+        return {
+            "path": str(self.path),
+            "frames": self.num_frames,
+            "keyframes": self.keyframes,
+            "instructions": self.instructions,
+            "variation": self.variation,
+            "cameras": {name: self.camera(name, 0).to_dict() for name in self.cameras},
+        }
+
+
+def _episode_number(path: Path) -> tuple[int, str]:
+    match = re.search(r"(\d+)$", path.name)
+    return (int(match.group(1)) if match else -1, path.name)
+
+
+def find_episodes(path: str | Path) -> list[RLBenchEpisode]:
+    """Every episode under ``path``: an episode, an ``episodes`` folder, a variation or a task
+    folder, or a folder of tasks. Sorted by task, variation and episode number."""
+    path = Path(path)
+    if not path.exists():
+        raise EpisodeFormatError(f"{path}: no such file or folder")
+    if not path.is_dir():
+        raise EpisodeFormatError(f"{path}: expected a folder")
+    if (path / LOW_DIM_FILE).is_file():
+        return [RLBenchEpisode(path)]
+    found = sorted({p.parent for p in path.rglob(LOW_DIM_FILE)}, key=lambda p: (str(p.parent), _episode_number(p)))
+    if not found:
+        raise EpisodeFormatError(f"{path}: no RLBench episodes found (no {LOW_DIM_FILE} below it)")
+    return [RLBenchEpisode(p) for p in found]

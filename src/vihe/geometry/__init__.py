@@ -1,0 +1,1 @@
+"""Poses, rotations, rotation classes and camera models."""

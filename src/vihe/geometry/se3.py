@@ -1,0 +1,302 @@
+"""Rigid transforms, quaternions (xyzw), Euler XYZ angles and their 5-degree discretisation.
+
+All functions are batched over leading dimensions and work on CPU and CUDA tensors.
+Conventions:
+
+* quaternions are ``(x, y, z, w)``, unit norm, sign-normalised (``w >= 0``; on ``w == 0`` the first
+  non-zero of ``x, y, z`` is positive) so that one rotation has one representation;
+* Euler angles are *extrinsic* ``xyz`` (scipy's ``"xyz"``): ``R = Rz(c) @ Ry(b) @ Rx(a)`` for
+  angles ``(a, b, c)``, with the pitch ``b`` in ``[-pi/2, pi/2]``; this is the convention of
+  PerAct and RVT, whose rotation classes we reproduce;
+* a pose is ``(..., 7)``: ``[x, y, z, qx, qy, qz, qw]``; a transform matrix is ``(..., 4, 4)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from vihe.errors import ShapeError
+
+Tensor = torch.Tensor
+
+# Below this |cos(pitch)| the roll and yaw axes coincide (gimbal lock): yaw is set to zero and
+# the whole in-plane rotation is given to roll, as scipy does.
+_GIMBAL_EPS = 1e-7
+
+
+def _last_dim(name: str, x: Tensor, size: int) -> None:
+    if x.shape[-1:] != (size,):
+        raise ShapeError(f"{name}: expected a last dimension of {size}, got shape {tuple(x.shape)}")
+
+
+def _last_two(name: str, x: Tensor, rows: int, cols: int) -> None:
+    if x.shape[-2:] != (rows, cols):
+        raise ShapeError(f"{name}: expected (..., {rows}, {cols}), got shape {tuple(x.shape)}")
+
+
+def as_tensor(x, dtype: torch.dtype | None = None, device=None) -> Tensor:
+    """``torch.as_tensor`` that keeps floating tensors' dtype and turns the rest into float32."""
+    t = torch.as_tensor(x, device=device)
+    if dtype is not None:
+        return t.to(dtype)
+    return t if t.is_floating_point() else t.to(torch.float32)
+
+
+# ----------------------------------------------------------------------------------- quaternions
+def quat_normalize(q: Tensor) -> Tensor:
+    """Unit-normalise and sign-normalise quaternions. ``(..., 4) -> (..., 4)``, xyzw."""
+    q = as_tensor(q)
+    _last_dim("quaternion", q, 4)
+    norm = q.norm(dim=-1, keepdim=True)
+    if q.device.type == "cpu" and bool((norm < 1e-12).any()):  # no host sync on CUDA
+        raise ValueError("quaternion: zero-norm quaternion cannot be normalised")
+    return quat_normalize_nocheck(q)
+
+
+def quat_multiply(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product ``a * b`` (rotation ``b`` first, then ``a``). ``(..., 4)`` xyzw each."""
+    ax, ay, az, aw = as_tensor(a).unbind(-1)
+    bx, by, bz, bw = as_tensor(b).unbind(-1)
+    return torch.stack(
+        (
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ),
+        dim=-1,
+    )
+
+
+def quat_conjugate(q: Tensor) -> Tensor:
+    """Inverse of a unit quaternion. ``(..., 4) -> (..., 4)``."""
+    q = as_tensor(q)
+    return torch.cat((-q[..., :3], q[..., 3:]), dim=-1)
+
+
+def quat_to_matrix(q: Tensor) -> Tensor:
+    """Rotation matrices of (not necessarily unit) quaternions. ``(..., 4) -> (..., 3, 3)``."""
+    q = as_tensor(q)
+    _last_dim("quaternion", q, 4)
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    x, y, z, w = q.unbind(-1)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    rows = (
+        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
+    )  # fmt: skip
+    return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(R: Tensor) -> Tensor:
+    """Sign-normalised xyzw quaternions of rotation matrices. ``(..., 3, 3) -> (..., 4)``.
+
+    Shepperd's method: of the four algebraically equivalent formulas, each element uses the one
+    with the largest (best-conditioned) square root, so no branch divides by a tiny number.
+    """
+    R = as_tensor(R)
+    _last_two("rotation matrix", R, 3, 3)
+    r = R.reshape(R.shape[:-2] + (9,)).unbind(-1)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
+    t = torch.stack(
+        (
+            1 + r00 - r11 - r22,  # 4 x^2
+            1 - r00 + r11 - r22,  # 4 y^2
+            1 - r00 - r11 + r22,  # 4 z^2
+            1 + r00 + r11 + r22,  # 4 w^2
+        ),
+        dim=-1,
+    )
+    candidates = torch.stack(
+        (
+            torch.stack((t[..., 0], r01 + r10, r02 + r20, r21 - r12), -1),
+            torch.stack((r01 + r10, t[..., 1], r12 + r21, r02 - r20), -1),
+            torch.stack((r02 + r20, r12 + r21, t[..., 2], r10 - r01), -1),
+            torch.stack((r21 - r12, r02 - r20, r10 - r01, t[..., 3]), -1),
+        ),
+        dim=-2,
+    )  # (..., 4 candidates, 4 components)
+    best = t.argmax(dim=-1, keepdim=True)
+    q = torch.gather(candidates, -2, best.unsqueeze(-1).expand(best.shape[:-1] + (1, 4))).squeeze(-2)
+    return quat_normalize_nocheck(q)
+
+
+def quat_normalize_nocheck(q: Tensor) -> Tensor:
+    """:func:`quat_normalize` without the zero-norm check (no host synchronisation on CUDA)."""
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    x, y, z, w = q.unbind(-1)
+    key = torch.where(w != 0, w, torch.where(x != 0, x, torch.where(y != 0, y, z)))
+    return torch.where(key.unsqueeze(-1) < 0, -q, q)
+
+
+def quat_apply(q: Tensor, v: Tensor) -> Tensor:
+    """Rotate vectors by quaternions. ``(..., 4), (..., 3) -> (..., 3)``."""
+    return (quat_to_matrix(q) @ as_tensor(v).unsqueeze(-1)).squeeze(-1)
+
+
+def rotation_angle(R_a: Tensor, R_b: Tensor) -> Tensor:
+    """Geodesic angle in radians between rotation matrices. ``(..., 3, 3) x2 -> (...)``."""
+    rel = R_a.transpose(-1, -2) @ R_b
+    cos = ((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+    return torch.acos(cos)
+
+
+def quat_angle(q_a: Tensor, q_b: Tensor) -> Tensor:
+    """Geodesic angle in radians between unit quaternions. ``(..., 4) x2 -> (...)``."""
+    dot = (as_tensor(q_a) * as_tensor(q_b)).sum(-1).abs().clamp(max=1.0)
+    return 2 * torch.acos(dot)
+
+
+# ------------------------------------------------------------------------------------- Euler XYZ
+def _axis_rotation(axis: int, angle: Tensor) -> Tensor:
+    c, s = torch.cos(angle), torch.sin(angle)
+    one, zero = torch.ones_like(angle), torch.zeros_like(angle)
+    if axis == 0:
+        m = (one, zero, zero, zero, c, -s, zero, s, c)
+    elif axis == 1:
+        m = (c, zero, s, zero, one, zero, -s, zero, c)
+    else:
+        m = (c, -s, zero, s, c, zero, zero, zero, one)
+    return torch.stack(m, -1).reshape(angle.shape + (3, 3))
+
+
+def euler_to_matrix(euler: Tensor) -> Tensor:
+    """Extrinsic xyz Euler angles (radians) to rotation matrices. ``(..., 3) -> (..., 3, 3)``."""
+    euler = as_tensor(euler)
+    _last_dim("euler", euler, 3)
+    a, b, c = euler.unbind(-1)
+    return _axis_rotation(2, c) @ _axis_rotation(1, b) @ _axis_rotation(0, a)
+
+
+def matrix_to_euler(R: Tensor) -> Tensor:
+    """Rotation matrices to extrinsic xyz Euler angles in radians. ``(..., 3, 3) -> (..., 3)``.
+
+    Roll and yaw lie in ``(-pi, pi]``, pitch in ``[-pi/2, pi/2]``. At gimbal lock (pitch = +-90
+    degrees) roll and yaw turn about the same axis; yaw is then 0 and roll carries the rotation.
+    Computed in float64 so that angles stay exact close to the lock.
+    """
+    R = as_tensor(R)
+    _last_two("rotation matrix", R, 3, 3)
+    dtype = R.dtype
+    R = R.double() if R.device.type != "mps" else R
+    r00, r10, r20 = R[..., 0, 0], R[..., 1, 0], R[..., 2, 0]
+    cos_b = torch.sqrt(r00 * r00 + r10 * r10)
+    pitch = torch.atan2(-r20, cos_b)
+    locked = cos_b < _GIMBAL_EPS
+    roll = torch.where(locked, torch.atan2(-R[..., 1, 2], R[..., 1, 1]), torch.atan2(R[..., 2, 1], R[..., 2, 2]))
+    yaw = torch.where(locked, torch.zeros_like(pitch), torch.atan2(r10, r00))
+    return torch.stack((roll, pitch, yaw), -1).to(dtype)
+
+
+def quat_to_euler(q: Tensor) -> Tensor:
+    """xyzw quaternions to extrinsic xyz Euler angles (radians). ``(..., 4) -> (..., 3)``."""
+    return matrix_to_euler(quat_to_matrix(as_tensor(q).double())).to(as_tensor(q).dtype)
+
+
+def euler_to_quat(euler: Tensor) -> Tensor:
+    """Extrinsic xyz Euler angles (radians) to xyzw quaternions. ``(..., 3) -> (..., 4)``."""
+    return matrix_to_quat(euler_to_matrix(euler))
+
+
+# ------------------------------------------------------------------------------ rotation classes
+def euler_to_bins(euler: Tensor, resolution_deg: float = 5.0) -> Tensor:
+    """Discretise extrinsic xyz Euler angles (radians) into ``360 / resolution`` classes per axis.
+
+    As PerAct/RVT: ``bin = round((deg + 180) / resolution) mod n_bins``, so bin 0 is -180 degrees
+    and the wrap-around at +180 lands in bin 0 as well. ``(..., 3) float -> (..., 3) int64``.
+    """
+    n_bins = bins_per_axis(resolution_deg)
+    deg = torch.rad2deg(as_tensor(euler).double()) + 180.0
+    return torch.round(deg / resolution_deg).long().remainder(n_bins)
+
+
+def bins_to_euler(bins: Tensor, resolution_deg: float = 5.0) -> Tensor:
+    """Centre angle (radians, in ``[-pi, pi)``) of each rotation class. ``(..., 3) int -> (..., 3)``."""
+    bins = torch.as_tensor(bins)
+    return torch.deg2rad(bins.double() * resolution_deg - 180.0).float()
+
+
+def quat_to_bins(q: Tensor, resolution_deg: float = 5.0) -> Tensor:
+    """xyzw quaternions to rotation classes. ``(..., 4) -> (..., 3)`` int64."""
+    return euler_to_bins(quat_to_euler(as_tensor(q).double()), resolution_deg)
+
+
+def bins_to_quat(bins: Tensor, resolution_deg: float = 5.0) -> Tensor:
+    """Rotation classes to sign-normalised xyzw quaternions. ``(..., 3) int -> (..., 4)``."""
+    return euler_to_quat(bins_to_euler(bins, resolution_deg).double()).float()
+
+
+def bins_per_axis(resolution_deg: float) -> int:
+    n = 360.0 / resolution_deg
+    if abs(n - round(n)) > 1e-9:
+        raise ValueError(f"rotation resolution {resolution_deg} deg does not divide 360")
+    return int(round(n))
+
+
+# ----------------------------------------------------------------------------------------- poses
+def pose_to_matrix(pose: Tensor) -> Tensor:
+    """``[x, y, z, qx, qy, qz, qw]`` poses to homogeneous transforms. ``(..., 7) -> (..., 4, 4)``."""
+    pose = as_tensor(pose)
+    _last_dim("pose", pose, 7)
+    T = torch.zeros(pose.shape[:-1] + (4, 4), dtype=pose.dtype, device=pose.device)
+    T[..., :3, :3] = quat_to_matrix(pose[..., 3:])
+    T[..., :3, 3] = pose[..., :3]
+    T[..., 3, 3] = 1
+    return T
+
+
+def matrix_to_pose(T: Tensor) -> Tensor:
+    """Homogeneous transforms to ``[x, y, z, qx, qy, qz, qw]``. ``(..., 4, 4) -> (..., 7)``."""
+    T = as_tensor(T)
+    _last_two("transform", T, 4, 4)
+    return torch.cat((T[..., :3, 3], matrix_to_quat(T[..., :3, :3])), dim=-1)
+
+
+def make_transform(R: Tensor, t: Tensor) -> Tensor:
+    """Assemble ``(..., 3, 3)`` rotations and ``(..., 3)`` translations into ``(..., 4, 4)``."""
+    R, t = as_tensor(R), as_tensor(t)
+    shape = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    T = torch.zeros(shape + (4, 4), dtype=R.dtype, device=R.device)
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1
+    return T
+
+
+def invert_transform(T: Tensor) -> Tensor:
+    """Inverse of rigid transforms, using ``R^T`` (exact for rotations). ``(..., 4, 4)``."""
+    T = as_tensor(T)
+    _last_two("transform", T, 4, 4)
+    R_inv = T[..., :3, :3].transpose(-1, -2)
+    return make_transform(R_inv, -(R_inv @ T[..., :3, 3:]).squeeze(-1))
+
+
+def compose_poses(a: Tensor, b: Tensor) -> Tensor:
+    """Pose of ``a @ b`` (``b`` expressed in the frame of ``a``). ``(..., 7) x2 -> (..., 7)``."""
+    a, b = as_tensor(a), as_tensor(b)
+    t = a[..., :3] + quat_apply(a[..., 3:], b[..., :3])
+    return torch.cat((t, quat_normalize_nocheck(quat_multiply(a[..., 3:], b[..., 3:]))), -1)
+
+
+def invert_pose(p: Tensor) -> Tensor:
+    """Inverse of ``(..., 7)`` poses."""
+    p = as_tensor(p)
+    q_inv = quat_conjugate(p[..., 3:])
+    return torch.cat((-quat_apply(q_inv, p[..., :3]), quat_normalize_nocheck(q_inv)), -1)
+
+
+def transform_points(T: Tensor, points: Tensor) -> Tensor:
+    """Apply ``(..., 4, 4)`` transforms to ``(..., N, 3)`` points (broadcast over leading dims)."""
+    T, points = as_tensor(T), as_tensor(points)
+    _last_two("transform", T, 4, 4)
+    _last_dim("points", points, 3)
+    return points @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+
+
+def deg2rad(x: float) -> float:
+    return x * math.pi / 180.0

@@ -1,0 +1,6 @@
+"""The pure-PyTorch orthographic point renderer and its camera rigs."""
+
+from vihe.rendering.rasterizer import CHANNELS, Render, rasterize
+from vihe.rendering.rigs import VIEW_NAMES, RigConfig, Workspace, cube_rig, in_hand_rig, stage_rig, workspace_rig
+
+__all__ = ["CHANNELS", "Render", "rasterize", "VIEW_NAMES", "RigConfig", "Workspace", "cube_rig", "in_hand_rig", "stage_rig", "workspace_rig"]

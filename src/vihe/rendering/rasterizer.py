@@ -1,0 +1,185 @@
+"""Orthographic z-buffer point rasterizer in pure PyTorch (CPU and CUDA, no compiled extension).
+
+Each point is drawn as a square sprite of ``(2 r + 1)^2`` pixels around the pixel its centre falls
+in (``r`` = ``splat_radius``); every pixel shows the sprite nearest to the camera. Per pixel the
+output holds RGB in ``[0, 1]``, the point's depth along the view axis and its world xyz, plus a
+filled-pixel mask.
+
+How it is vectorised, in two steps and no loop over points or pixels:
+
+1. *z-buffer at the centre pixels.* Each (point, view) pair becomes one int64 key,
+   ``quantised depth << index_bits | point index``; one ``scatter_reduce(amin)`` over all views
+   of all scenes keeps, per pixel, the nearest point (ties: the lowest index).
+2. *splat.* A sprite of radius ``r`` covers pixel ``p`` exactly when its centre pixel lies within
+   ``r`` of ``p`` (Chebyshev distance), so the nearest covering sprite is the minimum key over
+   the ``(2 r + 1)^2`` neighbourhood of ``p``: a separable min-filter over the key image.
+
+Invalid points (outside the view, outside the depth range, masked out) are sent to a spare slot
+instead of being filtered out, so the CUDA path has no data-dependent shapes and no host
+synchronisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from vihe.errors import ShapeError
+from vihe.geometry.cameras import OrthographicCameras
+
+Tensor = torch.Tensor
+
+CHANNELS = ("r", "g", "b", "depth", "x", "y", "z")
+"""Names of the 7 rendered channels, in order."""
+
+_DEPTH_BITS = 24  # matches float32's mantissa: finer quantisation would only order noise
+_EMPTY = torch.iinfo(torch.int64).max
+
+
+@dataclass
+class Render:
+    """The rasterizer's output for ``B`` scenes and ``V`` views.
+
+    Attributes:
+        images: ``(B, V, 7, H, W)`` float: r, g, b in [0, 1], depth (metres along the view axis),
+            world x, y, z (metres); ``background`` where nothing was drawn.
+        mask: ``(B, V, H, W)`` bool, True where a point was drawn.
+        point_index: ``(B, V, H, W)`` int64 index of the drawn point into the scene's ``N``
+            points, -1 where empty.
+        cameras: the cameras that made the images.
+    """
+
+    images: Tensor
+    mask: Tensor
+    point_index: Tensor
+    cameras: OrthographicCameras
+
+    @property
+    def rgb(self) -> Tensor:
+        return self.images[:, :, 0:3]
+
+    @property
+    def depth(self) -> Tensor:
+        return self.images[:, :, 3]
+
+    @property
+    def xyz(self) -> Tensor:
+        return self.images[:, :, 4:7]
+
+
+def _min_filter(keys: Tensor, radius: int) -> Tensor:
+    """Square min-filter of side ``2 radius + 1`` over the last two dims, padding with empty keys."""
+    if radius <= 0:
+        return keys
+    n, h, w = keys.shape
+    padded = torch.full((n, h, w + 2 * radius), _EMPTY, dtype=keys.dtype, device=keys.device)
+    padded[:, :, radius : radius + w] = keys
+    rows = padded[:, :, 0:w]
+    for shift in range(1, 2 * radius + 1):
+        rows = torch.minimum(rows, padded[:, :, shift : shift + w])
+    padded = torch.full((n, h + 2 * radius, w), _EMPTY, dtype=keys.dtype, device=keys.device)
+    padded[:, radius : radius + h] = rows
+    out = padded[:, 0:h]
+    for shift in range(1, 2 * radius + 1):
+        out = torch.minimum(out, padded[:, shift : shift + h])
+    return out
+
+
+def rasterize(
+    points: Tensor,
+    colors: Tensor,
+    cameras: OrthographicCameras,
+    *,
+    valid: Tensor | None = None,
+    splat_radius: int = 1,
+    background: float = 0.0,
+) -> Render:
+    """Render point clouds into every view of ``cameras``.
+
+    Args:
+        points: ``(B, N, 3)`` world-frame points (metres).
+        colors: ``(B, N, 3)`` RGB in [0, 1].
+        cameras: ``B x V`` orthographic cameras.
+        valid: optional ``(B, N)`` bool, False for padding points (clouds of different sizes).
+        splat_radius: sprite radius in pixels (0 draws single pixels).
+        background: value of every channel where nothing was drawn.
+
+    Returns:
+        a :class:`Render` with ``images (B, V, 7, H, W)`` and ``mask (B, V, H, W)``.
+    """
+    if points.dim() != 3 or points.shape[-1] != 3:
+        raise ShapeError(f"points: expected (B, N, 3), got {tuple(points.shape)}")
+    if colors.shape != points.shape:
+        raise ShapeError(f"colors: expected {tuple(points.shape)} like points, got {tuple(colors.shape)}")
+    if points.shape[0] != cameras.batch_size:
+        raise ShapeError(f"points: batch of {points.shape[0]} scenes but cameras have {cameras.batch_size}")
+    if valid is not None and valid.shape != points.shape[:2]:
+        raise ShapeError(f"valid: expected {tuple(points.shape[:2])}, got {tuple(valid.shape)}")
+    if splat_radius < 0:
+        raise ValueError(f"splat_radius: expected >= 0, got {splat_radius}")
+
+    B, N, _ = points.shape
+    V, S = cameras.num_views, cameras.image_size
+    device, dtype = points.device, points.dtype
+    index_bits = max(1, (max(N, 1) - 1).bit_length())
+    if index_bits + _DEPTH_BITS > 62:
+        raise ValueError(f"points: {N} points per scene is more than the rasterizer indexes")
+    depth_levels = float((1 << _DEPTH_BITS) - 1)
+
+    # One affine map per view takes a world point to (column, row, quantised depth) so that
+    # flooring gives integer pixel indices and depth levels: a single batched matmul.
+    T = cameras.T_cam_world.to(dtype)  # (B, V, 4, 4)
+    s = cameras.half_extent.to(dtype)
+    near, far = cameras.near.to(dtype), cameras.far.to(dtype)
+    pixel_scale = S / (2 * s)  # pixels per metre
+    depth_scale = depth_levels / (far - near).clamp_min(1e-12)
+    scale = torch.stack((pixel_scale, pixel_scale, depth_scale), -1)  # (B, V, 3)
+    shift = torch.stack((s * pixel_scale, s * pixel_scale, -near * depth_scale), -1)
+    # Rows ordered (component, view) so that each component is one contiguous (V, N) block.
+    A = (T[..., :3, :3] * scale[..., None]).transpose(1, 2).reshape(B, 3 * V, 3)
+    b = (T[..., :3, 3] * scale + shift).transpose(1, 2).reshape(B, 3 * V, 1)
+    grid = torch.baddbmm(b, A, points.transpose(1, 2)).floor_().view(B, 3, V, N)
+
+    ok = None
+    for component, upper in enumerate((S - 1, S - 1, depth_levels)):
+        values = grid[:, component]
+        inside = values.clamp(0, upper) == values  # NaN fails too
+        ok = inside if ok is None else ok & inside  # (B, V, N)
+    if valid is not None:
+        ok &= valid[:, None, :]
+
+    num_pixels = B * V * S * S
+    view_offset = torch.arange(B * V, device=device, dtype=torch.int64).view(B, V, 1) * (S * S)
+    slot = torch.add(grid[:, 0], grid[:, 1], alpha=S).long() + view_offset
+    slot = slot.masked_fill_(~ok, num_pixels)  # spare slot for the rejected
+    point_ids = torch.arange(N, device=device, dtype=torch.int64)
+    keys = (grid[:, 2].long() << index_bits) | point_ids
+
+    zbuffer = torch.full((num_pixels + 1,), _EMPTY, dtype=torch.int64, device=device)
+    zbuffer.scatter_reduce_(0, slot.view(-1), keys.view(-1), reduce="amin", include_self=True)
+    zbuffer = _min_filter(zbuffer[:num_pixels].view(B * V, S, S), splat_radius).view(B, V, S * S)
+
+    mask = zbuffer != _EMPTY
+    index = zbuffer & ((1 << index_bits) - 1)
+    # Row B * N of the lookup table is the background.
+    scene_offset = torch.arange(B, device=device, dtype=torch.int64).view(B, 1, 1) * N
+    flat_index = torch.where(mask, index + scene_offset, torch.full_like(index, B * N))
+    table = torch.cat((points.reshape(B * N, 3), colors.reshape(B * N, 3).to(dtype)), -1)
+    table = torch.cat((table, torch.full((1, 6), background, dtype=dtype, device=device)), 0)
+    drawn = torch.index_select(table, 0, flat_index.view(-1)).view(B, V, S * S, 6)
+    # Depth comes back from the key itself (exact to (far - near) / 2^24).
+    depth = (zbuffer >> index_bits).to(dtype) / depth_scale[..., None] + near[..., None]
+    depth = torch.where(mask, depth, torch.full_like(depth, background))
+
+    images = torch.empty(B, V, len(CHANNELS), S * S, dtype=dtype, device=device)
+    images[:, :, 0:3] = drawn[..., 3:6].transpose(-1, -2)
+    images[:, :, 3] = depth
+    images[:, :, 4:7] = drawn[..., 0:3].transpose(-1, -2)
+    point_index = torch.where(mask, index, torch.full_like(index, -1))
+    return Render(
+        images=images.view(B, V, len(CHANNELS), S, S),
+        mask=mask.view(B, V, S, S),
+        point_index=point_index.view(B, V, S, S),
+        cameras=cameras,
+    )
