@@ -1,0 +1,141 @@
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from vihe.geometry import se3
+
+RNG = np.random.default_rng(0)
+
+
+def random_quats(n):
+    return Rotation.random(n, random_state=1).as_quat()  # xyzw
+
+
+def gimbal_quats():
+    """Rotations at and near pitch = +-90 degrees, where roll and yaw coincide."""
+    eulers = []
+    for pitch in (90.0, -90.0, 89.999, -89.999, 89.9, -89.9, 87.5, -87.5):
+        for roll, yaw in ((0, 0), (30, -40), (-170, 120), (179, 179)):
+            eulers.append((roll, pitch, yaw))
+    return Rotation.from_euler("xyz", eulers, degrees=True).as_quat()
+
+
+def assert_same_rotation(qa, qb, atol=1e-5):
+    angle = (Rotation.from_quat(qa).inv() * Rotation.from_quat(qb)).magnitude()
+    assert np.max(angle) < atol, np.max(angle)
+
+
+def test_quat_to_matrix_matches_scipy():
+    q = random_quats(500)
+    np.testing.assert_allclose(se3.quat_to_matrix(torch.tensor(q)).numpy(), Rotation.from_quat(q).as_matrix(), atol=1e-12)
+
+
+def test_matrix_to_quat_matches_scipy_and_is_sign_normalised():
+    q = np.concatenate([random_quats(500), gimbal_quats(), [[0, 0, 0, 1], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]])
+    R = Rotation.from_quat(q).as_matrix()
+    ours = se3.matrix_to_quat(torch.tensor(R)).numpy()
+    ref = Rotation.from_matrix(R).as_quat()
+    ref = np.where(ref[:, 3:] < 0, -ref, ref)
+    np.testing.assert_allclose(ours[np.abs(ref[:, 3]) > 1e-9], ref[np.abs(ref[:, 3]) > 1e-9], atol=1e-9)
+    assert (ours[:, 3] >= 0).all()
+    assert_same_rotation(ours, q, atol=1e-9)
+
+
+def test_quat_normalize_sign_and_norm():
+    q = torch.tensor([[0.0, 0.0, 0.0, -2.0], [0.0, -1.0, 0.0, 0.0], [1.0, 2.0, 3.0, -4.0]])
+    n = se3.quat_normalize(q)
+    torch.testing.assert_close(n.norm(dim=-1), torch.ones(3))
+    torch.testing.assert_close(n[0], torch.tensor([0.0, 0.0, 0.0, 1.0]))
+    torch.testing.assert_close(n[1], torch.tensor([0.0, 1.0, 0.0, 0.0]))
+    assert n[2, 3] > 0
+    with pytest.raises(ValueError, match="zero-norm"):
+        se3.quat_normalize(torch.zeros(1, 4))
+
+
+def test_quat_multiply_and_apply_match_scipy():
+    a, b = random_quats(100), Rotation.random(100, random_state=2).as_quat()
+    prod = se3.quat_multiply(torch.tensor(a), torch.tensor(b)).numpy()
+    assert_same_rotation(prod, (Rotation.from_quat(a) * Rotation.from_quat(b)).as_quat(), atol=1e-9)
+    v = RNG.normal(size=(100, 3))
+    np.testing.assert_allclose(se3.quat_apply(torch.tensor(a), torch.tensor(v)).numpy(), Rotation.from_quat(a).apply(v), atol=1e-12)
+
+
+def test_euler_both_ways_match_scipy():
+    q = random_quats(1000)
+    ours = se3.quat_to_euler(torch.tensor(q)).numpy()
+    np.testing.assert_allclose(ours, Rotation.from_quat(q).as_euler("xyz"), atol=1e-9)
+    np.testing.assert_allclose(
+        se3.euler_to_matrix(torch.tensor(ours)).numpy(), Rotation.from_euler("xyz", ours).as_matrix(), atol=1e-12
+    )
+
+
+def test_euler_at_gimbal_lock_reconstructs_rotation():
+    q = gimbal_quats()
+    euler = se3.quat_to_euler(torch.tensor(q))
+    assert torch.isfinite(euler).all()
+    assert (euler[:, 1].abs() <= np.pi / 2 + 1e-12).all()
+    assert_same_rotation(se3.euler_to_quat(euler).numpy(), q, atol=1e-7)
+
+
+def peract_quaternion_to_discrete_euler(q, resolution):
+    euler = Rotation.from_quat(q).as_euler("xyz", degrees=True) + 180
+    disc = np.around(euler / resolution).astype(int)
+    disc[disc == int(360 / resolution)] = 0
+    return disc
+
+
+def test_rotation_bins_match_peract():
+    q = random_quats(2000)
+    ours = se3.quat_to_bins(torch.tensor(q), 5.0).numpy()
+    ref = np.stack([peract_quaternion_to_discrete_euler(x, 5.0) for x in q])
+    assert (ours == ref).mean() > 0.9999  # only exact .5 rounding ties may differ
+    assert ours.min() >= 0 and ours.max() < 72
+
+
+def test_bins_round_trip_within_bin_error():
+    q = np.concatenate([random_quats(2000), gimbal_quats()])
+    back = se3.bins_to_quat(se3.quat_to_bins(torch.tensor(q))).double().numpy()
+    angle = (Rotation.from_quat(back).inv() * Rotation.from_quat(q)).magnitude()
+    # Each of three angles is off by at most half a bin (2.5 deg): at most 7.5 deg together.
+    assert np.degrees(angle).max() <= 7.5 + 1e-6
+    ref = Rotation.from_euler("xyz", se3.quat_to_bins(torch.tensor(q)).numpy() * 5.0 - 180, degrees=True).as_quat()
+    assert_same_rotation(back, ref, atol=1e-5)
+
+
+def test_bins_of_known_angles():
+    assert se3.euler_to_bins(torch.tensor([[-np.pi, 0.0, np.pi]])).tolist() == [[0, 36, 0]]
+    assert se3.euler_to_bins(torch.deg2rad(torch.tensor([[2.4, 2.6, -90.0]]))).tolist() == [[36, 37, 18]]
+    torch.testing.assert_close(se3.bins_to_euler(torch.tensor([[36, 54, 0]])), torch.tensor([[0.0, np.pi / 2, -np.pi]]))
+    with pytest.raises(ValueError, match="divide"):
+        se3.bins_per_axis(7.0)
+
+
+def test_pose_compose_invert_and_transform():
+    q1, q2 = random_quats(50), Rotation.random(50, random_state=5).as_quat()
+    p1 = torch.tensor(np.concatenate([RNG.normal(size=(50, 3)), q1], -1))
+    p2 = torch.tensor(np.concatenate([RNG.normal(size=(50, 3)), q2], -1))
+    T1, T2 = se3.pose_to_matrix(p1), se3.pose_to_matrix(p2)
+    np.testing.assert_allclose(se3.pose_to_matrix(se3.compose_poses(p1, p2)).numpy(), (T1 @ T2).numpy(), atol=1e-12)
+    np.testing.assert_allclose(se3.pose_to_matrix(se3.invert_pose(p1)).numpy(), np.linalg.inv(T1.numpy()), atol=1e-12)
+    np.testing.assert_allclose(se3.invert_transform(T1).numpy(), np.linalg.inv(T1.numpy()), atol=1e-12)
+    pts = torch.tensor(RNG.normal(size=(50, 10, 3)))
+    ref = Rotation.from_quat(q1[:, None].repeat(10, 1).reshape(-1, 4)).apply(pts.reshape(-1, 3).numpy()).reshape(50, 10, 3)
+    np.testing.assert_allclose(se3.transform_points(T1, pts).numpy(), ref + p1[:, None, :3].numpy(), atol=1e-12)
+    np.testing.assert_allclose(se3.matrix_to_pose(T1).numpy()[:, :3], p1[:, :3].numpy())
+    assert_same_rotation(se3.matrix_to_pose(T1).numpy()[:, 3:], q1, atol=1e-9)
+
+
+def test_angles_between_rotations():
+    q1, q2 = random_quats(100), Rotation.random(100, random_state=9).as_quat()
+    ref = (Rotation.from_quat(q1).inv() * Rotation.from_quat(q2)).magnitude()
+    np.testing.assert_allclose(se3.quat_angle(torch.tensor(q1), torch.tensor(q2)).numpy(), ref, atol=1e-6)
+    R1, R2 = se3.quat_to_matrix(torch.tensor(q1)), se3.quat_to_matrix(torch.tensor(q2))
+    np.testing.assert_allclose(se3.rotation_angle(R1, R2).numpy(), ref, atol=1e-6)
+
+
+def test_shape_errors_name_the_argument():
+    with pytest.raises(se3.ShapeError, match="pose"):
+        se3.pose_to_matrix(torch.zeros(3, 6))
+    with pytest.raises(se3.ShapeError, match="quaternion"):
+        se3.quat_to_matrix(torch.zeros(3))

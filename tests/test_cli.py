@@ -1,0 +1,77 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from vihe.cli import main
+from vihe.data.rlbench import RLBenchEpisode
+
+
+def test_inspect_episode_json(episode_dir, capsys):
+    assert main(["inspect", str(episode_dir), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["frames"] == 125
+    assert info["keyframes"] == RLBenchEpisode(episode_dir).keyframes
+    assert info["instructions"][0] == "open the top drawer" and info["variation"] == 2
+    front = info["cameras"]["front"]
+    assert np.array(front["intrinsics"]).shape == (3, 3) and np.array(front["extrinsics"]).shape == (4, 4)
+    assert front["near"] < front["far"]
+
+
+def test_inspect_task_table_and_json(rlbench_data, capsys):
+    task = rlbench_data / "open_drawer"
+    assert main(["inspect", str(task), "--json"]) == 0
+    infos = json.loads(capsys.readouterr().out)
+    assert isinstance(infos, list) and len(infos) == 6
+    assert main(["inspect", str(task)]) == 0
+    table = capsys.readouterr().out
+    assert "episode5" in table and "open the bottom drawer" in table
+
+
+@pytest.mark.parametrize("stage", [0, 1, 2])
+def test_render_writes_sheet_and_npz(episode_dir, tmp_path, stage, capsys):
+    out, npz = tmp_path / "views.png", tmp_path / "views.npz"
+    args = ["render", str(episode_dir), "--frame", "5", "--stage", str(stage), "--image-size", "64", "--out", str(out), "--npz", str(npz)]
+    assert main(args) == 0
+    sheet = Image.open(out)
+    assert sheet.width > 5 * 64 and sheet.height > 2 * 64
+    data = np.load(npz)
+    assert data["images"].shape == (5, 7, 64, 64) and data["images"].dtype == np.float32
+    assert data["mask"].shape == (5, 64, 64) and data["mask"].dtype == bool
+    assert data["mask"].any(axis=(1, 2)).sum() >= (5 if stage == 0 else 2)
+    assert list(data["channels"]) == ["r", "g", "b", "depth", "x", "y", "z"]
+    assert data["T_world_cam"].shape == (5, 4, 4) and data["half_extent"].shape == (5,)
+    np.testing.assert_allclose(data["half_extent"], 0.5 / 2**stage)
+    m = data["mask"]
+    xyz = data["images"][:, 4:7].transpose(0, 2, 3, 1)[m]
+    assert (xyz >= np.array([-0.3, -0.5, 0.6]) - 1e-6).all() and (xyz <= np.array([0.7, 0.5, 1.6]) + 1e-6).all()
+    if stage > 0:  # default pose: the next keyframe's gripper pose
+        ep = RLBenchEpisode(episode_dir)
+        nxt = [k for k in ep.keyframes if k > 5][0]
+        np.testing.assert_allclose(data["pose"], ep.states[nxt].gripper_pose)
+        np.testing.assert_allclose(data["T_world_cam"][:, :3, 3], np.repeat(data["pose"][None, :3], 5, 0), atol=1e-6)
+
+
+def test_render_explicit_pose(episode_dir, tmp_path):
+    npz = tmp_path / "v.npz"
+    pose = ["0.2", "0.0", "0.9", "0", "0", "0", "1"]
+    assert main(["render", str(episode_dir), "--frame", "0", "--stage", "1", "--pose", *pose, "--out", str(tmp_path / "v.png"), "--npz", str(npz)]) == 0
+    np.testing.assert_allclose(np.load(npz)["pose"], [0.2, 0.0, 0.9, 0, 0, 0, 1])
+
+
+def test_errors_are_clear_and_exit_2(episode_dir, tmp_path, capsys):
+    assert main(["inspect", str(tmp_path / "missing")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["render", str(episode_dir), "--frame", "500", "--out", str(tmp_path / "x.png")]) == 2
+    assert "frames 0..124" in capsys.readouterr().err
+    assert main(["render", str(episode_dir), "--frame", "0", "--cameras", "nose", "--out", str(tmp_path / "x.png")]) == 2
+    assert "unknown camera 'nose'" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_console_script_runs():
+    result = subprocess.run([sys.executable, "-m", "vihe.cli", "--version"], capture_output=True, text=True)
+    assert result.returncode == 0 and "vihe" in result.stdout
