@@ -160,6 +160,27 @@ def test_cuda_matches_cpu():
     points, colors = random_scene(5000, batch=2)
     cams = workspace_rig(WS, 64, 2)
     cpu = rasterize(points, colors, cams)
-    gpu = rasterize(points.cuda(), colors.cuda(), cams.to("cuda"))
+    pose = random_poses(2).cuda()
+    p, c = points.cuda(), colors.cuda()
+    rasterize(p, c, in_hand_rig(pose, WS, 1, 64))  # warm the per-device caches
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")  # any host synchronisation raises from here on
+    try:
+        gpu = rasterize(p, c, workspace_rig(WS, 64, 2, device="cuda"))
+        rasterize(p, c, in_hand_rig(pose, WS, 2, 64))
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
     assert torch.equal(cpu.mask, gpu.mask.cpu())
     torch.testing.assert_close(cpu.images, gpu.images.cpu())
+
+
+def test_cpu_chunking_gives_the_same_result(monkeypatch):
+    import vihe.rendering.rasterizer as r
+
+    points, colors = random_scene(500, batch=5, seed=11)
+    valid = torch.rand(5, 500, generator=torch.Generator().manual_seed(1)) > 0.2
+    cams = in_hand_rig(random_poses(5), WS, 1, 20)
+    whole = rasterize(points, colors, cams, valid=valid)
+    monkeypatch.setattr(r, "_CPU_PAIRS_PER_CHUNK", 2 * 500 * 5)
+    chunked = rasterize(points, colors, cams, valid=valid)
+    assert torch.equal(whole.images, chunked.images) and torch.equal(whole.point_index, chunked.point_index)

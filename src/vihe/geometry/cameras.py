@@ -150,6 +150,17 @@ class OrthographicCameras:
             self.names,
         )
 
+    def slice_batch(self, start: int, stop: int) -> "OrthographicCameras":
+        """Scenes ``start:stop`` of the batch."""
+        return OrthographicCameras(
+            self.T_world_cam[start:stop],
+            self.half_extent[start:stop],
+            self.near[start:stop],
+            self.far[start:stop],
+            self.image_size,
+            self.names,
+        )
+
     def select_views(self, index: list[int]) -> "OrthographicCameras":
         return OrthographicCameras(
             self.T_world_cam[:, index],

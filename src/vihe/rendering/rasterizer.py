@@ -35,6 +35,7 @@ CHANNELS = ("r", "g", "b", "depth", "x", "y", "z")
 
 _DEPTH_BITS = 24  # matches float32's mantissa: finer quantisation would only order noise
 _EMPTY = torch.iinfo(torch.int64).max
+_CPU_PAIRS_PER_CHUNK = 8 * 65536 * 5  # (point, view) pairs per chunk on CPU
 
 
 @dataclass
@@ -119,6 +120,32 @@ def rasterize(
     if splat_radius < 0:
         raise ValueError(f"splat_radius: expected >= 0, got {splat_radius}")
 
+    B, N, _ = points.shape
+    pairs_per_scene = max(N * cameras.num_views, 1)
+    if points.device.type == "cpu" and B > 1 and B * pairs_per_scene > _CPU_PAIRS_PER_CHUNK:
+        # On CPU a few scenes at a time keep the working set in cache (1.7x faster at batch 24).
+        step = max(1, _CPU_PAIRS_PER_CHUNK // pairs_per_scene)
+        parts = [
+            _rasterize(
+                points[a : a + step],
+                colors[a : a + step],
+                cameras.slice_batch(a, a + step),
+                None if valid is None else valid[a : a + step],
+                splat_radius,
+                background,
+            )
+            for a in range(0, B, step)
+        ]
+        return Render(
+            images=torch.cat([p.images for p in parts]),
+            mask=torch.cat([p.mask for p in parts]),
+            point_index=torch.cat([p.point_index for p in parts]),
+            cameras=cameras,
+        )
+    return _rasterize(points, colors, cameras, valid, splat_radius, background)
+
+
+def _rasterize(points, colors, cameras, valid, splat_radius, background) -> Render:
     B, N, _ = points.shape
     V, S = cameras.num_views, cameras.image_size
     device, dtype = points.device, points.dtype

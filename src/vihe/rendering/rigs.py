@@ -26,6 +26,7 @@ Stage ``i >= 1`` attaches the rig to a gripper pose with ``s = workspace_half / 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Literal
 
@@ -51,16 +52,25 @@ _VIEW_AXES = {
 
 
 def view_rotations(names: tuple[str, ...] = VIEW_NAMES, dtype=torch.float32, device=None) -> Tensor:
-    """Camera orientations in the rig frame, columns = camera x, y, z. ``-> (V, 3, 3)``."""
+    """Camera orientations in the rig frame, columns = camera x, y, z. ``-> (V, 3, 3)``.
+
+    Cached per device: building them from Python numbers on a GPU would be a host-to-device copy,
+    and the render path must not synchronise with the host.
+    """
+    return _view_rotations(tuple(names), dtype, str(torch.device(device) if device is not None else "cpu"))
+
+
+@functools.lru_cache(maxsize=64)
+def _view_rotations(names: tuple[str, ...], dtype: torch.dtype, device: str) -> Tensor:
     mats = []
     for name in names:
         if name not in _VIEW_AXES:
             raise ConfigError(f"view: unknown view {name!r}; expected one of {', '.join(VIEW_NAMES)}")
-        look, up = (torch.tensor(a, dtype=dtype, device=device) for a in _VIEW_AXES[name])
+        look, up = (torch.tensor(a, dtype=torch.float64) for a in _VIEW_AXES[name])
         y = -up  # image rows grow downwards
         x = torch.linalg.cross(y, look)
         mats.append(torch.stack((x, y, look), dim=-1))
-    return torch.stack(mats)
+    return torch.stack(mats).to(dtype=dtype, device=device)
 
 
 @dataclass(frozen=True)
@@ -106,7 +116,10 @@ def cube_rig(
         raise ShapeError(f"T_world_rig: expected (B, 4, 4), got {tuple(T_world_rig.shape)}")
     B, V = T_world_rig.shape[0], len(names)
     dtype, device = T_world_rig.dtype, T_world_rig.device
-    s = torch.as_tensor(half_size, dtype=dtype, device=device).expand(B)
+    if isinstance(half_size, torch.Tensor):
+        s = half_size.to(dtype=dtype, device=device).expand(B)
+    else:  # a fill, not a host-to-device copy
+        s = torch.full((B,), float(half_size), dtype=dtype, device=device)
     R_rig_cam = view_rotations(names, dtype, device)  # (V, 3, 3)
     look = R_rig_cam[:, :, 2]  # (V, 3)
     if placement == "outside_in":
@@ -130,9 +143,14 @@ def cube_rig(
 
 def workspace_rig(workspace: Workspace, image_size: int, batch_size: int = 1, device=None) -> OrthographicCameras:
     """Stage 0: the outside-in cube rig over the whole workspace, world-aligned."""
-    center = torch.tensor(workspace.center, dtype=torch.float32, device=device)
-    T = make_transform(torch.eye(3, device=device), center).expand(batch_size, 4, 4)
-    return cube_rig(T, workspace.half_size, image_size, "outside_in")
+    T = _workspace_frame(workspace, str(torch.device(device) if device is not None else "cpu"))
+    return cube_rig(T.expand(batch_size, 4, 4), workspace.half_size, image_size, "outside_in")
+
+
+@functools.lru_cache(maxsize=64)
+def _workspace_frame(workspace: Workspace, device: str) -> Tensor:
+    center = torch.tensor(workspace.center, dtype=torch.float32)
+    return make_transform(torch.eye(3), center)[None].to(device)
 
 
 def stage_half_size(workspace: Workspace, stage: int, zoom: float = 2.0) -> float:
