@@ -44,14 +44,9 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 # -------------------------------------------------------------------------------------- render
 def _cmd_render(args: argparse.Namespace) -> int:
-    import torch
-
     from vihe.data.pointcloud import fuse_point_cloud
     from vihe.data.rlbench import RLBenchEpisode
-    from vihe.io import atomic_open
-    from vihe.rendering.contact_sheet import render_sheet
-    from vihe.rendering.rasterizer import CHANNELS, rasterize
-    from vihe.rendering.rigs import RigConfig, Workspace, stage_rig
+    from vihe.rendering.rigs import RigConfig, Workspace
 
     episode = RLBenchEpisode(args.episode)
     if not 0 <= args.frame < episode.num_frames:
@@ -78,8 +73,25 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
     observation = episode.observation(args.frame, tuple(args.cameras))
     points, colors = fuse_point_cloud(observation, args.cameras, workspace.bounds)
-    device = torch.device(args.device)
-    cameras = stage_rig(workspace, rig, args.stage, None if pose is None else torch.tensor(pose[None], dtype=torch.float32), 1, device)
+    title = f"{episode.path.name} frame {args.frame} stage {args.stage}"
+    if pose is not None:
+        title += f" at {pose_source} ({', '.join(f'{x:.3f}' for x in pose[:3])})"
+    _render_views(points, colors, workspace, rig, args.stage, pose, title, args.out, args.npz, args.device)
+    return 0
+
+
+def _render_views(points, colors, workspace, rig, stage, pose, title, out, npz=None, device="cpu") -> None:
+    """Render one stage's views of a cloud and write the contact sheet (and the npz)."""
+    import torch
+
+    from vihe.io import atomic_open
+    from vihe.rendering.contact_sheet import render_sheet
+    from vihe.rendering.rasterizer import CHANNELS, rasterize
+    from vihe.rendering.rigs import stage_rig
+
+    device = torch.device(device)
+    pose_t = None if pose is None else torch.tensor(np.asarray(pose)[None], dtype=torch.float32)
+    cameras = stage_rig(workspace, rig, stage, pose_t, 1, device)
     render = rasterize(
         torch.from_numpy(points)[None].to(device),
         torch.from_numpy(colors)[None].to(device),
@@ -88,15 +100,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
     )
     images = render.images[0].cpu().numpy().astype(np.float32)
     mask = render.mask[0].cpu().numpy()
-    title = f"{episode.path.name} frame {args.frame} stage {args.stage}"
-    if pose is not None:
-        title += f" at {pose_source} ({', '.join(f'{x:.3f}' for x in pose[:3])})"
-    title += f" - {len(points)} points"
-    sheet = render_sheet(images, mask, list(cameras.names), title)
-    with atomic_open(args.out) as handle:
+    sheet = render_sheet(images, mask, list(cameras.names), f"{title} - {len(points)} points")
+    with atomic_open(out) as handle:
         sheet.save(handle, format="PNG")
-    print(f"wrote {args.out} ({len(cameras.names)} views, {args.image_size}x{args.image_size}, {len(points)} points)")
-    if args.npz:
+    print(f"wrote {out} ({len(cameras.names)} views, {rig.image_size}x{rig.image_size}, {len(points)} points)")
+    if npz:
         params = {k: v[0] if v.ndim and k not in ("image_size", "view_names") else v for k, v in cameras.as_dict().items()}
         buffer = io.BytesIO()
         np.savez_compressed(
@@ -104,13 +112,58 @@ def _cmd_render(args: argparse.Namespace) -> int:
             images=images,
             mask=mask,
             channels=np.asarray(CHANNELS),
-            stage=np.asarray(args.stage),
+            stage=np.asarray(stage),
             pose=np.asarray(pose if pose is not None else np.full(7, np.nan), np.float64),
             **params,
         )
-        with atomic_open(args.npz) as handle:
+        with atomic_open(npz) as handle:
             handle.write(buffer.getvalue())
-        print(f"wrote {args.npz} (images {images.shape} float32, mask {mask.shape} bool)")
+        print(f"wrote {npz} (images {images.shape} float32, mask {mask.shape} bool)")
+
+
+# ---------------------------------------------------------------------------------- quickstart
+def _default_episode() -> Path | None:
+    """The first sample episode: under $VIHE_RLBENCH_DATA, else ../shared/data/rlbench."""
+    import os
+
+    if os.environ.get("VIHE_RLBENCH_DATA"):
+        roots = [Path(os.environ["VIHE_RLBENCH_DATA"])]
+    else:
+        repo = Path(__file__).resolve().parents[2]  # src/vihe/cli.py -> the checkout
+        roots = [Path.cwd().parent / "shared" / "data" / "rlbench", repo.parent / "shared" / "data" / "rlbench"]
+    for root in roots:
+        candidates = sorted(root.glob("*/all_variations/episodes/episode0")) + sorted(root.glob("*/variation*/episodes/episode0"))
+        if candidates:
+            return candidates[0]
+    return None
+
+
+def _cmd_quickstart(args: argparse.Namespace) -> int:
+    from vihe.data.pointcloud import fuse_point_cloud
+    from vihe.data.rlbench import RLBenchEpisode
+    from vihe.data.synthetic import tabletop_scene
+    from vihe.rendering.rigs import RigConfig, Workspace
+
+    out = Path(args.out)
+    workspace, rig = Workspace(), RigConfig(image_size=args.image_size)
+    episode_path = Path(args.episode) if args.episode else _default_episode()
+    if episode_path is not None:
+        episode = RLBenchEpisode(episode_path)
+        frame = 0
+        pose = episode.states[episode.keyframes[0]].gripper_pose
+        print(f"episode {episode.path}: {episode.num_frames} frames, keyframes {episode.keyframes}, "
+              f"instruction {episode.instructions[0]!r}")
+        points, colors = fuse_point_cloud(episode.observation(frame), bounds=workspace.bounds)
+        name = f"{episode.path.name} frame {frame}"
+    else:
+        print("no RLBench episodes found (set VIHE_RLBENCH_DATA); rendering the built-in synthetic tabletop")
+        points, colors, pose = tabletop_scene()
+        name = "synthetic tabletop"
+    for stage in (0, 1, 2):
+        title = f"{name} stage {stage}" + ("" if stage == 0 else " (in-hand at the next keyframe pose)")
+        _render_views(points, colors, workspace, rig, stage, None if stage == 0 else pose, title,
+                      out / f"stage{stage}.png", out / f"stage{stage}.npz", args.device)
+    print(f"done: the contact sheets are in {out}/")
     return 0
 
 
@@ -145,6 +198,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="contact sheet PNG")
     p.add_argument("--npz", help="also save images (5, 7, H, W), mask and camera parameters")
     p.set_defaults(func=_cmd_render)
+
+    p = sub.add_parser("quickstart", help="render the global and in-hand views of a sample episode")
+    p.add_argument("--episode", help="an RLBench episode (default: the first under $VIHE_RLBENCH_DATA, else a synthetic scene)")
+    p.add_argument("--image-size", type=_positive_int, default=110)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", default="outputs/quickstart", help="output folder (default outputs/quickstart)")
+    p.set_defaults(func=_cmd_quickstart)
     return parser
 
 
