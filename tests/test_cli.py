@@ -75,3 +75,9 @@ def test_errors_are_clear_and_exit_2(episode_dir, tmp_path, capsys):
 def test_console_script_runs():
     result = subprocess.run([sys.executable, "-m", "vihe.cli", "--version"], capture_output=True, text=True)
     assert result.returncode == 0 and "vihe" in result.stdout
+
+
+def test_inspect_keyframe_thresholds(episode_dir, capsys):
+    assert main(["inspect", str(episode_dir), "--json", "--stopping-delta", "0.02"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["keyframes"] == RLBenchEpisode(episode_dir).find_keyframes(stopping_delta=0.02)

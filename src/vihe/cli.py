@@ -27,7 +27,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     path = Path(args.path)
     episodes = find_episodes(path)
     single = len(episodes) == 1 and episodes[0].path.resolve() == path.resolve()
-    summaries = [episode.describe() for episode in episodes]
+    summaries = [episode.describe(args.stopping_delta, args.stopped_buffer) for episode in episodes]
     if args.json:
         print(json.dumps(summaries[0] if single else summaries, indent=2))
         return 0
@@ -65,7 +65,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
             pose = np.asarray(args.pose, dtype=np.float64)
             pose_source = "--pose"
         else:
-            later = [k for k in episode.keyframes if k > args.frame] or episode.keyframes[-1:]
+            keyframes = episode.find_keyframes(args.stopping_delta, args.stopped_buffer)
+            later = [k for k in keyframes if k > args.frame] or keyframes[-1:]
             pose = episode.states[later[0]].gripper_pose
             pose_source = f"keyframe {later[0]}"
     elif args.pose is not None:
@@ -168,6 +169,11 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------- main
+def _keyframe_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--stopping-delta", type=float, default=0.1, help="keyframes: joint velocity tolerance of a stop (default 0.1)")
+    p.add_argument("--stopped-buffer", type=int, default=4, help="keyframes: frames between two stops (default 4)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from vihe import __version__
     from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS
@@ -179,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("inspect", help="summarise an RLBench episode or task folder")
     p.add_argument("path", help="an episode folder, or a task/variation folder holding episodes")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    _keyframe_options(p)
     p.set_defaults(func=_cmd_inspect)
 
     p = sub.add_parser("render", help="render the 5 orthographic views of a frame to a contact sheet")
@@ -197,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     p.add_argument("--out", required=True, help="contact sheet PNG")
     p.add_argument("--npz", help="also save images (5, 7, H, W), mask and camera parameters")
+    _keyframe_options(p)
     p.set_defaults(func=_cmd_render)
 
     p = sub.add_parser("quickstart", help="render the global and in-hand views of a sample episode")

@@ -271,12 +271,12 @@ class RLBenchEpisode:
             joint_velocities=state.joint_velocities,
         )
 
-    def describe(self) -> dict:
+    def describe(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> dict:
         """Summary for ``vihe inspect --json``."""
         return {
             "path": str(self.path),
             "frames": self.num_frames,
-            "keyframes": self.keyframes,
+            "keyframes": self.find_keyframes(stopping_delta, stopped_buffer),
             "instructions": self.instructions,
             "variation": self.variation,
             "cameras": {name: self.camera(name, 0).to_dict() for name in self.cameras},
