@@ -53,3 +53,12 @@ def test_stage_rig_and_errors():
         in_hand_rig(torch.tensor([[0, 0, 1, 0, 0, 0, 1.0]]), WS, 1, 8, placement="sideways")
     with pytest.raises(ConfigError, match="bounds"):
         Workspace((0, 0, 0, 1, 1))
+
+
+def test_rig_config_validates():
+    with pytest.raises(ConfigError, match="zoom"):
+        RigConfig(zoom=0.5)
+    with pytest.raises(ConfigError, match="image_size"):
+        RigConfig(image_size=0)
+    with pytest.raises(ConfigError, match="splat_radius"):
+        RigConfig(splat_radius=-1)

@@ -210,6 +210,16 @@ class RigConfig:
     in_hand_placement: Placement = "inside_out"
     splat_radius: int = 1
 
+    def __post_init__(self) -> None:
+        if self.image_size < 1:
+            raise ConfigError(f"rig.image_size: expected a positive number of pixels, got {self.image_size}")
+        if self.zoom < 1.0:
+            raise ConfigError(f"rig.zoom: expected >= 1 (1 = no zoom), got {self.zoom}")
+        if self.splat_radius < 0:
+            raise ConfigError(f"rig.splat_radius: expected >= 0, got {self.splat_radius}")
+        if self.in_hand_placement not in ("inside_out", "outside_in"):
+            raise ConfigError(f"rig.in_hand_placement: expected 'inside_out' or 'outside_in', got {self.in_hand_placement!r}")
+
 
 def stage_rig(
     workspace: Workspace, rig: RigConfig, stage: int, pose: Tensor | None = None, batch_size: int = 1, device=None

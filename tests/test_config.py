@@ -1,0 +1,77 @@
+import json
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+
+from vihe.config import apply_overrides, from_dict, load_json, save_json, to_dict
+from vihe.errors import ConfigError
+from vihe.rendering.rigs import RigConfig, Workspace
+
+
+@dataclass(frozen=True)
+class Optim:
+    lr: float = 1e-4
+    warmup_steps: int = 2000
+    kind: Literal["lamb", "adamw"] = "lamb"
+
+
+@dataclass(frozen=True)
+class Top:
+    rig: RigConfig = field(default_factory=RigConfig)
+    workspace: Workspace = field(default_factory=Workspace)
+    optim: Optim = field(default_factory=Optim)
+    stages: int = 3
+    cameras: tuple[str, ...] = ("front", "wrist")
+    checkpoint: str | None = None
+
+
+def test_round_trip_through_json(tmp_path):
+    cfg = apply_overrides(Top(), ["optim.lr=3e-4", "rig.image_size=220", "cameras=[\"front\"]", "checkpoint=runs/a"])
+    assert cfg.optim.lr == 3e-4 and cfg.rig.image_size == 220 and cfg.cameras == ("front",)
+    save_json(cfg, tmp_path / "config.json")
+    assert load_json(Top, tmp_path / "config.json") == cfg
+    assert json.loads((tmp_path / "config.json").read_text())["workspace"]["bounds"] == list(Workspace().bounds)
+
+
+def test_unknown_keys_are_errors_with_a_suggestion(tmp_path):
+    with pytest.raises(ConfigError, match=r"optim\.lrr: unknown config key; did you mean 'lr'"):
+        apply_overrides(Top(), ["optim.lrr=1"])
+    with pytest.raises(ConfigError, match="stagez"):
+        from_dict(Top, {"stagez": 2})
+    (tmp_path / "bad.json").write_text(json.dumps({"rig": {"zoomm": 2}}))
+    with pytest.raises(ConfigError, match=r"bad\.json: rig\.zoomm: unknown config key; did you mean 'zoom'"):
+        load_json(Top, tmp_path / "bad.json")
+
+
+def test_values_are_type_checked():
+    with pytest.raises(ConfigError, match="stages: expected an integer"):
+        apply_overrides(Top(), ["stages=three"])
+    with pytest.raises(ConfigError, match="optim.kind: expected one of 'lamb', 'adamw'"):
+        apply_overrides(Top(), ["optim.kind=sgd"])
+    with pytest.raises(ConfigError, match="in_hand_placement"):
+        apply_overrides(Top(), ["rig.in_hand_placement=sideways"])
+    with pytest.raises(ConfigError, match="rotate_with_gripper: expected true or false"):
+        apply_overrides(Top(), ["rig.rotate_with_gripper=1"])
+    with pytest.raises(ConfigError, match="bounds: expected 6 values"):
+        apply_overrides(Top(), ["workspace.bounds=[0,0,0,1,1]"])
+    with pytest.raises(ConfigError, match="every max must exceed its min"):
+        apply_overrides(Top(), ["workspace.bounds=[0,0,0,1,1,-1]"])
+    with pytest.raises(ConfigError, match="expected key=value"):
+        apply_overrides(Top(), ["stages"])
+    with pytest.raises(ConfigError, match="is a value, not a section"):
+        apply_overrides(Top(), ["stages.x=1"])
+    assert apply_overrides(Top(), ["optim.lr=1"]).optim.lr == 1.0  # ints are fine for floats
+
+
+def test_missing_and_broken_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_json(Top, tmp_path / "none.json")
+    (tmp_path / "x.json").write_text("{")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        load_json(Top, tmp_path / "x.json")
+
+
+def test_to_dict_is_plain():
+    d = to_dict(Top())
+    assert d["cameras"] == ["front", "wrist"] and isinstance(d["rig"], dict)
