@@ -81,3 +81,11 @@ def test_inspect_keyframe_thresholds(episode_dir, capsys):
     assert main(["inspect", str(episode_dir), "--json", "--stopping-delta", "0.02"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["keyframes"] == RLBenchEpisode(episode_dir).find_keyframes(stopping_delta=0.02)
+
+
+def test_render_rejects_bad_pose(episode_dir, tmp_path, capsys):
+    args = ["render", str(episode_dir), "--frame", "0", "--stage", "1", "--out", str(tmp_path / "v.png")]
+    assert main(args + ["--pose", "0", "0", "1", "0", "0", "0", "0"]) == 2
+    assert "non-zero quaternion" in capsys.readouterr().err
+    assert main(["render", str(episode_dir), "--frame", "0", "--pose", "0", "0", "1", "0", "0", "0", "1", "--out", str(tmp_path / "v.png")]) == 2
+    assert "only used by the in-hand stages" in capsys.readouterr().err

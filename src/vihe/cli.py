@@ -63,6 +63,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if args.stage > 0:
         if args.pose is not None:
             pose = np.asarray(args.pose, dtype=np.float64)
+            if not np.isfinite(pose).all() or np.linalg.norm(pose[3:]) < 1e-6:
+                raise VIHEError(f"--pose {' '.join(map(str, args.pose))}: expected finite X Y Z and a non-zero quaternion QX QY QZ QW")
+            pose[3:] /= np.linalg.norm(pose[3:])
             pose_source = "--pose"
         else:
             keyframes = episode.find_keyframes(args.stopping_delta, args.stopped_buffer)

@@ -1,13 +1,12 @@
-import math
 
 import numpy as np
 import pytest
 import torch
 
 from vihe.errors import ShapeError
-from vihe.geometry.se3 import invert_transform, make_transform, pose_to_matrix, quat_normalize, transform_points
+from vihe.geometry.se3 import invert_transform, pose_to_matrix, quat_normalize, transform_points
 from vihe.rendering.rasterizer import rasterize
-from vihe.rendering.rigs import RigConfig, Workspace, cube_rig, in_hand_rig, stage_rig, workspace_rig
+from vihe.rendering.rigs import Workspace, in_hand_rig, workspace_rig
 
 from .reference import reference_rasterize
 

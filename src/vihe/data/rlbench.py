@@ -192,14 +192,15 @@ class RLBenchEpisode:
         if not 0 <= frame < self.num_frames:
             raise EpisodeFormatError(f"{self.path}: frame {frame} out of range (0..{self.num_frames - 1})")
 
-    def camera(self, name: str, frame: int) -> PinholeCamera:
+    def camera(self, name: str, frame: int, size: tuple[int, int] | None = None) -> PinholeCamera:
+        """The camera of ``name`` at ``frame``; ``size`` (H, W) saves reading the PNG header."""
         self._check(name, frame)
         misc = self.states[frame].misc
         keys = {k: f"{name}_camera_{k}" for k in ("extrinsics", "intrinsics", "near", "far")}
         missing = [key for key in keys.values() if key not in misc]
         if missing:
             raise EpisodeFormatError(f"{self.path / LOW_DIM_FILE}: observation {frame} misc lacks {', '.join(missing)}")
-        height, width = self.image_size(name, frame)
+        height, width = size if size is not None else self.image_size(name, frame)
         try:
             return PinholeCamera(
                 intrinsics=np.asarray(misc[keys["intrinsics"]], np.float64),
@@ -227,9 +228,9 @@ class RLBenchEpisode:
         self._check(name, frame)
         return _read_png(self.path / f"{name}_rgb" / f"{frame}.png", "RGB")
 
-    def depth(self, name: str, frame: int) -> np.ndarray:
+    def depth(self, name: str, frame: int, camera: PinholeCamera | None = None) -> np.ndarray:
         """``(H, W)`` float32 metres."""
-        camera = self.camera(name, frame)
+        camera = camera if camera is not None else self.camera(name, frame)
         path = self.path / f"{name}_depth" / f"{frame}.png"
         coded = _read_png(path, "RGB")
         if coded.shape[:2] != (camera.height, camera.width):
@@ -250,16 +251,15 @@ class RLBenchEpisode:
         cameras = self.cameras if cameras is None else tuple(cameras)
         views = {}
         for name in cameras:
-            camera = self.camera(name, frame)
             rgb = self.rgb(name, frame)
-            if rgb.shape[:2] != (camera.height, camera.width):  # pragma: no cover - same file
-                raise EpisodeFormatError(f"{self.path}: {name} rgb size changed while reading")
+            camera = self.camera(name, frame, size=rgb.shape[:2])
             mask = self.mask(name, frame) if with_masks else None
             if mask is not None and mask.shape != rgb.shape[:2]:
                 raise EpisodeFormatError(
                     f"{self.path / f'{name}_mask' / f'{frame}.png'}: size {mask.shape[::-1]} does not match the rgb image's"
                 )
-            views[name] = CameraObservation(rgb=rgb, depth=self.depth(name, frame), camera=camera, mask=mask, name=name)
+            depth = self.depth(name, frame, camera)
+            views[name] = CameraObservation(rgb=rgb, depth=depth, camera=camera, mask=mask, name=name)
         state = self.states[frame]
         return Observation(
             cameras=views,

@@ -13,8 +13,6 @@ Conventions:
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from vihe.errors import ShapeError
@@ -297,6 +295,3 @@ def transform_points(T: Tensor, points: Tensor) -> Tensor:
     _last_dim("points", points, 3)
     return points @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
 
-
-def deg2rad(x: float) -> float:
-    return x * math.pi / 180.0
