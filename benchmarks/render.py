@@ -36,6 +36,13 @@ DEFAULT_EPISODE = Path(
 
 
 def load_scene(episode: Path):
+    """The real cloud of ``episode`` frame 0, or the synthetic tabletop (65,536 points) without it."""
+    if not episode.is_dir():
+        from vihe.data.synthetic import tabletop_scene
+
+        print(f"no episode at {episode}: using the synthetic tabletop scene", file=sys.stderr)
+        points, colors, pose = tabletop_scene(n_points=65536)
+        return torch.from_numpy(points), torch.from_numpy(colors), torch.tensor(pose, dtype=torch.float32)
     ep = RLBenchEpisode(episode)
     obs = ep.observation(0, ("front", "left_shoulder", "right_shoulder", "wrist"))
     points, colors = fuse_point_cloud(obs, bounds=None)  # uncropped: all 4 x 128 x 128 points
@@ -148,6 +155,7 @@ def main() -> None:
         print(f"\nslow reference (Python loop, 110 px, batch 1, stage 0): {reference['ms']:.0f} ms, "
               f"vectorised is {reference['speedup']:.0f}x faster")
     result = {
+        "scene": str(args.episode) if Path(args.episode).is_dir() else "synthetic tabletop",
         "points": n, "threads": args.threads, "torch": torch.__version__, "splat_radius": 1,
         "peak_memory": "CUDA: max_memory_allocated growth; CPU: peak RSS growth of a fresh process (large buffers mmapped)",
         "rows": rows, "reference": reference,
