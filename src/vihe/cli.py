@@ -143,7 +143,7 @@ def _default_episode() -> Path | None:
 
 
 def _cmd_quickstart(args: argparse.Namespace) -> int:
-    from vihe.data.pointcloud import fuse_point_cloud
+    from vihe.data.pointcloud import DEFAULT_CAMERAS, fuse_point_cloud
     from vihe.data.rlbench import RLBenchEpisode
     from vihe.data.synthetic import tabletop_scene
     from vihe.rendering.rigs import RigConfig, Workspace
@@ -157,7 +157,7 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
         pose = episode.states[episode.keyframes[0]].gripper_pose
         print(f"episode {episode.path}: {episode.num_frames} frames, keyframes {episode.keyframes}, "
               f"instruction {episode.instructions[0]!r}")
-        points, colors = fuse_point_cloud(episode.observation(frame), bounds=workspace.bounds)
+        points, colors = fuse_point_cloud(episode.observation(frame, DEFAULT_CAMERAS), bounds=workspace.bounds)
         name = f"{episode.path.name} frame {frame}"
     else:
         print("no RLBench episodes found (set VIHE_RLBENCH_DATA); rendering the built-in synthetic tabletop")

@@ -12,7 +12,7 @@ camera-to-world.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -141,35 +141,18 @@ class OrthographicCameras:
         return 2 * self.half_extent / self.image_size
 
     def to(self, device=None, dtype=None) -> "OrthographicCameras":
-        return OrthographicCameras(
-            self.T_world_cam.to(device=device, dtype=dtype),
-            self.half_extent.to(device=device, dtype=dtype),
-            self.near.to(device=device, dtype=dtype),
-            self.far.to(device=device, dtype=dtype),
-            self.image_size,
-            self.names,
-        )
+        fields = ("T_world_cam", "half_extent", "near", "far")
+        return replace(self, **{f: getattr(self, f).to(device=device, dtype=dtype) for f in fields})
 
     def slice_batch(self, start: int, stop: int) -> "OrthographicCameras":
         """Scenes ``start:stop`` of the batch."""
-        return OrthographicCameras(
-            self.T_world_cam[start:stop],
-            self.half_extent[start:stop],
-            self.near[start:stop],
-            self.far[start:stop],
-            self.image_size,
-            self.names,
-        )
+        fields = ("T_world_cam", "half_extent", "near", "far")
+        return replace(self, **{f: getattr(self, f)[start:stop] for f in fields})
 
     def select_views(self, index: list[int]) -> "OrthographicCameras":
-        return OrthographicCameras(
-            self.T_world_cam[:, index],
-            self.half_extent[:, index],
-            self.near[:, index],
-            self.far[:, index],
-            self.image_size,
-            tuple(self.names[i] for i in index) if self.names else (),
-        )
+        fields = ("T_world_cam", "half_extent", "near", "far")
+        names = tuple(self.names[i] for i in index) if self.names else ()
+        return replace(self, names=names, **{f: getattr(self, f)[:, index] for f in fields})
 
     def as_dict(self) -> dict[str, np.ndarray]:
         """Plain arrays for saving (npz): ``T_world_cam (B, V, 4, 4)``, ``half_extent`` ... ``(B, V)``."""
