@@ -1,0 +1,236 @@
+"""Training samples as RVT/PerAct build them, and the preprocessing cache that holds them.
+
+A sample starts at a frame (frame 0, every keyframe but the last, and every ``frame_stride``-th
+frame before the last keyframe) and its target is the action at the next keyframe: the gripper
+pose, gripper open, and the collision flag RVT takes (the ``ignore_collisions`` recorded one
+frame before the keyframe; we store its complement, "use collision avoidance").
+
+The cache holds, per episode, the fused and cropped point cloud of every start frame, the
+actions and the instructions, so epochs never decode a PNG again. One folder per episode::
+
+    <cache>/<key>/points.npy   (P, 3) float32, all start frames concatenated (memory-mapped)
+                  colors.npy   (P, 3) uint8
+                  offsets.npy  (S + 1,) int64: sample i owns rows offsets[i]:offsets[i+1]
+                  samples.json per sample: frame, keyframe, step, pose, open, collision, proprio
+                  (+ instructions, the episode path, and what the key was made from)
+
+``key`` hashes the episode's path and pickle (size, mtime) with every preprocessing setting. The
+folder is written under a temporary name and renamed into place, so a crash mid-write leaves no
+half cache; a concurrent writer of the same key simply loses the rename race.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vihe.data.pointcloud import fuse_point_cloud
+from vihe.data.rlbench import LOW_DIM_FILE, RLBenchEpisode, find_episodes
+from vihe.errors import EpisodeFormatError
+
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SampleSpec:
+    """``frame`` -> action at ``keyframe``; ``step`` = decisions before it (for the time input)."""
+
+    frame: int
+    keyframe: int
+    step: int
+
+
+def episode_samples(keyframes: list[int], num_frames: int, frame_stride: int, keyframes_only: bool = False) -> list[SampleSpec]:
+    """Start frames and their next keyframe. Keyframe starts: 0 and every keyframe but the last."""
+    if not keyframes:
+        return []
+    starts = {0, *keyframes[:-1]}
+    if frame_stride > 0 and not keyframes_only:
+        starts.update(range(0, keyframes[-1], frame_stride))
+    specs = []
+    for frame in sorted(starts):
+        step = sum(1 for k in keyframes if k <= frame)
+        nxt = next(k for k in keyframes if k > frame)
+        specs.append(SampleSpec(frame, nxt, step))
+    return specs
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("VIHE_CACHE_DIR") or Path.home() / ".cache" / "vihe" / "samples")
+
+
+def _cache_key(episode: RLBenchEpisode, settings: dict) -> str:
+    stat = (episode.path / LOW_DIM_FILE).stat()
+    ident = {"v": CACHE_VERSION, "path": str(episode.path.resolve()), "size": stat.st_size,
+             "mtime": stat.st_mtime_ns, **settings}
+    return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
+
+
+@dataclass
+class EpisodeSamples:
+    """The cached samples of one episode (arrays memory-mapped)."""
+
+    path: Path
+    points: np.ndarray
+    colors: np.ndarray
+    offsets: np.ndarray
+    samples: list[dict]
+    instructions: list[str]
+    source: str
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def cloud(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        return self.points[a:b], self.colors[a:b]
+
+
+def _write_episode(episode: RLBenchEpisode, specs: list[SampleSpec], cameras, bounds, target: Path, settings: dict) -> None:
+    states = episode.states
+    clouds, colors, samples = [], [], []
+    for spec in specs:
+        obs = episode.observation(spec.frame, cameras=tuple(cameras))
+        pts, cols = fuse_point_cloud(obs, cameras, bounds)
+        if len(pts) == 0:
+            raise EpisodeFormatError(f"{episode.path}: frame {spec.frame} has no point inside the workspace bounds {bounds}")
+        clouds.append(pts)
+        colors.append(np.round(cols * 255).astype(np.uint8))
+        key = states[spec.keyframe]
+        before = states[max(0, spec.keyframe - 1)]
+        start = states[spec.frame]
+        samples.append({
+            "frame": spec.frame, "keyframe": spec.keyframe, "step": spec.step,
+            "pose": key.gripper_pose.tolist(), "open": float(key.gripper_open),
+            "collision": 1.0 - float(before.ignore_collisions),
+            "gripper_open": float(start.gripper_open), "finger_joints": start.gripper_joint_positions.tolist(),
+        })
+    offsets = np.cumsum([0] + [len(c) for c in clouds]).astype(np.int64)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        np.save(tmp / "points.npy", np.concatenate(clouds))
+        np.save(tmp / "colors.npy", np.concatenate(colors))
+        np.save(tmp / "offsets.npy", offsets)
+        meta = {"episode": str(episode.path), "instructions": episode.instructions, "samples": samples, "settings": settings}
+        (tmp / "samples.json").write_text(json.dumps(meta))
+        try:
+            os.rename(tmp, target)
+        except OSError:
+            if not (target / "samples.json").is_file():
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)  # another process wrote the same key first
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _read_episode(folder: Path) -> EpisodeSamples:
+    meta = json.loads((folder / "samples.json").read_text())
+    return EpisodeSamples(
+        path=folder,
+        points=np.load(folder / "points.npy", mmap_mode="r"),
+        colors=np.load(folder / "colors.npy", mmap_mode="r"),
+        offsets=np.load(folder / "offsets.npy"),
+        samples=meta["samples"],
+        instructions=meta["instructions"],
+        source=meta["episode"],
+    )
+
+
+def cache_episodes(
+    data: list[str | Path],
+    *,
+    cameras: tuple[str, ...],
+    bounds: tuple[float, ...],
+    frame_stride: int,
+    stopping_delta: float = 0.1,
+    stopped_buffer: int = 4,
+    keyframes_only: bool = False,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+) -> list[EpisodeSamples]:
+    """Cache (once) and open the samples of every episode under the ``data`` folders."""
+    from tqdm import tqdm
+
+    episodes = [e for path in data for e in find_episodes(path)]
+    root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    settings = {"cameras": list(cameras), "bounds": list(bounds), "frame_stride": frame_stride,
+                "stopping_delta": stopping_delta, "stopped_buffer": stopped_buffer, "keyframes_only": keyframes_only}
+    out = []
+    for episode in tqdm(episodes, desc="caching samples", unit="episode", disable=not progress, leave=False):
+        folder = root / _cache_key(episode, settings)
+        if not (folder / "samples.json").is_file():
+            keyframes = episode.find_keyframes(stopping_delta, stopped_buffer)
+            specs = episode_samples(keyframes, episode.num_frames, frame_stride, keyframes_only)
+            if not specs:
+                raise EpisodeFormatError(f"{episode.path}: no keyframes found, so no training sample")
+            _write_episode(episode, specs, cameras, bounds, folder, settings)
+        out.append(_read_episode(folder))
+    return out
+
+
+class SampleDataset:
+    """All samples of some cached episodes, batched into padded tensors.
+
+    ``batch(indices, generator) -> dict`` with ``points (B, N, 3)``, ``colors (B, N, 3)``,
+    ``valid (B, N)``, ``pose (B, 7)``, ``open (B,)``, ``collision (B,)``, ``proprio (B, 4)``,
+    ``instruction`` (list of B strings), ``episode``/``frame`` (lists).
+    """
+
+    def __init__(self, episodes: list[EpisodeSamples], max_points: int = 0, max_keyframe_steps: int = 25) -> None:
+        self.episodes = episodes
+        self.index = [(e, i) for e, ep in enumerate(episodes) for i in range(len(ep))]
+        self.max_points = max_points
+        self.max_keyframe_steps = max_keyframe_steps
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def instructions(self) -> list[str]:
+        return sorted({t for ep in self.episodes for t in ep.instructions})
+
+    def batch(self, indices, generator: torch.Generator | None = None, random_instruction: bool = True) -> dict:
+        from vihe.policies.vihe.policy import proprioception
+
+        clouds, colors, rows = [], [], []
+        for idx in indices:
+            e, i = self.index[int(idx)]
+            ep = self.episodes[e]
+            pts, cols = ep.cloud(i)
+            if self.max_points and len(pts) > self.max_points:
+                keep = torch.randperm(len(pts), generator=generator)[: self.max_points].sort().values.numpy()
+                pts, cols = pts[keep], cols[keep]
+            clouds.append(torch.from_numpy(np.array(pts, dtype=np.float32)))
+            colors.append(torch.from_numpy(np.array(cols)).float() / 255.0)
+            k = int(torch.randint(len(ep.instructions), (1,), generator=generator)) if random_instruction else 0
+            rows.append((ep.samples[i], ep.instructions[k], ep.source))
+        n = max(len(c) for c in clouds)
+        B = len(clouds)
+        points = torch.zeros(B, n, 3)
+        color = torch.zeros(B, n, 3)
+        valid = torch.zeros(B, n, dtype=torch.bool)
+        for b, (c, k) in enumerate(zip(clouds, colors)):
+            points[b, : len(c)], color[b, : len(c)], valid[b, : len(c)] = c, k, True
+        s = [r[0] for r in rows]
+        return {
+            "points": points, "colors": color, "valid": valid,
+            "pose": torch.tensor([x["pose"] for x in s], dtype=torch.float32),
+            "open": torch.tensor([x["open"] for x in s]).round().long(),
+            "collision": torch.tensor([x["collision"] for x in s]).round().long(),
+            "proprio": proprioception(
+                torch.tensor([x["gripper_open"] for x in s]), torch.tensor([x["finger_joints"] for x in s]),
+                torch.tensor([x["step"] for x in s]), self.max_keyframe_steps,
+            ),
+            "instruction": [r[1] for r in rows],
+            "episode": [r[2] for r in rows],
+            "frame": [x["frame"] for x in s],
+        }

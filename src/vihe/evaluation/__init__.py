@@ -1,0 +1,1 @@
+"""Evaluation: offline (against recorded keyframes) here; closed-loop in ``vihe.sim``."""

@@ -1,0 +1,1 @@
+"""Policies: one folder per policy (configuration, modeling, heads, policy)."""

@@ -1,0 +1,146 @@
+"""Action heads: translation from heatmaps over 3D candidate points, rotation bins, gripper, collision.
+
+Translation. The candidate points of a stage are an ``r x r x r`` grid filling its cube (in the
+rig frame, unit cube ``[-1, 1]^3`` scaled by the stage's half size). Every view of the cube rig is
+axis-aligned with the rig frame, so a candidate's pixel in a view depends on only two of its grid
+indices, and whether the view sees it (inside-out views see half the cube) on the third. The score
+of every candidate, ``mean over the views that see it of p_view(pixel)`` with ``p_view`` the
+softmax of the view's heatmap, is therefore a sum of broadcast 2D tables: no per-point gather and
+no ``r^3 x V`` index cache. The small per-view index tables are cached per (placement, r, image
+size, device); they are identical for the fixed stage-0 views and for every in-hand pose.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vihe.rendering.rigs import cube_rig
+
+Tensor = torch.Tensor
+
+
+@functools.lru_cache(maxsize=32)
+def _view_tables(placement: str, resolution: int, image_size: int, device: str) -> list[tuple]:
+    """Per view: (u axis, v axis, look axis, u index (r,), v index (r,), visible along look (r,))."""
+    grid = torch.linspace(-1 + 1 / resolution, 1 - 1 / resolution, resolution, dtype=torch.float64)
+    cams = cube_rig(torch.eye(4, dtype=torch.float64)[None], 1.0, image_size, placement)
+    R = cams.T_world_cam[0, :, :3, :3]  # (V, 3, 3), columns = camera axes in the rig frame
+    tables = []
+    for v in range(R.shape[0]):
+        axes = [int(R[v, :, c].abs().argmax()) for c in range(3)]
+        signs = [float(R[v, axes[c], c]) for c in range(3)]
+        if sorted(axes) != [0, 1, 2] or any(abs(abs(s) - 1) > 1e-6 for s in signs):
+            raise ValueError("candidate scoring needs views aligned with the rig axes")
+        # Pixel of coordinate g along the camera x (y) axis: (sign * g + 1) * S / 2 - 0.5.
+        u = torch.round((signs[0] * grid + 1) * image_size / 2 - 0.5).clamp(0, image_size - 1).long()
+        w = torch.round((signs[1] * grid + 1) * image_size / 2 - 0.5).clamp(0, image_size - 1).long()
+        origin_depth = -(cams.T_world_cam[0, v, :3, 3] @ R[v, :, 2])  # depth of the rig origin
+        depth = signs[2] * grid + origin_depth
+        visible = (depth >= cams.near[0, v] - 1e-9) & (depth <= cams.far[0, v] + 1e-9)
+        tables.append((axes[0], axes[1], axes[2], u.to(device), w.to(device), visible.to(device)))
+    return tables
+
+
+def candidate_grid(resolution: int, device=None) -> Tensor:
+    """Unit-cube coordinates of the candidate points along one axis. ``-> (r,)``."""
+    return torch.linspace(-1 + 1 / resolution, 1 - 1 / resolution, resolution, device=device)
+
+
+def candidate_scores(heatmap: Tensor, placement: str, resolution: int) -> Tensor:
+    """Score every candidate point. ``heatmap (B, V, S, S)`` logits -> ``(B, r, r, r)`` indexed (x, y, z).
+
+    A candidate's score is the mean, over the views that see it, of ``S^2 * softmax(view)`` at its
+    pixel (1 everywhere for a uniform heatmap); candidates no view sees score 0.
+    """
+    B, V, S, _ = heatmap.shape
+    probs = torch.softmax(heatmap.float().flatten(2), -1).view(B, V, S, S) * (S * S)
+    tables = _view_tables(placement, resolution, S, str(heatmap.device))
+    total = heatmap.new_zeros((B, resolution, resolution, resolution), dtype=torch.float32)
+    count = heatmap.new_zeros((resolution, resolution, resolution), dtype=torch.float32)
+    for v, (au, av, al, u, w, vis) in enumerate(tables):
+        table = probs[:, v][:, w][:, :, u]  # (B, r over v-axis, r over u-axis)
+        shape = [B, 1, 1, 1]
+        shape[1 + av], shape[1 + au] = resolution, resolution
+        # Put the (v-axis, u-axis) table onto grid axes (av, au).
+        table = table if av < au else table.transpose(1, 2)
+        view_scores = table.reshape(shape)
+        vis_shape = [1, 1, 1]
+        vis_shape[al] = resolution
+        visf = vis.float().view(vis_shape)
+        total = total + view_scores * visf
+        count = count + visf.expand(resolution, resolution, resolution)
+    return total / count.clamp(min=1)
+
+
+def best_candidate(heatmap: Tensor, placement: str, resolution: int) -> Tensor:
+    """Unit-cube coordinates of the best candidate per scene. ``(B, V, S, S) -> (B, 3)``."""
+    scores = candidate_scores(heatmap, placement, resolution)
+    B = scores.shape[0]
+    flat = scores.view(B, -1).argmax(-1)
+    r = resolution
+    idx = torch.stack((flat // (r * r), (flat // r) % r, flat % r), -1)
+    return candidate_grid(r, heatmap.device)[idx]
+
+
+def heatmap_targets(uv: Tensor, size: int, sigma: float, truncate: float) -> Tensor:
+    """Truncated Gaussian targets around continuous pixels. ``uv (B, V, 2) -> (B, V, S*S)``, rows sum to 1."""
+    coords = torch.arange(size, device=uv.device, dtype=torch.float32)
+    du = coords[None, None, :] - uv[..., 0:1].float()  # (B, V, S) over columns
+    dv = coords[None, None, :] - uv[..., 1:2].float()  # over rows
+    g = torch.exp(-(dv[..., :, None] ** 2 + du[..., None, :] ** 2) / (2 * sigma**2))  # (B, V, S, S)
+    g = torch.where(g >= truncate, g, torch.zeros_like(g)).flatten(2)
+    return g / g.sum(-1, keepdim=True).clamp(min=1e-12)
+
+
+def heatmap_loss(heatmap: Tensor, target: Tensor, visible: Tensor) -> Tensor:
+    """Cross-entropy per view against soft targets, mean over visible views. ``-> (B,)``."""
+    logp = torch.log_softmax(heatmap.float().flatten(2), -1)
+    ce = -(target * logp).sum(-1)  # (B, V)
+    vis = visible.float()
+    return (ce * vis).sum(-1) / vis.sum(-1).clamp(min=1)
+
+
+class ActionHead(nn.Module):
+    """Rotation (3 x n_bins), gripper open (2) and collision (2) logits of one stage.
+
+    Inputs are the decoder features weighted by each view's translation heatmap (softmax) and
+    max-pooled, per view, plus the max-pooled transformer tokens.
+    """
+
+    def __init__(self, views: int, feature_channels: int, dim: int, hidden: int, n_bins: int) -> None:
+        super().__init__()
+        self.n_bins = n_bins
+        self.mlp = nn.Sequential(
+            nn.Linear(views * 2 * feature_channels + dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+            nn.Linear(hidden, 3 * n_bins + 4),
+        )
+
+    def forward(self, heatmap: Tensor, features: Tensor, pooled: Tensor) -> dict[str, Tensor]:
+        """``heatmap (B, V, H, W), features (B, V, F, H, W), pooled (B, dim)``."""
+        weights = torch.softmax(heatmap.float().flatten(2), -1).to(features.dtype)  # (B, V, HW)
+        feats = features.flatten(3)  # (B, V, F, HW)
+        weighted = torch.einsum("bvfn,bvn->bvf", feats, weights)
+        maxed = feats.amax(-1)
+        x = torch.cat((weighted.flatten(1), maxed.flatten(1), pooled.to(features.dtype)), -1)
+        out = self.mlp(x).float()
+        nb = self.n_bins
+        return {
+            "rotation": out[:, : 3 * nb].view(-1, 3, nb),
+            "open": out[:, 3 * nb : 3 * nb + 2],
+            "collision": out[:, 3 * nb + 2 :],
+        }
+
+
+def classification_losses(logits: dict[str, Tensor], rot_bins: Tensor, open_: Tensor, collision: Tensor) -> dict[str, Tensor]:
+    """Per-sample CE: rotation summed over the 3 axes, gripper open, collision. Each ``(B,)``."""
+    nb = logits["rotation"].shape[-1]
+    rot = F.cross_entropy(logits["rotation"].reshape(-1, nb), rot_bins.reshape(-1), reduction="none").view(-1, 3).sum(-1)
+    return {
+        "rotation": rot,
+        "open": F.cross_entropy(logits["open"], open_.long(), reduction="none"),
+        "collision": F.cross_entropy(logits["collision"], collision.long(), reduction="none"),
+    }

@@ -1,0 +1,288 @@
+"""The network F of VIHE: patch tokens of every stage, language tokens, stage-masked attention.
+
+Token layout of one scene (``L`` language tokens, ``V`` views, ``T = (H / p)^2`` patches)::
+
+    stage 0: [ language (L) | view 0 patches | ... | view V-1 patches ]
+    stage s: [ view 0 patches | ... | view V-1 patches ]
+
+The stage mask lets a token attend to its own and earlier stages only (with
+``cross_stage_attention=False``: its own stage and the language tokens). Attention is computed
+stage by stage: the queries of stage ``s`` attend to the cached keys/values of the visible
+earlier stages plus their own, with PyTorch's fused ``scaled_dot_product_attention`` and no mask
+at all, so the masked third of the attention matrix is never computed. The same incremental pass
+serves training (all poses known) and acting (each stage's pose comes from the previous stage), so
+there is one stage loop; ``tests/policies/test_modeling.py`` checks it against an explicit masked
+softmax over the whole sequence.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vihe.policies.vihe.configuration import VIHEConfig
+
+Tensor = torch.Tensor
+
+INPUT_CHANNELS = 10
+"""Per-pixel network input: rgb (3), depth (1), rig-frame xyz (3), mask (1), pixel u, v (2)."""
+
+PROPRIO_DIM = 4
+"""Proprioception: gripper open, two finger joint positions, episode time in [-1, 1] (RVT)."""
+
+
+# ------------------------------------------------------------------------------ rotary encoding
+class Rotary3D(nn.Module):
+    """3D rotary position encoding: a third of each head's channels rotates with each of x, y, z.
+
+    Positions are in workspace units (the workspace cube spans [-1, 1]); frequencies are
+    geometric from 1 to ``max_frequency`` radians per unit.
+    """
+
+    def __init__(self, head_dim: int, max_frequency: float) -> None:
+        super().__init__()
+        pairs = head_dim // 6
+        freqs = torch.logspace(0.0, math.log10(max_frequency), pairs) if pairs > 1 else torch.ones(1)
+        self.register_buffer("freqs", freqs, persistent=False)
+
+    def forward(self, positions: Tensor) -> tuple[Tensor, Tensor]:
+        """``(B, N, 3) -> cos, sin (B, 1, N, head_dim)``."""
+        angles = positions.float()[..., None] * self.freqs  # (B, N, 3, pairs)
+        angles = angles.flatten(-2).repeat_interleave(2, dim=-1)  # (B, N, head_dim)
+        return angles.cos()[:, None], angles.sin()[:, None]
+
+
+def apply_rotary(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotate channel pairs (0, 1), (2, 3), ... of ``x (B, h, N, d)`` by the encoded angles."""
+    pairs = x.unflatten(-1, (-1, 2))
+    rotated = torch.stack((-pairs[..., 1], pairs[..., 0]), -1).flatten(-2)
+    return (x * cos + rotated * sin).to(x.dtype)
+
+
+# ---------------------------------------------------------------------------------- attention
+@dataclass
+class StageCache:
+    """Keys and values of the stages computed so far, per layer: ``group -> (k, v)``, each
+    ``(B, heads, N_group, head_dim)``. Groups: ``"lang"``, then stage numbers."""
+
+    layers: list[dict] = field(default_factory=list)
+
+
+class FeedForward(nn.Module):
+    def __init__(self, dim: int, mult: int, kind: str, dropout: float) -> None:
+        super().__init__()
+        hidden = dim * mult
+        self.kind = kind
+        self.proj_in = nn.Linear(dim, hidden * 2 if kind == "geglu" else hidden)
+        self.proj_out = nn.Linear(hidden, dim)
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self.proj_in(x)
+        if self.kind == "geglu":
+            a, gate = h.chunk(2, dim=-1)
+            h = a * F.gelu(gate)
+        else:
+            h = F.gelu(h)
+        return self.proj_out(self.dropout(h))
+
+
+class AttentionBlock(nn.Module):
+    """Pre-norm self-attention + feed-forward; attends to its own tokens plus given past keys."""
+
+    def __init__(self, dim: int, heads: int, head_dim: int, ff_mult: int, ff_kind: str, dropout: float) -> None:
+        super().__init__()
+        self.heads, self.head_dim = heads, head_dim
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * heads * head_dim, bias=False)
+        self.out = nn.Linear(heads * head_dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.ff = FeedForward(dim, ff_mult, ff_kind, dropout)
+        self.dropout = dropout
+
+    def qkv_heads(self, x: Tensor, rope: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor, Tensor]:
+        """``(B, N, dim) -> q, k, v (B, heads, N, head_dim)`` with RoPE applied to q and k."""
+        q, k, v = self.qkv(self.norm1(x)).unflatten(-1, (3, self.heads, self.head_dim)).permute(2, 0, 3, 1, 4)
+        if rope is not None:
+            q, k = apply_rotary(q, *rope), apply_rotary(k, *rope)
+        return q, k, v
+
+    def finish(self, x: Tensor, attended: Tensor) -> Tensor:
+        x = x + self.out(attended.transpose(1, 2).flatten(2))
+        return x + self.ff(self.norm2(x))
+
+    def forward(self, x: Tensor, rope, past_k: list[Tensor], past_v: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        q, k, v = self.qkv_heads(x, rope)
+        keys = torch.cat([*past_k, k], dim=2) if past_k else k
+        values = torch.cat([*past_v, v], dim=2) if past_v else v
+        attended = F.scaled_dot_product_attention(q, keys, values, dropout_p=self.dropout if self.training else 0.0)
+        return self.finish(x, attended), k, v
+
+
+# ------------------------------------------------------------------------------ image encoding
+class PatchEmbedding(nn.Module):
+    """Per-pixel stem, patchify convolution, proprioception concatenated to every patch token."""
+
+    def __init__(self, stem: int, patch: int, proprio_channels: int, dim: int) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(INPUT_CHANNELS, stem, 1), nn.GELU(), nn.Conv2d(stem, stem, 3, padding=1), nn.GELU())
+        self.patchify = nn.Conv2d(stem, stem, patch, stride=patch)
+        self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, proprio_channels), nn.GELU(), nn.Linear(proprio_channels, proprio_channels))
+        self.fuse = nn.Linear(stem + proprio_channels, dim)
+
+    def forward(self, images: Tensor, proprio: Tensor) -> tuple[Tensor, Tensor]:
+        """``images (B, V, C, H, W), proprio (B, 4) -> tokens (B, V, T, dim), stem (B*V, stem, H, W)``."""
+        B, V = images.shape[:2]
+        stem = self.stem(images.flatten(0, 1))
+        patches = self.patchify(stem).flatten(2).transpose(1, 2).unflatten(0, (B, V))  # (B, V, T, stem)
+        prop = self.proprio(proprio)[:, None, None].expand(-1, V, patches.shape[2], -1)
+        return self.fuse(torch.cat((patches, prop.to(patches.dtype)), -1)), stem
+
+
+class HeatmapDecoder(nn.Module):
+    """Tokens back to full resolution: per-pixel heatmap logit + features for the action heads."""
+
+    def __init__(self, dim: int, stem: int, patch: int, feature_channels: int) -> None:
+        super().__init__()
+        self.patch = patch
+        self.expand = nn.Linear(dim, stem * patch * patch)
+        self.refine = nn.Sequential(
+            nn.Conv2d(2 * stem, stem, 3, padding=1), nn.GELU(), nn.Conv2d(stem, 1 + feature_channels, 3, padding=1)
+        )
+
+    def forward(self, tokens: Tensor, stem: Tensor) -> tuple[Tensor, Tensor]:
+        """``tokens (B, V, T, dim), stem (B*V, c, H, W) -> logits (B, V, H, W), features (B, V, F, H, W)``."""
+        B, V, T, _ = tokens.shape
+        g = int(round(math.sqrt(T)))
+        x = self.expand(tokens.flatten(0, 1)).transpose(1, 2).unflatten(-1, (g, g))  # (BV, c*p*p, g, g)
+        x = F.pixel_shuffle(x, self.patch)  # (BV, c, H, W)
+        out = self.refine(torch.cat((x, stem.to(x.dtype)), 1)).unflatten(0, (B, V))
+        return out[:, :, 0], out[:, :, 1:]
+
+
+# ------------------------------------------------------------------------------------ network
+class VIHENetwork(nn.Module):
+    """Encoder + stage-masked transformer + heatmap decoder (the heads live in ``heads.py``)."""
+
+    def __init__(self, config: VIHEConfig) -> None:
+        super().__init__()
+        net, V = config.network, 5
+        self.config = config
+        self.cross_stage = net.cross_stage_attention
+        self.patch_embed = PatchEmbedding(net.stem_channels, net.patch_size, net.proprio_channels, net.dim)
+        self.lang_proj = nn.Linear(config.language.embedding_dim, net.dim)
+        self.lang_pos = nn.Parameter(torch.randn(config.language.max_tokens, net.dim) * 0.02)
+        self.view_embed = nn.Parameter(torch.randn(config.num_stages, V, net.dim) * 0.02)
+        self.rotary = Rotary3D(net.head_dim, net.rotary_max_frequency) if net.rotary else None
+        # Learned 3D positions of the language tokens for RoPE (they have no place in space).
+        self.lang_rotary_pos = nn.Parameter(torch.zeros(config.language.max_tokens, 3)) if net.rotary else None
+        self.blocks = nn.ModuleList(
+            AttentionBlock(net.dim, net.heads, net.head_dim, net.ff_mult, net.feed_forward, net.dropout) for _ in range(net.depth)
+        )
+        self.norm = nn.LayerNorm(net.dim)
+        self.decoder = HeatmapDecoder(net.dim, net.stem_channels, net.patch_size, net.feature_channels)
+
+    def visible_groups(self, stage: int) -> list:
+        """Cached groups the tokens of ``stage`` attend to (besides themselves)."""
+        if stage == 0:
+            return []
+        return ["lang", *range(stage)] if self.cross_stage else ["lang"]
+
+    def forward_stage(
+        self,
+        stage: int,
+        images: Tensor,
+        patch_positions: Tensor,
+        proprio: Tensor,
+        cache: StageCache,
+        language: Tensor | None = None,
+    ) -> dict[str, Tensor]:
+        """Run one stage through the network, reading and extending ``cache``.
+
+        Args:
+            images: ``(B, V, 10, H, W)`` network input of the stage (see :func:`stage_input`).
+            patch_positions: ``(B, V, T, 3)`` patch locations in workspace units (for RoPE).
+            proprio: ``(B, 4)``.
+            language: ``(B, L, D_lang)`` instruction tokens; required at stage 0.
+
+        Returns:
+            ``heatmap (B, V, H, W)`` logits, ``features (B, V, F, H, W)``, ``pooled (B, dim)``.
+        """
+        B, V = images.shape[:2]
+        tokens, stem = self.patch_embed(images, proprio)  # (B, V, T, dim)
+        T = tokens.shape[2]
+        tokens = (tokens + self.view_embed[stage][None, :, None].to(tokens.dtype)).flatten(1, 2)
+        positions = patch_positions.flatten(1, 2)
+        n_lang = 0
+        if stage == 0:
+            if language is None:
+                raise ValueError("stage 0 needs the language tokens")
+            lang = self.lang_proj(language) + self.lang_pos[: language.shape[1]]
+            n_lang = lang.shape[1]
+            tokens = torch.cat((lang.to(tokens.dtype), tokens), 1)
+            if self.rotary is not None:
+                lang_pos = self.lang_rotary_pos[:n_lang].to(positions.dtype).expand(B, -1, -1)
+                positions = torch.cat((lang_pos, positions), 1)
+        rope = self.rotary(positions) if self.rotary is not None else None
+        if not cache.layers:
+            cache.layers = [{} for _ in self.blocks]
+        groups = self.visible_groups(stage)
+        x = tokens
+        for block, store in zip(self.blocks, cache.layers):
+            past = [store[g] for g in groups]
+            x, k, v = block(x, rope, [p[0] for p in past], [p[1] for p in past])
+            if n_lang:
+                store["lang"] = (k[:, :, :n_lang], v[:, :, :n_lang])
+            store[stage] = (k[:, :, n_lang:], v[:, :, n_lang:])
+        x = self.norm(x[:, n_lang:])
+        heatmap, features = self.decoder(x.unflatten(1, (V, T)), stem)
+        return {"heatmap": heatmap, "features": features, "pooled": x.amax(1)}
+
+
+def stage_input(render_images: Tensor, mask: Tensor, T_rig_world: Tensor, half_size: Tensor, far: Tensor) -> Tensor:
+    """Normalise a render into the network input ``(B, V, 10, H, W)``.
+
+    Args:
+        render_images: ``(B, V, 7, H, W)`` r g b depth x y z from the rasterizer.
+        mask: ``(B, V, H, W)`` filled pixels.
+        T_rig_world: ``(B, 4, 4)`` world-to-rig transforms; xyz is given in the rig frame
+            divided by the stage's half size, so the in-hand stages see gripper-relative geometry.
+        half_size: ``(B,)`` half side of the stage cube; far: ``(B, V)`` depth range of each view.
+    """
+    B, V, _, H, W = render_images.shape
+    m = mask[:, :, None].to(render_images.dtype)
+    rgb = render_images[:, :, 0:3] * 2 - 1
+    depth = (render_images[:, :, 3:4] / far[..., None, None, None]) * 2 - 1
+    xyz = render_images[:, :, 4:7]
+    R, t = T_rig_world[:, None, :3, :3], T_rig_world[:, None, :3, 3]
+    local = torch.einsum("bvij,bvjhw->bvihw", R.expand(B, V, 3, 3), xyz) + t[..., None, None]
+    local = local / half_size[:, None, None, None, None]
+    ys = torch.linspace(-1, 1, H, device=mask.device, dtype=render_images.dtype)
+    xs = torch.linspace(-1, 1, W, device=mask.device, dtype=render_images.dtype)
+    pix = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), 0).expand(B, V, 2, H, W)
+    return torch.cat((rgb * m, depth * m, local * m, m, pix), 2)
+
+
+def patch_positions(
+    xyz: Tensor, mask: Tensor, patch: int, fallback: Tensor, center: Tensor, half: float
+) -> Tensor:
+    """3D location of every patch in workspace units: the mean of its drawn points, or ``fallback``.
+
+    Args:
+        xyz: ``(B, V, 3, H, W)`` world xyz; mask ``(B, V, H, W)``.
+        fallback: ``(B, V, T, 3)`` world points used for empty patches (patch centres at mid depth).
+        center, half: workspace centre ``(3,)`` and half size mapping the workspace to [-1, 1].
+    Returns ``(B, V, T, 3)``.
+    """
+    B, V = mask.shape[:2]
+    m = mask.flatten(0, 1)[:, None].float()
+    count = F.avg_pool2d(m, patch) * patch * patch  # (BV, 1, g, g)
+    total = F.avg_pool2d(xyz.flatten(0, 1).float() * m, patch) * patch * patch
+    mean = (total / count.clamp(min=1)).flatten(2).transpose(1, 2).unflatten(0, (B, V))  # (B, V, T, 3)
+    filled = (count > 0).flatten(2).transpose(1, 2).unflatten(0, (B, V))
+    world = torch.where(filled, mean, fallback.float())
+    return (world - center) / half

@@ -1,0 +1,351 @@
+"""The VIHE policy: one stage loop for training and acting, the loss, and the user-facing interface.
+
+``VIHEPolicy.forward(batch) -> (loss, info)`` trains; ``select_action`` / ``predict`` act. Both
+go through :meth:`VIHEPolicy.run_stages`, which differs between them only in where each in-hand
+rig is placed: at the ground truth plus a random perturbation (training) or at the previous
+stage's prediction (acting).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from vihe.config import save_json
+from vihe.data.observation import Observation
+from vihe.data.pointcloud import fuse_point_cloud
+from vihe.errors import ShapeError, VIHEError
+from vihe.geometry.cameras import OrthographicCameras
+from vihe.geometry.se3 import (
+    bins_to_euler,
+    euler_to_matrix,
+    make_transform,
+    matrix_to_euler,
+    matrix_to_pose,
+    pose_to_matrix,
+    euler_to_bins,
+)
+from vihe.language.encoders import EmbeddingCache, build_encoder
+from vihe.policies.vihe.configuration import VIHEConfig, load_config
+from vihe.policies.vihe.heads import ActionHead, best_candidate, classification_losses, heatmap_loss, heatmap_targets
+from vihe.policies.vihe.modeling import StageCache, VIHENetwork, patch_positions, stage_input
+from vihe.rendering.rasterizer import Render, rasterize
+from vihe.rendering.rigs import VIEW_NAMES, Workspace, stage_half_size, stage_rig
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class Action:
+    """One keyframe decision: gripper pose (xyz + xyzw), gripper open, use collision avoidance."""
+
+    pose: np.ndarray
+    gripper_open: bool
+    collision_avoidance: bool
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.pose[:3]
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        return self.pose[3:]
+
+
+@dataclass
+class StageResult:
+    """What one stage saw and predicted, for a batch of ``B`` scenes.
+
+    Attributes:
+        cameras: the stage's 5 views; render: its images ``(B, V, 7, H, W)``.
+        T_world_rig: ``(B, 4, 4)`` the rig frame; half_size: its cube half side (metres).
+        R_reference: ``(B, 3, 3)`` the rotation the stage's rotation bins are relative to.
+        heatmap: ``(B, V, H, W)`` translation logits; logits: rotation/open/collision logits.
+        pose: ``(B, 7)`` predicted pose (None when not requested).
+    """
+
+    stage: int
+    cameras: OrthographicCameras
+    render: Render
+    T_world_rig: Tensor
+    half_size: float
+    R_reference: Tensor
+    heatmap: Tensor
+    logits: dict[str, Tensor]
+    pose: Tensor | None = None
+
+
+@dataclass
+class Prediction:
+    """The answer of :meth:`VIHEPolicy.predict` for one observation."""
+
+    action: Action
+    stage_poses: list[np.ndarray]
+    heatmaps: list[np.ndarray]  # per stage (V, H, W) softmax probabilities
+    views: list[np.ndarray]  # per stage (V, 7, H, W) renders
+    stages: list[StageResult] = field(repr=False, default_factory=list)
+
+
+def proprioception(gripper_open: Tensor, finger_joints: Tensor, step: Tensor, max_steps: int) -> Tensor:
+    """``(B,), (B, 2), (B,) -> (B, 4)``: open, finger joints, episode time ``1 .. -1`` over the decisions (RVT)."""
+    time = (1.0 - step.float() / float(max_steps - 1)) * 2.0 - 1.0
+    return torch.cat((gripper_open.float()[:, None], finger_joints.float(), time[:, None]), -1)
+
+
+def random_rotation(n: int, max_deg: tuple[float, float, float], generator, device) -> Tensor:
+    """Rotations from extrinsic xyz Euler angles uniform in ``[-max, max]`` per axis. ``-> (n, 3, 3)``."""
+    limits = torch.deg2rad(torch.tensor(max_deg, dtype=torch.float32))
+    euler = (torch.rand(n, 3, generator=generator) * 2 - 1) * limits
+    return euler_to_matrix(euler).to(device)
+
+
+class VIHEPolicy(nn.Module):
+    """The VIHE network, its per-stage heads and the stage loop around the renderer."""
+
+    def __init__(self, config: VIHEConfig, language: EmbeddingCache | None = None) -> None:
+        super().__init__()
+        self.config = config
+        self.workspace = Workspace(tuple(config.workspace))
+        self.network = VIHENetwork(config)
+        nb = int(round(360.0 / config.action.rotation_resolution_deg))
+        net = config.network
+        self.heads = nn.ModuleList(
+            ActionHead(len(VIEW_NAMES), net.feature_channels, net.dim, net.head_hidden, nb) for _ in range(config.num_stages)
+        )
+        lang = config.language
+        self.language = language or EmbeddingCache(
+            lambda: build_encoder(lang.encoder, lang.max_tokens, lang.clip_weights), lang.embedding_dim, lang.max_tokens
+        )
+
+    # ----------------------------------------------------------------------------- geometry
+    @property
+    def device(self) -> torch.device:
+        return self.network.lang_pos.device
+
+    def candidate_resolution(self) -> int:
+        return self.config.network.candidate_resolution or self.config.rig.image_size
+
+    def placement(self, stage: int) -> str:
+        return "outside_in" if stage == 0 else self.config.rig.in_hand_placement
+
+    def rig_frame(self, stage: int, rig_pose: Tensor | None, batch: int) -> tuple[Tensor, float]:
+        """``(B, 4, 4)`` rig frame and cube half size of ``stage``."""
+        ws, device = self.workspace, self.device
+        if stage == 0:
+            center = torch.tensor(ws.center, dtype=torch.float32, device=device)
+            return make_transform(torch.eye(3, device=device).expand(batch, 3, 3), center.expand(batch, 3)), ws.half_size
+        T = pose_to_matrix(rig_pose.float())
+        if not self.config.rig.rotate_with_gripper:
+            T = make_transform(torch.eye(3, device=device).expand(batch, 3, 3), T[:, :3, 3])
+        return T, stage_half_size(ws, stage, self.config.rig.zoom)
+
+    def reference_rotation(self, stage: int, rig_pose: Tensor | None, batch: int) -> Tensor:
+        if stage == 0 or not self.config.action.relative_refinement:
+            return torch.eye(3, device=self.device).expand(batch, 3, 3)
+        return pose_to_matrix(rig_pose.float())[:, :3, :3]
+
+    # ---------------------------------------------------------------------------- the loop
+    def run_stages(
+        self,
+        points: Tensor,
+        colors: Tensor,
+        valid: Tensor | None,
+        proprio: Tensor,
+        language: Tensor,
+        num_stages: int,
+        next_rig_pose: Callable[[int, StageResult], Tensor],
+        predict: bool = True,
+    ) -> list[StageResult]:
+        """Run stages ``0 .. num_stages - 1``.
+
+        Args:
+            points, colors: ``(B, N, 3)`` world-frame clouds; valid ``(B, N)`` or None.
+            proprio: ``(B, 4)``; language: ``(B, L, D)`` instruction tokens.
+            next_rig_pose: ``(stage, previous StageResult) -> (B, 7)`` where the rig of ``stage``
+                (>= 1) is attached: the prediction when acting, a perturbed ground truth in training.
+            predict: compute each stage's pose (argmax); training can skip it.
+        """
+        cfg, B = self.config, points.shape[0]
+        p = cfg.network.patch_size
+        cache, results = StageCache(), []
+        center = torch.tensor(self.workspace.center, dtype=torch.float32, device=points.device)
+        for stage in range(num_stages):
+            rig_pose = None if stage == 0 else next_rig_pose(stage, results[-1]).detach().float()
+            T_world_rig, half = self.rig_frame(stage, rig_pose, B)
+            cameras = stage_rig(self.workspace, cfg.rig, stage, rig_pose, B, points.device)
+            with torch.no_grad(), torch.autocast(points.device.type, enabled=False):
+                render = rasterize(points.float(), colors.float(), cameras, valid=valid, splat_radius=cfg.rig.splat_radius)
+                inputs = stage_input(
+                    render.images, render.mask, torch.linalg.inv(T_world_rig),
+                    torch.full((B,), half, device=points.device), cameras.far,
+                )
+                S = cfg.rig.image_size
+                c = torch.arange(S // p, device=points.device, dtype=torch.float32) * p + (p - 1) / 2
+                uv = torch.stack(torch.meshgrid(c, c, indexing="xy"), -1).reshape(1, 1, -1, 2).expand(B, 5, -1, 2)
+                mid = ((cameras.near + cameras.far) / 2)[..., None].expand(B, 5, uv.shape[2])
+                fallback = cameras.unproject(uv, mid)
+                positions = patch_positions(render.xyz, render.mask, p, fallback, center, self.workspace.half_size)
+            out = self.network.forward_stage(stage, inputs, positions, proprio, cache, language if stage == 0 else None)
+            logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"])
+            R_ref = self.reference_rotation(stage, rig_pose, B)
+            result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
+            if predict:
+                result.pose = self.stage_pose(result)
+            results.append(result)
+        return results
+
+    @torch.no_grad()
+    def stage_pose(self, result: StageResult) -> Tensor:
+        """Decode a stage's heads into world poses ``(B, 7)``."""
+        unit = best_candidate(result.heatmap, self.placement(result.stage), self.candidate_resolution())
+        local = unit * result.half_size
+        T = result.T_world_rig
+        position = (T[:, :3, :3] @ local[..., None]).squeeze(-1) + T[:, :3, 3]
+        bins = result.logits["rotation"].argmax(-1)
+        R = result.R_reference @ euler_to_matrix(bins_to_euler(bins, self.config.action.rotation_resolution_deg)).to(T.device)
+        return matrix_to_pose(make_transform(R, position))
+
+    # --------------------------------------------------------------------------- training
+    def encode_language(self, instructions: list[str]) -> Tensor:
+        return self.language.get(list(instructions)).to(self.device)
+
+    def in_hand_rig_pose(self, gt_pose: Tensor, generator: torch.Generator | None) -> Callable:
+        """Training placement: ground truth plus a random SE(3) perturbation per stage."""
+        aug = self.config.augmentation
+
+        def place(stage: int, _previous: StageResult) -> Tensor:
+            if not aug.in_hand:
+                return gt_pose
+            B = gt_pose.shape[0]
+            limit = aug.in_hand_translation[stage - 1]
+            shift = (torch.rand(B, 3, generator=generator) * 2 - 1).to(gt_pose.device) * limit
+            R = pose_to_matrix(gt_pose.float())[:, :3, :3] @ random_rotation(B, aug.in_hand_rotation_deg, generator, gt_pose.device)
+            return matrix_to_pose(make_transform(R, gt_pose[:, :3].float() + shift))
+
+        return place
+
+    def stage_losses(self, result: StageResult, gt_pose: Tensor, gt_open: Tensor, gt_collision: Tensor) -> dict[str, Tensor]:
+        """Per-sample losses of one stage, each ``(B,)``."""
+        cfg = self.config
+        uv, depth = result.cameras.project(gt_pose[:, None, :3].float())
+        visible = result.cameras.in_view(uv, depth)[..., 0]
+        targets = heatmap_targets(uv[:, :, 0], cfg.rig.image_size, cfg.action.heatmap_sigma, cfg.action.heatmap_truncate)
+        R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
+        relative = result.R_reference.transpose(-1, -2) @ R_gt
+        bins = euler_to_bins(matrix_to_euler(relative), cfg.action.rotation_resolution_deg).to(gt_pose.device)
+        losses = classification_losses(result.logits, bins, gt_open, gt_collision)
+        losses["translation"] = heatmap_loss(result.heatmap, targets, visible)
+        return losses
+
+    def forward(self, batch: dict, generator: torch.Generator | None = None) -> tuple[Tensor, dict]:
+        """Training loss over all stages. ``batch``: points, colors, valid, proprio, instruction,
+        pose ``(B, 7)``, open ``(B,)``, collision ``(B,)`` (already scene-augmented)."""
+        language = batch["language"] if "language" in batch else self.encode_language(batch["instruction"])
+        results = self.run_stages(
+            batch["points"], batch["colors"], batch.get("valid"), batch["proprio"], language,
+            self.config.num_stages, self.in_hand_rig_pose(batch["pose"], generator), predict=False,
+        )
+        total, info = 0.0, {}
+        for result in results:
+            losses = self.stage_losses(result, batch["pose"], batch["open"], batch["collision"])
+            for name, value in losses.items():
+                info[f"stage{result.stage}/{name}"] = value.mean().detach()
+                total = total + value.mean()
+        info["loss"] = total.detach()
+        return total, info
+
+    # ----------------------------------------------------------------------------- acting
+    @torch.no_grad()
+    def act(self, points: Tensor, colors: Tensor, valid: Tensor | None, proprio: Tensor, instructions: list[str],
+            num_stages: int | None = None) -> list[StageResult]:
+        """Batched inference: each in-hand rig at the previous stage's prediction."""
+        n = num_stages or self.config.inference_stages
+        language = self.encode_language(instructions)
+        return self.run_stages(points, colors, valid, proprio, language, n, lambda s, prev: prev.pose)
+
+    @torch.no_grad()
+    def predict(self, observation: Observation, instruction: str, step: int = 0) -> Prediction:
+        """Decide the next keyframe action for one observation (``step``: decisions made so far)."""
+        was_training = self.training
+        self.eval()
+        cfg = self.config
+        points, colors = fuse_point_cloud(observation, cfg.data.cameras, cfg.workspace)
+        if len(points) == 0:
+            raise VIHEError("the observation has no point inside the workspace; check cameras and workspace bounds")
+        device = self.device
+        pts = torch.from_numpy(points)[None].to(device)
+        cols = torch.from_numpy(colors)[None].to(device)
+        proprio = proprioception(
+            torch.tensor([observation.gripper_open]), torch.from_numpy(observation.gripper_joint_positions)[None],
+            torch.tensor([step]), cfg.data.max_keyframe_steps,
+        ).to(device)
+        results = self.act(pts, cols, None, proprio, [instruction])
+        self.train(was_training)
+        last = results[-1]
+        action = Action(
+            pose=last.pose[0].cpu().numpy().astype(np.float64),
+            gripper_open=bool(last.logits["open"][0].argmax() == 1),
+            collision_avoidance=bool(last.logits["collision"][0].argmax() == 1),
+        )
+        return Prediction(
+            action=action,
+            stage_poses=[r.pose[0].cpu().numpy() for r in results],
+            heatmaps=[torch.softmax(r.heatmap[0].flatten(1), -1).view_as(r.heatmap[0]).cpu().numpy() for r in results],
+            views=[r.render.images[0].cpu().numpy() for r in results],
+            stages=results,
+        )
+
+    def select_action(self, observation: Observation, instruction: str, step: int = 0) -> Action:
+        return self.predict(observation, instruction, step).action
+
+    # ------------------------------------------------------------------------ persistence
+    def save_pretrained(self, directory: str | Path) -> None:
+        """``model.safetensors`` + ``config.json`` into ``directory`` (each written atomically)."""
+        from safetensors.torch import save
+
+        from vihe.io import atomic_open
+
+        directory = Path(directory)
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        with atomic_open(directory / "model.safetensors") as handle:
+            handle.write(save(state, metadata={"format": "pt", "config": self.config.name}))
+        save_json(self.config, directory / "config.json")
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device=None, overrides: list[str] | None = None) -> "VIHEPolicy":
+        """Load a policy from a run folder (its latest checkpoint) or a checkpoint folder."""
+        from safetensors.torch import load_file
+
+        from vihe.training.checkpoint import resolve_checkpoint
+
+        directory = resolve_checkpoint(path)
+        config = load_config(str(directory / "config.json"), overrides)
+        policy = cls(config)
+        state = load_file(str(directory / "model.safetensors"))
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise VIHEError(
+                f"{directory / 'model.safetensors'}: weights do not match the config "
+                f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
+            )
+        policy.to(device or "cpu").eval()
+        return policy
+
+
+def check_batch(batch: dict) -> None:
+    """Clear errors for malformed training batches."""
+    pts = batch["points"]
+    if pts.dim() != 3 or pts.shape[-1] != 3:
+        raise ShapeError(f"batch points: expected (B, N, 3), got {tuple(pts.shape)}")
+    B = pts.shape[0]
+    for key, shape in (("pose", (B, 7)), ("proprio", (B, 4)), ("open", (B,)), ("collision", (B,))):
+        if key in batch and tuple(batch[key].shape) != shape:
+            raise ShapeError(f"batch {key}: expected {shape}, got {tuple(batch[key].shape)}")
+    if not math.isfinite(float(pts.float().abs().sum())):
+        raise ShapeError("batch points: NaN or inf coordinates")

@@ -1,0 +1,231 @@
+"""The training loop: one process or DDP under torchrun, deterministic and resumable.
+
+Randomness of step ``k`` (which samples, point subsets, scene and in-hand perturbations) comes
+from generators seeded by ``(seed, k)``, never from global state, so ``--resume`` from a
+checkpoint at step ``k`` continues exactly as the uninterrupted run would. Under DDP the global
+batch of ``world_size x batch_size`` indices is drawn once and each rank takes its slice.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from vihe.config import to_dict
+from vihe.data.augment import scene_se3_augmentation
+from vihe.data.samples import SampleDataset, cache_episodes
+from vihe.errors import ConfigError, VIHEError
+from vihe.evaluation.offline import evaluate_offline
+from vihe.io import atomic_open
+from vihe.policies.vihe.configuration import VIHEConfig
+from vihe.policies.vihe.policy import VIHEPolicy
+from vihe.training.checkpoint import load_training_state, resolve_checkpoint, save_checkpoint
+from vihe.training.optim import build_optimizer, build_scheduler
+
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed() -> DistInfo:
+    """Join the torchrun process group when launched by it (``WORLD_SIZE > 1``)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def pick_device(device: str | None, info: DistInfo) -> torch.device:
+    if device:
+        return torch.device(device)
+    if torch.cuda.is_available():
+        return torch.device("cuda", info.local_rank)
+    return torch.device("cpu")
+
+
+def step_generator(seed: int, step: int, rank: int | None = None) -> torch.Generator:
+    value = (seed * 1_000_003 + step) * 131 + (0 if rank is None else rank + 1)
+    return torch.Generator().manual_seed(value % (2**63))
+
+
+def load_datasets(config: VIHEConfig, data, cache_dir, keyframes_only=False, progress=True) -> SampleDataset:
+    d = config.data
+    episodes = cache_episodes(
+        data, cameras=d.cameras, bounds=config.workspace, frame_stride=d.frame_stride, stopping_delta=d.stopping_delta,
+        stopped_buffer=d.stopped_buffer, keyframes_only=keyframes_only, cache_dir=cache_dir, progress=progress,
+    )
+    return SampleDataset(episodes, d.max_points if not keyframes_only else 0, d.max_keyframe_steps)
+
+
+def _config_diff(a: dict, b: dict, prefix="") -> list[str]:
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _config_diff(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            out.append(f"{prefix}{key}: {vb!r} in the checkpoint, {va!r} now")
+    return out
+
+
+@dataclass
+class TrainSummary:
+    run_dir: str
+    steps: int
+    start_step: int
+    seconds: float
+    samples_per_second: float
+    final_loss: float
+    validation: dict = field(default_factory=dict)
+
+
+def train(
+    config: VIHEConfig,
+    data: list[str | Path],
+    out: str | Path,
+    steps: int,
+    *,
+    resume: bool = False,
+    val_data: list[str | Path] | None = None,
+    cache_dir: str | Path | None = None,
+    device: str | None = None,
+    max_minutes: float | None = None,
+    progress: bool = True,
+) -> TrainSummary:
+    """Train ``config`` on the episodes under ``data`` for ``steps`` steps into run folder ``out``."""
+    info = init_distributed()
+    out = Path(out)
+    dev = pick_device(device, info)
+    tc = config.training
+    if steps < 1:
+        raise ConfigError(f"--steps: expected >= 1, got {steps}")
+    start_step, state = 0, None
+    if resume:
+        ckpt = resolve_checkpoint(out)
+        saved = json.loads((ckpt / "config.json").read_text())
+        diff = _config_diff(to_dict(config), saved)
+        if diff:
+            raise ConfigError(f"--resume: the config differs from the checkpoint's ({'; '.join(diff[:5])})")
+        state = load_training_state(ckpt)
+        start_step = int(state["step"])
+    elif (out / "latest").exists():
+        raise VIHEError(f"{out}: already holds a run; pass --resume to continue it or choose another --out")
+
+    show = progress and info.main
+    if info.main:
+        train_set = load_datasets(config, data, cache_dir, progress=show)
+    if info.world > 1:
+        dist.barrier()  # rank 0 writes the cache; the others then only read it
+    if not info.main:
+        train_set = load_datasets(config, data, cache_dir, progress=False)
+    val_set = load_datasets(config, val_data, cache_dir, keyframes_only=True, progress=show) if val_data and info.main else None
+    if len(train_set) == 0:
+        raise VIHEError("no training samples found in --data")
+
+    torch.manual_seed(tc.seed)
+    policy = VIHEPolicy(config).to(dev)
+    instructions = train_set.instructions() + (val_set.instructions() if val_set else [])
+    policy.language.get(instructions)  # encode every instruction once, before the first step
+    if state is not None:
+        from safetensors.torch import load_file
+
+        policy.load_state_dict(load_file(str(resolve_checkpoint(out) / "model.safetensors")))
+    model = policy
+    if info.world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(policy, device_ids=[dev.index] if dev.type == "cuda" else None)
+    optimizer = build_optimizer(policy.parameters(), tc)
+    scheduler = build_scheduler(optimizer, tc, steps)
+    if state is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+
+    writer = None
+    if info.main:
+        from tensorboardX import SummaryWriter
+
+        out.mkdir(parents=True, exist_ok=True)
+        writer = SummaryWriter(str(out / "tensorboard"), purge_step=start_step if resume else None)
+    autocast = (
+        torch.autocast(dev.type, dtype=torch.bfloat16) if tc.precision == "bf16" else nullcontext()
+    )
+    aug = config.augmentation
+    t0, last_loss, done = time.perf_counter(), float("nan"), start_step
+    validation: dict = {}
+    bar = tqdm(range(start_step, steps), desc="train", unit="step", disable=not show, initial=start_step, total=steps)
+    model.train()
+    for step in bar:
+        g_global, g_local = step_generator(tc.seed, step), step_generator(tc.seed, step, info.rank)
+        indices = torch.randint(len(train_set), (tc.batch_size * info.world,), generator=g_global)
+        batch = train_set.batch(indices[info.rank * tc.batch_size : (info.rank + 1) * tc.batch_size], g_local)
+        if aug.scene:
+            batch["points"], batch["pose"], _ = scene_se3_augmentation(
+                batch["points"], batch["pose"], config.workspace, aug.scene_translation, aug.scene_rotation_deg, g_local
+            )
+        batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
+        with autocast:
+            loss, metrics = model(batch, generator=g_local)
+        if not torch.isfinite(loss):
+            raise VIHEError(f"step {step}: the loss is {float(loss)}; lower training.lr or use --set training.precision=fp32")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip) if tc.grad_clip > 0 else None
+        optimizer.step()
+        scheduler.step()
+        done = step + 1
+        last_loss = float(loss.detach())
+        if writer is not None:
+            if step % max(1, tc.log_every) == 0 or done == steps:
+                for k, v in metrics.items():
+                    writer.add_scalar(f"train/{k}", float(v), done)
+                writer.add_scalar("train/lr", scheduler.get_last_lr()[0], done)
+                if grad_norm is not None:
+                    writer.add_scalar("train/grad_norm", float(grad_norm), done)
+            bar.set_postfix(loss=f"{last_loss:.3f}", lr=f"{scheduler.get_last_lr()[0]:.2e}")
+        out_of_time = max_minutes is not None and (time.perf_counter() - t0) > max_minutes * 60
+        if info.world > 1 and max_minutes is not None:
+            flag = torch.tensor([float(out_of_time)], device=dev)
+            dist.all_reduce(flag)  # every rank stops at the same step
+            out_of_time = bool(flag.item() > 0)
+        final = done == steps or out_of_time
+        if info.main and val_set is not None and ((tc.val_every and done % tc.val_every == 0) or final):
+            validation = evaluate_offline(policy, val_set, batch_size=tc.batch_size, progress=False)
+            for stage, values in validation.items():
+                if isinstance(values, dict):
+                    for k, v in values.items():
+                        writer.add_scalar(f"val/{stage}/{k}", v, done)
+            model.train()
+        if info.main and ((tc.save_every and done % tc.save_every == 0) or final):
+            save_checkpoint(out, policy, optimizer, scheduler, done, {"loss": last_loss})
+        if out_of_time:
+            break
+    bar.close()
+    seconds = time.perf_counter() - t0
+    summary = TrainSummary(
+        run_dir=str(out), steps=done, start_step=start_step, seconds=seconds,
+        samples_per_second=(done - start_step) * tc.batch_size * info.world / max(seconds, 1e-9),
+        final_loss=last_loss, validation=validation,
+    )
+    if writer is not None:
+        writer.close()
+        with atomic_open(out / "train_summary.json", "w") as handle:
+            json.dump(summary.__dict__, handle, indent=2)
+    if info.world > 1:
+        dist.barrier()
+    return summary
