@@ -25,3 +25,30 @@ def rlbench_data() -> Path:
 @pytest.fixture(scope="session")
 def episode_dir(rlbench_data: Path) -> Path:
     return rlbench_data / "open_drawer" / "all_variations" / "episodes" / "episode0"
+
+
+TINY = [
+    "rig.image_size=32", "network.patch_size=8", "network.dim=48", "network.depth=2", "network.heads=2",
+    "network.head_dim=24", "network.stem_channels=8", "network.proprio_channels=8", "network.feature_channels=8",
+    "network.head_hidden=32", "network.ff_mult=2", "network.dropout=0.0", "language.max_tokens=8",
+    "data.max_points=4096", "training.batch_size=2", "training.warmup_steps=2", "training.log_every=1",
+]
+"""Overrides that shrink cpu-small to a network that trains a step in well under a second."""
+
+
+@pytest.fixture()
+def tiny_config():
+    from vihe.policies.vihe.configuration import load_config
+
+    return load_config("cpu-small", TINY)
+
+
+@pytest.fixture(scope="session")
+def episodes_dir(rlbench_data: Path) -> Path:
+    return rlbench_data / "open_drawer" / "all_variations" / "episodes"
+
+
+@pytest.fixture(scope="session")
+def sample_cache(tmp_path_factory) -> Path:
+    """One preprocessing cache shared by the tests of a session."""
+    return tmp_path_factory.mktemp("sample-cache")

@@ -216,6 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default="outputs/quickstart", help="output folder (default outputs/quickstart)")
     p.set_defaults(func=_cmd_quickstart)
+
+    from vihe.cli_policy import add_policy_commands
+
+    add_policy_commands(sub)
     return parser
 
 

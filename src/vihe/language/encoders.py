@@ -13,6 +13,7 @@ the encoder once per distinct instruction.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import threading
 from pathlib import Path
@@ -116,6 +117,12 @@ class CLIPTextEncoder(TextEncoder):
 
 
 def build_encoder(encoder: str, max_tokens: int, clip_weights: str | None = None) -> TextEncoder:
+    """The encoder of a language config; one instance per process and setting (they are frozen)."""
+    return _shared_encoder(encoder, max_tokens, clip_weights)
+
+
+@functools.lru_cache(maxsize=4)
+def _shared_encoder(encoder: str, max_tokens: int, clip_weights: str | None) -> TextEncoder:
     if encoder == "minilm":
         return MiniLMEncoder(max_tokens)
     if encoder == "clip":

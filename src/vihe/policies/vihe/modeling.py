@@ -5,8 +5,10 @@ Token layout of one scene (``L`` language tokens, ``V`` views, ``T = (H / p)^2``
     stage 0: [ language (L) | view 0 patches | ... | view V-1 patches ]
     stage s: [ view 0 patches | ... | view V-1 patches ]
 
-The stage mask lets a token attend to its own and earlier stages only (with
-``cross_stage_attention=False``: its own stage and the language tokens). Attention is computed
+The stage mask lets a token attend to its own and earlier stages only. With
+``cross_stage_attention=False`` (the ablation) each stage is an independent sequence
+``[language | its patches]``: the language tokens are repeated per stage, so no information
+crosses stages, not even through the language tokens' states. Attention is computed
 stage by stage: the queries of stage ``s`` attend to the cached keys/values of the visible
 earlier stages plus their own, with PyTorch's fused ``scaled_dot_product_attention`` and no mask
 at all, so the masked third of the attention matrix is never computed. The same incremental pass
@@ -188,9 +190,11 @@ class VIHENetwork(nn.Module):
 
     def visible_groups(self, stage: int) -> list:
         """Cached groups the tokens of ``stage`` attend to (besides themselves)."""
-        if stage == 0:
-            return []
-        return ["lang", *range(stage)] if self.cross_stage else ["lang"]
+        return ["lang", *range(stage)] if self.cross_stage and stage > 0 else []
+
+    def stage_has_language(self, stage: int) -> bool:
+        """Stage 0 holds the language tokens; without cross-stage attention every stage has its copy."""
+        return stage == 0 or not self.cross_stage
 
     def forward_stage(
         self,
@@ -207,7 +211,8 @@ class VIHENetwork(nn.Module):
             images: ``(B, V, 10, H, W)`` network input of the stage (see :func:`stage_input`).
             patch_positions: ``(B, V, T, 3)`` patch locations in workspace units (for RoPE).
             proprio: ``(B, 4)``.
-            language: ``(B, L, D_lang)`` instruction tokens; required at stage 0.
+            language: ``(B, L, D_lang)`` instruction tokens; required where
+                :meth:`stage_has_language` (ignored elsewhere).
 
         Returns:
             ``heatmap (B, V, H, W)`` logits, ``features (B, V, F, H, W)``, ``pooled (B, dim)``.
@@ -218,9 +223,9 @@ class VIHENetwork(nn.Module):
         tokens = (tokens + self.view_embed[stage][None, :, None].to(tokens.dtype)).flatten(1, 2)
         positions = patch_positions.flatten(1, 2)
         n_lang = 0
-        if stage == 0:
+        if self.stage_has_language(stage):
             if language is None:
-                raise ValueError("stage 0 needs the language tokens")
+                raise ValueError(f"stage {stage} needs the language tokens")
             lang = self.lang_proj(language) + self.lang_pos[: language.shape[1]]
             n_lang = lang.shape[1]
             tokens = torch.cat((lang.to(tokens.dtype), tokens), 1)

@@ -191,7 +191,7 @@ class VIHEPolicy(nn.Module):
                 mid = ((cameras.near + cameras.far) / 2)[..., None].expand(B, 5, uv.shape[2])
                 fallback = cameras.unproject(uv, mid)
                 positions = patch_positions(render.xyz, render.mask, p, fallback, center, self.workspace.half_size)
-            out = self.network.forward_stage(stage, inputs, positions, proprio, cache, language if stage == 0 else None)
+            out = self.network.forward_stage(stage, inputs, positions, proprio, cache, language)
             logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"])
             R_ref = self.reference_rotation(stage, rig_pose, B)
             result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
@@ -230,17 +230,23 @@ class VIHEPolicy(nn.Module):
 
         return place
 
-    def stage_losses(self, result: StageResult, gt_pose: Tensor, gt_open: Tensor, gt_collision: Tensor) -> dict[str, Tensor]:
-        """Per-sample losses of one stage, each ``(B,)``."""
+    def stage_targets(self, result: StageResult, gt_pose: Tensor) -> dict[str, Tensor]:
+        """Training targets of one stage: translation heatmaps ``(B, V, H*W)`` (+ which views see
+        the target, ``(B, V)``) and rotation bins ``(B, 3)`` relative to the stage's reference."""
         cfg = self.config
         uv, depth = result.cameras.project(gt_pose[:, None, :3].float())
         visible = result.cameras.in_view(uv, depth)[..., 0]
-        targets = heatmap_targets(uv[:, :, 0], cfg.rig.image_size, cfg.action.heatmap_sigma, cfg.action.heatmap_truncate)
+        heatmaps = heatmap_targets(uv[:, :, 0], cfg.rig.image_size, cfg.action.heatmap_sigma, cfg.action.heatmap_truncate)
         R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
         relative = result.R_reference.transpose(-1, -2) @ R_gt
         bins = euler_to_bins(matrix_to_euler(relative), cfg.action.rotation_resolution_deg).to(gt_pose.device)
-        losses = classification_losses(result.logits, bins, gt_open, gt_collision)
-        losses["translation"] = heatmap_loss(result.heatmap, targets, visible)
+        return {"heatmap": heatmaps, "visible": visible, "rotation": bins}
+
+    def stage_losses(self, result: StageResult, gt_pose: Tensor, gt_open: Tensor, gt_collision: Tensor) -> dict[str, Tensor]:
+        """Per-sample losses of one stage, each ``(B,)``."""
+        targets = self.stage_targets(result, gt_pose)
+        losses = classification_losses(result.logits, targets["rotation"], gt_open, gt_collision)
+        losses["translation"] = heatmap_loss(result.heatmap, targets["heatmap"], targets["visible"])
         return losses
 
     def forward(self, batch: dict, generator: torch.Generator | None = None) -> tuple[Tensor, dict]:

@@ -1,0 +1,79 @@
+"""Candidate-point translation, heatmap targets and the classification losses."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from vihe.policies.vihe.heads import (
+    best_candidate,
+    candidate_grid,
+    candidate_scores,
+    classification_losses,
+    heatmap_loss,
+    heatmap_targets,
+)
+from vihe.rendering.rigs import cube_rig
+
+
+def _brute_force_scores(heatmap, placement, r):
+    """Project every candidate through the rig's cameras and gather, point by point."""
+    B, V, S, _ = heatmap.shape
+    g = candidate_grid(r)
+    pts = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(1, -1, 3).double()
+    cams = cube_rig(torch.eye(4, dtype=torch.float64)[None], 1.0, S, placement)
+    uv, depth = cams.project(pts)
+    near, far = cams.near[..., None], cams.far[..., None]
+    visible = (depth >= near - 1e-9) & (depth <= far + 1e-9)  # (1, V, M)
+    idx = torch.round(uv).clamp(0, S - 1).long()
+    probs = torch.softmax(heatmap.flatten(2), -1).view(B, V, S, S) * S * S
+    total = torch.zeros(B, pts.shape[1])
+    for v in range(V):
+        vals = probs[:, v, idx[0, v, :, 1], idx[0, v, :, 0]]
+        total += vals * visible[0, v].float()
+    return (total / visible[0].float().sum(0).clamp(min=1)).view(B, r, r, r)
+
+
+@pytest.mark.parametrize("placement", ["outside_in", "inside_out"])
+# Sizes where no candidate projects exactly onto a pixel border (ties round either way).
+@pytest.mark.parametrize("r,S", [(8, 8), (8, 10), (12, 10), (16, 12)])
+def test_separable_candidate_scores_equal_point_by_point_projection(placement, r, S):
+    heat = torch.randn(2, 5, S, S, generator=torch.Generator().manual_seed(r * S))
+    torch.testing.assert_close(candidate_scores(heat, placement, r), _brute_force_scores(heat, placement, r),
+                               atol=1e-4, rtol=1e-5)
+
+
+@pytest.mark.parametrize("placement", ["outside_in", "inside_out"])
+def test_best_candidate_recovers_a_point_from_its_projections(placement):
+    S = r = 24
+    g = torch.Generator().manual_seed(3)
+    lim = 0.9
+    point = (torch.rand(4, 3, generator=g) * 2 - 1) * lim
+    cams = cube_rig(torch.eye(4)[None].expand(4, 4, 4), 1.0, S, placement)
+    uv, _ = cams.project(point[:, None])
+    targets = heatmap_targets(uv[:, :, 0], S, sigma=1.0, truncate=0.01)
+    heat = torch.log(targets.view(4, 5, S, S) + 1e-6)
+    found = best_candidate(heat, placement, r)
+    assert (found - point).abs().max() < 2.0 / r + 1e-6  # within one grid cell
+
+
+def test_heatmap_targets_are_truncated_normalised_gaussians():
+    uv = torch.tensor([[[10.0, 5.0], [3.3, 7.6]]])
+    t = heatmap_targets(uv, 16, sigma=1.5, truncate=0.01).view(1, 2, 16, 16)
+    torch.testing.assert_close(t.sum((-1, -2)), torch.ones(1, 2))
+    assert t[0, 0].argmax() == 5 * 16 + 10  # row 5 (v), column 10 (u)
+    assert (t[0, 0, 0] == 0).all()  # truncated far from the centre
+    # The loss is minimal when the logits are the log-targets.
+    logits = torch.log(t + 1e-9)
+    vis = torch.ones(1, 2, dtype=torch.bool)
+    assert heatmap_loss(logits, t.flatten(2), vis) < heatmap_loss(torch.zeros_like(logits), t.flatten(2), vis)
+    # Views that do not see the target do not count.
+    half = torch.tensor([[True, False]])
+    torch.testing.assert_close(heatmap_loss(logits, t.flatten(2), half), heatmap_loss(logits[:, :1], t[:, :1].flatten(2), half[:, :1]))
+
+
+def test_classification_losses_shapes_and_values():
+    logits = {"rotation": torch.zeros(2, 3, 72), "open": torch.zeros(2, 2), "collision": torch.zeros(2, 2)}
+    out = classification_losses(logits, torch.zeros(2, 3, dtype=torch.long), torch.tensor([0, 1]), torch.tensor([1, 1]))
+    torch.testing.assert_close(out["rotation"], torch.full((2,), 3 * torch.log(torch.tensor(72.0)).item()))
+    torch.testing.assert_close(out["open"], torch.full((2,), torch.log(torch.tensor(2.0)).item()))

@@ -1,0 +1,151 @@
+"""The stage-masked transformer against an explicit masked softmax; RoPE; the mask's effect."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from vihe.policies.vihe.modeling import INPUT_CHANNELS, Rotary3D, StageCache, VIHENetwork, apply_rotary
+
+
+def _inputs(config, stages, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    S, p = config.rig.image_size, config.network.patch_size
+    T = (S // p) ** 2
+    images = [torch.randn(B, 5, INPUT_CHANNELS, S, S, generator=g) for _ in range(stages)]
+    positions = [torch.rand(B, 5, T, 3, generator=g) * 2 - 1 for _ in range(stages)]
+    proprio = torch.randn(B, 4, generator=g)
+    language = torch.randn(B, config.language.max_tokens, config.language.embedding_dim, generator=g)
+    return images, positions, proprio, language
+
+
+def _incremental(net, images, positions, proprio, language):
+    cache = StageCache()
+    return [net.forward_stage(s, images[s], positions[s], proprio, cache, language) for s in range(len(images))]
+
+
+def _reference(net, images, positions, proprio, language):
+    """One pass over the whole sequence with an explicit (N, N) mask and a plain softmax."""
+    tokens, pos, groups, is_lang, stems, sizes = [], [], [], [], [], []
+    B = proprio.shape[0]
+    for s, (img, ps) in enumerate(zip(images, positions)):
+        t, stem = net.patch_embed(img, proprio)
+        V, T = t.shape[1:3]
+        t = (t + net.view_embed[s][None, :, None]).flatten(1, 2)
+        p = ps.flatten(1, 2)
+        if s == 0 or not net.cross_stage:
+            lang = net.lang_proj(language) + net.lang_pos[: language.shape[1]]
+            tokens.append(lang)
+            groups += [s] * lang.shape[1]
+            is_lang += [True] * lang.shape[1]
+            if net.rotary is not None:
+                pos.append(net.lang_rotary_pos[: lang.shape[1]].expand(B, -1, -1))
+        tokens.append(t)
+        pos.append(p)
+        groups += [s] * t.shape[1]
+        is_lang += [False] * t.shape[1]
+        stems.append(stem)
+        sizes.append((V, T))
+    x = torch.cat(tokens, 1)
+    rope = net.rotary(torch.cat(pos, 1)) if net.rotary is not None else None
+    g = torch.tensor(groups)
+    qi, kj = g[:, None], g[None, :]
+    # A token sees its own and earlier stages (language = stage 0); without cross-stage attention
+    # only its own stage (each stage then has its own copy of the language tokens).
+    allowed = (kj <= qi) if net.cross_stage else (kj == qi)
+    for block in net.blocks:
+        q, k, v = block.qkv_heads(x, rope)
+        scores = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])
+        scores = scores.masked_fill(~allowed, float("-inf"))
+        x = block.finish(x, torch.softmax(scores, -1) @ v)
+    x = net.norm(x)
+    image = ~torch.tensor(is_lang)
+    outs = []
+    for s, ((V, T), stem) in enumerate(zip(sizes, stems)):
+        part = x[:, image & (g == s)]
+        heat, _ = net.decoder(part.unflatten(1, (V, T)), stem)
+        outs.append(heat)
+    return outs
+
+
+@pytest.mark.parametrize("cross_stage", [True, False])
+@pytest.mark.parametrize("rotary", [True, False])
+def test_stagewise_fused_attention_equals_explicit_masked_reference(tiny_config, cross_stage, rotary):
+    from vihe.config import apply_overrides
+
+    cfg = apply_overrides(tiny_config, [f"network.cross_stage_attention={str(cross_stage).lower()}",
+                                        f"network.rotary={str(rotary).lower()}"])
+    torch.manual_seed(0)
+    net = VIHENetwork(cfg).eval()
+    with torch.no_grad():
+        net.lang_rotary_pos.normal_() if net.lang_rotary_pos is not None else None
+        args = _inputs(cfg, 3)
+        fast = _incremental(net, *args)
+        ref = _reference(net, *args)
+    for s in range(3):
+        torch.testing.assert_close(fast[s]["heatmap"], ref[s], atol=2e-5, rtol=1e-4)
+
+
+def test_earlier_stages_never_see_later_ones_and_ablation_cuts_cross_stage(tiny_config):
+    from vihe.config import apply_overrides
+
+    torch.manual_seed(0)
+    net = VIHENetwork(tiny_config).eval()
+    images, positions, proprio, language = _inputs(tiny_config, 3)
+    with torch.no_grad():
+        base = _incremental(net, images, positions, proprio, language)
+        changed = [images[0], images[1], images[2] + 1.0]
+        other = _incremental(net, changed, positions, proprio, language)
+        assert torch.equal(base[0]["heatmap"], other[0]["heatmap"])
+        assert torch.equal(base[1]["heatmap"], other[1]["heatmap"])
+        assert not torch.allclose(base[2]["heatmap"], other[2]["heatmap"])
+        # With cross-stage attention, stage 1 depends on stage 0's images ...
+        moved0 = _incremental(net, [images[0] + 1.0, images[1], images[2]], positions, proprio, language)
+        assert not torch.allclose(base[1]["heatmap"], moved0[1]["heatmap"])
+    # ... without it, it does not (but still on the language).
+    cfg = apply_overrides(tiny_config, ["network.cross_stage_attention=false"])
+    torch.manual_seed(0)
+    net = VIHENetwork(cfg).eval()
+    with torch.no_grad():
+        a = _incremental(net, images, positions, proprio, language)
+        b = _incremental(net, [images[0] + 1.0, images[1], images[2]], positions, proprio, language)
+        c = _incremental(net, images, positions, proprio, language + 1.0)
+    torch.testing.assert_close(a[1]["heatmap"], b[1]["heatmap"])
+    assert not torch.allclose(a[1]["heatmap"], c[1]["heatmap"])
+
+
+def test_rotary_encodes_relative_position_and_is_switchable(tiny_config):
+    from vihe.config import apply_overrides
+
+    rope = Rotary3D(24, 64.0)
+    g = torch.Generator().manual_seed(1)
+    q, k = torch.randn(1, 1, 1, 24, generator=g), torch.randn(1, 1, 1, 24, generator=g)
+    pq, pk, shift = torch.rand(1, 1, 3, generator=g), torch.rand(1, 1, 3, generator=g), torch.rand(1, 1, 3, generator=g)
+
+    def score(a, b):
+        return (apply_rotary(q, *rope(a)) * apply_rotary(k, *rope(b))).sum()
+
+    torch.testing.assert_close(score(pq, pk), score(pq + shift, pk + shift), atol=1e-4, rtol=1e-4)
+    assert not torch.allclose(score(pq, pk), score(pq + shift, pk))
+    torch.testing.assert_close(apply_rotary(q, *rope(pq)).norm(), q.norm())
+    # Off: the patch positions no longer matter.
+    images, positions, proprio, language = _inputs(tiny_config, 1)
+    for rotary, should_change in ((True, True), (False, False)):
+        cfg = apply_overrides(tiny_config, [f"network.rotary={str(rotary).lower()}"])
+        torch.manual_seed(0)
+        net = VIHENetwork(cfg).eval()
+        with torch.no_grad():
+            a = net.forward_stage(0, images[0], positions[0], proprio, StageCache(), language)["heatmap"]
+            b = net.forward_stage(0, images[0], positions[0] * 0.5, proprio, StageCache(), language)["heatmap"]
+        assert (not torch.allclose(a, b)) == should_change
+
+
+def test_rope_needs_head_dim_multiple_of_six():
+    from vihe.errors import ConfigError
+    from vihe.policies.vihe.configuration import load_config
+
+    with pytest.raises(ConfigError, match="multiple of 6"):
+        load_config("cpu-small", ["network.head_dim=32"])
+    assert load_config("cpu-small", ["network.head_dim=32", "network.rotary=false"]).network.head_dim == 32

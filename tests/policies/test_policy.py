@@ -1,0 +1,158 @@
+"""The VIHE policy: targets and decoding agree, every ablation switch does what it says,
+training and acting share the stage loop, persistence round-trips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vihe.config import apply_overrides
+from vihe.errors import VIHEError
+from vihe.geometry.se3 import euler_to_quat, quat_angle
+from vihe.policies.vihe.policy import StageResult, VIHEPolicy
+from vihe.rendering.rigs import stage_rig
+
+
+def _random_poses(B, seed, workspace):
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(workspace[:3]), torch.tensor(workspace[3:])
+    xyz = lo + (hi - lo) * (0.25 + 0.5 * torch.rand(B, 3, generator=g))
+    q = euler_to_quat((torch.rand(B, 3, generator=g) * 2 - 1) * torch.tensor([3.0, 1.4, 3.0]))
+    return torch.cat((xyz, q.float()), -1)
+
+
+@pytest.mark.parametrize("overrides", [
+    [], ["rig.rotate_with_gripper=false"], ["rig.in_hand_placement=outside_in"], ["action.relative_refinement=false"],
+    ["rig.zoom=1"],
+])
+def test_decoding_the_training_targets_gives_back_the_ground_truth(tiny_config, overrides):
+    """One-hot logits at the targets of every stage decode to the target pose, within a grid
+    cell and a rotation bin: the loss and the decoder use the same geometry."""
+    cfg = apply_overrides(tiny_config, overrides + ["network.candidate_resolution=32"])
+    policy = VIHEPolicy(cfg)
+    B = 6
+    gt = _random_poses(B, 0, cfg.workspace)
+    place = policy.in_hand_rig_pose(gt, torch.Generator().manual_seed(1))
+    previous = None
+    for stage in range(3):
+        rig_pose = None if stage == 0 else place(stage, previous)
+        T, half = policy.rig_frame(stage, rig_pose, B)
+        cams = stage_rig(policy.workspace, cfg.rig, stage, rig_pose, B)
+        result = StageResult(stage, cams, None, T, half, policy.reference_rotation(stage, rig_pose, B), None, {})
+        targets = policy.stage_targets(result, gt)
+        assert targets["visible"].any(-1).all(), "every stage must see its target"
+        S = cfg.rig.image_size
+        result.heatmap = torch.log(targets["heatmap"].view(B, 5, S, S) + 1e-8)
+        result.logits = {"rotation": torch.nn.functional.one_hot(targets["rotation"], 72).float() * 10}
+        pose = policy.stage_pose(result)
+        cell = 2 * half / policy.candidate_resolution()
+        assert (pose[:, :3] - gt[:, :3]).norm(dim=-1).max() <= cell * 3**0.5 / 2 + 1e-4
+        assert torch.rad2deg(quat_angle(pose[:, 3:], gt[:, 3:])).max() < 5.0
+        previous = result
+
+
+def test_ablation_switches_change_the_in_hand_rig(tiny_config):
+    B = 2
+    gt = _random_poses(B, 3, tiny_config.workspace)
+
+    def rig(overrides, stage=1):
+        p = VIHEPolicy(apply_overrides(tiny_config, overrides))
+        T, half = p.rig_frame(stage, gt, B)
+        return p, T, half, stage_rig(p.workspace, p.config.rig, stage, gt, B), p.reference_rotation(stage, gt, B)
+
+    base, T, half, cams, R_ref = rig([])
+    ws_half = base.workspace.half_size
+    assert half == pytest.approx(ws_half / 2) and rig([], 2)[2] == pytest.approx(ws_half / 4)
+    torch.testing.assert_close(T[:, :3, 3], gt[:, :3])
+    assert not torch.allclose(T[:, :3, :3], torch.eye(3).expand(B, 3, 3))  # turns with the gripper
+    torch.testing.assert_close(cams.T_world_cam[:, :, :3, 3], gt[:, None, :3].expand(B, 5, 3))  # inside-out: at the gripper
+    _, _, half_nozoom, cams_nozoom, _ = rig(["rig.zoom=1"])
+    assert half_nozoom == pytest.approx(ws_half)
+    torch.testing.assert_close(cams_nozoom.half_extent, torch.full((B, 5), ws_half))
+    _, T_fixed, _, cams_fixed, _ = rig(["rig.rotate_with_gripper=false"])
+    torch.testing.assert_close(T_fixed[:, :3, :3], torch.eye(3).expand(B, 3, 3))
+    _, _, _, cams_out, _ = rig(["rig.in_hand_placement=outside_in"])
+    assert torch.allclose(cams_out.far, 2 * cams.far) and not torch.allclose(cams_out.T_world_cam, cams.T_world_cam)
+    _, _, _, _, R_abs = rig(["action.relative_refinement=false"])
+    torch.testing.assert_close(R_abs, torch.eye(3).expand(B, 3, 3))
+    assert not torch.allclose(R_ref, R_abs)
+
+
+def _fake_batch(cfg, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(cfg.workspace[:3]), torch.tensor(cfg.workspace[3:])
+    points = lo + (hi - lo) * torch.rand(B, 3000, 3, generator=g)
+    return {
+        "points": points, "colors": torch.rand(B, 3000, 3, generator=g), "valid": torch.ones(B, 3000, dtype=torch.bool),
+        "proprio": torch.rand(B, 4, generator=g), "pose": _random_poses(B, seed, cfg.workspace),
+        "open": torch.tensor([0, 1])[:B], "collision": torch.tensor([1, 0])[:B],
+        "language": torch.randn(B, cfg.language.max_tokens, cfg.language.embedding_dim, generator=g),
+    }
+
+
+@pytest.mark.parametrize("overrides,stages", [([], 3), (["num_stages=1", "inference_stages=1"], 1), (["num_stages=2", "inference_stages=2"], 2)])
+def test_forward_gives_a_loss_per_stage_and_gradients_everywhere(tiny_config, overrides, stages):
+    cfg = apply_overrides(tiny_config, overrides)
+    policy = VIHEPolicy(cfg)
+    loss, info = policy(_fake_batch(cfg), generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss)
+    assert {k.split("/")[0] for k in info if "/" in k} == {f"stage{s}" for s in range(stages)}
+    loss.backward()
+    missing = [n for n, p in policy.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing, missing
+
+
+def test_training_places_in_hand_rigs_near_the_ground_truth_and_acting_at_the_prediction(tiny_config):
+    cfg = tiny_config
+    policy = VIHEPolicy(cfg).eval()
+    batch = _fake_batch(cfg)
+    gt = batch["pose"]
+    place = policy.in_hand_rig_pose(gt, torch.Generator().manual_seed(0))
+    for stage, limit in ((1, 0.1), (2, 0.05)):
+        pose = place(stage, None)
+        assert (pose[:, :3] - gt[:, :3]).abs().max() <= limit + 1e-6
+        assert torch.rad2deg(quat_angle(pose[:, 3:], gt[:, 3:])).max() <= 45 + 1e-3
+    off = VIHEPolicy(apply_overrides(cfg, ["augmentation.in_hand=false"]))
+    torch.testing.assert_close(off.in_hand_rig_pose(gt, None)(1, None), gt)
+    results = policy.run_stages(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"], 3,
+                                lambda s, prev: prev.pose)
+    for prev, cur in zip(results, results[1:]):
+        torch.testing.assert_close(cur.T_world_rig[:, :3, 3], prev.pose[:, :3])
+
+
+def test_inference_stages_switch(tiny_config, episode_dir):
+    from vihe.data.rlbench import RLBenchEpisode
+
+    obs = RLBenchEpisode(episode_dir).observation(0, cameras=tuple(tiny_config.data.cameras))
+    for n in (1, 2, 3):
+        policy = VIHEPolicy(apply_overrides(tiny_config, [f"inference_stages={n}"]))
+        pred = policy.predict(obs, "open the top drawer")
+        assert len(pred.stage_poses) == n and len(pred.heatmaps) == n and len(pred.views) == n
+        np.testing.assert_allclose(pred.action.pose, pred.stage_poses[-1], atol=1e-6)
+        assert pred.views[0].shape == (5, 7, 32, 32) and pred.heatmaps[0].shape == (5, 32, 32)
+        np.testing.assert_allclose(pred.heatmaps[-1].reshape(5, -1).sum(-1), 1.0, atol=1e-4)
+        assert np.isclose(np.linalg.norm(pred.action.quaternion), 1.0)
+
+
+def test_save_and_load_round_trip(tiny_config, tmp_path, episode_dir):
+    from vihe.data.rlbench import RLBenchEpisode
+
+    policy = VIHEPolicy(tiny_config).eval()
+    policy.save_pretrained(tmp_path / "ckpt")
+    assert {p.name for p in (tmp_path / "ckpt").iterdir()} == {"model.safetensors", "config.json"}
+    loaded = VIHEPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config == tiny_config
+    obs = RLBenchEpisode(episode_dir).observation(0, cameras=tuple(tiny_config.data.cameras))
+    a, b = policy.predict(obs, "open the top drawer"), loaded.predict(obs, "open the top drawer")
+    np.testing.assert_allclose(a.action.pose, b.action.pose)
+    np.testing.assert_allclose(a.heatmaps[2], b.heatmaps[2], atol=1e-6)
+    with pytest.raises(VIHEError, match="no checkpoint here"):
+        VIHEPolicy.from_pretrained(tmp_path)
+    with pytest.raises(VIHEError, match="no such run"):
+        VIHEPolicy.from_pretrained(tmp_path / "missing")
+    other = apply_overrides(tiny_config, ["network.depth=3"])
+    VIHEPolicy(other).save_pretrained(tmp_path / "deeper")
+    (tmp_path / "deeper" / "config.json").write_text((tmp_path / "ckpt" / "config.json").read_text())
+    with pytest.raises(VIHEError, match="do not match the config"):
+        VIHEPolicy.from_pretrained(tmp_path / "deeper")
