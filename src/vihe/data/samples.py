@@ -198,11 +198,17 @@ class SampleDataset:
     def instructions(self) -> list[str]:
         return sorted({t for ep in self.episodes for t in ep.instructions})
 
-    def batch(self, indices, generator: torch.Generator | None = None, random_instruction: bool = True) -> dict:
+    def batch(self, indices, generator: torch.Generator | None = None, random_instruction: bool = True,
+              sample_seeds: list[int] | None = None) -> dict:
+        """Padded tensors of samples ``indices``. Randomness (point subset, which instruction)
+        comes from ``generator``, or per sample from ``sample_seeds`` (then a sample's draw does not
+        depend on which process or batch position it lands in)."""
         from vihe.policies.vihe.policy import proprioception
 
         clouds, colors, rows = [], [], []
-        for idx in indices:
+        for n, idx in enumerate(indices):
+            if sample_seeds is not None:
+                generator = torch.Generator().manual_seed(int(sample_seeds[n]))
             e, i = self.index[int(idx)]
             ep = self.episodes[e]
             pts, cols = ep.cloud(i)

@@ -3,7 +3,9 @@
 Randomness of step ``k`` (which samples, point subsets, scene and in-hand perturbations) comes
 from generators seeded by ``(seed, k)``, never from global state, so ``--resume`` from a
 checkpoint at step ``k`` continues exactly as the uninterrupted run would. Under DDP the global
-batch of ``world_size x batch_size`` indices is drawn once and each rank takes its slice.
+batch of ``world_size x batch_size`` indices is drawn once and each rank takes its slice; a
+sample's point subset and instruction are seeded by its position in the global batch, so without
+the (per-rank) augmentations N ranks of batch b compute exactly what one process of batch N*b does.
 """
 
 from __future__ import annotations
@@ -173,7 +175,9 @@ def train(
     for step in bar:
         g_global, g_local = step_generator(tc.seed, step), step_generator(tc.seed, step, info.rank)
         indices = torch.randint(len(train_set), (tc.batch_size * info.world,), generator=g_global)
-        batch = train_set.batch(indices[info.rank * tc.batch_size : (info.rank + 1) * tc.batch_size], g_local)
+        mine = range(info.rank * tc.batch_size, (info.rank + 1) * tc.batch_size)
+        seeds = [int(torch.randint(2**62, (1,), generator=step_generator(tc.seed, step, 10_000 + j))) for j in mine]
+        batch = train_set.batch(indices[mine.start : mine.stop], sample_seeds=seeds)
         if aug.scene:
             batch["points"], batch["pose"], _ = scene_se3_augmentation(
                 batch["points"], batch["pose"], config.workspace, aug.scene_translation, aug.scene_rotation_deg, g_local

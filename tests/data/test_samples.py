@@ -1,0 +1,115 @@
+"""Keyframe samples, the preprocessing cache (real episodes), and PerAct's scene augmentation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vihe.data.augment import scene_se3_augmentation
+from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
+from vihe.data.rlbench import RLBenchEpisode
+from vihe.data.samples import SampleDataset, cache_episodes, episode_samples
+from vihe.geometry.se3 import quat_angle
+
+
+def test_episode_samples_start_frames_and_next_keyframes():
+    specs = episode_samples([70, 85, 124], 125, 10)
+    frames = [s.frame for s in specs]
+    assert frames == sorted({0, 70, 85, *range(0, 124, 10)})
+    by_frame = {s.frame: s for s in specs}
+    assert by_frame[0].keyframe == 70 and by_frame[0].step == 0
+    assert by_frame[70].keyframe == 85 and by_frame[70].step == 1
+    assert by_frame[80].keyframe == 85 and by_frame[80].step == 1
+    assert by_frame[120].keyframe == 124 and by_frame[120].step == 2
+    assert [s.frame for s in episode_samples([70, 85, 124], 125, 10, keyframes_only=True)] == [0, 70, 85]
+    assert episode_samples([], 10, 5) == []
+
+
+def _cache(episode_dir, root, **kw):
+    return cache_episodes([episode_dir], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=kw.pop("stride", 40),
+                          cache_dir=root, progress=False, **kw)
+
+
+def test_cache_holds_the_fused_clouds_and_rlbench_actions(episode_dir, tmp_path):
+    (cached,) = _cache(episode_dir, tmp_path)
+    episode = RLBenchEpisode(episode_dir)
+    assert [s["frame"] for s in cached.samples] == [0, 40, 70, 80, 85, 120]
+    for i, s in enumerate(cached.samples):
+        pts, cols = fuse_point_cloud(episode.observation(s["frame"], cameras=DEFAULT_CAMERAS), DEFAULT_CAMERAS, DEFAULT_BOUNDS)
+        got_p, got_c = cached.cloud(i)
+        np.testing.assert_array_equal(got_p, pts)
+        np.testing.assert_allclose(got_c / 255.0, cols, atol=0.5 / 255)
+        key = episode.states[s["keyframe"]]
+        np.testing.assert_allclose(s["pose"], key.gripper_pose)
+        assert s["open"] == key.gripper_open
+        # RVT's rule: the collision flag recorded one frame before the keyframe.
+        assert s["collision"] == 1.0 - episode.states[s["keyframe"] - 1].ignore_collisions
+    assert isinstance(cached.points, np.memmap)
+    # A second call reuses the folder instead of decoding again.
+    stamp = (cached.path / "points.npy").stat().st_mtime_ns
+    (again,) = _cache(episode_dir, tmp_path)
+    assert again.path == cached.path and (again.path / "points.npy").stat().st_mtime_ns == stamp
+    # Other settings, other cache entry.
+    (other,) = _cache(episode_dir, tmp_path, stride=0)
+    assert other.path != cached.path and len(other) == 3
+
+
+def test_cache_write_is_atomic(episode_dir, tmp_path, monkeypatch):
+    import vihe.data.samples as samples
+
+    real_save = np.save
+    calls = []
+
+    def failing_save(path, array):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError("disk full")
+        real_save(path, array)
+
+    monkeypatch.setattr(samples.np, "save", failing_save)
+    with pytest.raises(OSError, match="disk full"):
+        _cache(episode_dir, tmp_path)
+    assert list(tmp_path.iterdir()) == []  # nothing half-written remains
+    monkeypatch.setattr(samples.np, "save", real_save)
+    (cached,) = _cache(episode_dir, tmp_path)
+    assert json.loads((cached.path / "samples.json").read_text())["samples"]
+
+
+def test_dataset_batches_are_padded_with_a_valid_mask(episode_dir, tmp_path):
+    episodes = _cache(episode_dir, tmp_path)
+    ds = SampleDataset(episodes, max_points=5000)
+    batch = ds.batch([0, 3], torch.Generator().manual_seed(0))
+    assert batch["points"].shape == (2, 5000, 3) and batch["valid"].all()
+    assert batch["pose"].shape == (2, 7) and batch["proprio"].shape == (2, 4)
+    assert batch["proprio"][0, 3] == 1.0  # episode time starts at 1
+    full = SampleDataset(episodes, max_points=0).batch([0, 3])
+    n0, n3 = len(episodes[0].cloud(0)[0]), len(episodes[0].cloud(3)[0])
+    assert full["points"].shape[1] == max(n0, n3)
+    assert full["valid"].sum(1).tolist() == [n0, n3]
+    assert set(batch["instruction"]) <= set(RLBenchEpisode(episode_dir).instructions)
+
+
+def test_scene_augmentation_moves_scene_and_action_together():
+    g = torch.Generator().manual_seed(0)
+    bounds = DEFAULT_BOUNDS
+    lo, hi = torch.tensor(bounds[:3]), torch.tensor(bounds[3:])
+    points = lo + (hi - lo) * torch.rand(4, 100, 3, generator=g)
+    pose = torch.cat((lo + (hi - lo) * (0.2 + 0.6 * torch.rand(4, 3, generator=g)), torch.tensor([[0, 0, 0, 1.0]] * 4)), -1)
+    new_pts, new_pose, T = scene_se3_augmentation(points, pose, bounds, (0.125,) * 3, (0, 0, 45), g)
+    # Distances between the action and every point are preserved (a rigid motion of both).
+    torch.testing.assert_close((new_pts - new_pose[:, None, :3]).norm(dim=-1), (points - pose[:, None, :3]).norm(dim=-1),
+                               atol=1e-5, rtol=1e-5)
+    assert ((new_pose[:, :3] >= lo) & (new_pose[:, :3] <= hi)).all()
+    angle = torch.rad2deg(quat_angle(new_pose[:, 3:], pose[:, 3:]))
+    assert (angle <= 45 + 1e-3).all() and (angle > 0).any()
+    # Yaw only: the z axis stays vertical.
+    torch.testing.assert_close(T[:, 2, :3], torch.tensor([[0, 0, 1.0]] * 4), atol=1e-6, rtol=0)
+    # An action at the border with no valid draw is left where it is.
+    corner = pose.clone()
+    corner[:, :3] = hi
+    _, same, T_id = scene_se3_augmentation(points, corner, bounds, (0.125,) * 3, (0, 0, 45), g, tries=1)
+    moved = (same[:, :3] - corner[:, :3]).norm(dim=-1) > 0
+    assert ((same[moved, :3] <= hi + 1e-6).all()) and torch.allclose(T_id[~moved], torch.eye(4).expand(int((~moved).sum()), 4, 4))

@@ -1,0 +1,94 @@
+"""The training loop: resume gives the same result, TensorBoard events, checkpoints, DDP (gloo)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from vihe.config import apply_overrides
+from vihe.errors import ConfigError, VIHEError
+from vihe.training.checkpoint import resolve_checkpoint
+from vihe.training.loop import train
+from vihe.training.optim import build_optimizer, warmup_cosine
+
+
+def _weights(run):
+    return load_file(str(resolve_checkpoint(run) / "model.safetensors"))
+
+
+def test_resume_continues_to_the_same_result(tiny_config, episode_dir, sample_cache, tmp_path):
+    cfg = apply_overrides(tiny_config, ["training.save_every=0", "training.val_every=0"])
+    straight = train(cfg, [episode_dir], tmp_path / "straight", 4, cache_dir=sample_cache, progress=False)
+    assert straight.steps == 4
+    # "Interrupted" after 2 of 4 steps (same schedule length), then resumed.
+    first = train(cfg, [episode_dir], tmp_path / "resumed", 4, cache_dir=sample_cache, progress=False, max_minutes=0.0)
+    assert first.steps == 1
+    again = train(cfg, [episode_dir], tmp_path / "resumed", 4, resume=True, cache_dir=sample_cache, progress=False)
+    assert again.start_step == 1 and again.steps == 4
+    a, b = _weights(tmp_path / "straight"), _weights(tmp_path / "resumed")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=0, rtol=0, msg=k)
+    # Checkpoint layout, and the two guards.
+    ckpt = resolve_checkpoint(tmp_path / "resumed")
+    assert {p.name for p in ckpt.iterdir()} == {"model.safetensors", "config.json", "training_state.pt"}
+    with pytest.raises(VIHEError, match="already holds a run"):
+        train(cfg, [episode_dir], tmp_path / "straight", 4, cache_dir=sample_cache, progress=False)
+    with pytest.raises(ConfigError, match="differs from the checkpoint"):
+        train(apply_overrides(cfg, ["training.lr=0.5"]), [episode_dir], tmp_path / "straight", 6, resume=True,
+              cache_dir=sample_cache, progress=False)
+
+
+def test_tensorboard_events_and_validation(tiny_config, episode_dir, sample_cache, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = apply_overrides(tiny_config, ["training.val_every=2", "training.save_every=2", "training.precision=bf16"])
+    summary = train(cfg, [episode_dir], tmp_path / "run", 3, val_data=[episode_dir], cache_dir=sample_cache, progress=False)
+    events = EventAccumulator(str(tmp_path / "run" / "tensorboard"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"train/loss", "train/lr", "train/stage2/translation", "val/stage2/trans_err_cm_mean"} <= tags
+    assert [e.step for e in events.Scalars("val/stage0/within_1cm_10deg")] == [2, 3]
+    assert set(summary.validation) == {"samples", "stage0", "stage1", "stage2"}
+    assert (tmp_path / "run" / "train_summary.json").is_file()
+
+
+def test_lamb_comes_from_pytorch_optimizer_and_the_schedule_warms_up_then_decays(tiny_config):
+    from pytorch_optimizer import Lamb
+
+    opt = build_optimizer(torch.nn.Linear(2, 2).parameters(), tiny_config.training)
+    assert isinstance(opt, Lamb)
+    values = [warmup_cosine(s, 100, 10, 0.0) for s in range(100)]
+    assert values[0] == pytest.approx(0.1) and values[9] == pytest.approx(1.0)
+    assert all(a >= b for a, b in zip(values[10:], values[11:])) and values[-1] < 0.01
+
+
+def test_ddp_two_gloo_processes_match_one_process_of_twice_the_batch(tiny_config, episode_dir, sample_cache, tmp_path):
+    common = ["--data", str(episode_dir), "--config", "cpu-small", "--steps", "2", "--cache", str(sample_cache),
+              "--no-progress", "--device", "cpu", "--set", "augmentation.in_hand=false", "--set", "augmentation.scene=false",
+              "--set", "data.max_points=0", "--set", "training.precision=fp32"]
+    from tests.conftest import TINY
+
+    for item in TINY:
+        if not item.startswith(("training.batch_size", "data.max_points")):
+            common += ["--set", item]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    ddp = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517", "-m", "vihe.cli", "train",
+         *common, "--set", "training.batch_size=1", "--out", str(tmp_path / "ddp")],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    single = subprocess.run(
+        [sys.executable, "-m", "vihe.cli", "train", *common, "--set", "training.batch_size=2", "--out", str(tmp_path / "one")],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert single.returncode == 0, single.stderr[-3000:]
+    a, b = _weights(tmp_path / "ddp"), _weights(tmp_path / "one")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4, msg=k)
