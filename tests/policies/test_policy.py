@@ -156,3 +156,20 @@ def test_save_and_load_round_trip(tiny_config, tmp_path, episode_dir):
     (tmp_path / "deeper" / "config.json").write_text((tmp_path / "ckpt" / "config.json").read_text())
     with pytest.raises(VIHEError, match="do not match the config"):
         VIHEPolicy.from_pretrained(tmp_path / "deeper")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu(tiny_config):
+    cfg = apply_overrides(tiny_config, ["augmentation.in_hand=false"])
+    torch.manual_seed(0)
+    cpu = VIHEPolicy(cfg).eval()
+    gpu = VIHEPolicy(cfg).eval()
+    gpu.load_state_dict(cpu.state_dict())
+    gpu.cuda()
+    batch = _fake_batch(cfg)
+    loss_cpu, _ = cpu(batch)
+    loss_gpu, _ = gpu({k: v.cuda() if torch.is_tensor(v) else v for k, v in batch.items()})
+    torch.testing.assert_close(loss_gpu.cpu(), loss_cpu, atol=1e-3, rtol=1e-3)
+    a = cpu.act(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
+    b = gpu.act(*(batch[k].cuda() for k in ("points", "colors", "valid", "proprio", "language")))
+    torch.testing.assert_close(b[0].heatmap.cpu(), a[0].heatmap, atol=1e-3, rtol=1e-3)

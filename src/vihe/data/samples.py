@@ -178,6 +178,13 @@ def cache_episodes(
     return out
 
 
+def subsample_indices(n: int, max_points: int, generator: torch.Generator | None) -> np.ndarray | None:
+    """Sorted random subset of ``max_points`` of ``n`` points, or None to keep all."""
+    if not max_points or n <= max_points:
+        return None
+    return torch.randperm(n, generator=generator)[:max_points].sort().values.numpy()
+
+
 class SampleDataset:
     """All samples of some cached episodes, batched into padded tensors.
 
@@ -206,14 +213,17 @@ class SampleDataset:
         from vihe.policies.vihe.policy import proprioception
 
         clouds, colors, rows = [], [], []
+        fixed = generator is None and sample_seeds is None
         for n, idx in enumerate(indices):
             if sample_seeds is not None:
                 generator = torch.Generator().manual_seed(int(sample_seeds[n]))
+            elif fixed:  # evaluation: the same subset of a sample every time
+                generator = torch.Generator().manual_seed(int(idx))
             e, i = self.index[int(idx)]
             ep = self.episodes[e]
             pts, cols = ep.cloud(i)
-            if self.max_points and len(pts) > self.max_points:
-                keep = torch.randperm(len(pts), generator=generator)[: self.max_points].sort().values.numpy()
+            keep = subsample_indices(len(pts), self.max_points, generator)
+            if keep is not None:
                 pts, cols = pts[keep], cols[keep]
             clouds.append(torch.from_numpy(np.array(pts, dtype=np.float32)))
             colors.append(torch.from_numpy(np.array(cols)).float() / 255.0)

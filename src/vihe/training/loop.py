@@ -73,7 +73,7 @@ def load_datasets(config: VIHEConfig, data, cache_dir, keyframes_only=False, pro
         data, cameras=d.cameras, bounds=config.workspace, frame_stride=d.frame_stride, stopping_delta=d.stopping_delta,
         stopped_buffer=d.stopped_buffer, keyframes_only=keyframes_only, cache_dir=cache_dir, progress=progress,
     )
-    return SampleDataset(episodes, d.max_points if not keyframes_only else 0, d.max_keyframe_steps)
+    return SampleDataset(episodes, d.max_points, d.max_keyframe_steps)
 
 
 def _config_diff(a: dict, b: dict, prefix="") -> list[str]:

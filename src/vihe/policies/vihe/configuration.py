@@ -267,7 +267,6 @@ def _cpu_small() -> VIHEConfig:
             proprio_channels=32, feature_channels=32, head_hidden=128,
         ),
         language=LanguageConfig(max_tokens=16),
-        data=DataConfig(max_points=16384),
         training=TrainingConfig(batch_size=4, lr=1e-3, warmup_steps=100, val_every=200, save_every=200),
     )
 

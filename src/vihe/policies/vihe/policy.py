@@ -20,6 +20,7 @@ from torch import nn
 from vihe.config import save_json
 from vihe.data.observation import Observation
 from vihe.data.pointcloud import fuse_point_cloud
+from vihe.data.samples import subsample_indices
 from vihe.errors import ShapeError, VIHEError
 from vihe.geometry.cameras import OrthographicCameras
 from vihe.geometry.se3 import (
@@ -105,6 +106,29 @@ def random_rotation(n: int, max_deg: tuple[float, float, float], generator, devi
     return euler_to_matrix(euler).to(device)
 
 
+class _Stopwatch:
+    """Adds wall time between laps to ``timings[name]``; a no-op when ``timings`` is None."""
+
+    def __init__(self, timings: dict | None, device: torch.device) -> None:
+        self.timings, self.device = timings, device
+        self.last = self._now()
+
+    def _now(self) -> float:
+        if self.timings is None:
+            return 0.0
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        import time
+
+        return time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        if self.timings is not None:
+            now = self._now()
+            self.timings[name] = self.timings.get(name, 0.0) + now - self.last
+            self.last = now
+
+
 class VIHEPolicy(nn.Module):
     """The VIHE network, its per-stage heads and the stage loop around the renderer."""
 
@@ -161,6 +185,7 @@ class VIHEPolicy(nn.Module):
         num_stages: int,
         next_rig_pose: Callable[[int, StageResult], Tensor],
         predict: bool = True,
+        timings: dict[str, float] | None = None,
     ) -> list[StageResult]:
         """Run stages ``0 .. num_stages - 1``.
 
@@ -170,11 +195,14 @@ class VIHEPolicy(nn.Module):
             next_rig_pose: ``(stage, previous StageResult) -> (B, 7)`` where the rig of ``stage``
                 (>= 1) is attached: the prediction when acting, a perturbed ground truth in training.
             predict: compute each stage's pose (argmax); training can skip it.
+            timings: if given, seconds spent in ``render``, ``network`` and ``head`` are added to
+                it (synchronising the device at each boundary, so only for benchmarks).
         """
         cfg, B = self.config, points.shape[0]
         p = cfg.network.patch_size
         cache, results = StageCache(), []
         center = torch.tensor(self.workspace.center, dtype=torch.float32, device=points.device)
+        clock = _Stopwatch(timings, points.device)
         for stage in range(num_stages):
             rig_pose = None if stage == 0 else next_rig_pose(stage, results[-1]).detach().float()
             T_world_rig, half = self.rig_frame(stage, rig_pose, B)
@@ -191,12 +219,15 @@ class VIHEPolicy(nn.Module):
                 mid = ((cameras.near + cameras.far) / 2)[..., None].expand(B, 5, uv.shape[2])
                 fallback = cameras.unproject(uv, mid)
                 positions = patch_positions(render.xyz, render.mask, p, fallback, center, self.workspace.half_size)
+            clock.lap("render")
             out = self.network.forward_stage(stage, inputs, positions, proprio, cache, language)
+            clock.lap("network")
             logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"])
             R_ref = self.reference_rotation(stage, rig_pose, B)
             result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
             if predict:
                 result.pose = self.stage_pose(result)
+            clock.lap("head")
             results.append(result)
         return results
 
@@ -268,12 +299,14 @@ class VIHEPolicy(nn.Module):
 
     # ----------------------------------------------------------------------------- acting
     @torch.no_grad()
-    def act(self, points: Tensor, colors: Tensor, valid: Tensor | None, proprio: Tensor, instructions: list[str],
-            num_stages: int | None = None) -> list[StageResult]:
-        """Batched inference: each in-hand rig at the previous stage's prediction."""
+    def act(self, points: Tensor, colors: Tensor, valid: Tensor | None, proprio: Tensor, instructions: list[str] | Tensor,
+            num_stages: int | None = None, timings: dict | None = None) -> list[StageResult]:
+        """Batched inference: each in-hand rig at the previous stage's prediction.
+
+        ``instructions``: B strings, or their ``(B, L, D)`` embeddings."""
         n = num_stages or self.config.inference_stages
-        language = self.encode_language(instructions)
-        return self.run_stages(points, colors, valid, proprio, language, n, lambda s, prev: prev.pose)
+        language = instructions if torch.is_tensor(instructions) else self.encode_language(instructions)
+        return self.run_stages(points, colors, valid, proprio, language, n, lambda s, prev: prev.pose, timings=timings)
 
     @torch.no_grad()
     def predict(self, observation: Observation, instruction: str, step: int = 0) -> Prediction:
@@ -284,6 +317,9 @@ class VIHEPolicy(nn.Module):
         points, colors = fuse_point_cloud(observation, cfg.data.cameras, cfg.workspace)
         if len(points) == 0:
             raise VIHEError("the observation has no point inside the workspace; check cameras and workspace bounds")
+        keep = subsample_indices(len(points), cfg.data.max_points, torch.Generator().manual_seed(0))
+        if keep is not None:  # the point density the policy was trained with
+            points, colors = points[keep], colors[keep]
         device = self.device
         pts = torch.from_numpy(points)[None].to(device)
         cols = torch.from_numpy(colors)[None].to(device)

@@ -1,0 +1,78 @@
+"""Shared pieces of the policy benchmarks: real (or synthetic) scenes and batches, timing, tables."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+EPISODES = Path(os.environ.get("VIHE_RLBENCH_DATA", REPO.parent / "shared" / "data" / "rlbench")) / "open_drawer" / "all_variations" / "episodes"
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def scene_batch(config, batch_size: int, device, seed: int = 0) -> tuple[dict, str]:
+    """A training batch from the real episodes' cache (or the synthetic tabletop without them).
+
+    Language tokens are random tensors of the right shape: the encoder runs once per instruction
+    and is not part of a step.
+    """
+    from vihe.policies.vihe.policy import proprioception
+
+    g = torch.Generator().manual_seed(seed)
+    if (EPISODES / "episode0").is_dir():
+        from vihe.data.samples import SampleDataset, cache_episodes
+
+        d = config.data
+        eps = cache_episodes([EPISODES / "episode0"], cameras=d.cameras, bounds=config.workspace, frame_stride=d.frame_stride,
+                             progress=False)
+        ds = SampleDataset(eps, d.max_points, d.max_keyframe_steps)
+        batch = ds.batch(torch.arange(batch_size) % len(ds), g)
+        source = f"{EPISODES / 'episode0'} ({len(ds)} samples, {batch['points'].shape[1]} points each)"
+    else:
+        from vihe.data.synthetic import tabletop_scene
+
+        pts, cols, pose = [], [], []
+        for b in range(batch_size):
+            p, c, q = tabletop_scene(seed=b, n_points=config.data.max_points or 40000)
+            pts.append(torch.from_numpy(p))
+            cols.append(torch.from_numpy(c))
+            pose.append(torch.tensor(q, dtype=torch.float32))
+        batch = {
+            "points": torch.stack(pts), "colors": torch.stack(cols), "valid": torch.ones(batch_size, len(pts[0]), dtype=torch.bool),
+            "pose": torch.stack(pose), "open": torch.zeros(batch_size, dtype=torch.long),
+            "collision": torch.ones(batch_size, dtype=torch.long),
+            "proprio": proprioception(torch.ones(batch_size), torch.zeros(batch_size, 2), torch.zeros(batch_size), 25),
+        }
+        source = "synthetic tabletop"
+        print("no RLBench episodes found: using the synthetic tabletop scene", file=sys.stderr)
+    batch["language"] = torch.randn(batch_size, config.language.max_tokens, config.language.embedding_dim, generator=g)
+    return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}, source
+
+
+def markdown_table(rows: list[dict], columns: list[str]) -> str:
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for r in rows:
+        lines.append("| " + " | ".join(f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in columns) + " |")
+    return "\n".join(lines)
+
+
+def write_json(path: str | Path, result: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(path)
+    print(f"wrote {path}")
+
+
+def median_ms(times: list[float]) -> float:
+    return float(np.median(times)) * 1e3

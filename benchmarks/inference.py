@@ -1,0 +1,84 @@
+"""Inference latency of one keyframe decision (batch 1) with 1, 2 and 3 stages, split into
+render (rasterise + network input), network (transformer + decoder) and head (action heads +
+candidate-point argmax). CPU, and CUDA when present.
+
+    .venv/bin/python benchmarks/inference.py [--configs cpu-small paper rvt] [--repeats 10] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
+sys.path.insert(0, str(REPO))
+
+from benchmarks.common import markdown_table, scene_batch, sync, write_json  # noqa: E402
+from vihe.config import apply_overrides  # noqa: E402
+from vihe.policies.vihe.configuration import load_config  # noqa: E402
+from vihe.policies.vihe.policy import VIHEPolicy  # noqa: E402
+
+
+def measure(name, stages, device, repeats):
+    config = apply_overrides(load_config(name), [f"inference_stages={stages}"])
+    torch.manual_seed(0)
+    policy = VIHEPolicy(config).to(device).eval()
+    batch, source = scene_batch(config, 1, device)
+    args = (batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
+    with torch.no_grad():
+        for _ in range(2):
+            policy.act(*args, num_stages=stages)
+        split = {"render": [], "network": [], "head": []}
+        totals = []
+        for _ in range(repeats):
+            t: dict = {}
+            policy.act(*args, num_stages=stages, timings=t)
+            for k in split:
+                split[k].append(t[k])
+            sync(device)
+            t0 = time.perf_counter()
+            policy.act(*args, num_stages=stages)
+            sync(device)
+            totals.append(time.perf_counter() - t0)
+    med = {k: float(np.median(v)) * 1e3 for k, v in split.items()}
+    return {
+        "device": device.type, "config": name, "stages": stages, "image_px": config.rig.image_size,
+        "candidates": (config.network.candidate_resolution or config.rig.image_size) ** 3,
+        "total_ms": round(float(np.median(totals)) * 1e3, 2), "render_ms": round(med["render"], 2),
+        "network_ms": round(med["network"], 2), "head_ms": round(med["head"], 2), "data": source,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--configs", nargs="+", default=["cpu-small", "paper", "rvt"])
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--devices", nargs="+", default=None)
+    parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "inference.json"))
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    devices = args.devices or (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    rows = []
+    for dev in devices:
+        for name in args.configs:
+            max_stages = load_config(name).num_stages
+            for stages in range(1, max_stages + 1):
+                row = measure(name, stages, torch.device(dev), args.repeats)
+                rows.append(row)
+                print(f"{dev:>4} {name:<10} {stages} stage(s): {row['total_ms']:8.1f} ms (render {row['render_ms']:.1f}, "
+                      f"network {row['network_ms']:.1f}, head {row['head_ms']:.1f})", flush=True)
+    print()
+    print(markdown_table(rows, ["device", "config", "stages", "image_px", "total_ms", "render_ms", "network_ms", "head_ms"]))
+    write_json(args.json, {"threads": torch.get_num_threads(), "torch": torch.__version__, "batch": 1, "rows": rows})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""``vihe train``, ``vihe evaluate-offline`` and ``vihe predict`` end to end on a real episode."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from PIL import Image
+
+from tests.conftest import TINY
+from vihe.cli import main
+
+
+def _sets(items):
+    out = []
+    for item in items:
+        out += ["--set", item]
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory, rlbench_data):
+    episodes = rlbench_data / "open_drawer" / "all_variations" / "episodes"
+    run = tmp_path_factory.mktemp("cli") / "run"
+    cache = run.parent / "cache"
+    args = ["train", "--data", str(episodes / "episode0"), "--config", "cpu-small", "--steps", "2", "--out", str(run),
+            "--cache", str(cache), "--no-progress", *_sets(TINY)]
+    assert main(args) == 0
+    return run, cache, episodes
+
+
+def test_evaluate_offline_json_has_every_stage_and_metric(trained_run, tmp_path, capsys):
+    run, cache, episodes = trained_run
+    out = tmp_path / "eval.json"
+    assert main(["evaluate-offline", "--checkpoint", str(run), "--data", str(episodes / "episode4"), "--cache", str(cache),
+                 "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    keys = {"trans_err_cm_mean", "trans_err_cm_median", "rot_err_deg_mean", "open_acc", "collision_acc", "within_1cm_10deg"}
+    for stage in ("stage0", "stage1", "stage2"):
+        assert keys <= set(report[stage])
+        assert report[stage]["trans_err_cm_mean"] >= 0 and 0 <= report[stage]["open_acc"] <= 1
+    assert report["samples"] == 3  # frame 0 and the first two of episode4's three keyframes
+    assert "| stage2 |" in capsys.readouterr().out
+    # Stage-1 inference (the ablation) from the same checkpoint.
+    assert main(["evaluate-offline", "--checkpoint", str(run), "--data", str(episodes / "episode4"), "--cache", str(cache),
+                 "--stages", "2", "--json", str(out)]) == 0
+    assert "stage2" not in json.loads(out.read_text())
+
+
+def test_predict_draws_the_stages(trained_run, tmp_path, capsys):
+    run, _, episodes = trained_run
+    out = tmp_path / "stages.png"
+    assert main(["predict", "--checkpoint", str(run), str(episodes / "episode4"), "--frame", "0", "--out", str(out)]) == 0
+    image = Image.open(out)
+    assert image.width > 5 * 220 and image.height > 3 * 220
+    printed = capsys.readouterr().out
+    info = json.loads(printed[: printed.rindex("}") + 1])
+    assert len(info["stage_poses"]) == 3 and len(info["pose"]) == 7 and info["target_pose"] is not None
+
+
+def test_policy_command_errors_are_clear(trained_run, tmp_path, capsys):
+    run, cache, episodes = trained_run
+    assert main(["train", "--data", str(episodes / "episode0"), "--steps", "1", "--out", str(tmp_path / "x"),
+                 "--set", "network.dpeth=2"]) == 2
+    assert "did you mean 'depth'" in capsys.readouterr().err
+    assert main(["train", "--data", str(episodes / "episode0"), "--steps", "1", "--out", str(tmp_path / "x"),
+                 "--config", "nonexistent"]) == 2
+    assert "not a preset" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path / "nothing"), "--steps", "1", "--out", str(tmp_path / "x")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["evaluate-offline", "--checkpoint", str(tmp_path), "--data", str(episodes / "episode4")]) == 2
+    assert "no checkpoint here" in capsys.readouterr().err
+    assert main(["predict", "--checkpoint", str(run), str(episodes / "episode4"), "--frame", "999", "--out",
+                 str(tmp_path / "p.png")]) == 2
+    assert "frames 0.." in capsys.readouterr().err
