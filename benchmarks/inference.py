@@ -19,10 +19,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import markdown_table, scene_batch, sync, write_json  # noqa: E402
-from vihe.config import apply_overrides  # noqa: E402
-from vihe.policies.vihe.configuration import load_config  # noqa: E402
-from vihe.policies.vihe.policy import VIHEPolicy  # noqa: E402
+from benchmarks.common import markdown_table, scene_batch, sync, write_json
+from vihe.config import apply_overrides
+from vihe.policies.vihe.configuration import load_config
+from vihe.policies.vihe.policy import VIHEPolicy
 
 
 def measure(name, stages, device, repeats):

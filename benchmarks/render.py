@@ -24,11 +24,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.memory import PeakTensorMemory  # noqa: E402
-from vihe.data.pointcloud import fuse_point_cloud  # noqa: E402
-from vihe.data.rlbench import RLBenchEpisode  # noqa: E402
-from vihe.rendering.rasterizer import rasterize  # noqa: E402
-from vihe.rendering.rigs import RigConfig, Workspace, stage_rig  # noqa: E402
+from benchmarks.memory import PeakTensorMemory
+from vihe.data.pointcloud import fuse_point_cloud
+from vihe.data.rlbench import RLBenchEpisode
+from vihe.rendering.rasterizer import rasterize
+from vihe.rendering.rigs import RigConfig, Workspace, stage_rig
 
 DEFAULT_EPISODE = Path(
     os.environ.get("VIHE_RLBENCH_DATA", REPO.parent / "shared" / "data" / "rlbench")

@@ -21,11 +21,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import markdown_table, median_ms, scene_batch, sync, write_json  # noqa: E402
-from benchmarks.memory import PeakTensorMemory  # noqa: E402
-from vihe.policies.vihe.configuration import load_config  # noqa: E402
-from vihe.policies.vihe.policy import VIHEPolicy  # noqa: E402
-from vihe.training.optim import build_optimizer  # noqa: E402
+from benchmarks.common import markdown_table, median_ms, scene_batch, sync, write_json
+from benchmarks.memory import PeakTensorMemory
+from vihe.policies.vihe.configuration import load_config
+from vihe.policies.vihe.policy import VIHEPolicy
+from vihe.training.optim import build_optimizer
 
 CPU_BATCH = {"cpu-small": 4, "rvt-small": 4, "paper": 2, "rvt": 2}
 CUDA_BATCH = {"cpu-small": 16, "rvt-small": 16, "paper": 8, "rvt": 8}

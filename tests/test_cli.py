@@ -89,3 +89,19 @@ def test_render_rejects_bad_pose(episode_dir, tmp_path, capsys):
     assert "non-zero quaternion" in capsys.readouterr().err
     assert main(["render", str(episode_dir), "--frame", "0", "--pose", "0", "0", "1", "0", "0", "0", "1", "--out", str(tmp_path / "v.png")]) == 2
     assert "only used by the in-hand stages" in capsys.readouterr().err
+
+
+def test_quickstart_renders_trains_evaluates_and_predicts(rlbench_data, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("VIHE_RLBENCH_DATA", str(rlbench_data))
+    monkeypatch.setenv("VIHE_CACHE_DIR", str(tmp_path / "cache"))
+    from tests.conftest import TINY
+    from vihe.policies.vihe import configuration
+
+    real = configuration.load_config
+    monkeypatch.setattr(configuration, "load_config", lambda name, overrides=None: real(name, TINY + list(overrides or [])))
+    assert main(["quickstart", "--image-size", "32", "--train-steps", "2", "--out", str(tmp_path / "qs")]) == 0
+    out = capsys.readouterr().out
+    assert (tmp_path / "qs" / "stage2.png").is_file()
+    (run,) = (tmp_path / "qs").glob("run-*")
+    assert (run / "stages.png").is_file() and (run / "latest").is_file()
+    assert "| stage2 |" in out and "done: run folder" in out

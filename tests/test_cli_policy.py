@@ -59,7 +59,7 @@ def test_predict_draws_the_stages(trained_run, tmp_path, capsys):
 
 
 def test_policy_command_errors_are_clear(trained_run, tmp_path, capsys):
-    run, cache, episodes = trained_run
+    run, _, episodes = trained_run
     assert main(["train", "--data", str(episodes / "episode0"), "--steps", "1", "--out", str(tmp_path / "x"),
                  "--set", "network.dpeth=2"]) == 2
     assert "did you mean 'depth'" in capsys.readouterr().err

@@ -167,8 +167,37 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
         title = f"{name} stage {stage}" + ("" if stage == 0 else " (in-hand at the next keyframe pose)")
         _render_views(points, colors, workspace, rig, stage, None if stage == 0 else pose, title,
                       out / f"stage{stage}.png", out / f"stage{stage}.npz", args.device)
-    print(f"done: the contact sheets are in {out}/")
+    print(f"the contact sheets are in {out}/")
+    if episode_path is not None and args.train_steps > 0:
+        _quickstart_training(episode_path, out, args)
     return 0
+
+
+def _quickstart_training(episode_path: Path, out: Path, args: argparse.Namespace) -> None:
+    """Train cpu-small briefly on the task's episodes (the last one held out), evaluate, predict."""
+    import time
+
+    from vihe.data.rlbench import find_episodes
+    from vihe.evaluation.offline import evaluate_offline, format_report
+    from vihe.policies.vihe.configuration import load_config
+    from vihe.policies.vihe.policy import VIHEPolicy
+    from vihe.training.loop import load_datasets, train
+
+    episodes = find_episodes(episode_path.parent)
+    train_eps, val_eps = ([e.path for e in episodes[:-1]], [episodes[-1].path]) if len(episodes) > 1 else ([episodes[0].path], [episodes[0].path])
+    run = out / time.strftime("run-%Y%m%d-%H%M%S")
+    config = load_config("cpu-small", [f"training.val_every={args.train_steps}", f"training.save_every={args.train_steps}"])
+    print(f"training cpu-small for {args.train_steps} steps on {len(train_eps)} episodes, validating on {val_eps[0].name} ...")
+    summary = train(config, train_eps, run, args.train_steps, val_data=val_eps, device=args.device)
+    print(f"trained {summary.steps} steps in {summary.seconds / 60:.1f} min ({summary.samples_per_second:.1f} samples/s)")
+    policy = VIHEPolicy.from_pretrained(run, device=args.device)
+    report = evaluate_offline(policy, load_datasets(config, val_eps, None, keyframes_only=True, progress=False), progress=False)
+    print(format_report(report))
+    from vihe.cli_policy import _cmd_predict
+
+    _cmd_predict(argparse.Namespace(checkpoint=str(run), episode=str(val_eps[0]), frame=0, instruction=None,
+                                    out=str(run / "stages.png"), set=[], device=args.device))
+    print(f"done: run folder {run} (checkpoints, TensorBoard events in {run / 'tensorboard'}, stages.png)")
 
 
 # ---------------------------------------------------------------------------------------- main
@@ -210,11 +239,13 @@ def build_parser() -> argparse.ArgumentParser:
     _keyframe_options(p)
     p.set_defaults(func=_cmd_render)
 
-    p = sub.add_parser("quickstart", help="render the global and in-hand views of a sample episode")
+    p = sub.add_parser("quickstart", help="render a sample episode's stages, then train and evaluate a small policy on it")
     p.add_argument("--episode", help="an RLBench episode (default: the first under $VIHE_RLBENCH_DATA, else a synthetic scene)")
     p.add_argument("--image-size", type=_positive_int, default=110)
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default="outputs/quickstart", help="output folder (default outputs/quickstart)")
+    p.add_argument("--train-steps", type=int, default=200,
+                   help="then train cpu-small this many steps on the episode's task and evaluate it (0: render only)")
     p.set_defaults(func=_cmd_quickstart)
 
     from vihe.cli_policy import add_policy_commands

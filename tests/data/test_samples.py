@@ -58,7 +58,7 @@ def test_cache_holds_the_fused_clouds_and_rlbench_actions(episode_dir, tmp_path)
 
 
 def test_cache_write_is_atomic(episode_dir, tmp_path, monkeypatch):
-    import vihe.data.samples as samples
+    from vihe.data import samples
 
     real_save = np.save
     calls = []

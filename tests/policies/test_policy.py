@@ -70,7 +70,7 @@ def test_ablation_switches_change_the_in_hand_rig(tiny_config):
     _, _, half_nozoom, cams_nozoom, _ = rig(["rig.zoom=1"])
     assert half_nozoom == pytest.approx(ws_half)
     torch.testing.assert_close(cams_nozoom.half_extent, torch.full((B, 5), ws_half))
-    _, T_fixed, _, cams_fixed, _ = rig(["rig.rotate_with_gripper=false"])
+    _, T_fixed, _, _, _ = rig(["rig.rotate_with_gripper=false"])
     torch.testing.assert_close(T_fixed[:, :3, :3], torch.eye(3).expand(B, 3, 3))
     _, _, _, cams_out, _ = rig(["rig.in_hand_placement=outside_in"])
     assert torch.allclose(cams_out.far, 2 * cams.far) and not torch.allclose(cams_out.T_world_cam, cams.T_world_cam)
@@ -173,3 +173,14 @@ def test_cuda_matches_cpu(tiny_config):
     a = cpu.act(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
     b = gpu.act(*(batch[k].cuda() for k in ("points", "colors", "valid", "proprio", "language")))
     torch.testing.assert_close(b[0].heatmap.cpu(), a[0].heatmap, atol=1e-3, rtol=1e-3)
+
+
+def test_malformed_batches_are_named(tiny_config):
+    from vihe.errors import ShapeError
+
+    policy = VIHEPolicy(tiny_config)
+    batch = _fake_batch(tiny_config)
+    with pytest.raises(ShapeError, match="batch pose: expected"):
+        policy({**batch, "pose": batch["pose"][:, :3]})
+    with pytest.raises(ShapeError, match="missing 'proprio'"):
+        policy({k: v for k, v in batch.items() if k != "proprio"})

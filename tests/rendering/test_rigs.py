@@ -3,7 +3,16 @@ import torch
 
 from vihe.errors import ConfigError
 from vihe.geometry.se3 import quat_normalize
-from vihe.rendering.rigs import VIEW_NAMES, RigConfig, Workspace, in_hand_rig, stage_half_size, stage_rig, view_rotations, workspace_rig
+from vihe.rendering.rigs import (
+    VIEW_NAMES,
+    RigConfig,
+    Workspace,
+    in_hand_rig,
+    stage_half_size,
+    stage_rig,
+    view_rotations,
+    workspace_rig,
+)
 
 WS = Workspace()
 

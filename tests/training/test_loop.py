@@ -81,12 +81,12 @@ def test_ddp_two_gloo_processes_match_one_process_of_twice_the_batch(tiny_config
     ddp = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517", "-m", "vihe.cli", "train",
          *common, "--set", "training.batch_size=1", "--out", str(tmp_path / "ddp")],
-        capture_output=True, text=True, env=env, timeout=300,
+        check=False, capture_output=True, text=True, env=env, timeout=300,
     )
     assert ddp.returncode == 0, ddp.stderr[-3000:]
     single = subprocess.run(
         [sys.executable, "-m", "vihe.cli", "train", *common, "--set", "training.batch_size=2", "--out", str(tmp_path / "one")],
-        capture_output=True, text=True, env=env, timeout=300,
+        check=False, capture_output=True, text=True, env=env, timeout=300,
     )
     assert single.returncode == 0, single.stderr[-3000:]
     a, b = _weights(tmp_path / "ddp"), _weights(tmp_path / "one")

@@ -55,7 +55,7 @@ def _numpy_globals() -> dict[tuple[str, str], Any]:
         allowed[(f"{module}.multiarray", "scalar")] = multiarray.scalar
         allowed[(f"{module}.numeric", "_frombuffer")] = numeric._frombuffer
     # dtype classes numpy >= 1.25 pickles by name (e.g. numpy.dtypes.Float64DType)
-    import numpy.dtypes as dtypes
+    from numpy import dtypes
 
     for name in dir(dtypes):
         if name.endswith("DType"):

@@ -140,16 +140,16 @@ class OrthographicCameras:
         """``(B, V)`` metres per pixel."""
         return 2 * self.half_extent / self.image_size
 
-    def to(self, device=None, dtype=None) -> "OrthographicCameras":
+    def to(self, device=None, dtype=None) -> OrthographicCameras:
         fields = ("T_world_cam", "half_extent", "near", "far")
         return replace(self, **{f: getattr(self, f).to(device=device, dtype=dtype) for f in fields})
 
-    def slice_batch(self, start: int, stop: int) -> "OrthographicCameras":
+    def slice_batch(self, start: int, stop: int) -> OrthographicCameras:
         """Scenes ``start:stop`` of the batch."""
         fields = ("T_world_cam", "half_extent", "near", "far")
         return replace(self, **{f: getattr(self, f)[start:stop] for f in fields})
 
-    def select_views(self, index: list[int]) -> "OrthographicCameras":
+    def select_views(self, index: list[int]) -> OrthographicCameras:
         fields = ("T_world_cam", "half_extent", "near", "far")
         names = tuple(self.names[i] for i in index) if self.names else ()
         return replace(self, names=names, **{f: getattr(self, f)[:, index] for f in fields})

@@ -250,7 +250,7 @@ class VIHEConfig:
                 f"augmentation.in_hand_translation: expected one value per in-hand stage ({self.num_stages - 1})"
             )
 
-    def replace(self, **changes) -> "VIHEConfig":
+    def replace(self, **changes) -> VIHEConfig:
         return dataclasses.replace(self, **changes)
 
 
@@ -304,6 +304,14 @@ def load_config(name_or_path: str, overrides: list[str] | None = None) -> VIHECo
 
 
 __all__ = [
-    "ActionConfig", "AugmentationConfig", "DataConfig", "LanguageConfig", "NetworkConfig", "PRESETS",
-    "TrainingConfig", "VIHEConfig", "from_dict", "load_config",
+    "PRESETS",
+    "ActionConfig",
+    "AugmentationConfig",
+    "DataConfig",
+    "LanguageConfig",
+    "NetworkConfig",
+    "TrainingConfig",
+    "VIHEConfig",
+    "from_dict",
+    "load_config",
 ]

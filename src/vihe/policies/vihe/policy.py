@@ -8,10 +8,9 @@ stage's prediction (acting).
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -25,12 +24,12 @@ from vihe.errors import ShapeError, VIHEError
 from vihe.geometry.cameras import OrthographicCameras
 from vihe.geometry.se3 import (
     bins_to_euler,
+    euler_to_bins,
     euler_to_matrix,
     make_transform,
     matrix_to_euler,
     matrix_to_pose,
     pose_to_matrix,
-    euler_to_bins,
 )
 from vihe.language.encoders import EmbeddingCache, build_encoder
 from vihe.policies.vihe.configuration import VIHEConfig, load_config
@@ -283,6 +282,7 @@ class VIHEPolicy(nn.Module):
     def forward(self, batch: dict, generator: torch.Generator | None = None) -> tuple[Tensor, dict]:
         """Training loss over all stages. ``batch``: points, colors, valid, proprio, instruction,
         pose ``(B, 7)``, open ``(B,)``, collision ``(B,)`` (already scene-augmented)."""
+        check_batch(batch)
         language = batch["language"] if "language" in batch else self.encode_language(batch["instruction"])
         results = self.run_stages(
             batch["points"], batch["colors"], batch.get("valid"), batch["proprio"], language,
@@ -360,7 +360,7 @@ class VIHEPolicy(nn.Module):
         save_json(self.config, directory / "config.json")
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, device=None, overrides: list[str] | None = None) -> "VIHEPolicy":
+    def from_pretrained(cls, path: str | Path, device=None, overrides: list[str] | None = None) -> VIHEPolicy:
         """Load a policy from a run folder (its latest checkpoint) or a checkpoint folder."""
         from safetensors.torch import load_file
 
@@ -381,13 +381,15 @@ class VIHEPolicy(nn.Module):
 
 
 def check_batch(batch: dict) -> None:
-    """Clear errors for malformed training batches."""
+    """Clear errors for malformed training batches (shapes only: no device synchronisation)."""
+    for key in ("points", "colors", "proprio", "pose", "open", "collision"):
+        if key not in batch:
+            raise ShapeError(f"batch: missing {key!r}")
     pts = batch["points"]
     if pts.dim() != 3 or pts.shape[-1] != 3:
         raise ShapeError(f"batch points: expected (B, N, 3), got {tuple(pts.shape)}")
-    B = pts.shape[0]
-    for key, shape in (("pose", (B, 7)), ("proprio", (B, 4)), ("open", (B,)), ("collision", (B,))):
-        if key in batch and tuple(batch[key].shape) != shape:
+    B, N = pts.shape[:2]
+    expected = {"colors": (B, N, 3), "valid": (B, N), "pose": (B, 7), "proprio": (B, 4), "open": (B,), "collision": (B,)}
+    for key, shape in expected.items():
+        if key in batch and batch[key] is not None and tuple(batch[key].shape) != shape:
             raise ShapeError(f"batch {key}: expected {shape}, got {tuple(batch[key].shape)}")
-    if not math.isfinite(float(pts.float().abs().sum())):
-        raise ShapeError("batch points: NaN or inf coordinates")
