@@ -1,0 +1,56 @@
+"""Offline metrics: errors and accuracies computed from known predictions."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS
+from vihe.data.samples import SampleDataset, cache_episodes
+from vihe.evaluation.offline import evaluate_offline, format_report
+from vihe.geometry.se3 import compose_poses
+
+
+class _KnownOffsetPolicy(torch.nn.Module):
+    """Predicts the ground truth moved by a fixed offset per stage (2 cm + 20 deg, then 0.5 cm + 5 deg)."""
+
+    def __init__(self, dataset):
+        super().__init__()
+        self.dataset = dataset
+        self.config = type("C", (), {"num_stages": 2})()
+        self.device = torch.device("cpu")
+        self._calls = 0
+
+    def act(self, points, colors, valid, proprio, instructions, num_stages=None):
+        B = points.shape[0]
+        batch = self.dataset.batch(range(self._calls, self._calls + B), random_instruction=False)
+        self._calls += B
+        gt = batch["pose"]
+        results = []
+        for stage, (dx, deg) in enumerate(((0.02, 20.0), (0.005, 5.0))):
+            half = math.radians(deg) / 2
+            delta = torch.tensor([0, 0, 0, 0, 0, math.sin(half), math.cos(half)]).expand(B, 7)
+            pose = compose_poses(gt, delta)
+            pose[:, 0] += dx
+            logits = {"open": torch.nn.functional.one_hot(batch["open"], 2).float(),
+                      "collision": torch.nn.functional.one_hot(1 - batch["collision"] if stage == 0 else batch["collision"], 2).float()}
+            results.append(type("R", (), {"stage": stage, "pose": pose, "logits": logits})())
+        return results
+
+
+def test_offline_metrics_from_known_errors(episode_dir, tmp_path):
+    episodes = cache_episodes([episode_dir], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=0,
+                              keyframes_only=True, cache_dir=tmp_path, progress=False)
+    dataset = SampleDataset(episodes, max_points=1000)
+    report = evaluate_offline(_KnownOffsetPolicy(dataset), dataset, batch_size=2, progress=False)
+    assert report["samples"] == 3
+    s0, s1 = report["stage0"], report["stage1"]
+    assert s0["trans_err_cm_mean"] == pytest.approx(2.0, abs=1e-3) and s0["trans_err_cm_median"] == pytest.approx(2.0, abs=1e-3)
+    assert s0["rot_err_deg_mean"] == pytest.approx(20.0, abs=1e-2)
+    assert s1["trans_err_cm_mean"] == pytest.approx(0.5, abs=1e-3) and s1["rot_err_deg_mean"] == pytest.approx(5.0, abs=1e-2)
+    assert s0["within_1cm_10deg"] == 0.0 and s1["within_1cm_10deg"] == 1.0
+    assert s0["open_acc"] == 1.0 and s0["collision_acc"] == 0.0 and s1["collision_acc"] == 1.0
+    table = format_report(report)
+    assert "| stage0 | 2.000 |" in table and "3 keyframe samples" in table
