@@ -22,7 +22,8 @@ def _weights(run):
 
 
 def test_resume_continues_to_the_same_result(tiny_config, episode_dir, sample_cache, tmp_path):
-    cfg = apply_overrides(tiny_config, ["training.save_every=0", "training.val_every=0"])
+    # Dropout on: its masks must come from the step's seed too, not from the process's history.
+    cfg = apply_overrides(tiny_config, ["training.save_every=0", "training.val_every=0", "network.dropout=0.1"])
     straight = train(cfg, [episode_dir], tmp_path / "straight", 4, cache_dir=sample_cache, progress=False)
     assert straight.steps == 4
     # "Interrupted" after 2 of 4 steps (same schedule length), then resumed.

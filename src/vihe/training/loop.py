@@ -174,6 +174,7 @@ def train(
     model.train()
     for step in bar:
         g_global, g_local = step_generator(tc.seed, step), step_generator(tc.seed, step, info.rank)
+        torch.manual_seed(int(torch.randint(2**62, (1,), generator=step_generator(tc.seed, step, 20_000 + info.rank))))  # dropout
         indices = torch.randint(len(train_set), (tc.batch_size * info.world,), generator=g_global)
         mine = range(info.rank * tc.batch_size, (info.rank + 1) * tc.batch_size)
         seeds = [int(torch.randint(2**62, (1,), generator=step_generator(tc.seed, step, 10_000 + j))) for j in mine]
