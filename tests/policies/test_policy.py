@@ -184,3 +184,15 @@ def test_malformed_batches_are_named(tiny_config):
         policy({**batch, "pose": batch["pose"][:, :3]})
     with pytest.raises(ShapeError, match="missing 'proprio'"):
         policy({k: v for k, v in batch.items() if k != "proprio"})
+
+
+def test_in_hand_rotation_perturbation_is_a_world_yaw(tiny_config):
+    policy = VIHEPolicy(tiny_config)
+    gt = _random_poses(64, 5, tiny_config.workspace)
+    pose = policy.in_hand_rig_pose(gt, torch.Generator().manual_seed(0))(1, None)
+    from vihe.geometry.se3 import quat_to_matrix
+
+    delta = quat_to_matrix(pose[:, 3:]) @ quat_to_matrix(gt[:, 3:]).transpose(-1, -2)  # world-frame rotation
+    torch.testing.assert_close(delta[:, 2], torch.tensor([0, 0, 1.0]).expand(64, 3), atol=1e-5, rtol=0)
+    yaw = torch.rad2deg(torch.atan2(delta[:, 1, 0], delta[:, 0, 0]))
+    assert yaw.abs().max() <= 45 + 1e-3 and yaw.abs().max() > 30

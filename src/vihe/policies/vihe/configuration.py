@@ -140,7 +140,8 @@ class AugmentationConfig:
         scene_rotation_deg: max rotation per extrinsic xyz axis, degrees (PerAct: yaw only).
         in_hand: place the in-hand rigs at the ground truth plus a random SE(3) perturbation.
         in_hand_translation: max translation per axis at stages 1, 2, ... (metres).
-        in_hand_rotation_deg: max rotation per axis of the in-hand perturbation, degrees.
+        in_hand_rotation_deg: max rotation per world axis (extrinsic xyz) of the in-hand
+            perturbation, degrees; the default turns about the world z axis only (yaw).
     """
 
     scene: bool = True

@@ -255,7 +255,9 @@ class VIHEPolicy(nn.Module):
             B = gt_pose.shape[0]
             limit = aug.in_hand_translation[stage - 1]
             shift = (torch.rand(B, 3, generator=generator) * 2 - 1).to(gt_pose.device) * limit
-            R = pose_to_matrix(gt_pose.float())[:, :3, :3] @ random_rotation(B, aug.in_hand_rotation_deg, generator, gt_pose.device)
+            # About the world axes (yaw = world z, as the scene augmentation): the errors stage 0
+            # makes are world-frame errors, so this is what the in-hand stages must learn to undo.
+            R = random_rotation(B, aug.in_hand_rotation_deg, generator, gt_pose.device) @ pose_to_matrix(gt_pose.float())[:, :3, :3]
             return matrix_to_pose(make_transform(R, gt_pose[:, :3].float() + shift))
 
         return place
