@@ -1,0 +1,1 @@
+"""Closed-loop simulation (ManiSkill3): software Vulkan setup, tasks, demonstrations, executor."""
