@@ -1,0 +1,132 @@
+"""ManiSkill3 tasks observed like RLBench: 4 fixed RGB-D cameras + the wrist camera, as vihe Observations.
+
+Requires the ``sim`` extra (``pip install 'vihe[sim]'``); on a machine without a Vulkan device
+run ``scripts/fetch_vulkan.sh`` once (:func:`vihe.sim.vulkan.ensure_vulkan` then uses it).
+
+Conventions at this boundary: SAPIEN quaternions are ``wxyz`` and are converted to ``xyzw``;
+ManiSkill's ``extrinsic_cv`` is world-to-camera (OpenCV axes), inverted into our camera-to-world
+extrinsics; depth images are millimetres (int16, 0 = no reading) and become metres with NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vihe.data.observation import CameraObservation, Observation
+from vihe.errors import ConfigError, VIHEError
+from vihe.geometry.cameras import PinholeCamera
+
+# (eye, target) of the fixed cameras in the ManiSkill table frame (table top at z = 0, robot base
+# at x = -0.615 facing +x): like RLBench's front, left/right shoulder and overhead cameras.
+FIXED_CAMERAS = {
+    "front": ((0.75, 0.0, 0.55), (0.0, 0.0, 0.05)),
+    "left_shoulder": ((-0.35, 0.55, 0.65), (0.05, 0.0, 0.05)),
+    "right_shoulder": ((-0.35, -0.55, 0.65), (0.05, 0.0, 0.05)),
+    "overhead": ((0.05, 0.0, 0.95), (0.0, 0.0, 0.0)),
+}
+WRIST_CAMERA = "hand_camera"
+CAMERAS = (*FIXED_CAMERAS, "wrist")
+"""Camera names in vihe observations (the wrist camera is ManiSkill's ``hand_camera``)."""
+
+WORKSPACE = (-0.45, -0.5, -0.05, 0.55, 0.5, 0.95)
+"""Workspace cube of the ManiSkill tasks (metres, table frame)."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    env_id: str
+    instructions: tuple[str, ...]
+
+
+TASKS = {
+    "PickCube-v1": TaskSpec("PickCube-v1", ("pick up the red cube and move it to the green target",)),
+    "StackCube-v1": TaskSpec("StackCube-v1", ("stack the red cube on top of the green cube",)),
+    "PushCube-v1": TaskSpec("PushCube-v1", ("push the cube to the target region",)),
+    "PegInsertionSide-v1": TaskSpec("PegInsertionSide-v1", ("insert the peg into the hole in the box",)),
+    "PlugCharger-v1": TaskSpec("PlugCharger-v1", ("plug the charger into the receptacle",)),
+}
+
+
+def task_spec(name: str) -> TaskSpec:
+    if name not in TASKS:
+        raise ConfigError(f"unknown task {name!r}; available: {', '.join(TASKS)}")
+    return TASKS[name]
+
+
+def _import_maniskill():
+    from vihe.sim.vulkan import ensure_vulkan
+
+    ensure_vulkan()
+    try:
+        import gymnasium  # noqa: F401
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
+    except ImportError as exc:
+        raise VIHEError("simulation needs the sim extra: pip install 'vihe[sim]' (then scripts/fetch_vulkan.sh)") from exc
+
+
+def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos", **kwargs):
+    """A ManiSkill env of ``task`` with our camera rig (4 fixed cameras + the wrist camera)."""
+    _import_maniskill()
+    import gymnasium as gym
+    import sapien
+    from mani_skill.sensors.camera import CameraConfig
+    from mani_skill.utils import sapien_utils
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    spec = task_spec(task)
+    base = REGISTERED_ENVS[spec.env_id].cls
+
+    def sensors(self):
+        configs = [
+            CameraConfig(name, sapien_utils.look_at(eye=eye, target=target), image_size, image_size, 1.0, 0.01, 10.0)
+            for name, (eye, target) in FIXED_CAMERAS.items()
+        ]
+        return configs
+
+    cls = type(f"VIHE{base.__name__}", (base,), {"_default_sensor_configs": property(sensors)})
+    del gym, sapien
+    env = cls(obs_mode="rgbd", control_mode=control_mode, robot_uids="panda_wristcam",
+              sensor_configs={WRIST_CAMERA: dict(width=image_size, height=image_size)}, **kwargs)
+    return env
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    out = np.concatenate((q[..., 1:], q[..., :1]), -1)
+    return np.where(out[..., 3:4] < 0, -out, out)
+
+
+def tcp_pose(env) -> np.ndarray:
+    """The gripper (TCP) pose ``[x, y, z, qx, qy, qz, qw]`` in the world frame."""
+    pose = env.unwrapped.agent.tcp.pose
+    return np.concatenate((_np(pose.p)[0], wxyz_to_xyzw(_np(pose.q)[0])))
+
+
+def to_observation(obs: dict, env, gripper_open: float) -> Observation:
+    """A ManiSkill ``rgbd`` observation (batch of 1) as a vihe :class:`Observation`."""
+    views = {}
+    for uid, data in obs["sensor_data"].items():
+        name = "wrist" if uid == WRIST_CAMERA else uid
+        params = obs["sensor_param"][uid]
+        rgb = _np(data["rgb"])[0, ..., :3].astype(np.uint8)
+        depth = _np(data["depth"])[0, ..., 0].astype(np.float32) / 1000.0
+        depth[depth <= 0] = np.nan
+        T_cam_world = np.eye(4)
+        T_cam_world[:3] = _np(params["extrinsic_cv"])[0]
+        camera = PinholeCamera(
+            intrinsics=_np(params["intrinsic_cv"])[0].astype(np.float64), extrinsics=np.linalg.inv(T_cam_world),
+            near=0.01, far=10.0, height=rgb.shape[0], width=rgb.shape[1],
+        )
+        views[name] = CameraObservation(rgb=rgb, depth=depth, camera=camera, name=name)
+    qpos = _np(obs["agent"]["qpos"])[0]
+    return Observation(
+        cameras=views, gripper_pose=tcp_pose(env), gripper_open=float(gripper_open),
+        gripper_joint_positions=qpos[7:9].astype(np.float64), joint_positions=qpos[:7].astype(np.float64),
+        joint_velocities=_np(obs["agent"]["qvel"])[0][:7].astype(np.float64),
+    )

@@ -1,0 +1,60 @@
+"""ManiSkill observations as vihe Observations: cameras, depth and poses agree with the simulator.
+
+Needs the ``sim`` extra (and a Vulkan device or ``scripts/fetch_vulkan.sh``); skipped without it.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from vihe.errors import ConfigError
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)")
+
+
+@pytest.fixture(scope="module")
+def pick_cube():
+    from vihe.sim.maniskill import make_env
+
+    env = make_env("PickCube-v1", image_size=64)
+    obs, _ = env.reset(seed=0)
+    yield env, obs
+    env.close()
+
+
+def test_camera_geometry_back_projects_onto_the_cube(pick_cube):
+    from vihe.data.pointcloud import fuse_point_cloud
+    from vihe.sim.maniskill import CAMERAS, WORKSPACE, to_observation
+
+    env, obs = pick_cube
+    o = to_observation(obs, env, gripper_open=1.0)
+    assert set(o.cameras) == set(CAMERAS)
+    cube = env.unwrapped.cube.pose.p[0].cpu().numpy()
+    half = 0.02
+    hits = 0
+    for name in ("front", "left_shoulder", "right_shoulder", "wrist"):
+        view = o.cameras[name]
+        uv, _ = view.camera.project(cube[None])
+        u, v = np.round(uv[0]).astype(int)
+        assert 0 <= u < 64 and 0 <= v < 64, name
+        point = view.camera.depth_to_world(view.depth)[v, u]
+        # The pixel of the cube's centre sees the cube's surface: within its half diagonal.
+        assert np.linalg.norm(point - cube) <= half * np.sqrt(3) + 0.01, name
+        hits += 1
+    assert hits == 4
+    points, _ = fuse_point_cloud(o, CAMERAS, WORKSPACE)
+    assert len(points) > 1000 and (np.abs(points[:, 2]) < 0.01).mean() > 0.2  # much of it is the table top
+    # Gripper pose: xyzw, unit, where the TCP is.
+    tcp = env.unwrapped.agent.tcp.pose.p[0].cpu().numpy()
+    np.testing.assert_allclose(o.gripper_pose[:3], tcp, atol=1e-6)
+    assert np.isclose(np.linalg.norm(o.gripper_pose[3:]), 1.0) and o.gripper_pose[6] >= 0
+
+
+def test_unknown_task_is_named():
+    from vihe.sim.maniskill import task_spec
+
+    with pytest.raises(ConfigError, match="unknown task 'PickCub-v1'"):
+        task_spec("PickCub-v1")
