@@ -12,7 +12,7 @@ import pytest
 
 from vihe.errors import ConfigError
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)")
+needs_sim = pytest.mark.skipif(importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)")
 
 
 @pytest.fixture(scope="module")
@@ -25,6 +25,7 @@ def pick_cube():
     env.close()
 
 
+@needs_sim
 def test_camera_geometry_back_projects_onto_the_cube(pick_cube):
     from vihe.data.pointcloud import fuse_point_cloud
     from vihe.sim.maniskill import CAMERAS, WORKSPACE, to_observation

@@ -69,8 +69,6 @@ def _import_maniskill():
 def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos", **kwargs):
     """A ManiSkill env of ``task`` with our camera rig (4 fixed cameras + the wrist camera)."""
     _import_maniskill()
-    import gymnasium as gym
-    import sapien
     from mani_skill.sensors.camera import CameraConfig
     from mani_skill.utils import sapien_utils
     from mani_skill.utils.registration import REGISTERED_ENVS
@@ -78,18 +76,15 @@ def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos
     spec = task_spec(task)
     base = REGISTERED_ENVS[spec.env_id].cls
 
-    def sensors(self):
-        configs = [
+    def sensors(self):  # replaces the task's own cameras by the rig above (fov 1 rad)
+        return [
             CameraConfig(name, sapien_utils.look_at(eye=eye, target=target), image_size, image_size, 1.0, 0.01, 10.0)
             for name, (eye, target) in FIXED_CAMERAS.items()
         ]
-        return configs
 
     cls = type(f"VIHE{base.__name__}", (base,), {"_default_sensor_configs": property(sensors)})
-    del gym, sapien
-    env = cls(obs_mode="rgbd", control_mode=control_mode, robot_uids="panda_wristcam",
-              sensor_configs={WRIST_CAMERA: dict(width=image_size, height=image_size)}, **kwargs)
-    return env
+    return cls(obs_mode="rgbd", control_mode=control_mode, robot_uids="panda_wristcam",
+               sensor_configs={WRIST_CAMERA: {"width": image_size, "height": image_size}}, **kwargs)
 
 
 def _np(x) -> np.ndarray:
