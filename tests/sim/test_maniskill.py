@@ -59,3 +59,25 @@ def test_unknown_task_is_named():
 
     with pytest.raises(ConfigError, match="unknown task 'PickCub-v1'"):
         task_spec("PickCub-v1")
+
+
+@needs_sim
+def test_expert_recording_finds_keyframes_and_renders_restored_states(pick_cube):
+    from vihe.sim.demos import record_expert, render_frame
+
+    env, _ = pick_cube
+    trajectory = record_expert(env, "PickCube-v1", seed=1)
+    assert trajectory.success
+    n = trajectory.num_frames
+    assert trajectory.tcp_poses.shape == (n, 7) and trajectory.joint_velocities.shape == (n, 7) and len(trajectory.states) == n
+    keyframes = trajectory.keyframes()
+    assert keyframes[-1] == n - 1
+    # The gripper closes once: open before the grasp, closed from then on.
+    changes = np.flatnonzero(np.diff(trajectory.gripper_open))
+    assert len(changes) == 1 and trajectory.gripper_open[0] == 1 and trajectory.gripper_open[-1] == 0
+    assert any(abs(k - (changes[0] + 1)) <= 1 for k in keyframes)  # a keyframe where the gripper closes
+    # Rendering a past frame restores its state: the TCP is where it was recorded.
+    frame = keyframes[len(keyframes) // 2]
+    obs = render_frame(env, trajectory, frame)
+    np.testing.assert_allclose(obs.gripper_pose[:3], trajectory.tcp_poses[frame, :3], atol=1e-6)
+    assert obs.gripper_open == trajectory.gripper_open[frame]

@@ -1,0 +1,125 @@
+"""Expert demonstrations from ManiSkill's motion-planning solutions, recorded cheaply.
+
+The expert runs with sensor rendering off (the env's observation mode is switched to state while
+it acts); every control step records the arm joints, the TCP pose, the gripper command and the
+simulator state. Keyframes are then found on the whole trajectory (the RLBench heuristic), and
+observations are rendered only at the frames training needs, by restoring their saved states.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vihe.data.keyframes import discover_keyframes
+from vihe.errors import ConfigError
+from vihe.sim.maniskill import tcp_pose
+
+EXPERTS = {
+    "PickCube-v1": "solvePickCube",
+    "StackCube-v1": "solveStackCube",
+    "PushCube-v1": "solvePushCube",
+    "PegInsertionSide-v1": "solvePegInsertionSide",
+    "PlugCharger-v1": "solvePlugCharger",
+}
+
+MANISKILL_STOPPING_DELTA = 0.02
+"""Joint-velocity tolerance of a stop for ManiSkill (0.1 adds keyframes mid-insertion, where the arm lags)."""
+
+
+@dataclass
+class Trajectory:
+    """One expert rollout: ``T + 1`` frames (the reset state, then one per control step)."""
+
+    task: str
+    seed: int
+    success: bool
+    seconds: float
+    joint_positions: np.ndarray  # (T + 1, 7)
+    joint_velocities: np.ndarray  # (T + 1, 7)
+    finger_positions: np.ndarray  # (T + 1, 2)
+    tcp_poses: np.ndarray  # (T + 1, 7) xyzw
+    gripper_open: np.ndarray  # (T + 1,) the gripper command in force at each frame (1 open, 0 closed)
+    states: list = field(default_factory=list, repr=False)  # simulator state dicts, one per frame
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.tcp_poses)
+
+    def keyframes(self, stopping_delta: float = MANISKILL_STOPPING_DELTA, stopped_buffer: int = 4) -> list[int]:
+        return discover_keyframes(self.gripper_open, self.joint_velocities, stopping_delta, stopped_buffer)
+
+
+def _snapshot(env, frames: dict, gripper: float) -> None:
+    import copy
+
+    agent = env.unwrapped.agent
+    qpos = agent.robot.get_qpos()[0].cpu().numpy()
+    qvel = agent.robot.get_qvel()[0].cpu().numpy()
+    frames["q"].append(qpos[:7])
+    frames["dq"].append(qvel[:7])
+    frames["fingers"].append(qpos[7:9])
+    frames["tcp"].append(tcp_pose(env))
+    frames["open"].append(gripper)
+    frames["state"].append(copy.deepcopy(env.unwrapped.get_state_dict()))
+
+
+def record_expert(env, task: str, seed: int) -> Trajectory:
+    """Run ManiSkill's expert solution of ``task`` on ``env`` (from :func:`make_env`) for ``seed``."""
+    if task not in EXPERTS:
+        raise ConfigError(f"no expert solution for task {task!r}; available: {', '.join(EXPERTS)}")
+    from mani_skill.examples.motionplanning.panda import solutions
+
+    solve = getattr(solutions, EXPERTS[task])
+    base = env.unwrapped
+    frames = {k: [] for k in ("q", "dq", "fingers", "tcp", "open", "state")}
+    original_step, original_reset = base.step, base.reset
+    mode = base._obs_mode
+    command = {"open": 1.0}
+
+    def step(action):
+        out = original_step(action)
+        a = np.asarray(action.cpu() if hasattr(action, "cpu") else action, dtype=np.float64).reshape(-1)
+        command["open"] = 1.0 if a[-1] > 0 else 0.0
+        _snapshot(base, frames, command["open"])
+        return out
+
+    def reset(*args, **kwargs):
+        out = original_reset(*args, **kwargs)
+        for v in frames.values():
+            v.clear()
+        command["open"] = 1.0
+        _snapshot(base, frames, 1.0)
+        return out
+
+    t0 = time.perf_counter()
+    base.step, base.reset = step, reset
+    base._obs_mode = "state_dict"  # no sensor rendering while the expert acts
+    try:
+        result = solve(base, seed=seed, debug=False, vis=False)
+    finally:
+        base.step, base.reset = original_step, original_reset
+        base._obs_mode = mode
+    seconds = time.perf_counter() - t0
+    success = False
+    if isinstance(result, tuple) and len(result) >= 5 and isinstance(result[-1], dict):
+        success = bool(np.asarray(result[-1].get("success", False).cpu() if hasattr(result[-1].get("success", False), "cpu")
+                                  else result[-1].get("success", False)).any())
+    return Trajectory(
+        task=task, seed=seed, success=success, seconds=seconds,
+        joint_positions=np.array(frames["q"]), joint_velocities=np.array(frames["dq"]),
+        finger_positions=np.array(frames["fingers"]), tcp_poses=np.array(frames["tcp"]),
+        gripper_open=np.array(frames["open"]), states=frames["state"],
+    )
+
+
+def render_frame(env, trajectory: Trajectory, frame: int):
+    """The vihe Observation at ``frame``, rendered after restoring its simulator state."""
+    from vihe.sim.maniskill import to_observation
+
+    base = env.unwrapped
+    base.set_state_dict(trajectory.states[frame])
+    obs = base.get_obs(unflattened=True)
+    return to_observation(obs, env, trajectory.gripper_open[frame])
