@@ -22,7 +22,7 @@ def _positive_int(text: str) -> int:
 
 # ------------------------------------------------------------------------------------- inspect
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from vihe.data.rlbench import find_episodes
+    from vihe.data.episodes import find_episodes
 
     path = Path(args.path)
     episodes = find_episodes(path)
@@ -45,10 +45,10 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 # -------------------------------------------------------------------------------------- render
 def _cmd_render(args: argparse.Namespace) -> int:
     from vihe.data.pointcloud import fuse_point_cloud
-    from vihe.data.rlbench import RLBenchEpisode
+    from vihe.data.episodes import open_episode
     from vihe.rendering.rigs import RigConfig, Workspace
 
-    episode = RLBenchEpisode(args.episode)
+    episode = open_episode(args.episode)
     if not 0 <= args.frame < episode.num_frames:
         raise VIHEError(f"--frame {args.frame}: {episode.path} has frames 0..{episode.num_frames - 1}")
     workspace = Workspace(tuple(args.bounds))
@@ -177,7 +177,7 @@ def _quickstart_training(episode_path: Path, out: Path, args: argparse.Namespace
     """Train cpu-small briefly on the task's episodes (the last one held out), evaluate, predict."""
     import time
 
-    from vihe.data.rlbench import find_episodes
+    from vihe.data.episodes import find_episodes
     from vihe.evaluation.offline import evaluate_offline, format_report
     from vihe.policies.vihe.configuration import load_config
     from vihe.policies.vihe.policy import VIHEPolicy

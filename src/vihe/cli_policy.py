@@ -66,14 +66,14 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     import torch
     from PIL import ImageDraw
 
-    from vihe.data.rlbench import RLBenchEpisode
+    from vihe.data.episodes import open_episode
     from vihe.data.samples import episode_samples
     from vihe.io import atomic_open
     from vihe.policies.vihe.policy import VIHEPolicy
     from vihe.rendering.contact_sheet import contact_sheet
 
     policy = VIHEPolicy.from_pretrained(args.checkpoint, device=args.device, overrides=args.set)
-    episode = RLBenchEpisode(args.episode)
+    episode = open_episode(args.episode)
     if not 0 <= args.frame < episode.num_frames:
         raise VIHEError(f"--frame {args.frame}: {episode.path} has frames 0..{episode.num_frames - 1}")
     cfg = policy.config

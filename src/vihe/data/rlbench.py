@@ -131,6 +131,14 @@ class RLBenchEpisode:
     def __repr__(self) -> str:
         return f"RLBenchEpisode({str(self.path)!r})"
 
+    @property
+    def marker_file(self) -> Path:
+        """The file whose change invalidates caches of this episode."""
+        return self.path / LOW_DIM_FILE
+
+    def has_images(self, frame: int) -> bool:
+        return 0 <= frame < self.num_frames
+
     # -- metadata
     @cached_property
     def states(self) -> list[LowDimState]:

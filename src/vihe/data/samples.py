@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from vihe.data.pointcloud import fuse_point_cloud
-from vihe.data.rlbench import LOW_DIM_FILE, RLBenchEpisode, find_episodes
+from vihe.data.episodes import find_episodes
 from vihe.errors import EpisodeFormatError
 
 CACHE_VERSION = 1
@@ -67,8 +67,8 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("VIHE_CACHE_DIR") or Path.home() / ".cache" / "vihe" / "samples")
 
 
-def _cache_key(episode: RLBenchEpisode, settings: dict) -> str:
-    stat = (episode.path / LOW_DIM_FILE).stat()
+def _cache_key(episode, settings: dict) -> str:
+    stat = episode.marker_file.stat()
     ident = {"v": CACHE_VERSION, "path": str(episode.path.resolve()), "size": stat.st_size,
              "mtime": stat.st_mtime_ns, **settings}
     return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
@@ -94,7 +94,7 @@ class EpisodeSamples:
         return self.points[a:b], self.colors[a:b]
 
 
-def _write_episode(episode: RLBenchEpisode, specs: list[SampleSpec], cameras, bounds, target: Path, settings: dict) -> None:
+def _write_episode(episode, specs: list[SampleSpec], cameras, bounds, target: Path, settings: dict) -> None:
     states = episode.states
     clouds, colors, samples = [], [], []
     for spec in specs:
@@ -171,6 +171,9 @@ def cache_episodes(
         if not (folder / "samples.json").is_file():
             keyframes = episode.find_keyframes(stopping_delta, stopped_buffer)
             specs = episode_samples(keyframes, episode.num_frames, frame_stride, keyframes_only)
+            # Simulated episodes store images only at some frames: keyframe starts always, the
+            # stride frames of the stride they were generated with.
+            specs = [s for s in specs if episode.has_images(s.frame)]
             if not specs:
                 raise EpisodeFormatError(f"{episode.path}: no keyframes found, so no training sample")
             _write_episode(episode, specs, cameras, bounds, folder, settings)

@@ -1,0 +1,81 @@
+"""vihe's native episode format: written atomically, read through the RLBench interface, cached."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vihe.data.episodes import find_episodes, open_episode
+from vihe.data.native import NativeEpisode, write_episode
+from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS
+from vihe.data.rlbench import RLBenchEpisode
+from vihe.data.samples import cache_episodes, episode_samples
+from vihe.errors import EpisodeFormatError
+
+
+def _convert(source: RLBenchEpisode, target, stride=40):
+    """A native copy of an RLBench episode with images at the sample start frames only."""
+    keyframes = source.keyframes
+    starts = sorted({s.frame for s in episode_samples(keyframes, source.num_frames, stride)})
+    frames = {
+        "gripper_pose": [s.gripper_pose for s in source.states], "gripper_open": [s.gripper_open for s in source.states],
+        "gripper_joint_positions": [s.gripper_joint_positions for s in source.states],
+        "joint_positions": [s.joint_positions for s in source.states],
+        "joint_velocities": [s.joint_velocities for s in source.states],
+        "ignore_collisions": [s.ignore_collisions for s in source.states],
+    }
+    observations = {f: source.observation(f, cameras=DEFAULT_CAMERAS) for f in starts}
+    return write_episode(target, task="open_drawer", seed=7, instructions=source.instructions, frames=frames,
+                         keyframes=keyframes, observations=observations, variation=source.variation or 0), starts
+
+
+def test_native_episode_reads_like_its_rlbench_source(episode_dir, tmp_path):
+    source = RLBenchEpisode(episode_dir)
+    path, starts = _convert(source, tmp_path / "task" / "episodes" / "episode3")
+    native = open_episode(path)
+    assert isinstance(native, NativeEpisode) and native.num_frames == source.num_frames
+    assert native.find_keyframes() == source.keyframes and native.instructions == source.instructions
+    frame = starts[1]
+    a, b = native.observation(frame), source.observation(frame, cameras=DEFAULT_CAMERAS)
+    for name in DEFAULT_CAMERAS:
+        np.testing.assert_array_equal(a.cameras[name].rgb, b.cameras[name].rgb)
+        np.testing.assert_array_equal(a.cameras[name].depth, b.cameras[name].depth)
+        np.testing.assert_allclose(a.cameras[name].camera.extrinsics, b.cameras[name].camera.extrinsics)
+    np.testing.assert_allclose(a.gripper_pose, b.gripper_pose)
+    with pytest.raises(EpisodeFormatError, match="has no images"):
+        native.observation(1)
+    # The training cache reads it and gives the same samples as the source (at the rendered starts).
+    (n,) = cache_episodes([path], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=40, cache_dir=tmp_path / "c",
+                          progress=False)
+    (r,) = cache_episodes([episode_dir], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=40,
+                          cache_dir=tmp_path / "c", progress=False)
+    assert [s["frame"] for s in n.samples] == [s["frame"] for s in r.samples] == starts
+    for i in range(len(n)):
+        np.testing.assert_array_equal(n.cloud(i)[0], r.cloud(i)[0])
+        assert n.samples[i]["pose"] == r.samples[i]["pose"] and n.samples[i]["collision"] == r.samples[i]["collision"]
+    # A finer stride than was rendered keeps only the frames that have images.
+    (fine,) = cache_episodes([path], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=10, cache_dir=tmp_path / "c",
+                             progress=False)
+    assert [s["frame"] for s in fine.samples] == starts
+    # Both formats side by side are found.
+    assert [type(e).__name__ for e in find_episodes(tmp_path / "task")] == ["NativeEpisode"]
+
+
+def test_native_episode_errors_name_the_problem(tmp_path):
+    folder = tmp_path / "episode0"
+    folder.mkdir()
+    with pytest.raises(EpisodeFormatError, match="neither low_dim_obs.pkl"):
+        open_episode(folder)
+    (folder / "episode.json").write_text("{broken")
+    with pytest.raises(EpisodeFormatError, match="not valid JSON"):
+        NativeEpisode(folder).states
+    (folder / "episode.json").write_text(json.dumps({"format": "other"}))
+    with pytest.raises(EpisodeFormatError, match="format 'other'"):
+        NativeEpisode(folder).states
+    with pytest.raises(EpisodeFormatError, match="no rendered observation"):
+        write_episode(tmp_path / "e", task="t", seed=0, instructions=["x"], keyframes=[1], observations={},
+                      frames={k: [0] for k in ("gripper_pose", "gripper_open", "gripper_joint_positions", "joint_positions",
+                                                "joint_velocities", "ignore_collisions")})
+    assert not (tmp_path / "e").exists()
