@@ -70,10 +70,10 @@ def test_native_episode_errors_name_the_problem(tmp_path):
         open_episode(folder)
     (folder / "episode.json").write_text("{broken")
     with pytest.raises(EpisodeFormatError, match="not valid JSON"):
-        NativeEpisode(folder).states
+        _ = NativeEpisode(folder).states
     (folder / "episode.json").write_text(json.dumps({"format": "other"}))
     with pytest.raises(EpisodeFormatError, match="format 'other'"):
-        NativeEpisode(folder).states
+        _ = NativeEpisode(folder).states
     with pytest.raises(EpisodeFormatError, match="no rendered observation"):
         write_episode(tmp_path / "e", task="t", seed=0, instructions=["x"], keyframes=[1], observations={},
                       frames={k: [0] for k in ("gripper_pose", "gripper_open", "gripper_joint_positions", "joint_positions",

@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vihe.data.pointcloud import fuse_point_cloud
 from vihe.data.episodes import find_episodes
+from vihe.data.pointcloud import fuse_point_cloud
 from vihe.errors import EpisodeFormatError
 
 CACHE_VERSION = 1
