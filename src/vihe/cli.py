@@ -251,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     from vihe.cli_policy import add_policy_commands
 
     add_policy_commands(sub)
+    from vihe.cli_sim import add_sim_commands
+
+    add_sim_commands(sub)
     return parser
 
 

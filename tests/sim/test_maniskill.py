@@ -81,3 +81,42 @@ def test_expert_recording_finds_keyframes_and_renders_restored_states(pick_cube)
     obs = render_frame(env, trajectory, frame)
     np.testing.assert_allclose(obs.gripper_pose[:3], trajectory.tcp_poses[frame, :3], atol=1e-6)
     assert obs.gripper_open == trajectory.gripper_open[frame]
+
+
+@needs_sim
+def test_generate_writes_resumable_episodes_the_trainer_reads(tmp_path):
+    import json
+
+    from vihe.data.episodes import find_episodes
+    from vihe.data.samples import cache_episodes
+    from vihe.sim.generate import GenerateOptions, generate
+    from vihe.sim.maniskill import CAMERAS, WORKSPACE
+
+    options = GenerateOptions(image_size=32, frame_stride=20)
+    summary = generate(["PickCube-v1"], 1, tmp_path, seed=3, options=options, progress=False)
+    assert summary["PickCube-v1"]["episodes"] == 1
+    (episode,) = find_episodes(tmp_path / "PickCube-v1")
+    assert episode.path.name == "episode3" and episode.meta["seed"] == 3
+    keyframes = episode.find_keyframes()
+    assert keyframes[-1] == episode.num_frames - 1 and len(keyframes) >= 2
+    ignore = np.array([s.ignore_collisions for s in episode.states])
+    assert set(np.unique(ignore)) <= {0.0, 1.0}
+    stamp = episode.marker_file.stat().st_mtime_ns
+    again = generate(["PickCube-v1"], 1, tmp_path, seed=3, options=options, progress=False)  # resumes: nothing to do
+    assert again["PickCube-v1"]["seeds_tried"] == 1 and episode.marker_file.stat().st_mtime_ns == stamp
+    assert json.loads((tmp_path / "PickCube-v1" / "attempts.json").read_text())["3"]["success"]
+    (cached,) = cache_episodes([episode.path], cameras=CAMERAS, bounds=WORKSPACE, frame_stride=20, cache_dir=tmp_path / "c",
+                               progress=False)
+    assert len(cached) >= 2 and all(len(cached.cloud(i)[0]) > 100 for i in range(len(cached)))
+
+
+def test_collision_labels_follow_the_contact_moves_rule():
+    from vihe.sim.demos import Trajectory, collision_labels
+
+    n = 10
+    opened = np.array([1, 1, 1, 1, 0, 0, 0, 0, 0, 0], dtype=float)  # closes at frame 4, keyframes 3, 4, 9
+    t = Trajectory("t", 0, True, 0.0, np.zeros((n, 7)), np.zeros((n, 7)), np.zeros((n, 2)), np.zeros((n, 7)), opened)
+    labels = collision_labels(t, [2, 3, 4, 9])
+    # 0..2: a free move with the gripper open -> avoid collisions; 3: the approach that ends in the
+    # close; 4: the close; 5..9: carrying -> ignore collisions.
+    assert labels.tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]

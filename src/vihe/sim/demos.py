@@ -123,3 +123,38 @@ def render_frame(env, trajectory: Trajectory, frame: int):
     base.set_state_dict(trajectory.states[frame])
     obs = base.get_obs(unflattened=True)
     return to_observation(obs, env, trajectory.gripper_open[frame])
+
+
+def significant_keyframes(trajectory: Trajectory, keyframes: list[int], min_move: float = 1e-3) -> list[int]:
+    """Drop keyframes that neither move the TCP by ``min_move`` metres from the previous kept one
+    nor change the gripper (the arm at rest at the start, a close followed by a settle)."""
+    kept: list[int] = []
+    prev_pose, prev_open = trajectory.tcp_poses[0], trajectory.gripper_open[0]
+    for k in keyframes:
+        moved = np.linalg.norm(trajectory.tcp_poses[k, :3] - prev_pose[:3]) >= min_move
+        turned = abs(float(np.dot(trajectory.tcp_poses[k, 3:], prev_pose[3:]))) < np.cos(np.radians(0.5) / 2)
+        if moved or turned or trajectory.gripper_open[k] != prev_open or k == keyframes[-1]:
+            kept.append(k)
+            prev_pose, prev_open = trajectory.tcp_poses[k], trajectory.gripper_open[k]
+    return kept
+
+
+def collision_labels(trajectory: Trajectory, keyframes: list[int]) -> np.ndarray:
+    """Per-frame ``ignore_collisions`` (RLBench's convention, 1 = plan without collision checks).
+
+    Rule "contact moves": the move into keyframe ``k`` (frames after the previous keyframe up to
+    ``k``) ignores collisions when the gripper is closed during it (carrying or pushing: contact
+    is the point) or when the gripper changes state at ``k`` (the approach of a grasp or a
+    release ends in contact); every other move, a free move with the gripper open, avoids
+    collisions. RVT reads the label of keyframe ``k`` at frame ``k - 1``.
+    """
+    ignore = np.zeros(trajectory.num_frames)
+    start = 0
+    for k in keyframes:
+        segment = slice(start, k + 1)
+        closed = (trajectory.gripper_open[segment] < 0.5).any()
+        changes = k + 1 < trajectory.num_frames and trajectory.gripper_open[min(k + 1, trajectory.num_frames - 1)] != trajectory.gripper_open[k]
+        changes = changes or trajectory.gripper_open[k] != trajectory.gripper_open[max(start - 1, 0)]
+        ignore[segment] = 1.0 if (closed or changes) else 0.0
+        start = k + 1
+    return ignore

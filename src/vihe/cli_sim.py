@@ -1,0 +1,40 @@
+"""``vihe sim ...``: simulation commands (ManiSkill3; needs the sim extra)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from vihe.sim.generate import GenerateOptions, generate
+
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    summary = generate(tasks, args.episodes, args.out, seed=args.seed, workers=args.workers,
+                       options=GenerateOptions(image_size=args.image_size, frame_stride=args.frame_stride))
+    print("| task | episodes | seeds tried | expert success | expert s | render ms/frame | s/episode |")
+    print("|---|---|---|---|---|---|---|")
+    for task, s in summary.items():
+        print(f"| {task} | {s['episodes']} | {s['seeds_tried']} | {s['expert_success']:.2f} | {s['expert_s_mean']} | "
+              f"{s['render_ms_per_frame']} | {s['seconds_per_episode']} |")
+    if args.json:
+        from vihe.io import atomic_open
+
+        with atomic_open(args.json, "w") as handle:
+            json.dump(summary, handle, indent=2)
+    return 0
+
+
+def add_sim_commands(sub) -> None:
+    p = sub.add_parser("sim", help="simulation (ManiSkill3): generate demonstrations")
+    simsub = p.add_subparsers(dest="sim_command", required=True)
+    g = simsub.add_parser("generate", help="successful expert demonstrations as episodes the train command reads")
+    g.add_argument("--tasks", required=True, help="comma-separated ManiSkill task ids, e.g. PickCube-v1,StackCube-v1")
+    g.add_argument("--episodes", type=int, required=True, help="successful demonstrations per task")
+    g.add_argument("--out", required=True, help="dataset folder (OUT/<task>/episodes/episode<seed>)")
+    g.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    g.add_argument("--workers", type=int, default=1, help="parallel processes")
+    g.add_argument("--image-size", type=int, default=128)
+    g.add_argument("--frame-stride", type=int, default=10, help="images every n-th frame besides the keyframes")
+    g.add_argument("--json", help="also write the summary as JSON")
+    g.set_defaults(func=_cmd_generate)

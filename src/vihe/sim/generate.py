@@ -1,0 +1,140 @@
+"""``vihe sim generate``: successful expert demonstrations as native episodes, in parallel, resumable.
+
+Layout: ``OUT/<task>/episodes/episode<seed>/`` (see :mod:`vihe.data.native`), plus
+``OUT/<task>/attempts.json`` recording every seed tried and whether the expert succeeded, so a
+rerun continues where the last one stopped and never retries a failed seed.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from vihe.data.samples import episode_samples
+from vihe.io import atomic_open
+
+
+@dataclass(frozen=True)
+class GenerateOptions:
+    image_size: int = 128
+    frame_stride: int = 10
+    max_attempts_factor: int = 4  # give up on a task after episodes x this many seeds
+
+
+def _attempts_file(out: Path, task: str) -> Path:
+    return out / task / "attempts.json"
+
+
+def _load_attempts(out: Path, task: str) -> dict[str, dict]:
+    path = _attempts_file(out, task)
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions) -> dict:
+    """Run the expert for ``seed``; on success write the episode. Returns the attempt record."""
+    from vihe.data.native import write_episode
+    from vihe.sim.demos import collision_labels, record_expert, render_frame, significant_keyframes
+    from vihe.sim.maniskill import task_spec
+
+    t0 = time.perf_counter()
+    trajectory = record_expert(env, task, seed)
+    record = {"seed": seed, "success": trajectory.success, "expert_s": round(trajectory.seconds, 3),
+              "frames": trajectory.num_frames}
+    if not trajectory.success:
+        return record
+    keyframes = significant_keyframes(trajectory, trajectory.keyframes())
+    starts = sorted({s.frame for s in episode_samples(keyframes, trajectory.num_frames, options.frame_stride)})
+    t1 = time.perf_counter()
+    observations = {f: render_frame(env, trajectory, f) for f in starts}
+    render_s = time.perf_counter() - t1
+    frames = {
+        "gripper_pose": trajectory.tcp_poses, "gripper_open": trajectory.gripper_open,
+        "gripper_joint_positions": trajectory.finger_positions, "joint_positions": trajectory.joint_positions,
+        "joint_velocities": trajectory.joint_velocities, "ignore_collisions": collision_labels(trajectory, keyframes),
+    }
+    spec = task_spec(task)
+    write_episode(out / task / "episodes" / f"episode{seed}", task=task, seed=seed, instructions=list(spec.instructions),
+                  frames=frames, keyframes=keyframes, observations=observations,
+                  extra={"collision_rule": "contact moves", "stopping_delta": 0.02})
+    record.update(keyframes=keyframes, rendered=len(starts), render_ms_per_frame=round(render_s / len(starts) * 1e3, 1),
+                  total_s=round(time.perf_counter() - t0, 2))
+    return record
+
+
+def _worker(task: str, seeds: list[int], out: str, options: GenerateOptions, queue) -> None:
+    from vihe.sim.maniskill import make_env
+
+    env = make_env(task, image_size=options.image_size)
+    try:
+        for seed in seeds:
+            try:
+                queue.put(generate_one(env, task, seed, Path(out), options))
+            except Exception as exc:  # a crashing seed is recorded, never fatal to the run
+                queue.put({"seed": seed, "success": False, "error": f"{type(exc).__name__}: {exc}"})
+    finally:
+        env.close()
+        queue.put(None)
+
+
+def generate(tasks: list[str], episodes: int, out: str | Path, *, seed: int = 0, workers: int = 1,
+             options: GenerateOptions | None = None, progress: bool = True) -> dict:
+    """Write ``episodes`` successful demonstrations per task. ``-> {task: summary}``."""
+    from tqdm import tqdm
+
+    from vihe.sim.maniskill import task_spec
+
+    options = options or GenerateOptions()
+    out = Path(out)
+    summary = {}
+    for task in tasks:
+        task_spec(task)
+        attempts = _load_attempts(out, task)
+        have = sum(1 for a in attempts.values() if a.get("success") and (out / task / "episodes" / f"episode{a['seed']}").is_dir())
+        bar = tqdm(total=episodes, initial=min(have, episodes), desc=f"demos {task}", unit="demo", disable=not progress)
+        next_seed = seed
+        limit = seed + episodes * options.max_attempts_factor
+        while have < episodes and next_seed < limit:
+            batch = []
+            while len(batch) < (episodes - have) and next_seed < limit:
+                if str(next_seed) not in attempts:
+                    batch.append(next_seed)
+                next_seed += 1
+            if not batch:
+                break
+            ctx = mp.get_context("spawn")
+            queue = ctx.Queue()
+            chunks = [batch[i::workers] for i in range(workers) if batch[i::workers]]
+            procs = [ctx.Process(target=_worker, args=(task, c, str(out), options, queue)) for c in chunks]
+            for p in procs:
+                p.start()
+            finished = 0
+            while finished < len(procs):
+                record = queue.get()
+                if record is None:
+                    finished += 1
+                    continue
+                attempts[str(record["seed"])] = record
+                with atomic_open(_attempts_file(out, task), "w") as handle:
+                    json.dump(attempts, handle, indent=1)
+                if record.get("success"):
+                    have += 1
+                    bar.update(1)
+            for p in procs:
+                p.join()
+        bar.close()
+        tried = list(attempts.values())
+        summary[task] = {
+            "episodes": have, "seeds_tried": len(tried), "expert_success": sum(a.get("success", False) for a in tried) / max(1, len(tried)),
+            "expert_s_mean": _mean([a.get("expert_s") for a in tried]),
+            "render_ms_per_frame": _mean([a.get("render_ms_per_frame") for a in tried]),
+            "seconds_per_episode": _mean([a.get("total_s") for a in tried]),
+        }
+    return summary
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return round(sum(values) / len(values), 3) if values else None
