@@ -1,0 +1,188 @@
+"""Keypose execution on the simulated Panda: plan, move, correct the remaining error, then grip.
+
+* collision avoidance on: mplib RRTConnect to the keypose (time-parameterised, one waypoint per
+  control step);
+* off: a true straight line, inverse kinematics every ``step_m`` metres / ``step_deg`` degrees
+  along the segment, each solution seeded by the previous one (mplib's screw planner ended
+  1-16 mm off target on long moves);
+* afterwards, up to ``corrections`` re-aims: the command is shifted by the remaining position
+  error (the arm sags a few mm when it carries something, against 3 mm insertion clearance);
+* then the gripper opens or closes.
+
+Failures (no IK, no plan) are returned as a status, never raised, so an evaluation counts them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def _xyzw_to_wxyz(q):
+    return np.array([q[3], q[0], q[1], q[2]], dtype=np.float64)
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+    q0, q1 = q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)
+    dot = float(np.dot(q0, q1))
+    if dot < 0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + t * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(np.clip(dot, -1, 1))
+    return (np.sin((1 - t) * theta) * q0 + np.sin(t * theta) * q1) / np.sin(theta)
+
+
+def _angle(q0: np.ndarray, q1: np.ndarray) -> float:
+    return float(2 * np.arccos(np.clip(abs(np.dot(q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1))), 0, 1)))
+
+
+@dataclass
+class MoveResult:
+    status: str  # "ok", "ik_failed", "plan_failed"
+    planning_ms: float  # IK / RRT time only, not the simulated motion
+    steps: int
+    position_error_mm: float
+    rotation_error_deg: float
+
+
+class KeyposeExecutor:
+    """Drives ``env`` (pd_joint_pos control, from :func:`vihe.sim.maniskill.make_env`)."""
+
+    OPEN, CLOSED = 1.0, -1.0
+
+    def __init__(self, env, *, step_m: float = 0.005, step_deg: float = 1.0, corrections: int = 3,
+                 tolerance_m: float = 1e-3, settle_steps: int = 5, gripper_steps: int = 6) -> None:
+        import mplib
+
+        self.env, self.base = env, env.unwrapped
+        agent = self.base.agent
+        self.robot = agent.robot
+        self.planner = mplib.Planner(
+            urdf=agent.urdf_path, srdf=agent.urdf_path.replace(".urdf", ".srdf"),
+            user_link_names=[link.get_name() for link in self.robot.get_links()],
+            user_joint_names=[j.get_name() for j in self.robot.get_active_joints()],
+            move_group="panda_hand_tcp",
+        )
+        base_pose = self.robot.pose
+        self.planner.set_base_pose(np.hstack([base_pose.p[0].cpu().numpy(), base_pose.q[0].cpu().numpy()]))
+        self.step_m, self.step_rad = step_m, np.radians(step_deg)
+        self.corrections, self.tolerance = corrections, tolerance_m
+        self.settle_steps, self.gripper_steps = settle_steps, gripper_steps
+        self.gripper = self.OPEN
+        self.last_info: dict = {}
+        self.planning_s = 0.0
+
+    # -- state
+    def qpos(self) -> np.ndarray:
+        return self.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
+
+    def tcp(self) -> np.ndarray:
+        from vihe.sim.maniskill import tcp_pose
+
+        return tcp_pose(self.env)
+
+    def reset(self) -> None:
+        self.gripper = self.OPEN
+
+    def _step(self, arm_q: np.ndarray) -> None:
+        _, _, _, _, info = self.env.step(np.hstack([arm_q[:7], self.gripper]))
+        self.last_info = info
+
+    def _ik(self, pose_xyzw: np.ndarray, seed_q: np.ndarray, restarts: int = 1):
+        goal = np.concatenate([pose_xyzw[:3], _xyzw_to_wxyz(pose_xyzw[3:])])
+        goal = self.planner.transform_goal_to_wrt_base(goal)
+        status, results = self.planner.IK(goal, seed_q.copy(), n_init_qpos=restarts, threshold=1e-4)
+        if status != "Success" or not results:
+            return None
+        return min(results, key=lambda q: np.linalg.norm(q[:7] - seed_q[:7]))
+
+    # -- moves
+    def move_straight(self, target: np.ndarray) -> tuple[str, int]:
+        t0 = time.perf_counter()
+        start = self.tcp()
+        dist = np.linalg.norm(target[:3] - start[:3])
+        n = max(1, int(np.ceil(max(dist / self.step_m, _angle(start[3:], target[3:]) / self.step_rad))))
+        q = self.qpos()
+        path = []
+        for i in range(1, n + 1):
+            t = i / n
+            pose = np.concatenate([start[:3] + t * (target[:3] - start[:3]), _slerp(start[3:], target[3:], t)])
+            sol = self._ik(pose, q)
+            if sol is None:
+                sol = self._ik(pose, q, restarts=20)
+            if sol is None:
+                return "ik_failed", 0
+            q = np.asarray(sol)
+            path.append(q)
+        self.planning_s += time.perf_counter() - t0
+        for q in path:
+            self._step(q)
+        for _ in range(self.settle_steps):
+            self._step(path[-1])
+        return "ok", len(path) + self.settle_steps
+
+    def move_rrt(self, target: np.ndarray) -> tuple[str, int]:
+        t0 = time.perf_counter()
+        goal = np.concatenate([target[:3], _xyzw_to_wxyz(target[3:])])
+        result = self.planner.plan_qpos_to_pose(goal, self.qpos(), time_step=self.base.control_timestep, wrt_world=True)
+        self.planning_s += time.perf_counter() - t0
+        if result.get("status") != "Success":
+            return "plan_failed", 0
+        for q in result["position"]:
+            self._step(q)
+        for _ in range(self.settle_steps):
+            self._step(result["position"][-1])
+        return "ok", len(result["position"]) + self.settle_steps
+
+    def correct(self, target: np.ndarray) -> int:
+        """Re-aim at ``target``, shifting the command by the remaining position error."""
+        steps = 0
+        aim = target.copy()
+        for _ in range(self.corrections):
+            err = target[:3] - self.tcp()[:3]
+            if np.linalg.norm(err) < self.tolerance:
+                break
+            aim[:3] = aim[:3] + err
+            sol = self._ik(aim, self.qpos())
+            if sol is None:
+                break
+            for _ in range(self.settle_steps):
+                self._step(np.asarray(sol))
+            steps += self.settle_steps
+        return steps
+
+    def set_gripper(self, open_: bool) -> int:
+        want = self.OPEN if open_ else self.CLOSED
+        if want == self.gripper:
+            return 0
+        self.gripper = want
+        q = self.qpos()
+        for _ in range(self.gripper_steps):
+            self._step(q)
+        return self.gripper_steps
+
+    def execute(self, pose: np.ndarray, gripper_open: bool, collision_avoidance: bool) -> MoveResult:
+        """Move to ``pose`` (xyz + xyzw), correct, then set the gripper."""
+        pose = np.asarray(pose, dtype=np.float64)
+        self.planning_s = 0.0
+        status, steps = "ok", 0
+        if np.linalg.norm(pose[:3] - self.tcp()[:3]) >= 1e-3 or _angle(pose[3:], self.tcp()[3:]) > np.radians(0.5):
+            status, steps = self.move_rrt(pose) if collision_avoidance else self.move_straight(pose)
+            if status == "plan_failed":  # no collision-free plan: try the straight line
+                status, steps = self.move_straight(pose)
+            if status == "ok":
+                steps += self.correct(pose)
+        planning_ms = self.planning_s * 1e3
+        steps += self.set_gripper(gripper_open)
+        achieved = self.tcp()
+        return MoveResult(status, planning_ms, steps, float(np.linalg.norm(achieved[:3] - pose[:3]) * 1e3),
+                          float(np.degrees(_angle(achieved[3:], pose[3:]))))
+
+    def success(self) -> bool:
+        info = self.base.evaluate()
+        value = info.get("success", False)
+        return bool(value.any()) if hasattr(value, "any") else bool(value)
