@@ -2,9 +2,10 @@
 
 * collision avoidance on: mplib RRTConnect to the keypose (time-parameterised, one waypoint per
   control step);
-* off: a true straight line, inverse kinematics every ``step_m`` metres / ``step_deg`` degrees
-  along the segment, each solution seeded by the previous one (mplib's screw planner ended
-  1-16 mm off target on long moves);
+* off: a direct move: by default a true straight line, inverse kinematics every ``step_m``
+  metres / ``step_deg`` degrees along the segment, each solution seeded by the previous one
+  (mplib's screw planner ended 1-16 mm off target on long moves); ``direct_move="joint"``
+  interpolates in joint space to the IK solution instead (better for PlugCharger);
 * afterwards, up to ``corrections`` re-aims: the command is shifted by the remaining position
   error (the arm sags a few mm when it carries something, against 3 mm insertion clearance);
 * then the gripper opens or closes.
@@ -55,19 +56,20 @@ class KeyposeExecutor:
     OPEN, CLOSED = 1.0, -1.0
 
     def __init__(self, env, *, step_m: float = 0.005, step_deg: float = 1.0, corrections: int = 3,
-                 tolerance_m: float = 1e-3, settle_steps: int = 5, gripper_steps: int = 6) -> None:
+                 tolerance_m: float = 1e-3, settle_steps: int = 5, gripper_steps: int = 6,
+                 direct_move: str = "cartesian") -> None:
         import mplib
 
         self.env, self.base = env, env.unwrapped
         agent = self.base.agent
-        self.robot = agent.robot
+        robot = agent.robot
         self.planner = mplib.Planner(
             urdf=agent.urdf_path, srdf=agent.urdf_path.replace(".urdf", ".srdf"),
-            user_link_names=[link.get_name() for link in self.robot.get_links()],
-            user_joint_names=[j.get_name() for j in self.robot.get_active_joints()],
+            user_link_names=[link.get_name() for link in robot.get_links()],
+            user_joint_names=[j.get_name() for j in robot.get_active_joints()],
             move_group="panda_hand_tcp",
         )
-        base_pose = self.robot.pose
+        base_pose = robot.pose
         self.planner.set_base_pose(np.hstack([base_pose.p[0].cpu().numpy(), base_pose.q[0].cpu().numpy()]))
         self.step_m, self.step_rad = step_m, np.radians(step_deg)
         self.corrections, self.tolerance = corrections, tolerance_m
@@ -75,8 +77,16 @@ class KeyposeExecutor:
         self.gripper = self.OPEN
         self.last_info: dict = {}
         self.planning_s = 0.0
+        if direct_move not in ("cartesian", "joint"):
+            raise ValueError(f"direct_move: expected 'cartesian' or 'joint', got {direct_move!r}")
+        self.direct_move = direct_move
 
     # -- state
+    @property
+    def robot(self):
+        # Never cached: tasks that rebuild their scene on reset (PegInsertionSide) make a new robot.
+        return self.base.agent.robot
+
     def qpos(self) -> np.ndarray:
         return self.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
 
@@ -125,6 +135,25 @@ class KeyposeExecutor:
             self._step(path[-1])
         return "ok", len(path) + self.settle_steps
 
+    def move_joint(self, target: np.ndarray) -> tuple[str, int]:
+        """IK at the target, then a straight line in joint space (what the plug needs: its recorded
+        final pose is pushed off-axis by contact, and a Cartesian line jams)."""
+        t0 = time.perf_counter()
+        q0 = self.qpos()
+        sol = self._ik(target, q0)
+        if sol is None:
+            sol = self._ik(target, q0, restarts=20)
+        self.planning_s += time.perf_counter() - t0
+        if sol is None:
+            return "ik_failed", 0
+        sol = np.asarray(sol)
+        n = max(1, int(np.ceil(np.abs(sol[:7] - q0[:7]).max() / np.radians(1.0))))
+        for i in range(1, n + 1):
+            self._step(q0 + (sol - q0) * i / n)
+        for _ in range(self.settle_steps):
+            self._step(sol)
+        return "ok", n + self.settle_steps
+
     def move_rrt(self, target: np.ndarray) -> tuple[str, int]:
         t0 = time.perf_counter()
         goal = np.concatenate([target[:3], _xyzw_to_wxyz(target[3:])])
@@ -171,9 +200,10 @@ class KeyposeExecutor:
         self.planning_s = 0.0
         status, steps = "ok", 0
         if np.linalg.norm(pose[:3] - self.tcp()[:3]) >= 1e-3 or _angle(pose[3:], self.tcp()[3:]) > np.radians(0.5):
-            status, steps = self.move_rrt(pose) if collision_avoidance else self.move_straight(pose)
-            if status == "plan_failed":  # no collision-free plan: try the straight line
-                status, steps = self.move_straight(pose)
+            direct = self.move_straight if self.direct_move == "cartesian" else self.move_joint
+            status, steps = self.move_rrt(pose) if collision_avoidance else direct(pose)
+            if status == "plan_failed":  # no collision-free plan: try the direct move
+                status, steps = direct(pose)
             if status == "ok":
                 steps += self.correct(pose)
         planning_ms = self.planning_s * 1e3
