@@ -25,6 +25,21 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from vihe.sim.evaluate import evaluate, format_table
+
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    report = evaluate(args.policy, tasks, args.episodes, seed=args.seed, device=args.device)
+    print(format_table(report))
+    if args.json:
+        from vihe.io import atomic_open
+
+        with atomic_open(args.json, "w") as handle:
+            json.dump(report, handle, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def add_sim_commands(sub) -> None:
     p = sub.add_parser("sim", help="simulation (ManiSkill3): generate demonstrations")
     simsub = p.add_subparsers(dest="sim_command", required=True)
@@ -38,3 +53,11 @@ def add_sim_commands(sub) -> None:
     g.add_argument("--frame-stride", type=int, default=10, help="images every n-th frame besides the keyframes")
     g.add_argument("--json", help="also write the summary as JSON")
     g.set_defaults(func=_cmd_generate)
+    e = simsub.add_parser("eval", help="closed-loop success per task: the oracle or a trained policy")
+    e.add_argument("--policy", required=True, help="'oracle' (expert keyframes through the executor) or a run folder")
+    e.add_argument("--tasks", required=True, help="comma-separated task ids")
+    e.add_argument("--episodes", type=int, default=25)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--device", default=None)
+    e.add_argument("--json", help="also write the report as JSON")
+    e.set_defaults(func=_cmd_eval)

@@ -1,0 +1,111 @@
+"""Closed-loop evaluation: success rates per task for the oracle (expert keyframes replayed
+through the executor) or a trained policy (its predicted keyposes through the same executor)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+MAX_KEYFRAME_STEPS = 25
+DIRECT_MOVE = {"PlugCharger-v1": "joint"}  # the plug's recorded final poses are contact-shifted
+
+
+def _run_oracle_episode(env, executor, task: str, seed: int) -> dict:
+    from vihe.sim.demos import collision_labels, record_expert, significant_keyframes
+
+    trajectory = record_expert(env, task, seed)
+    record = {"seed": seed, "expert_success": trajectory.success}
+    if not trajectory.success:
+        return record
+    keyframes = significant_keyframes(trajectory, trajectory.keyframes())
+    labels = collision_labels(trajectory, keyframes)
+    base = env.unwrapped
+    mode, base._obs_mode = base._obs_mode, "state_dict"  # no rendering: the oracle needs no images
+    try:
+        env.reset(seed=seed)
+        executor.reset()
+        t0 = time.perf_counter()
+        moves = [executor.execute(trajectory.tcp_poses[k], trajectory.gripper_open[k] > 0.5, labels[max(k - 1, 0)] < 0.5)
+                 for k in keyframes]
+    finally:
+        base._obs_mode = mode
+    record.update(success=executor.success(), keyframes=len(keyframes), seconds=round(time.perf_counter() - t0, 3),
+                  failures=sum(m.status != "ok" for m in moves),
+                  planning_ms=round(float(np.mean([m.planning_ms for m in moves])), 2))
+    return record
+
+
+def _run_policy_episode(env, executor, policy, task: str, seed: int) -> dict:
+    from vihe.sim.maniskill import task_spec, to_observation
+
+    base = env.unwrapped
+    mode = base._obs_mode
+    env.reset(seed=seed)
+    executor.reset()
+    instruction = task_spec(task).instructions[0]
+    t0 = time.perf_counter()
+    failures = 0
+    success = False
+    for step in range(MAX_KEYFRAME_STEPS):
+        base._obs_mode = mode
+        obs = to_observation(base.get_obs(unflattened=True), env, executor.gripper > 0)
+        base._obs_mode = "state_dict"  # no rendering while the arm moves
+        action = policy.predict(obs, instruction, step=step).action
+        move = executor.execute(action.pose, action.gripper_open, action.collision_avoidance)
+        failures += move.status != "ok"
+        if executor.success():
+            success = True
+            break
+    base._obs_mode = mode
+    return {"seed": seed, "success": success, "keyframe_steps": step + 1, "failures": failures,
+            "seconds": round(time.perf_counter() - t0, 3)}
+
+
+def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, image_size: int = 128,
+             device: str | None = None, progress: bool = True) -> dict:
+    """``policy_name``: ``"oracle"`` or a run folder. Returns the JSON report."""
+    from tqdm import tqdm
+
+    from vihe.sim.executor import KeyposeExecutor
+    from vihe.sim.maniskill import make_env, task_spec
+
+    policy = None
+    if policy_name != "oracle":
+        from vihe.policies.vihe.policy import VIHEPolicy
+
+        policy = VIHEPolicy.from_pretrained(policy_name, device=device)
+        image_size = policy.config.rig.image_size and image_size
+    report = {"policy": policy_name, "seed": seed, "tasks": {}}
+    for task in tasks:
+        task_spec(task)
+        env = make_env(task, image_size=image_size)
+        executor = KeyposeExecutor(env, direct_move=DIRECT_MOVE.get(task, "cartesian"))
+        records = []
+        for s in tqdm(range(seed, seed + episodes), desc=f"eval {task}", unit="episode", disable=not progress):
+            try:
+                if policy is None:
+                    records.append(_run_oracle_episode(env, executor, task, s))
+                else:
+                    records.append(_run_policy_episode(env, executor, policy, task, s))
+            except Exception as exc:  # a crash is a failed episode, never the end of the run
+                records.append({"seed": s, "success": False, "error": f"{type(exc).__name__}: {exc}"})
+        env.close()
+        counted = [r for r in records if policy is not None or r.get("expert_success")]
+        entry = {"success": float(np.mean([bool(r.get("success")) for r in counted])) if counted else 0.0,
+                 "episodes": len(counted), "seeds": len(records),
+                 "failures": int(sum(r.get("failures", 0) for r in records)), "records": records}
+        if policy is None:
+            entry["expert_success"] = float(np.mean([bool(r.get("expert_success")) for r in records]))
+        report["tasks"][task] = entry
+    report["mean"] = float(np.mean([t["success"] for t in report["tasks"].values()])) if report["tasks"] else 0.0
+    return report
+
+
+def format_table(report: dict) -> str:
+    lines = ["| task | success | episodes | expert success | move failures |", "|---|---|---|---|---|"]
+    for task, t in report["tasks"].items():
+        expert = f"{t['expert_success']:.2f}" if "expert_success" in t else "-"
+        lines.append(f"| {task} | {t['success']:.2f} | {t['episodes']} | {expert} | {t['failures']} |")
+    lines.append(f"| mean | {report['mean']:.2f} | | | |")
+    return "\n".join(lines)
