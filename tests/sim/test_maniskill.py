@@ -120,3 +120,24 @@ def test_collision_labels_follow_the_contact_moves_rule():
     # 0..2: a free move with the gripper open -> avoid collisions; 3: the approach that ends in the
     # close; 4: the close; 5..9: carrying -> ignore collisions.
     assert labels.tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+
+
+@needs_sim
+def test_executor_reaches_keyposes_within_a_millimetre_and_the_oracle_succeeds(pick_cube):
+    from vihe.sim.evaluate import evaluate
+    from vihe.sim.executor import KeyposeExecutor
+
+    env, _ = pick_cube
+    env.reset(seed=0)
+    executor = KeyposeExecutor(env)
+    start = executor.tcp()
+    for collision_avoidance in (False, True):
+        target = start.copy()
+        target[:3] += np.array([0.05, -0.04, -0.03]) * (1 if collision_avoidance else -1)
+        move = executor.execute(target, gripper_open=True, collision_avoidance=collision_avoidance)
+        assert move.status == "ok" and move.position_error_mm < 1.0 and move.rotation_error_deg < 1.0
+    closed = executor.execute(executor.tcp(), gripper_open=False, collision_avoidance=False)
+    assert closed.status == "ok" and executor.qpos()[7:9].sum() < 0.02  # fingers closed on nothing
+    report = evaluate("oracle", ["PickCube-v1"], 2, seed=0, image_size=32, progress=False)
+    task = report["tasks"]["PickCube-v1"]
+    assert task["episodes"] == 2 and task["success"] == 1.0 and report["mean"] == 1.0

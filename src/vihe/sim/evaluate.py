@@ -88,7 +88,7 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
                     records.append(_run_oracle_episode(env, executor, task, s))
                 else:
                     records.append(_run_policy_episode(env, executor, policy, task, s))
-            except Exception as exc:  # a crash is a failed episode, never the end of the run
+            except Exception as exc:  # noqa: BLE001 - a crash is a failed episode, never the end of the run
                 records.append({"seed": s, "success": False, "error": f"{type(exc).__name__}: {exc}"})
         env.close()
         counted = [r for r in records if policy is not None or r.get("expert_success")]

@@ -72,7 +72,7 @@ def _worker(task: str, seeds: list[int], out: str, options: GenerateOptions, que
         for seed in seeds:
             try:
                 queue.put(generate_one(env, task, seed, Path(out), options))
-            except Exception as exc:  # a crashing seed is recorded, never fatal to the run
+            except Exception as exc:  # noqa: BLE001 - a crashing seed is recorded, never fatal to the run
                 queue.put({"seed": seed, "success": False, "error": f"{type(exc).__name__}: {exc}"})
     finally:
         env.close()
