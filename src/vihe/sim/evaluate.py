@@ -75,7 +75,6 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
         from vihe.policies.vihe.policy import VIHEPolicy
 
         policy = VIHEPolicy.from_pretrained(policy_name, device=device)
-        image_size = policy.config.rig.image_size and image_size
     report = {"policy": policy_name, "seed": seed, "tasks": {}}
     for task in tasks:
         task_spec(task)
