@@ -6,6 +6,7 @@ Needs the ``sim`` extra (and a Vulkan device or ``scripts/fetch_vulkan.sh``); sk
 from __future__ import annotations
 
 import importlib.util
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -141,3 +142,23 @@ def test_executor_reaches_keyposes_within_a_millimetre_and_the_oracle_succeeds(p
     report = evaluate("oracle", ["PickCube-v1"], 2, seed=0, image_size=32, progress=False)
     task = report["tasks"]["PickCube-v1"]
     assert task["episodes"] == 2 and task["success"] == 1.0 and report["mean"] == 1.0
+
+
+@needs_sim
+def test_lowpoly_robot_keeps_the_physics_and_swaps_visuals(tmp_path, monkeypatch):
+    import xml.etree.ElementTree as ET
+
+    from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
+
+    from vihe.sim.assets import lowpoly_panda_urdf
+
+    monkeypatch.setenv("VIHE_CACHE_DIR", str(tmp_path))
+    source = str(PandaWristCam.urdf_path).replace("_lowpoly", "")
+    source = source if source.endswith("panda_v3.urdf") else None
+    low = lowpoly_panda_urdf(source)
+    assert low.is_file() and low.with_suffix(".srdf").is_file()
+    tree = ET.parse(low).getroot()
+    meshes = [m.get("filename") for m in tree.iter("mesh")]
+    assert meshes and all(Path(m).is_absolute() and Path(m).is_file() for m in meshes)
+    assert not any(m.endswith(".glb") or "d415" in m for m in meshes)
+    assert len(list(tree.iter("joint"))) == len(list(ET.parse(Path(PandaWristCam.urdf_path)).getroot().iter("joint")))

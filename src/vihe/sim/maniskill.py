@@ -66,9 +66,20 @@ def _import_maniskill():
         raise VIHEError("simulation needs the sim extra: pip install 'vihe[sim]' (then scripts/fetch_vulkan.sh)") from exc
 
 
-def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos", **kwargs):
-    """A ManiSkill env of ``task`` with our camera rig (4 fixed cameras + the wrist camera)."""
+def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos", lowpoly_robot: bool = True, **kwargs):
+    """A ManiSkill env of ``task`` with our camera rig (4 fixed cameras + the wrist camera).
+
+    ``lowpoly_robot`` draws the arm with its collision meshes (:mod:`vihe.sim.assets`), about 10x
+    faster to render in software; it sets the ``panda_wristcam`` agent's URDF for this process.
+    """
     _import_maniskill()
+    if lowpoly_robot:
+        from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
+
+        from vihe.sim.assets import lowpoly_panda_urdf
+
+        if "_lowpoly" not in str(PandaWristCam.urdf_path):
+            PandaWristCam.urdf_path = str(lowpoly_panda_urdf(PandaWristCam.urdf_path))
     from mani_skill.sensors.camera import CameraConfig
     from mani_skill.utils import sapien_utils
     from mani_skill.utils.registration import REGISTERED_ENVS

@@ -1,0 +1,64 @@
+"""A low-poly Panda for fast software rendering, generated from the installed ManiSkill's own files.
+
+The stock visual meshes dominate render time on a CPU (the wrist camera's D415 mesh alone has
+425k triangles). The generated URDF keeps every joint, inertia and collision shape and only
+replaces each visual mesh by the link's collision mesh (the D415 by its collision box), so the
+physics is unchanged and what the cameras see is the same arm, coarser.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("VIHE_CACHE_DIR") or Path.home() / ".cache" / "vihe") / "assets"
+
+
+def lowpoly_panda_urdf(source: str | Path | None = None) -> Path:
+    """Path of the low-poly ``panda_v3`` URDF (and its SRDF beside it), generated once."""
+    if source is None:
+        from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
+
+        source = PandaWristCam.urdf_path
+    source = Path(source)
+    target = _cache_dir() / f"{source.stem}_lowpoly_{abs(hash(str(source.resolve()))) % 10**8}.urdf"
+    if target.is_file() and target.with_suffix(".srdf").is_file():
+        return target
+    root = ET.parse(source).getroot()
+    base = source.parent
+    for link in root.iter("link"):
+        collisions = link.findall("collision")
+        for visual in link.findall("visual"):
+            mesh = visual.find("geometry/mesh")
+            if mesh is None:
+                continue
+            name = mesh.get("filename", "")
+            if "/visual/" in name:
+                low = name.replace("/visual/", "/collision/").rsplit(".", 1)[0] + ".stl"
+                if (base / low).is_file():
+                    mesh.set("filename", str((base / low).resolve()))
+                    continue
+            box = next((c for c in collisions if c.find("geometry/box") is not None), None)
+            if box is not None:  # e.g. the camera housing: draw its collision box
+                link.remove(visual)
+                new = ET.SubElement(link, "visual")
+                for child in box:
+                    new.append(child)
+                continue
+            mesh.set("filename", str((base / name).resolve()))
+        for collision in collisions:
+            mesh = collision.find("geometry/mesh")
+            if mesh is not None and not os.path.isabs(mesh.get("filename", "")):
+                mesh.set("filename", str((base / mesh.get("filename")).resolve()))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, suffix=".urdf.tmp")
+    os.close(fd)
+    ET.ElementTree(root).write(tmp)
+    os.replace(tmp, target)
+    shutil.copyfile(source.with_suffix(".srdf"), target.with_suffix(".srdf"))
+    return target
