@@ -153,12 +153,11 @@ def test_lowpoly_robot_keeps_the_physics_and_swaps_visuals(tmp_path, monkeypatch
     from vihe.sim.assets import lowpoly_panda_urdf
 
     monkeypatch.setenv("VIHE_CACHE_DIR", str(tmp_path))
-    source = str(PandaWristCam.urdf_path).replace("_lowpoly", "")
-    source = source if source.endswith("panda_v3.urdf") else None
+    source = getattr(PandaWristCam, "vihe_planning_urdf", PandaWristCam.urdf_path)
     low = lowpoly_panda_urdf(source)
     assert low.is_file() and low.with_suffix(".srdf").is_file()
     tree = ET.parse(low).getroot()
     meshes = [m.get("filename") for m in tree.iter("mesh")]
-    assert meshes and all(Path(m).is_absolute() and Path(m).is_file() for m in meshes)
+    assert meshes and all((low.parent / m).is_file() for m in meshes)
     assert not any(m.endswith(".glb") or "d415" in m for m in meshes)
-    assert len(list(tree.iter("joint"))) == len(list(ET.parse(Path(PandaWristCam.urdf_path)).getroot().iter("joint")))
+    assert len(list(tree.iter("joint"))) == len(list(ET.parse(Path(source)).getroot().iter("joint")))

@@ -26,7 +26,8 @@ def lowpoly_panda_urdf(source: str | Path | None = None) -> Path:
 
         source = PandaWristCam.urdf_path
     source = Path(source)
-    target = _cache_dir() / f"{source.stem}_lowpoly_{abs(hash(str(source.resolve()))) % 10**8}.urdf"
+    folder = _cache_dir() / f"{source.stem}_lowpoly_{abs(hash(str(source.resolve()))) % 10**8}"
+    target = folder / f"{source.stem}_lowpoly.urdf"
     if target.is_file() and target.with_suffix(".srdf").is_file():
         return target
     root = ET.parse(source).getroot()
@@ -41,7 +42,7 @@ def lowpoly_panda_urdf(source: str | Path | None = None) -> Path:
             if "/visual/" in name:
                 low = name.replace("/visual/", "/collision/").rsplit(".", 1)[0] + ".stl"
                 if (base / low).is_file():
-                    mesh.set("filename", str((base / low).resolve()))
+                    mesh.set("filename", low)
                     continue
             box = next((c for c in collisions if c.find("geometry/box") is not None), None)
             if box is not None:  # e.g. the camera housing: draw its collision box
@@ -49,16 +50,17 @@ def lowpoly_panda_urdf(source: str | Path | None = None) -> Path:
                 new = ET.SubElement(link, "visual")
                 for child in box:
                     new.append(child)
-                continue
-            mesh.set("filename", str((base / name).resolve()))
-        for collision in collisions:
-            mesh = collision.find("geometry/mesh")
-            if mesh is not None and not os.path.isabs(mesh.get("filename", "")):
-                mesh.set("filename", str((base / mesh.get("filename")).resolve()))
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, suffix=".urdf.tmp")
+    folder.mkdir(parents=True, exist_ok=True)
+    # Mesh paths stay relative: SAPIEN and mplib both resolve them from the URDF's folder, where
+    # links to the package's asset folders stand in for the originals.
+    for mesh in root.iter("mesh"):
+        top = mesh.get("filename", "").split("/")[0]
+        link_path = folder / top
+        if top and (base / top).is_dir() and not link_path.exists():
+            link_path.symlink_to((base / top).resolve(), target_is_directory=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".urdf.tmp")
     os.close(fd)
     ET.ElementTree(root).write(tmp)
-    os.replace(tmp, target)
     shutil.copyfile(source.with_suffix(".srdf"), target.with_suffix(".srdf"))
+    os.replace(tmp, target)
     return target

@@ -63,8 +63,9 @@ class KeyposeExecutor:
         self.env, self.base = env, env.unwrapped
         agent = self.base.agent
         robot = agent.robot
+        urdf = str(getattr(agent, "vihe_planning_urdf", agent.urdf_path))  # the stock file, not the low-poly one
         self.planner = mplib.Planner(
-            urdf=agent.urdf_path, srdf=agent.urdf_path.replace(".urdf", ".srdf"),
+            urdf=urdf, srdf=urdf.replace(".urdf", ".srdf"),
             user_link_names=[link.get_name() for link in robot.get_links()],
             user_joint_names=[j.get_name() for j in robot.get_active_joints()],
             move_group="panda_hand_tcp",

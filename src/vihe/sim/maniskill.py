@@ -79,6 +79,8 @@ def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos
         from vihe.sim.assets import lowpoly_panda_urdf
 
         if "_lowpoly" not in str(PandaWristCam.urdf_path):
+            # The planner keeps the original file (mplib resolves meshes relative to the URDF).
+            PandaWristCam.vihe_planning_urdf = str(PandaWristCam.urdf_path)
             PandaWristCam.urdf_path = str(lowpoly_panda_urdf(PandaWristCam.urdf_path))
     from mani_skill.sensors.camera import CameraConfig
     from mani_skill.utils import sapien_utils
