@@ -29,7 +29,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from vihe.sim.evaluate import evaluate, format_table
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    report = evaluate(args.policy, tasks, args.episodes, seed=args.seed, device=args.device)
+    report = evaluate(args.policy, tasks, args.episodes, seed=args.seed, device=args.device, video_dir=args.video)
     print(format_table(report))
     if args.json:
         from vihe.io import atomic_open
@@ -60,4 +60,5 @@ def add_sim_commands(sub) -> None:
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--device", default=None)
     e.add_argument("--json", help="also write the report as JSON")
+    e.add_argument("--video", help="write one video per episode into this folder")
     e.set_defaults(func=_cmd_eval)

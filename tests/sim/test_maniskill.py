@@ -161,3 +161,12 @@ def test_lowpoly_robot_keeps_the_physics_and_swaps_visuals(tmp_path, monkeypatch
     assert meshes and all((low.parent / m).is_file() for m in meshes)
     assert not any(m.endswith(".glb") or "d415" in m for m in meshes)
     assert len(list(tree.iter("joint"))) == len(list(ET.parse(Path(source)).getroot().iter("joint")))
+
+
+@needs_sim
+def test_eval_writes_a_video_per_episode(tmp_path):
+    from vihe.sim.evaluate import evaluate
+
+    report = evaluate("oracle", ["PushCube-v1"], 1, seed=0, image_size=32, progress=False, video_dir=str(tmp_path))
+    (record,) = report["tasks"]["PushCube-v1"]["records"]
+    assert record["video"] and Path(record["video"]).stat().st_size > 1000

@@ -62,9 +62,46 @@ def _run_policy_episode(env, executor, policy, task: str, seed: int) -> dict:
             "seconds": round(time.perf_counter() - t0, 3)}
 
 
+class VideoRecorder:
+    """Frames of the env's render camera every ``every`` control steps, saved as mp4 (imageio,
+    which ManiSkill brings) or, without it, as an animated GIF."""
+
+    def __init__(self, env, every: int = 2) -> None:
+        self.env, self.every, self.frames, self.count = env, every, [], 0
+
+    def __call__(self) -> None:
+        self.count += 1
+        if self.count % self.every == 0:
+            image = self.env.render()
+            image = image[0] if getattr(image, "ndim", 3) == 4 else image
+            self.frames.append(np.asarray(image.cpu() if hasattr(image, "cpu") else image, dtype=np.uint8))
+
+    def save(self, path) -> str:
+        from pathlib import Path
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.frames:
+            return ""
+        try:
+            import imageio.v2 as imageio
+
+            out = path.with_suffix(".mp4")
+            imageio.mimwrite(out, self.frames, fps=20)
+        except Exception:  # noqa: BLE001 - no ffmpeg backend: fall back to a GIF
+            from PIL import Image
+
+            out = path.with_suffix(".gif")
+            images = [Image.fromarray(f) for f in self.frames]
+            images[0].save(out, save_all=True, append_images=images[1:], duration=50, loop=0)
+        self.frames, self.count = [], 0
+        return str(out)
+
+
 def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, image_size: int = 128,
-             device: str | None = None, progress: bool = True) -> dict:
-    """``policy_name``: ``"oracle"`` or a run folder. Returns the JSON report."""
+             device: str | None = None, progress: bool = True, video_dir: str | None = None) -> dict:
+    """``policy_name``: ``"oracle"`` or a run folder. Returns the JSON report; with
+    ``video_dir``, one video per episode in ``video_dir/<task>/seed<S>.mp4``."""
     from tqdm import tqdm
 
     from vihe.sim.executor import KeyposeExecutor
@@ -78,8 +115,11 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
     report = {"policy": policy_name, "seed": seed, "tasks": {}}
     for task in tasks:
         task_spec(task)
-        env = make_env(task, image_size=image_size)
+        extra = {"render_mode": "rgb_array", "human_render_camera_configs": {"width": 256, "height": 256}} if video_dir else {}
+        env = make_env(task, image_size=image_size, **extra)
         executor = KeyposeExecutor(env, direct_move=DIRECT_MOVE.get(task, "cartesian"))
+        recorder = VideoRecorder(env) if video_dir else None
+        executor.on_step = recorder  # frames only while the executor moves the arm
         records = []
         for s in tqdm(range(seed, seed + episodes), desc=f"eval {task}", unit="episode", disable=not progress):
             try:
@@ -89,6 +129,8 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
                     records.append(_run_policy_episode(env, executor, policy, task, s))
             except Exception as exc:  # noqa: BLE001 - a crash is a failed episode, never the end of the run
                 records.append({"seed": s, "success": False, "error": f"{type(exc).__name__}: {exc}"})
+            if recorder is not None:
+                records[-1]["video"] = recorder.save(f"{video_dir}/{task}/seed{s}")
         env.close()
         counted = [r for r in records if policy is not None or r.get("expert_success")]
         entry = {"success": float(np.mean([bool(r.get("success")) for r in counted])) if counted else 0.0,

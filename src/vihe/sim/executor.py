@@ -78,6 +78,7 @@ class KeyposeExecutor:
         self.gripper = self.OPEN
         self.last_info: dict = {}
         self.planning_s = 0.0
+        self.on_step = None  # called after every control step (video recording)
         if direct_move not in ("cartesian", "joint"):
             raise ValueError(f"direct_move: expected 'cartesian' or 'joint', got {direct_move!r}")
         self.direct_move = direct_move
@@ -102,6 +103,8 @@ class KeyposeExecutor:
     def _step(self, arm_q: np.ndarray) -> None:
         _, _, _, _, info = self.env.step(np.hstack([arm_q[:7], self.gripper]))
         self.last_info = info
+        if self.on_step is not None:
+            self.on_step()
 
     def _ik(self, pose_xyzw: np.ndarray, seed_q: np.ndarray, restarts: int = 1):
         goal = np.concatenate([pose_xyzw[:3], _xyzw_to_wxyz(pose_xyzw[3:])])
