@@ -73,15 +73,16 @@ def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos
     faster to render in software; it sets the ``panda_wristcam`` agent's URDF for this process.
     """
     _import_maniskill()
-    if lowpoly_robot:
-        from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
+    from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 
+    if not hasattr(PandaWristCam, "vihe_planning_urdf"):
+        PandaWristCam.vihe_planning_urdf = str(PandaWristCam.urdf_path)  # the stock file (planning)
+    if lowpoly_robot:
         from vihe.sim.assets import lowpoly_panda_urdf
 
-        if "_lowpoly" not in str(PandaWristCam.urdf_path):
-            # The planner keeps the original file (mplib resolves meshes relative to the URDF).
-            PandaWristCam.vihe_planning_urdf = str(PandaWristCam.urdf_path)
-            PandaWristCam.urdf_path = str(lowpoly_panda_urdf(PandaWristCam.urdf_path))
+        PandaWristCam.urdf_path = str(lowpoly_panda_urdf(PandaWristCam.vihe_planning_urdf))
+    else:
+        PandaWristCam.urdf_path = PandaWristCam.vihe_planning_urdf
     from mani_skill.sensors.camera import CameraConfig
     from mani_skill.utils import sapien_utils
     from mani_skill.utils.registration import REGISTERED_ENVS
