@@ -170,3 +170,15 @@ def test_eval_writes_a_video_per_episode(tmp_path):
     report = evaluate("oracle", ["PushCube-v1"], 1, seed=0, image_size=32, progress=False, video_dir=str(tmp_path))
     (record,) = report["tasks"]["PushCube-v1"]["records"]
     assert record["video"] and Path(record["video"]).stat().st_size > 1000
+
+
+def test_sim_commands_fail_clearly(tmp_path, capsys):
+    from vihe.cli import main
+
+    assert main(["sim", "generate", "--tasks", "PickCub-v1", "--episodes", "1", "--out", str(tmp_path)]) == 2
+    assert "unknown task 'PickCub-v1'" in capsys.readouterr().err
+    assert main(["sim", "eval", "--policy", "oracle", "--tasks", "Nope-v1", "--episodes", "1"]) == 2
+    assert "unknown task 'Nope-v1'" in capsys.readouterr().err
+    if importlib.util.find_spec("mani_skill") is None:
+        assert main(["sim", "generate", "--tasks", "PickCube-v1", "--episodes", "1", "--out", str(tmp_path)]) == 2
+        assert "pip install 'vihe[sim]'" in capsys.readouterr().err

@@ -105,7 +105,11 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
     from tqdm import tqdm
 
     from vihe.sim.executor import KeyposeExecutor
-    from vihe.sim.maniskill import make_env, task_spec
+    from vihe.sim.maniskill import _import_maniskill, make_env, task_spec
+
+    for task in tasks:
+        task_spec(task)
+    _import_maniskill()
 
     policy = None
     if policy_name != "oracle":

@@ -67,7 +67,13 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
 def _worker(task: str, seeds: list[int], out: str, options: GenerateOptions, queue) -> None:
     from vihe.sim.maniskill import make_env
 
-    env = make_env(task, image_size=options.image_size)
+    try:
+        env = make_env(task, image_size=options.image_size)
+    except Exception as exc:  # noqa: BLE001 - report every seed as failed instead of hanging the parent
+        for seed in seeds:
+            queue.put({"seed": seed, "success": False, "error": f"environment: {type(exc).__name__}: {exc}"})
+        queue.put(None)
+        return
     try:
         for seed in seeds:
             try:
@@ -84,8 +90,11 @@ def generate(tasks: list[str], episodes: int, out: str | Path, *, seed: int = 0,
     """Write ``episodes`` successful demonstrations per task. ``-> {task: summary}``."""
     from tqdm import tqdm
 
-    from vihe.sim.maniskill import task_spec
+    from vihe.sim.maniskill import _import_maniskill, task_spec
 
+    for task in tasks:
+        task_spec(task)  # unknown task names fail before anything runs
+    _import_maniskill()  # a missing sim extra fails here, with the install hint
     options = options or GenerateOptions()
     out = Path(out)
     summary = {}
