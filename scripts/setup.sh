@@ -4,12 +4,14 @@
 #   VIHE_TORCH        pip requirement for PyTorch (default: torch==2.13.0, the CPU wheel);
 #                     CUDA users: VIHE_TORCH="torch==2.5.1" VIHE_TORCH_INDEX=https://... bash scripts/setup.sh
 #   VIHE_TORCH_INDEX  optional --index-url for the torch wheel
-#   VIHE_EXTRAS       extras to install (default: dev)
+#   VIHE_EXTRAS       extras to install (default: dev; dev,sim with VIHE_SIM=1)
+#   VIHE_SIM=1        also install the simulation extra (ManiSkill3) and, on a machine without a
+#                     Vulkan device, the software Vulkan driver (scripts/fetch_vulkan.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${VIHE_PYTHON:-$(command -v python3.11 || command -v python3)}
 TORCH=${VIHE_TORCH:-torch==2.13.0}
-EXTRAS=${VIHE_EXTRAS:-dev}
+if [ "${VIHE_SIM:-0}" = "1" ]; then EXTRAS=${VIHE_EXTRAS:-dev,sim}; else EXTRAS=${VIHE_EXTRAS:-dev}; fi
 if [ ! -x .venv/bin/python ]; then
   echo "[setup] creating .venv with $($PY --version)"
   "$PY" -m venv .venv
@@ -31,4 +33,5 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   "$VPY" -m pip install -q -e ".[$EXTRAS]"
   echo "$want" > "$stamp"
 fi
+case ",$EXTRAS," in *,sim,*) bash scripts/fetch_vulkan.sh ;; esac
 "$VPY" -c "import torch, vihe; print(f'[setup] vihe {vihe.__version__}, torch {torch.__version__}, cuda={torch.cuda.is_available()}')"
