@@ -25,7 +25,7 @@ def scene_batch(config, batch_size: int, device, seed: int = 0) -> tuple[dict, s
     Language tokens are random tensors of the right shape: the encoder runs once per instruction
     and is not part of a step.
     """
-    from vihe.policies.vihe.policy import proprioception
+    from vihe.data.samples import proprioception
 
     g = torch.Generator().manual_seed(seed)
     if (EPISODES / "episode0").is_dir():

@@ -44,8 +44,8 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 # -------------------------------------------------------------------------------------- render
 def _cmd_render(args: argparse.Namespace) -> int:
-    from vihe.data.pointcloud import fuse_point_cloud
     from vihe.data.episodes import open_episode
+    from vihe.data.pointcloud import fuse_point_cloud
     from vihe.rendering.rigs import RigConfig, Workspace
 
     episode = open_episode(args.episode)

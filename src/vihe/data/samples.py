@@ -37,6 +37,7 @@ from vihe.data.pointcloud import fuse_point_cloud
 from vihe.errors import EpisodeFormatError
 
 CACHE_VERSION = 1
+Tensor = torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -181,6 +182,12 @@ def cache_episodes(
     return out
 
 
+def proprioception(gripper_open: Tensor, finger_joints: Tensor, step: Tensor, max_steps: int) -> Tensor:
+    """``(B,), (B, 2), (B,) -> (B, 4)``: open, finger joints, episode time ``1 .. -1`` over the decisions (RVT)."""
+    time = (1.0 - step.float() / float(max_steps - 1)) * 2.0 - 1.0
+    return torch.cat((gripper_open.float()[:, None], finger_joints.float(), time[:, None]), -1)
+
+
 def subsample_indices(n: int, max_points: int, generator: torch.Generator | None) -> np.ndarray | None:
     """Sorted random subset of ``max_points`` of ``n`` points, or None to keep all."""
     if not max_points or n <= max_points:
@@ -213,8 +220,6 @@ class SampleDataset:
         """Padded tensors of samples ``indices``. Randomness (point subset, which instruction)
         comes from ``generator``, or per sample from ``sample_seeds`` (then a sample's draw does not
         depend on which process or batch position it lands in)."""
-        from vihe.policies.vihe.policy import proprioception
-
         clouds, colors, rows = [], [], []
         fixed = generator is None and sample_seeds is None
         for n, idx in enumerate(indices):

@@ -19,7 +19,7 @@ from torch import nn
 from vihe.config import save_json
 from vihe.data.observation import Observation
 from vihe.data.pointcloud import fuse_point_cloud
-from vihe.data.samples import subsample_indices
+from vihe.data.samples import proprioception, subsample_indices
 from vihe.errors import ShapeError, VIHEError
 from vihe.geometry.cameras import OrthographicCameras
 from vihe.geometry.se3 import (
@@ -90,12 +90,6 @@ class Prediction:
     heatmaps: list[np.ndarray]  # per stage (V, H, W) softmax probabilities
     views: list[np.ndarray]  # per stage (V, 7, H, W) renders
     stages: list[StageResult] = field(repr=False, default_factory=list)
-
-
-def proprioception(gripper_open: Tensor, finger_joints: Tensor, step: Tensor, max_steps: int) -> Tensor:
-    """``(B,), (B, 2), (B,) -> (B, 4)``: open, finger joints, episode time ``1 .. -1`` over the decisions (RVT)."""
-    time = (1.0 - step.float() / float(max_steps - 1)) * 2.0 - 1.0
-    return torch.cat((gripper_open.float()[:, None], finger_joints.float(), time[:, None]), -1)
 
 
 def random_rotation(n: int, max_deg: tuple[float, float, float], generator, device) -> Tensor:
