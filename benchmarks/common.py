@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
@@ -66,12 +65,25 @@ def markdown_table(rows: list[dict], columns: list[str]) -> str:
 
 
 def write_json(path: str | Path, result: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(path)
+    from vihe.io import write_json as write
+
+    write(path, result)
     print(f"wrote {path}")
+
+
+def add_common_arguments(parser, configs: list[str], name: str) -> None:
+    """--configs, --threads, --devices, --json shared by the policy benchmarks."""
+    parser.add_argument("--configs", nargs="+", default=configs)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--devices", nargs="+", default=None)
+    parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / f"{name}.json"))
+
+
+def setup_devices(args) -> list[str]:
+    """Apply --threads; the devices to measure (cpu, and cuda when present, unless --devices)."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    return args.devices or (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
 
 
 def median_ms(times: list[float]) -> float:

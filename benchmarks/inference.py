@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import markdown_table, scene_batch, sync, write_json
+from benchmarks.common import add_common_arguments, markdown_table, scene_batch, setup_devices, sync, write_json
 from vihe.config import apply_overrides
 from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.policy import VIHEPolicy
@@ -57,15 +57,10 @@ def measure(name, stages, device, repeats):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--configs", nargs="+", default=["cpu-small", "paper", "rvt"])
+    add_common_arguments(parser, ["cpu-small", "paper", "rvt"], "inference")
     parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--devices", nargs="+", default=None)
-    parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "inference.json"))
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    devices = args.devices or (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    devices = setup_devices(args)
     rows = []
     for dev in devices:
         for name in args.configs:

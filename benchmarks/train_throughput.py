@@ -21,7 +21,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import markdown_table, median_ms, scene_batch, sync, write_json
+from benchmarks.common import (
+    add_common_arguments,
+    markdown_table,
+    median_ms,
+    scene_batch,
+    setup_devices,
+    sync,
+    write_json,
+)
 from benchmarks.memory import PeakTensorMemory
 from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.policy import VIHEPolicy
@@ -79,15 +87,10 @@ def measure(name, precision, device, steps, batch_size):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--configs", nargs="+", default=["cpu-small", "rvt-small", "paper", "rvt"])
+    add_common_arguments(parser, ["cpu-small", "rvt-small", "paper", "rvt"], "train_throughput")
     parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--devices", nargs="+", default=None)
-    parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "train_throughput.json"))
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    devices = args.devices or (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    devices = setup_devices(args)
     rows = []
     for dev in devices:
         device = torch.device(dev)

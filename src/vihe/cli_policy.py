@@ -38,7 +38,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from vihe.evaluation.offline import evaluate_offline, format_report
-    from vihe.io import atomic_open
+    from vihe.io import write_json
     from vihe.policies.vihe.policy import VIHEPolicy
     from vihe.training.loop import load_datasets
 
@@ -48,8 +48,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     report["checkpoint"] = str(args.checkpoint)
     print(format_report(report))
     if args.json:
-        with atomic_open(args.json, "w") as handle:
-            json.dump(report, handle, indent=2)
+        write_json(args.json, report)
         print(f"wrote {args.json}")
     return 0
 
@@ -64,10 +63,9 @@ def _overlay(rgb: np.ndarray, heat: np.ndarray) -> np.ndarray:
 
 def _cmd_predict(args: argparse.Namespace) -> int:
     import torch
-    from PIL import ImageDraw
+    from PIL import Image, ImageDraw
 
     from vihe.data.episodes import open_episode
-    from vihe.data.samples import episode_samples
     from vihe.io import atomic_open
     from vihe.policies.vihe.policy import VIHEPolicy
     from vihe.rendering.contact_sheet import contact_sheet
@@ -82,10 +80,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     step = sum(1 for k in keyframes if k <= args.frame)
     instruction = args.instruction or episode.instructions[0]
     prediction = policy.predict(observation, instruction, step=step)
-    target = None
-    later = [s for s in episode_samples(keyframes, episode.num_frames, 0) if s.frame <= args.frame]
-    if later and any(k > args.frame for k in keyframes):
-        target = episode.states[next(k for k in keyframes if k > args.frame)].gripper_pose
+    next_keyframe = next((k for k in keyframes if k > args.frame), None)
+    target = None if next_keyframe is None else episode.states[next_keyframe].gripper_pose
     rows, names = [], []
     for result, heat, views in zip(prediction.stages, prediction.heatmaps, prediction.views):
         pose = torch.as_tensor(prediction.stage_poses[result.stage], dtype=torch.float32, device=policy.device)[None, None, :3]
@@ -96,8 +92,6 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         row = []
         for v in range(views.shape[0]):
             rgb = (np.clip(views[v, 0:3].transpose(1, 2, 0), 0, 1) * 255).astype(np.uint8)
-            from PIL import Image
-
             tile = Image.fromarray(_overlay(rgb, heat[v])).resize((220, 220), Image.NEAREST)
             draw = ImageDraw.Draw(tile)
             scale = 220 / views.shape[-1]

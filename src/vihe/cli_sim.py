@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
@@ -18,10 +17,9 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         print(f"| {task} | {s['episodes']} | {s['seeds_tried']} | {s['expert_success']:.2f} | {s['expert_s_mean']} | "
               f"{s['render_ms_per_frame']} | {s['seconds_per_episode']} |")
     if args.json:
-        from vihe.io import atomic_open
+        from vihe.io import write_json
 
-        with atomic_open(args.json, "w") as handle:
-            json.dump(summary, handle, indent=2)
+        write_json(args.json, summary)
     return 0
 
 
@@ -32,10 +30,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     report = evaluate(args.policy, tasks, args.episodes, seed=args.seed, device=args.device, video_dir=args.video)
     print(format_table(report))
     if args.json:
-        from vihe.io import atomic_open
+        from vihe.io import write_json
 
-        with atomic_open(args.json, "w") as handle:
-            json.dump(report, handle, indent=2)
+        write_json(args.json, report)
         print(f"wrote {args.json}")
     return 0
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from vihe.errors import ConfigError
-from vihe.io import atomic_open
+from vihe.io import write_json
 
 C = TypeVar("C")
 
@@ -159,9 +159,7 @@ def apply_overrides(config: C, overrides: list[str]) -> C:
 
 def save_json(config, path: str | Path) -> None:
     """Write the config as JSON atomically."""
-    with atomic_open(path, "w") as handle:
-        json.dump(to_dict(config), handle, indent=2, sort_keys=False)
-        handle.write("\n")
+    write_json(path, to_dict(config))
 
 
 def load_json(cls: type[C], path: str | Path) -> C:

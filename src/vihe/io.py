@@ -26,3 +26,12 @@ def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def write_json(path: str | Path, data, indent: int = 2) -> None:
+    """Write ``data`` as JSON atomically."""
+    import json
+
+    with atomic_open(path, "w") as handle:
+        json.dump(data, handle, indent=indent)
+        handle.write("\n")

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from vihe.data.samples import episode_samples
-from vihe.io import atomic_open
+from vihe.io import write_json
 
 
 @dataclass(frozen=True)
@@ -126,8 +126,7 @@ def generate(tasks: list[str], episodes: int, out: str | Path, *, seed: int = 0,
                     finished += 1
                     continue
                 attempts[str(record["seed"])] = record
-                with atomic_open(_attempts_file(out, task), "w") as handle:
-                    json.dump(attempts, handle, indent=1)
+                write_json(_attempts_file(out, task), attempts, indent=1)
                 if record.get("success"):
                     have += 1
                     bar.update(1)

@@ -26,7 +26,7 @@ from vihe.data.augment import scene_se3_augmentation
 from vihe.data.samples import SampleDataset, cache_episodes
 from vihe.errors import ConfigError, VIHEError
 from vihe.evaluation.offline import evaluate_offline
-from vihe.io import atomic_open
+from vihe.io import write_json
 from vihe.policies.vihe.configuration import VIHEConfig
 from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.training.checkpoint import load_training_state, resolve_checkpoint, save_checkpoint
@@ -229,8 +229,7 @@ def train(
     )
     if writer is not None:
         writer.close()
-        with atomic_open(out / "train_summary.json", "w") as handle:
-            json.dump(summary.__dict__, handle, indent=2)
+        write_json(out / "train_summary.json", summary.__dict__)
     if info.world > 1:
         dist.barrier()
     return summary
