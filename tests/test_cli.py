@@ -99,7 +99,7 @@ def test_quickstart_renders_trains_evaluates_and_predicts(rlbench_data, tmp_path
 
     real = configuration.load_config
     monkeypatch.setattr(configuration, "load_config", lambda name, overrides=None: real(name, TINY + list(overrides or [])))
-    assert main(["quickstart", "--image-size", "32", "--train-steps", "2", "--out", str(tmp_path / "qs")]) == 0
+    assert main(["quickstart", "--mode", "rlbench", "--image-size", "32", "--train-steps", "2", "--out", str(tmp_path / "qs")]) == 0
     out = capsys.readouterr().out
     assert (tmp_path / "qs" / "stage2.png").is_file()
     (run,) = (tmp_path / "qs").glob("run-*")

@@ -143,6 +143,38 @@ def _default_episode() -> Path | None:
 
 
 def _cmd_quickstart(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    if args.device is None:
+        import torch
+
+        args.device = "cuda" if torch.cuda.is_available() else "cpu"
+    mode = args.mode
+    if mode == "auto":
+        mode = "sim" if importlib.util.find_spec("mani_skill") is not None else "rlbench"
+        if mode == "rlbench":
+            print("the sim extra (ManiSkill3) is not installed, so this runs the offline RLBench quickstart; "
+                  "`bash scripts/setup.sh` installs it (VIHE_SIM=0 skips it)")
+    return _quickstart_sim(args) if mode == "sim" else _quickstart_rlbench(args)
+
+
+def _quickstart_sim(args: argparse.Namespace) -> int:
+    from vihe.sim.quickstart import run_pipeline
+
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    result = run_pipeline(args.out, tasks=tasks, demos_per_task=args.demos, train_minutes=args.train_minutes,
+                          eval_episodes=args.eval_episodes, workers=args.workers, videos=not args.no_video,
+                          device=args.device, max_steps=args.max_steps)
+    print(f"done: run folder {result.run} (checkpoints, TensorBoard events in {result.run / 'tensorboard'})")
+    print(f"      success table {result.report_path}")
+    print(f"      stage pictures {result.stages_png}")
+    if result.videos is not None:
+        print(f"      videos {result.videos}/<task>/seed<S>.mp4")
+    print(f"      demonstrations {result.demos}")
+    return 0
+
+
+def _quickstart_rlbench(args: argparse.Namespace) -> int:
     from vihe.data.pointcloud import DEFAULT_CAMERAS, fuse_point_cloud
     from vihe.data.rlbench import RLBenchEpisode
     from vihe.data.synthetic import tabletop_scene
@@ -193,10 +225,10 @@ def _quickstart_training(episode_path: Path, out: Path, args: argparse.Namespace
     policy = VIHEPolicy.from_pretrained(run, device=args.device)
     report = evaluate_offline(policy, load_datasets(config, val_eps, None, keyframes_only=True, progress=False), progress=False)
     print(format_report(report))
-    from vihe.cli_policy import _cmd_predict
+    from vihe.data.episodes import open_episode
+    from vihe.evaluation.prediction_sheet import prediction_sheet
 
-    _cmd_predict(argparse.Namespace(checkpoint=str(run), episode=str(val_eps[0]), frame=0, instruction=None,
-                                    out=str(run / "stages.png"), set=[], device=args.device))
+    prediction_sheet(policy, open_episode(val_eps[0]), frame=0).save(run / "stages.png")
     print(f"done: run folder {run} (checkpoints, TensorBoard events in {run / 'tensorboard'}, stages.png)")
 
 
@@ -239,12 +271,24 @@ def build_parser() -> argparse.ArgumentParser:
     _keyframe_options(p)
     p.set_defaults(func=_cmd_render)
 
-    p = sub.add_parser("quickstart", help="render a sample episode's stages, then train and evaluate a small policy on it")
-    p.add_argument("--episode", help="an RLBench episode (default: the first under $VIHE_RLBENCH_DATA, else a synthetic scene)")
-    p.add_argument("--image-size", type=_positive_int, default=110)
-    p.add_argument("--device", default="cpu")
+    p = sub.add_parser("quickstart", help="demonstrations -> training -> closed-loop success in simulation "
+                                          "(or, with --mode rlbench, the offline pipeline on an RLBench episode)")
+    p.add_argument("--mode", choices=("auto", "sim", "rlbench"), default="auto",
+                   help="auto (default): sim when the sim extra is installed, else rlbench")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--out", default="outputs/quickstart", help="output folder (default outputs/quickstart)")
-    p.add_argument("--train-steps", type=int, default=200,
+    g = p.add_argument_group("sim mode")
+    g.add_argument("--tasks", default="PickCube-v1,PushCube-v1", help="comma-separated tasks (default PickCube-v1,PushCube-v1)")
+    g.add_argument("--demos", type=_positive_int, default=10, help="expert demonstrations per task (default 10)")
+    g.add_argument("--train-minutes", type=float, default=15.0, help="training time budget (default 15)")
+    g.add_argument("--max-steps", type=_positive_int, default=100_000, help="training steps at most (default: the time decides)")
+    g.add_argument("--eval-episodes", type=_positive_int, default=5, help="evaluation episodes per task (default 5)")
+    g.add_argument("--workers", type=_positive_int, default=2, help="demonstration worker processes (default 2)")
+    g.add_argument("--no-video", action="store_true", help="no evaluation videos")
+    g = p.add_argument_group("rlbench mode")
+    g.add_argument("--episode", help="an RLBench episode (default: the first under $VIHE_RLBENCH_DATA, else a synthetic scene)")
+    g.add_argument("--image-size", type=_positive_int, default=110)
+    g.add_argument("--train-steps", type=int, default=200,
                    help="then train cpu-small this many steps on the episode's task and evaluate it (0: render only)")
     p.set_defaults(func=_cmd_quickstart)
 

@@ -5,10 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
-
-from vihe.errors import VIHEError
-
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from vihe.policies.vihe.configuration import load_config
@@ -53,67 +49,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _overlay(rgb: np.ndarray, heat: np.ndarray) -> np.ndarray:
-    """Blend a heatmap (H, W) onto an RGB tile (H, W, 3) uint8 in red."""
-    h = heat / max(float(heat.max()), 1e-12)
-    out = rgb.astype(np.float32) * (1 - 0.6 * h[..., None])
-    out[..., 0] += 255 * 0.6 * h
-    return np.clip(out, 0, 255).astype(np.uint8)
-
-
 def _cmd_predict(args: argparse.Namespace) -> int:
-    import torch
-    from PIL import Image, ImageDraw
-
     from vihe.data.episodes import open_episode
-    from vihe.io import atomic_open
+    from vihe.evaluation.prediction_sheet import prediction_sheet
     from vihe.policies.vihe.policy import VIHEPolicy
-    from vihe.rendering.contact_sheet import contact_sheet
 
     policy = VIHEPolicy.from_pretrained(args.checkpoint, device=args.device, overrides=args.set)
-    episode = open_episode(args.episode)
-    if not 0 <= args.frame < episode.num_frames:
-        raise VIHEError(f"--frame {args.frame}: {episode.path} has frames 0..{episode.num_frames - 1}")
-    cfg = policy.config
-    observation = episode.observation(args.frame, cameras=tuple(cfg.data.cameras))
-    keyframes = episode.find_keyframes(cfg.data.stopping_delta, cfg.data.stopped_buffer)
-    step = sum(1 for k in keyframes if k <= args.frame)
-    instruction = args.instruction or episode.instructions[0]
-    prediction = policy.predict(observation, instruction, step=step)
-    next_keyframe = next((k for k in keyframes if k > args.frame), None)
-    target = None if next_keyframe is None else episode.states[next_keyframe].gripper_pose
-    rows, names = [], []
-    for result, heat, views in zip(prediction.stages, prediction.heatmaps, prediction.views):
-        pose = torch.as_tensor(prediction.stage_poses[result.stage], dtype=torch.float32, device=policy.device)[None, None, :3]
-        uv, _ = result.cameras.project(pose)
-        gt_uv = None
-        if target is not None:
-            gt_uv, _ = result.cameras.project(torch.as_tensor(target[:3], dtype=torch.float32, device=policy.device)[None, None])
-        row = []
-        for v in range(views.shape[0]):
-            rgb = (np.clip(views[v, 0:3].transpose(1, 2, 0), 0, 1) * 255).astype(np.uint8)
-            tile = Image.fromarray(_overlay(rgb, heat[v])).resize((220, 220), Image.NEAREST)
-            draw = ImageDraw.Draw(tile)
-            scale = 220 / views.shape[-1]
-            px, py = (uv[0, v, 0].cpu().numpy() + 0.5) * scale
-            draw.ellipse((px - 6, py - 6, px + 6, py + 6), outline=(0, 255, 0), width=2)
-            if gt_uv is not None:
-                gx, gy = (gt_uv[0, v, 0].cpu().numpy() + 0.5) * scale
-                draw.line((gx - 6, gy, gx + 6, gy), fill=(0, 120, 255), width=2)
-                draw.line((gx, gy - 6, gx, gy + 6), fill=(0, 120, 255), width=2)
-            row.append(np.asarray(tile))
-        rows.append(row)
-        names.append(f"stage {result.stage}")
-    a = prediction.action
-    title = (f"{instruction!r} frame {args.frame}: xyz {np.round(a.position, 3).tolist()} open={a.gripper_open} "
-             f"collision_avoidance={a.collision_avoidance} (green: prediction, blue cross: recorded keyframe)")
-    sheet = contact_sheet(rows, list(prediction.stages[0].cameras.names), names, title)
-    with atomic_open(args.out) as handle:
-        sheet.save(handle, format="PNG")
-    print(json.dumps({"pose": a.pose.tolist(), "gripper_open": a.gripper_open,
-                      "collision_avoidance": a.collision_avoidance,
-                      "stage_poses": [p.tolist() for p in prediction.stage_poses],
-                      "target_pose": None if target is None else np.asarray(target).tolist()}, indent=2))
+    sheet = prediction_sheet(policy, open_episode(args.episode), args.frame, args.instruction)
+    sheet.save(args.out)
+    print(json.dumps(sheet.summary(), indent=2))
     print(f"wrote {args.out}")
     return 0
 

@@ -8,7 +8,6 @@ import time
 import numpy as np
 
 MAX_KEYFRAME_STEPS = 25
-DIRECT_MOVE = {"PlugCharger-v1": "joint"}  # the plug's recorded final poses are contact-shifted
 
 
 def _run_oracle_episode(env, executor, task: str, seed: int) -> dict:
@@ -121,7 +120,8 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
         task_spec(task)
         extra = {"render_mode": "rgb_array", "human_render_camera_configs": {"width": 256, "height": 256}} if video_dir else {}
         env = make_env(task, image_size=image_size, **extra)
-        executor = KeyposeExecutor(env, direct_move=DIRECT_MOVE.get(task, "cartesian"))
+        spec = task_spec(task)
+        executor = KeyposeExecutor(env, direct_move=spec.direct_move, speed=spec.joint_speed)
         recorder = VideoRecorder(env) if video_dir else None
         executor.on_step = recorder  # frames only while the executor moves the arm
         records = []

@@ -1,11 +1,13 @@
 """Keypose execution on the simulated Panda: plan, move, correct the remaining error, then grip.
 
-* collision avoidance on: mplib RRTConnect to the keypose (time-parameterised, one waypoint per
-  control step);
+* collision avoidance on: mplib RRTConnect to the keypose;
 * off: a direct move: by default a true straight line, inverse kinematics every ``step_m``
   metres / ``step_deg`` degrees along the segment, each solution seeded by the previous one
   (mplib's screw planner ended 1-16 mm off target on long moves); ``direct_move="joint"``
   interpolates in joint space to the IK solution instead (better for PlugCharger);
+* every path is time-parameterised by mplib's TOPP (TOPP-RA) under joint velocity and
+  acceleration limits of ``speed`` rad/s and rad/s^2, one waypoint per control step: abrupt
+  starts and stops make a held object slip in the fingers (PlugCharger's pins then jam);
 * afterwards, up to ``corrections`` re-aims: the command is shifted by the remaining position
   error (the arm sags a few mm when it carries something, against 3 mm insertion clearance);
 * then the gripper opens or closes.
@@ -57,7 +59,7 @@ class KeyposeExecutor:
 
     def __init__(self, env, *, step_m: float = 0.005, step_deg: float = 1.0, corrections: int = 3,
                  tolerance_m: float = 1e-3, settle_steps: int = 5, gripper_steps: int = 6,
-                 direct_move: str = "cartesian") -> None:
+                 direct_move: str = "cartesian", speed: float = 0.9) -> None:
         import mplib
 
         self.env, self.base = env, env.unwrapped
@@ -72,6 +74,10 @@ class KeyposeExecutor:
         )
         base_pose = robot.pose
         self.planner.set_base_pose(np.hstack([base_pose.p[0].cpu().numpy(), base_pose.q[0].cpu().numpy()]))
+        if not speed > 0:
+            raise ValueError(f"speed: expected a positive joint speed limit in rad/s, got {speed}")
+        self.planner.joint_vel_limits = np.full(7, float(speed))
+        self.planner.joint_acc_limits = np.full(7, float(speed))
         self.step_m, self.step_rad = step_m, np.radians(step_deg)
         self.corrections, self.tolerance = corrections, tolerance_m
         self.settle_steps, self.gripper_steps = settle_steps, gripper_steps
@@ -132,12 +138,9 @@ class KeyposeExecutor:
                 return "ik_failed", 0
             q = np.asarray(sol)
             path.append(q)
+        timed = self._time_parameterise(np.vstack([self.qpos()[None, :7]] + [p[None, :7] for p in path]))
         self.planning_s += time.perf_counter() - t0
-        for q in path:
-            self._step(q)
-        for _ in range(self.settle_steps):
-            self._step(path[-1])
-        return "ok", len(path) + self.settle_steps
+        return "ok", self._follow(timed)
 
     def move_joint(self, target: np.ndarray) -> tuple[str, int]:
         """IK at the target, then a straight line in joint space (what the plug needs: its recorded
@@ -147,16 +150,14 @@ class KeyposeExecutor:
         sol = self._ik(target, q0)
         if sol is None:
             sol = self._ik(target, q0, restarts=20)
-        self.planning_s += time.perf_counter() - t0
         if sol is None:
+            self.planning_s += time.perf_counter() - t0
             return "ik_failed", 0
-        sol = np.asarray(sol)
-        n = max(1, int(np.ceil(np.abs(sol[:7] - q0[:7]).max() / np.radians(1.0))))
-        for i in range(1, n + 1):
-            self._step(q0 + (sol - q0) * i / n)
-        for _ in range(self.settle_steps):
-            self._step(sol)
-        return "ok", n + self.settle_steps
+        sol = np.asarray(sol)[:7]
+        n = max(1, int(np.ceil(np.abs(sol - q0[:7]).max() / np.radians(1.0))))
+        timed = self._time_parameterise(q0[:7] + (sol - q0[:7]) * np.linspace(0, 1, n + 1)[:, None])
+        self.planning_s += time.perf_counter() - t0
+        return "ok", self._follow(timed)
 
     def move_rrt(self, target: np.ndarray) -> tuple[str, int]:
         t0 = time.perf_counter()
@@ -165,11 +166,27 @@ class KeyposeExecutor:
         self.planning_s += time.perf_counter() - t0
         if result.get("status") != "Success":
             return "plan_failed", 0
-        for q in result["position"]:
+        return "ok", self._follow(result["position"])
+
+    def _time_parameterise(self, path: np.ndarray) -> np.ndarray:
+        """(N, 7) joint waypoints -> (M, 7) joint targets, one per control step, under the
+        velocity/acceleration limits (TOPP-RA through mplib)."""
+        keep = np.concatenate([[True], np.abs(np.diff(path, axis=0)).max(axis=1) > 1e-6])
+        path = path[keep]
+        if len(path) < 2:
+            return path
+        try:
+            _, positions, *_ = self.planner.TOPP(path, step=self.base.control_timestep)
+        except RuntimeError:  # TOPP-RA found no profile: fall back to the raw waypoints
+            return path[1:]
+        return positions[1:] if len(positions) > 1 else path[1:]
+
+    def _follow(self, positions: np.ndarray) -> int:
+        for q in positions:
             self._step(q)
         for _ in range(self.settle_steps):
-            self._step(result["position"][-1])
-        return "ok", len(result["position"]) + self.settle_steps
+            self._step(positions[-1])
+        return len(positions) + self.settle_steps
 
     def correct(self, target: np.ndarray) -> int:
         """Re-aim at ``target``, shifting the command by the remaining position error."""

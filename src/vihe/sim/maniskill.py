@@ -36,16 +36,28 @@ WORKSPACE = (-0.45, -0.5, -0.05, 0.55, 0.5, 0.95)
 
 @dataclass(frozen=True)
 class TaskSpec:
+    """A task and how the keypose executor drives it there.
+
+    ``direct_move``: how a move without collision avoidance goes (``"cartesian"`` straight line,
+    or ``"joint"``: PlugCharger's recorded final pose is pushed off-axis by contact, and a
+    Cartesian line at it jams); ``joint_speed``: joint velocity/acceleration limit (rad/s, rad/s^2),
+    the one ManiSkill's expert solution of the task uses.
+    """
+
     env_id: str
     instructions: tuple[str, ...]
+    direct_move: str = "cartesian"
+    joint_speed: float = 0.9
 
 
 TASKS = {
     "PickCube-v1": TaskSpec("PickCube-v1", ("pick up the red cube and move it to the green target",)),
     "StackCube-v1": TaskSpec("StackCube-v1", ("stack the red cube on top of the green cube",)),
     "PushCube-v1": TaskSpec("PushCube-v1", ("push the cube to the target region",)),
-    "PegInsertionSide-v1": TaskSpec("PegInsertionSide-v1", ("insert the peg into the hole in the box",)),
-    "PlugCharger-v1": TaskSpec("PlugCharger-v1", ("plug the charger into the receptacle",)),
+    "PegInsertionSide-v1": TaskSpec("PegInsertionSide-v1", ("insert the peg into the hole in the box",),
+                                    joint_speed=0.75),
+    "PlugCharger-v1": TaskSpec("PlugCharger-v1", ("plug the charger into the receptacle",),
+                               direct_move="joint", joint_speed=0.5),
 }
 
 

@@ -1,0 +1,96 @@
+"""The closed-loop pipeline end to end: demonstrations -> training -> success rates in simulation.
+
+``vihe quickstart`` runs it small (2 tasks, a few demonstrations, a bounded training time);
+``benchmarks/sim_policies.py`` runs it at benchmark size for several configurations.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from vihe.sim.maniskill import CAMERAS, WORKSPACE
+
+
+def training_overrides() -> list[str]:
+    """``--set`` overrides that point a preset at the ManiSkill scenes: the tabletop workspace
+    and the 4 fixed cameras + wrist camera the demonstrations were recorded with."""
+    return [f"workspace={json.dumps(list(WORKSPACE))}", f"data.cameras={json.dumps(list(CAMERAS))}"]
+
+
+EVAL_SEED_OFFSET = 100_000
+"""Evaluation seeds start here by default: far from the demonstration seeds (0, 1, ...)."""
+
+
+@dataclass
+class PipelineResult:
+    run: Path
+    demos: Path
+    train_steps: int
+    train_minutes: float
+    report: dict
+    report_path: Path
+    videos: Path | None
+    stages_png: Path | None
+
+
+def train_on_demos(config_name: str, demos: Path, tasks: list[str], run: Path, *, steps: int, max_minutes: float | None,
+                   extra_overrides: list[str] | None = None, device: str | None = None, progress: bool = True):
+    """Train ``config_name`` (a preset or JSON file) on the demonstrations of ``tasks`` under ``demos``."""
+    from vihe.policies.vihe.configuration import load_config
+    from vihe.training.loop import train
+
+    overrides = training_overrides() + [f"training.save_every={steps}", f"training.val_every={10 * steps}"]
+    config = load_config(config_name, overrides + list(extra_overrides or []))
+    return train(config, [demos / task for task in tasks], run, steps, device=device, max_minutes=max_minutes,
+                 progress=progress)
+
+
+def run_pipeline(out: str | Path, *, tasks: list[str], demos_per_task: int, train_minutes: float, eval_episodes: int,
+                 config: str = "cpu-small", max_steps: int = 100_000, workers: int = 2, eval_seed: int = EVAL_SEED_OFFSET,
+                 videos: bool = True, device: str | None = None, log=print) -> PipelineResult:
+    """Generate (resumable), train for ``train_minutes``, evaluate ``eval_episodes`` per task."""
+    from vihe.io import write_json
+    from vihe.sim.evaluate import evaluate, format_table
+    from vihe.sim.generate import generate
+    from vihe.sim.maniskill import task_spec
+
+    for task in tasks:
+        task_spec(task)
+    out = Path(out)
+    demos = out / "demos"
+    log(f"[1/4] expert demonstrations: {demos_per_task} per task of {', '.join(tasks)} -> {demos}")
+    summary = generate(tasks, demos_per_task, demos, workers=workers)
+    for task, s in summary.items():
+        log(f"      {task}: {s['episodes']} demos from {s['seeds_tried']} seeds ({s['seconds_per_episode']} s each)")
+    run = out / time.strftime("run-%Y%m%d-%H%M%S")
+    log(f"[2/4] training {config} for up to {train_minutes:g} min -> {run}")
+    trained = train_on_demos(config, demos, tasks, run, steps=max_steps, max_minutes=train_minutes, device=device)
+    log(f"      {trained.steps} steps in {trained.seconds / 60:.1f} min ({trained.samples_per_second:.1f} samples/s)")
+    stages_png = _stage_pictures(run, demos / tasks[0], device, log)
+    video_dir = out / "videos" if videos else None
+    log(f"[4/4] closed-loop evaluation: {eval_episodes} episodes per task, seeds {eval_seed}..{eval_seed + eval_episodes - 1}")
+    report = evaluate(str(run), tasks, eval_episodes, seed=eval_seed, device=device,
+                      video_dir=str(video_dir) if video_dir else None)
+    report.update(train_steps=trained.steps, train_minutes=round(trained.seconds / 60, 2), config=config,
+                  demos_per_task=demos_per_task)
+    report_path = run / "sim_eval.json"
+    write_json(report_path, report)
+    log(format_table(report))
+    return PipelineResult(run, demos, trained.steps, trained.seconds / 60, report, report_path, video_dir, stages_png)
+
+
+def _stage_pictures(run: Path, task_demos: Path, device: str | None, log) -> Path | None:
+    """The three stages' views with heatmaps on the first demonstration's first frame."""
+    from vihe.data.episodes import find_episodes
+    from vihe.evaluation.prediction_sheet import prediction_sheet
+    from vihe.policies.vihe.policy import VIHEPolicy
+
+    log("[3/4] stage pictures")
+    episode = find_episodes(task_demos)[0]
+    policy = VIHEPolicy.from_pretrained(run, device=device)
+    out = run / "stages.png"
+    prediction_sheet(policy, episode, frame=0).save(out)
+    return out
