@@ -4,14 +4,14 @@
 #   VIHE_TORCH        pip requirement for PyTorch (default: torch==2.13.0, the CPU wheel);
 #                     CUDA users: VIHE_TORCH="torch==2.5.1" VIHE_TORCH_INDEX=https://... bash scripts/setup.sh
 #   VIHE_TORCH_INDEX  optional --index-url for the torch wheel
-#   VIHE_EXTRAS       extras to install (default: dev; dev,sim with VIHE_SIM=1)
-#   VIHE_SIM=1        also install the simulation extra (ManiSkill3) and, on a machine without a
-#                     Vulkan device, the software Vulkan driver (scripts/fetch_vulkan.sh)
+#   VIHE_EXTRAS       extras to install (default: dev,sim; dev with VIHE_SIM=0)
+#   VIHE_SIM=0        skip the simulation extra (ManiSkill3 and its dependencies, about 800 MB) and the software Vulkan
+#                     driver that machines without a Vulkan device get (scripts/fetch_vulkan.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${VIHE_PYTHON:-$(command -v python3.11 || command -v python3)}
 TORCH=${VIHE_TORCH:-torch==2.13.0}
-if [ "${VIHE_SIM:-0}" = "1" ]; then EXTRAS=${VIHE_EXTRAS:-dev,sim}; else EXTRAS=${VIHE_EXTRAS:-dev}; fi
+if [ "${VIHE_SIM:-1}" = "0" ]; then EXTRAS=${VIHE_EXTRAS:-dev}; else EXTRAS=${VIHE_EXTRAS:-dev,sim}; fi
 if [ ! -x .venv/bin/python ]; then
   echo "[setup] creating .venv with $($PY --version)"
   "$PY" -m venv .venv

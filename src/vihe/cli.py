@@ -164,7 +164,7 @@ def _quickstart_sim(args: argparse.Namespace) -> int:
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     result = run_pipeline(args.out, tasks=tasks, demos_per_task=args.demos, train_minutes=args.train_minutes,
                           eval_episodes=args.eval_episodes, workers=args.workers, videos=not args.no_video,
-                          device=args.device, max_steps=args.max_steps)
+                          device=args.device, max_steps=args.max_steps, max_keyframe_steps=args.max_keyframe_steps)
     print(f"done: run folder {result.run} (checkpoints, TensorBoard events in {result.run / 'tensorboard'})")
     print(f"      success table {result.report_path}")
     print(f"      stage pictures {result.stages_png}")
@@ -283,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--train-minutes", type=float, default=15.0, help="training time budget (default 15)")
     g.add_argument("--max-steps", type=_positive_int, default=100_000, help="training steps at most (default: the time decides)")
     g.add_argument("--eval-episodes", type=_positive_int, default=5, help="evaluation episodes per task (default 5)")
+    g.add_argument("--max-keyframe-steps", type=_positive_int, default=25, help="keyposes per evaluation episode at most (default 25)")
     g.add_argument("--workers", type=_positive_int, default=2, help="demonstration worker processes (default 2)")
     g.add_argument("--no-video", action="store_true", help="no evaluation videos")
     g = p.add_argument_group("rlbench mode")

@@ -27,7 +27,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from vihe.sim.evaluate import evaluate, format_table
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    report = evaluate(args.policy, tasks, args.episodes, seed=args.seed, device=args.device, video_dir=args.video)
+    report = evaluate(args.policy, tasks, args.episodes, seed=args.seed, device=args.device, video_dir=args.video,
+                      max_keyframe_steps=args.max_keyframe_steps)
     print(format_table(report))
     if args.json:
         from vihe.io import write_json
@@ -58,4 +59,5 @@ def add_sim_commands(sub) -> None:
     e.add_argument("--device", default=None)
     e.add_argument("--json", help="also write the report as JSON")
     e.add_argument("--video", help="write one video per episode into this folder")
+    e.add_argument("--max-keyframe-steps", type=int, default=25, help="predicted keyposes per episode at most (default 25)")
     e.set_defaults(func=_cmd_eval)

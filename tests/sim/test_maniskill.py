@@ -145,6 +145,34 @@ def test_executor_reaches_keyposes_within_a_millimetre_and_the_oracle_succeeds(p
 
 
 @needs_sim
+def test_executor_kinematics_time_profile_and_load_offset(pick_cube):
+    from vihe.sim.executor import KeyposeExecutor
+
+    env, _ = pick_cube
+    env.reset(seed=1)
+    executor = KeyposeExecutor(env, speed=0.5)
+    assert np.abs(executor.forward_kinematics(executor.qpos()[:7]) - executor.tcp()).max() < 1e-4
+    # A time-parameterised path starts and ends at rest: its first and last steps are the smallest.
+    path = np.linspace(executor.qpos()[:7], executor.qpos()[:7] + 0.3, 20)
+    timed = executor._time_parameterise(path)
+    steps = np.abs(np.diff(np.vstack([path[:1], timed]), axis=0)).max(axis=1)
+    assert np.allclose(timed[-1], path[-1], atol=1e-6) and steps.max() <= 0.5 * env.unwrapped.control_timestep * 1.05
+    assert steps[0] < 0.5 * steps.max() and steps[-1] < 0.5 * steps.max()
+    # The load's offset is added to every aim; corrections learn it back; opening clears it.
+    executor.gripper = executor.CLOSED
+    executor.corrections, executor.offset = 0, np.array([0.0, 0.0, 0.003])
+    target = executor.tcp() + np.array([0.03, 0.0, 0.0, 0, 0, 0, 0])
+    assert executor.execute(target, gripper_open=False, collision_avoidance=False).status == "ok"
+    np.testing.assert_allclose(executor._start_q()[:7], executor.command)  # paths start at the command
+    assert 0.002 < executor.tcp()[2] - target[2] < 0.004  # aimed 3 mm above the target
+    executor.corrections = 3
+    move = executor.execute(target + np.array([0, 0.02, 0, 0, 0, 0, 0]), gripper_open=False, collision_avoidance=False)
+    assert move.status == "ok" and move.position_error_mm < 1.0 and abs(executor.offset[2]) < 0.0015
+    executor.set_gripper(True)
+    assert not executor.offset.any()
+
+
+@needs_sim
 def test_lowpoly_robot_keeps_the_physics_and_swaps_visuals(tmp_path, monkeypatch):
     import xml.etree.ElementTree as ET
 

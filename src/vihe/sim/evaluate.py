@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 
+from vihe.errors import ConfigError
+
 MAX_KEYFRAME_STEPS = 25
 
 
@@ -35,7 +37,7 @@ def _run_oracle_episode(env, executor, task: str, seed: int) -> dict:
     return record
 
 
-def _run_policy_episode(env, executor, policy, task: str, seed: int) -> dict:
+def _run_policy_episode(env, executor, policy, task: str, seed: int, max_steps: int = MAX_KEYFRAME_STEPS) -> dict:
     from vihe.sim.maniskill import task_spec, to_observation
 
     base = env.unwrapped
@@ -46,7 +48,7 @@ def _run_policy_episode(env, executor, policy, task: str, seed: int) -> dict:
     t0 = time.perf_counter()
     failures = 0
     success = False
-    for step in range(MAX_KEYFRAME_STEPS):
+    for step in range(max_steps):
         base._obs_mode = mode
         obs = to_observation(base.get_obs(unflattened=True), env, executor.gripper > 0)
         base._obs_mode = "state_dict"  # no rendering while the arm moves
@@ -98,9 +100,13 @@ class VideoRecorder:
 
 
 def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, image_size: int = 128,
-             device: str | None = None, progress: bool = True, video_dir: str | None = None) -> dict:
+             device: str | None = None, progress: bool = True, video_dir: str | None = None,
+             max_keyframe_steps: int = MAX_KEYFRAME_STEPS) -> dict:
     """``policy_name``: ``"oracle"`` or a run folder. Returns the JSON report; with
-    ``video_dir``, one video per episode in ``video_dir/<task>/seed<S>.mp4``."""
+    ``video_dir``, one video per episode in ``video_dir/<task>/seed<S>.mp4``. A policy episode
+    ends at success or after ``max_keyframe_steps`` predicted keyposes."""
+    if max_keyframe_steps < 1:
+        raise ConfigError(f"max_keyframe_steps: expected >= 1, got {max_keyframe_steps}")
     from tqdm import tqdm
 
     from vihe.sim.executor import KeyposeExecutor
@@ -115,7 +121,7 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
         from vihe.policies.vihe.policy import VIHEPolicy
 
         policy = VIHEPolicy.from_pretrained(policy_name, device=device)
-    report = {"policy": policy_name, "seed": seed, "tasks": {}}
+    report = {"policy": policy_name, "seed": seed, "max_keyframe_steps": max_keyframe_steps, "tasks": {}}
     for task in tasks:
         task_spec(task)
         extra = {"render_mode": "rgb_array", "human_render_camera_configs": {"width": 256, "height": 256}} if video_dir else {}
@@ -130,7 +136,7 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
                 if policy is None:
                     records.append(_run_oracle_episode(env, executor, task, s))
                 else:
-                    records.append(_run_policy_episode(env, executor, policy, task, s))
+                    records.append(_run_policy_episode(env, executor, policy, task, s, max_keyframe_steps))
             except Exception as exc:  # noqa: BLE001 - a crash is a failed episode, never the end of the run
                 records.append({"seed": s, "success": False, "error": f"{type(exc).__name__}: {exc}"})
             if recorder is not None:

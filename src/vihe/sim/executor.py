@@ -10,6 +10,8 @@
   starts and stops make a held object slip in the fingers (PlugCharger's pins then jam);
 * afterwards, up to ``corrections`` re-aims: the command is shifted by the remaining position
   error (the arm sags a few mm when it carries something, against 3 mm insertion clearance);
+  the shift is kept as the load's sag offset and added to the following moves until the gripper
+  opens, and every path starts from the last command, not from the sagging measured joints;
 * then the gripper opens or closes.
 
 Failures (no IK, no plan) are returned as a status, never raised, so an evaluation counts them.
@@ -25,6 +27,10 @@ import numpy as np
 
 def _xyzw_to_wxyz(q):
     return np.array([q[3], q[0], q[1], q[2]], dtype=np.float64)
+
+
+def _wxyz_to_xyzw(q):
+    return np.array([q[1], q[2], q[3], q[0]], dtype=np.float64)
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
@@ -59,7 +65,7 @@ class KeyposeExecutor:
 
     def __init__(self, env, *, step_m: float = 0.005, step_deg: float = 1.0, corrections: int = 3,
                  tolerance_m: float = 1e-3, settle_steps: int = 5, gripper_steps: int = 6,
-                 direct_move: str = "cartesian", speed: float = 0.9) -> None:
+                 direct_move: str = "cartesian", speed: float = 0.9, max_lag_m: float = 0.02) -> None:
         import mplib
 
         self.env, self.base = env, env.unwrapped
@@ -81,7 +87,8 @@ class KeyposeExecutor:
         self.step_m, self.step_rad = step_m, np.radians(step_deg)
         self.corrections, self.tolerance = corrections, tolerance_m
         self.settle_steps, self.gripper_steps = settle_steps, gripper_steps
-        self.gripper = self.OPEN
+        self.max_lag_m = max_lag_m
+        self.reset()
         self.last_info: dict = {}
         self.planning_s = 0.0
         self.on_step = None  # called after every control step (video recording)
@@ -98,6 +105,20 @@ class KeyposeExecutor:
     def qpos(self) -> np.ndarray:
         return self.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
 
+    def forward_kinematics(self, arm_q: np.ndarray) -> np.ndarray:
+        """(7,) arm joint positions -> the TCP pose they put the hand at (world, xyz + xyzw)."""
+        import sapien
+
+        model = self.planner.pinocchio_model
+        full = np.zeros(len(self.planner.user_joint_names))
+        full[:7] = np.asarray(arm_q, dtype=np.float64)[:7]
+        model.compute_forward_kinematics(full)
+        local = np.asarray(model.get_link_pose(self.planner.move_group_link_id)).reshape(-1)
+        base = self.robot.pose
+        world = sapien.Pose(base.p[0].cpu().numpy(), base.q[0].cpu().numpy()) * sapien.Pose(local[:3], local[3:])
+        q = _wxyz_to_xyzw(world.q)
+        return np.concatenate([world.p, q if q[3] >= 0 else -q])  # sign-normalised, as tcp_pose
+
     def tcp(self) -> np.ndarray:
         from vihe.sim.maniskill import tcp_pose
 
@@ -105,9 +126,32 @@ class KeyposeExecutor:
 
     def reset(self) -> None:
         self.gripper = self.OPEN
+        self.command = None  # the arm joint targets last sent (None: use the measured joints)
+        self.offset = np.zeros(3)  # learned sag of the current load (m): added to every aim
+
+    def _start_q(self) -> np.ndarray:
+        """Where a new path starts: the last command, unless contact left the arm far from it.
+
+        Starting from the measured joints would drop the command by the sag the corrections
+        compensated (a held peg then sinks 3-6 mm and hits the rim of its hole)."""
+        measured = self.qpos()
+        if self.command is None:
+            return measured
+        if np.linalg.norm(self.forward_kinematics(self.command)[:3] - self.tcp()[:3]) > self.max_lag_m:
+            self.command, self.offset = None, np.zeros(3)  # blocked by contact: start afresh
+            return measured
+        q = measured.copy()
+        q[:7] = self.command
+        return q
+
+    def _aim(self, pose: np.ndarray) -> np.ndarray:
+        aim = np.array(pose, dtype=np.float64)
+        aim[:3] += self.offset
+        return aim
 
     def _step(self, arm_q: np.ndarray) -> None:
-        _, _, _, _, info = self.env.step(np.hstack([arm_q[:7], self.gripper]))
+        self.command = np.asarray(arm_q, dtype=np.float64)[:7].copy()
+        _, _, _, _, info = self.env.step(np.hstack([self.command, self.gripper]))
         self.last_info = info
         if self.on_step is not None:
             self.on_step()
@@ -120,14 +164,14 @@ class KeyposeExecutor:
             return None
         return min(results, key=lambda q: np.linalg.norm(q[:7] - seed_q[:7]))
 
-    # -- moves
+    # -- moves (``target`` is already the aim: the keypose plus the sag offset)
     def move_straight(self, target: np.ndarray) -> tuple[str, int]:
         t0 = time.perf_counter()
-        start = self.tcp()
+        q = self._start_q()
+        start = self.forward_kinematics(q)
         dist = np.linalg.norm(target[:3] - start[:3])
         n = max(1, int(np.ceil(max(dist / self.step_m, _angle(start[3:], target[3:]) / self.step_rad))))
-        q = self.qpos()
-        path = []
+        path = [q[:7]]
         for i in range(1, n + 1):
             t = i / n
             pose = np.concatenate([start[:3] + t * (target[:3] - start[:3]), _slerp(start[3:], target[3:], t)])
@@ -135,10 +179,11 @@ class KeyposeExecutor:
             if sol is None:
                 sol = self._ik(pose, q, restarts=20)
             if sol is None:
+                self.planning_s += time.perf_counter() - t0
                 return "ik_failed", 0
             q = np.asarray(sol)
-            path.append(q)
-        timed = self._time_parameterise(np.vstack([self.qpos()[None, :7]] + [p[None, :7] for p in path]))
+            path.append(q[:7])
+        timed = self._time_parameterise(np.vstack(path))
         self.planning_s += time.perf_counter() - t0
         return "ok", self._follow(timed)
 
@@ -146,7 +191,7 @@ class KeyposeExecutor:
         """IK at the target, then a straight line in joint space (what the plug needs: its recorded
         final pose is pushed off-axis by contact, and a Cartesian line jams)."""
         t0 = time.perf_counter()
-        q0 = self.qpos()
+        q0 = self._start_q()
         sol = self._ik(target, q0)
         if sol is None:
             sol = self._ik(target, q0, restarts=20)
@@ -162,7 +207,7 @@ class KeyposeExecutor:
     def move_rrt(self, target: np.ndarray) -> tuple[str, int]:
         t0 = time.perf_counter()
         goal = np.concatenate([target[:3], _xyzw_to_wxyz(target[3:])])
-        result = self.planner.plan_qpos_to_pose(goal, self.qpos(), time_step=self.base.control_timestep, wrt_world=True)
+        result = self.planner.plan_qpos_to_pose(goal, self._start_q(), time_step=self.base.control_timestep, wrt_world=True)
         self.planning_s += time.perf_counter() - t0
         if result.get("status") != "Success":
             return "plan_failed", 0
@@ -189,15 +234,15 @@ class KeyposeExecutor:
         return len(positions) + self.settle_steps
 
     def correct(self, target: np.ndarray) -> int:
-        """Re-aim at ``target``, shifting the command by the remaining position error."""
+        """Re-aim at ``target``, shifting the command by the remaining position error; the total
+        shift is kept as the sag offset of the load for the moves that follow."""
         steps = 0
-        aim = target.copy()
         for _ in range(self.corrections):
             err = target[:3] - self.tcp()[:3]
-            if np.linalg.norm(err) < self.tolerance:
+            if np.linalg.norm(err) < self.tolerance or np.linalg.norm(self.offset + err) > self.max_lag_m:
                 break
-            aim[:3] = aim[:3] + err
-            sol = self._ik(aim, self.qpos())
+            self.offset = self.offset + err
+            sol = self._ik(self._aim(target), self._start_q())
             if sol is None:
                 break
             for _ in range(self.settle_steps):
@@ -210,9 +255,11 @@ class KeyposeExecutor:
         if want == self.gripper:
             return 0
         self.gripper = want
-        q = self.qpos()
+        hold = self._start_q()
+        if open_:
+            self.offset = np.zeros(3)  # the load is gone, and with it the sag
         for _ in range(self.gripper_steps):
-            self._step(q)
+            self._step(hold)
         return self.gripper_steps
 
     def execute(self, pose: np.ndarray, gripper_open: bool, collision_avoidance: bool) -> MoveResult:
@@ -222,9 +269,10 @@ class KeyposeExecutor:
         status, steps = "ok", 0
         if np.linalg.norm(pose[:3] - self.tcp()[:3]) >= 1e-3 or _angle(pose[3:], self.tcp()[3:]) > np.radians(0.5):
             direct = self.move_straight if self.direct_move == "cartesian" else self.move_joint
-            status, steps = self.move_rrt(pose) if collision_avoidance else direct(pose)
+            aim = self._aim(pose)
+            status, steps = self.move_rrt(aim) if collision_avoidance else direct(aim)
             if status == "plan_failed":  # no collision-free plan: try the direct move
-                status, steps = direct(pose)
+                status, steps = direct(aim)
             if status == "ok":
                 steps += self.correct(pose)
         planning_ms = self.planning_s * 1e3

@@ -50,7 +50,8 @@ def train_on_demos(config_name: str, demos: Path, tasks: list[str], run: Path, *
 
 def run_pipeline(out: str | Path, *, tasks: list[str], demos_per_task: int, train_minutes: float, eval_episodes: int,
                  config: str = "cpu-small", max_steps: int = 100_000, workers: int = 2, eval_seed: int = EVAL_SEED_OFFSET,
-                 videos: bool = True, device: str | None = None, log=print) -> PipelineResult:
+                 videos: bool = True, device: str | None = None, max_keyframe_steps: int = 25,
+                 log=print) -> PipelineResult:
     """Generate (resumable), train for ``train_minutes``, evaluate ``eval_episodes`` per task."""
     from vihe.io import write_json
     from vihe.sim.evaluate import evaluate, format_table
@@ -73,7 +74,7 @@ def run_pipeline(out: str | Path, *, tasks: list[str], demos_per_task: int, trai
     video_dir = out / "videos" if videos else None
     log(f"[4/4] closed-loop evaluation: {eval_episodes} episodes per task, seeds {eval_seed}..{eval_seed + eval_episodes - 1}")
     report = evaluate(str(run), tasks, eval_episodes, seed=eval_seed, device=device,
-                      video_dir=str(video_dir) if video_dir else None)
+                      video_dir=str(video_dir) if video_dir else None, max_keyframe_steps=max_keyframe_steps)
     report.update(train_steps=trained.steps, train_minutes=round(trained.seconds / 60, 2), config=config,
                   demos_per_task=demos_per_task)
     report_path = run / "sim_eval.json"

@@ -1,0 +1,38 @@
+"""End to end in simulation: expert demonstrations -> a few training steps -> closed-loop
+evaluation of the trained policy, through the README's main command (``vihe quickstart``).
+
+Needs the sim extra and a Vulkan device (or the software one scripts/setup.sh fetches)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import pytest
+
+needs_sim = pytest.mark.skipif(importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)")
+
+
+@needs_sim
+def test_quickstart_generates_trains_and_evaluates_in_simulation(tmp_path, capsys):
+    from vihe.cli import main
+
+    out = tmp_path / "qs"
+    code = main(["quickstart", "--mode", "sim", "--tasks", "PickCube-v1", "--demos", "2", "--max-steps", "3",
+                 "--eval-episodes", "2", "--max-keyframe-steps", "4", "--out", str(out), "--device", "cpu"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "| PickCube-v1 |" in printed and "success table" in printed
+
+    demos = sorted((out / "demos" / "PickCube-v1" / "episodes").iterdir())
+    assert len(demos) == 2 and all((d / "episode.json").is_file() for d in demos)
+    (run,) = [p for p in out.iterdir() if p.name.startswith("run-")]
+    report = json.loads((run / "sim_eval.json").read_text())
+    task = report["tasks"]["PickCube-v1"]
+    assert report["train_steps"] == 3 and task["episodes"] == 2 and 0.0 <= task["success"] <= 1.0
+    assert [r["seed"] for r in task["records"]] == [100_000, 100_001]  # held-out seeds, never the demos'
+    assert all(1 <= r["keyframe_steps"] <= 4 and "error" not in r for r in task["records"])
+    assert (run / "stages.png").stat().st_size > 1000
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    videos = sorted((out / "videos" / "PickCube-v1").iterdir())
+    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)
