@@ -60,7 +60,7 @@ def _run_policy_episode(env, executor, policy, task: str, seed: int, max_steps: 
             break
     base._obs_mode = mode
     return {"seed": seed, "success": success, "keyframe_steps": step + 1, "failures": failures,
-            "seconds": round(time.perf_counter() - t0, 3)}
+            "timed_out": not success, "seconds": round(time.perf_counter() - t0, 3)}
 
 
 class VideoRecorder:
@@ -145,7 +145,9 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
         counted = [r for r in records if policy is not None or r.get("expert_success")]
         entry = {"success": float(np.mean([bool(r.get("success")) for r in counted])) if counted else 0.0,
                  "episodes": len(counted), "seeds": len(records),
-                 "failures": int(sum(r.get("failures", 0) for r in records)), "records": records}
+                 "failures": int(sum(r.get("failures", 0) for r in records)),
+                 "timeouts": int(sum(bool(r.get("timed_out")) for r in records)),
+                 "errors": int(sum("error" in r for r in records)), "records": records}
         if policy is None:
             entry["expert_success"] = float(np.mean([bool(r.get("expert_success")) for r in records]))
         report["tasks"][task] = entry
@@ -154,9 +156,9 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
 
 
 def format_table(report: dict) -> str:
-    lines = ["| task | success | episodes | expert success | move failures |", "|---|---|---|---|---|"]
+    lines = ["| task | success | episodes | expert success | move failures | timeouts |", "|---|---|---|---|---|---|"]
     for task, t in report["tasks"].items():
         expert = f"{t['expert_success']:.2f}" if "expert_success" in t else "-"
-        lines.append(f"| {task} | {t['success']:.2f} | {t['episodes']} | {expert} | {t['failures']} |")
-    lines.append(f"| mean | {report['mean']:.2f} | | | |")
+        lines.append(f"| {task} | {t['success']:.2f} | {t['episodes']} | {expert} | {t['failures']} | {t.get('timeouts', 0)} |")
+    lines.append(f"| mean | {report['mean']:.2f} | | | | |")
     return "\n".join(lines)
