@@ -280,8 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("sim mode")
     g.add_argument("--tasks", default="PickCube-v1,PushCube-v1", help="comma-separated tasks (default PickCube-v1,PushCube-v1)")
     g.add_argument("--demos", type=_positive_int, default=10, help="expert demonstrations per task (default 10)")
-    g.add_argument("--train-minutes", type=float, default=15.0, help="training time budget (default 15)")
-    g.add_argument("--max-steps", type=_positive_int, default=100_000, help="training steps at most (default: the time decides)")
+    g.add_argument("--max-steps", type=_positive_int, default=800,
+                   help="training steps (default 800, about 14 min on 2 CPU cores; the LR schedule spans them)")
+    g.add_argument("--train-minutes", type=float, default=20.0, help="training time cap in minutes (default 20)")
     g.add_argument("--eval-episodes", type=_positive_int, default=5, help="evaluation episodes per task (default 5)")
     g.add_argument("--max-keyframe-steps", type=_positive_int, default=25, help="keyposes per evaluation episode at most (default 25)")
     g.add_argument("--workers", type=_positive_int, default=2, help="demonstration worker processes (default 2)")

@@ -101,10 +101,11 @@ class VideoRecorder:
 
 def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, image_size: int = 128,
              device: str | None = None, progress: bool = True, video_dir: str | None = None,
-             max_keyframe_steps: int = MAX_KEYFRAME_STEPS) -> dict:
+             max_keyframe_steps: int = MAX_KEYFRAME_STEPS, overrides: list[str] | None = None) -> dict:
     """``policy_name``: ``"oracle"`` or a run folder. Returns the JSON report; with
     ``video_dir``, one video per episode in ``video_dir/<task>/seed<S>.mp4``. A policy episode
-    ends at success or after ``max_keyframe_steps`` predicted keyposes."""
+    ends at success or after ``max_keyframe_steps`` predicted keyposes. ``overrides``: config
+    ``key=value`` changes for acting (e.g. ``inference_stages=1``)."""
     if max_keyframe_steps < 1:
         raise ConfigError(f"max_keyframe_steps: expected >= 1, got {max_keyframe_steps}")
     from tqdm import tqdm
@@ -120,8 +121,9 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
     if policy_name != "oracle":
         from vihe.policies.vihe.policy import VIHEPolicy
 
-        policy = VIHEPolicy.from_pretrained(policy_name, device=device)
-    report = {"policy": policy_name, "seed": seed, "max_keyframe_steps": max_keyframe_steps, "tasks": {}}
+        policy = VIHEPolicy.from_pretrained(policy_name, device=device, overrides=overrides)
+    report = {"policy": policy_name, "seed": seed, "max_keyframe_steps": max_keyframe_steps,
+              "overrides": list(overrides or []), "tasks": {}}
     for task in tasks:
         task_spec(task)
         extra = {"render_mode": "rgb_array", "human_render_camera_configs": {"width": 256, "height": 256}} if video_dir else {}

@@ -42,17 +42,18 @@ def train_on_demos(config_name: str, demos: Path, tasks: list[str], run: Path, *
     from vihe.policies.vihe.configuration import load_config
     from vihe.training.loop import train
 
-    overrides = training_overrides() + [f"training.save_every={steps}", f"training.val_every={10 * steps}"]
+    overrides = training_overrides() + [f"training.save_every={steps}"]  # one checkpoint, at the end
     config = load_config(config_name, overrides + list(extra_overrides or []))
     return train(config, [demos / task for task in tasks], run, steps, device=device, max_minutes=max_minutes,
                  progress=progress)
 
 
 def run_pipeline(out: str | Path, *, tasks: list[str], demos_per_task: int, train_minutes: float, eval_episodes: int,
-                 config: str = "cpu-small", max_steps: int = 100_000, workers: int = 2, eval_seed: int = EVAL_SEED_OFFSET,
+                 config: str = "cpu-small", max_steps: int = 800, workers: int = 2, eval_seed: int = EVAL_SEED_OFFSET,
                  videos: bool = True, device: str | None = None, max_keyframe_steps: int = 25,
                  log=print) -> PipelineResult:
-    """Generate (resumable), train for ``train_minutes``, evaluate ``eval_episodes`` per task."""
+    """Generate (resumable), train ``max_steps`` steps (stopping early after ``train_minutes``),
+    evaluate ``eval_episodes`` per task on seeds from ``eval_seed``."""
     from vihe.io import write_json
     from vihe.sim.evaluate import evaluate, format_table
     from vihe.sim.generate import generate
@@ -67,7 +68,7 @@ def run_pipeline(out: str | Path, *, tasks: list[str], demos_per_task: int, trai
     for task, s in summary.items():
         log(f"      {task}: {s['episodes']} demos from {s['seeds_tried']} seeds ({s['seconds_per_episode']} s each)")
     run = out / time.strftime("run-%Y%m%d-%H%M%S")
-    log(f"[2/4] training {config} for up to {train_minutes:g} min -> {run}")
+    log(f"[2/4] training {config} for {max_steps} steps (at most {train_minutes:g} min) -> {run}")
     trained = train_on_demos(config, demos, tasks, run, steps=max_steps, max_minutes=train_minutes, device=device)
     log(f"      {trained.steps} steps in {trained.seconds / 60:.1f} min ({trained.samples_per_second:.1f} samples/s)")
     stages_png = _stage_pictures(run, demos / tasks[0], device, log)
