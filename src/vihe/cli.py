@@ -281,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--tasks", default="PickCube-v1,PushCube-v1", help="comma-separated tasks (default PickCube-v1,PushCube-v1)")
     g.add_argument("--demos", type=_positive_int, default=10, help="expert demonstrations per task (default 10)")
     g.add_argument("--max-steps", type=_positive_int, default=800,
-                   help="training steps (default 800, about 14 min on 2 CPU cores; the LR schedule spans them)")
+                   help="training steps (default 800, about 10 min on 2 CPU cores; the LR schedule spans them)")
     g.add_argument("--train-minutes", type=float, default=20.0, help="training time cap in minutes (default 20)")
     g.add_argument("--eval-episodes", type=_positive_int, default=5, help="evaluation episodes per task (default 5)")
     g.add_argument("--max-keyframe-steps", type=_positive_int, default=25, help="keyposes per evaluation episode at most (default 25)")
