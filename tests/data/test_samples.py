@@ -113,3 +113,20 @@ def test_scene_augmentation_moves_scene_and_action_together():
     _, same, T_id = scene_se3_augmentation(points, corner, bounds, (0.125,) * 3, (0, 0, 45), g, tries=1)
     moved = (same[:, :3] - corner[:, :3]).norm(dim=-1) > 0
     assert ((same[moved, :3] <= hi + 1e-6).all()) and torch.allclose(T_id[~moved], torch.eye(4).expand(int((~moved).sum()), 4, 4))
+
+
+def test_targets_outside_the_workspace_are_counted_and_a_wrong_workspace_is_named():
+    from pathlib import Path
+
+    from vihe.data.samples import EpisodeSamples, check_targets_in_bounds
+    from vihe.errors import ConfigError
+
+    def episode(positions):
+        samples = [{"pose": [*p, 0, 0, 0, 1]} for p in positions]
+        return EpisodeSamples(Path("e"), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(1), samples, ["x"], "e")
+
+    rlbench = (-0.3, -0.5, 0.6, 0.7, 0.5, 1.6)
+    assert check_targets_in_bounds([episode([(0.2, 0.0, 0.8), (0.1, 0.1, 1.0)])], rlbench) == 0
+    assert check_targets_in_bounds([episode([(0.2, 0.0, 0.8)]), episode([(0.1, 0.1, 1.7)])], rlbench) == 1
+    with pytest.raises(ConfigError, match=r"2 of 3 training targets lie outside the workspace.*workspace=\["):
+        check_targets_in_bounds([episode([(0.0, 0.0, 0.02), (0.1, 0.0, 0.1), (0.2, 0.0, 0.8)])], rlbench)

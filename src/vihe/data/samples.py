@@ -34,7 +34,7 @@ import torch
 
 from vihe.data.episodes import find_episodes
 from vihe.data.pointcloud import fuse_point_cloud
-from vihe.errors import EpisodeFormatError
+from vihe.errors import ConfigError, EpisodeFormatError
 
 CACHE_VERSION = 1
 Tensor = torch.Tensor
@@ -75,6 +75,23 @@ def _cache_key(episode, settings: dict) -> str:
     return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
 
 
+WORKSPACE_HINT = ("set `workspace` to this data's scene (ManiSkill demonstrations: "
+                  "--set 'workspace=[-0.45,-0.5,-0.05,0.55,0.5,0.95]', see the README's Simulation section)")
+
+
+def check_targets_in_bounds(episodes: list[EpisodeSamples], bounds) -> int:
+    """How many sample targets (next-keyframe gripper positions) lie outside ``bounds``; raises
+    when most do: the workspace then does not describe this data (another scene's frame)."""
+    lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
+    positions = np.array([s["pose"][:3] for ep in episodes for s in ep.samples], dtype=np.float64).reshape(-1, 3)
+    outside = int((~((positions >= lo) & (positions <= hi)).all(axis=1)).sum())
+    if len(positions) and outside > len(positions) / 2:
+        raise ConfigError(
+            f"{outside} of {len(positions)} training targets lie outside the workspace {list(bounds)} "
+            f"(targets span {positions.min(0).round(3).tolist()} .. {positions.max(0).round(3).tolist()}); {WORKSPACE_HINT}")
+    return outside
+
+
 @dataclass
 class EpisodeSamples:
     """The cached samples of one episode (arrays memory-mapped)."""
@@ -102,7 +119,8 @@ def _write_episode(episode, specs: list[SampleSpec], cameras, bounds, target: Pa
         obs = episode.observation(spec.frame, cameras=tuple(cameras))
         pts, cols = fuse_point_cloud(obs, cameras, bounds)
         if len(pts) == 0:
-            raise EpisodeFormatError(f"{episode.path}: frame {spec.frame} has no point inside the workspace bounds {bounds}")
+            raise EpisodeFormatError(f"{episode.path}: frame {spec.frame} has no point inside the workspace bounds {bounds}; "
+                                     f"{WORKSPACE_HINT}")
         clouds.append(pts)
         colors.append(np.round(cols * 255).astype(np.uint8))
         key = states[spec.keyframe]

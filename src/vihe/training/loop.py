@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from vihe.config import to_dict
 from vihe.data.augment import scene_se3_augmentation
-from vihe.data.samples import SampleDataset, cache_episodes
+from vihe.data.samples import SampleDataset, cache_episodes, check_targets_in_bounds
 from vihe.errors import ConfigError, VIHEError
 from vihe.evaluation.offline import evaluate_offline
 from vihe.io import write_json
@@ -73,6 +73,9 @@ def load_datasets(config: VIHEConfig, data, cache_dir, keyframes_only=False, pro
         data, cameras=d.cameras, bounds=config.workspace, frame_stride=d.frame_stride, stopping_delta=d.stopping_delta,
         stopped_buffer=d.stopped_buffer, keyframes_only=keyframes_only, cache_dir=cache_dir, progress=progress,
     )
+    outside = check_targets_in_bounds(episodes, config.workspace)
+    if outside and progress:
+        print(f"note: {outside} training target(s) lie outside the workspace {list(config.workspace)}")
     return SampleDataset(episodes, d.max_points, d.max_keyframe_steps)
 
 
