@@ -15,7 +15,7 @@ import numpy as np
 
 from vihe.data.keyframes import discover_keyframes
 from vihe.errors import ConfigError
-from vihe.sim.maniskill import tcp_pose
+from vihe.sim.maniskill import sensors_off, tcp_pose
 
 EXPERTS = {
     "PickCube-v1": "solvePickCube",
@@ -76,7 +76,6 @@ def record_expert(env, task: str, seed: int) -> Trajectory:
     base = env.unwrapped
     frames = {k: [] for k in ("q", "dq", "fingers", "tcp", "open", "state")}
     original_step, original_reset = base.step, base.reset
-    mode = base._obs_mode
     command = {"open": 1.0}
 
     def step(action):
@@ -96,17 +95,15 @@ def record_expert(env, task: str, seed: int) -> Trajectory:
 
     t0 = time.perf_counter()
     base.step, base.reset = step, reset
-    base._obs_mode = "state_dict"  # no sensor rendering while the expert acts
     try:
-        result = solve(base, seed=seed, debug=False, vis=False)
+        with sensors_off(env):  # no sensor rendering while the expert acts
+            result = solve(base, seed=seed, debug=False, vis=False)
     finally:
         base.step, base.reset = original_step, original_reset
-        base._obs_mode = mode
     seconds = time.perf_counter() - t0
-    success = False
-    if isinstance(result, tuple) and len(result) >= 5 and isinstance(result[-1], dict):
-        success = bool(np.asarray(result[-1].get("success", False).cpu() if hasattr(result[-1].get("success", False), "cpu")
-                                  else result[-1].get("success", False)).any())
+    info = result[-1] if isinstance(result, tuple) and len(result) >= 5 and isinstance(result[-1], dict) else {}
+    value = info.get("success", False)  # the expert returns env.step's tuple, or -1 when planning failed
+    success = bool(np.asarray(value.cpu() if hasattr(value, "cpu") else value).any())
     return Trajectory(
         task=task, seed=seed, success=success, seconds=seconds,
         joint_positions=np.array(frames["q"]), joint_velocities=np.array(frames["dq"]),
@@ -137,6 +134,13 @@ def significant_keyframes(trajectory: Trajectory, keyframes: list[int], min_move
             kept.append(k)
             prev_pose, prev_open = trajectory.tcp_poses[k], trajectory.gripper_open[k]
     return kept
+
+
+def demonstration_keyframes(trajectory: Trajectory) -> tuple[list[int], np.ndarray]:
+    """The keyframes a demonstration keeps (discovered, then :func:`significant_keyframes`) and
+    the per-frame collision labels of :func:`collision_labels`."""
+    keyframes = significant_keyframes(trajectory, trajectory.keyframes())
+    return keyframes, collision_labels(trajectory, keyframes)
 
 
 def collision_labels(trajectory: Trajectory, keyframes: list[int]) -> np.ndarray:

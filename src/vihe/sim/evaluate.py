@@ -13,24 +13,20 @@ MAX_KEYFRAME_STEPS = 25
 
 
 def _run_oracle_episode(env, executor, task: str, seed: int) -> dict:
-    from vihe.sim.demos import collision_labels, record_expert, significant_keyframes
+    from vihe.sim.demos import demonstration_keyframes, record_expert
+    from vihe.sim.maniskill import sensors_off
 
     trajectory = record_expert(env, task, seed)
     record = {"seed": seed, "expert_success": trajectory.success}
     if not trajectory.success:
         return record
-    keyframes = significant_keyframes(trajectory, trajectory.keyframes())
-    labels = collision_labels(trajectory, keyframes)
-    base = env.unwrapped
-    mode, base._obs_mode = base._obs_mode, "state_dict"  # no rendering: the oracle needs no images
-    try:
+    keyframes, labels = demonstration_keyframes(trajectory)
+    with sensors_off(env):  # the oracle needs no images
         env.reset(seed=seed)
         executor.reset()
         t0 = time.perf_counter()
         moves = [executor.execute(trajectory.tcp_poses[k], trajectory.gripper_open[k] > 0.5, labels[max(k - 1, 0)] < 0.5)
                  for k in keyframes]
-    finally:
-        base._obs_mode = mode
     record.update(success=executor.success(), keyframes=len(keyframes), seconds=round(time.perf_counter() - t0, 3),
                   failures=sum(m.status != "ok" for m in moves),
                   planning_ms=round(float(np.mean([m.planning_ms for m in moves])), 2))
@@ -38,10 +34,8 @@ def _run_oracle_episode(env, executor, task: str, seed: int) -> dict:
 
 
 def _run_policy_episode(env, executor, policy, task: str, seed: int, max_steps: int = MAX_KEYFRAME_STEPS) -> dict:
-    from vihe.sim.maniskill import task_spec, to_observation
+    from vihe.sim.maniskill import sensors_off, task_spec, to_observation
 
-    base = env.unwrapped
-    mode = base._obs_mode
     env.reset(seed=seed)
     executor.reset()
     instruction = task_spec(task).instructions[0]
@@ -49,16 +43,14 @@ def _run_policy_episode(env, executor, policy, task: str, seed: int, max_steps: 
     failures = 0
     success = False
     for step in range(max_steps):
-        base._obs_mode = mode
-        obs = to_observation(base.get_obs(unflattened=True), env, executor.gripper > 0)
-        base._obs_mode = "state_dict"  # no rendering while the arm moves
+        obs = to_observation(env.unwrapped.get_obs(unflattened=True), env, executor.gripper > 0)
         action = policy.predict(obs, instruction, step=step).action
-        move = executor.execute(action.pose, action.gripper_open, action.collision_avoidance)
+        with sensors_off(env):  # no rendering while the arm moves
+            move = executor.execute(action.pose, action.gripper_open, action.collision_avoidance)
         failures += move.status != "ok"
         if executor.success():
             success = True
             break
-    base._obs_mode = mode
     return {"seed": seed, "success": success, "keyframe_steps": step + 1, "failures": failures,
             "timed_out": not success, "seconds": round(time.perf_counter() - t0, 3)}
 

@@ -164,6 +164,11 @@ class KeyposeExecutor:
             return None
         return min(results, key=lambda q: np.linalg.norm(q[:7] - seed_q[:7]))
 
+    def _ik_or_restart(self, pose_xyzw: np.ndarray, seed_q: np.ndarray):
+        """IK seeded by ``seed_q``, then from 20 random starts if that fails."""
+        sol = self._ik(pose_xyzw, seed_q)
+        return sol if sol is not None else self._ik(pose_xyzw, seed_q, restarts=20)
+
     # -- moves (``target`` is already the aim: the keypose plus the sag offset)
     def move_straight(self, target: np.ndarray) -> tuple[str, int]:
         t0 = time.perf_counter()
@@ -175,9 +180,7 @@ class KeyposeExecutor:
         for i in range(1, n + 1):
             t = i / n
             pose = np.concatenate([start[:3] + t * (target[:3] - start[:3]), _slerp(start[3:], target[3:], t)])
-            sol = self._ik(pose, q)
-            if sol is None:
-                sol = self._ik(pose, q, restarts=20)
+            sol = self._ik_or_restart(pose, q)
             if sol is None:
                 self.planning_s += time.perf_counter() - t0
                 return "ik_failed", 0
@@ -192,9 +195,7 @@ class KeyposeExecutor:
         final pose is pushed off-axis by contact, and a Cartesian line jams)."""
         t0 = time.perf_counter()
         q0 = self._start_q()
-        sol = self._ik(target, q0)
-        if sol is None:
-            sol = self._ik(target, q0, restarts=20)
+        sol = self._ik_or_restart(target, q0)
         if sol is None:
             self.planning_s += time.perf_counter() - t0
             return "ik_failed", 0

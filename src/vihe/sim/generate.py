@@ -36,7 +36,7 @@ def _load_attempts(out: Path, task: str) -> dict[str, dict]:
 def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions) -> dict:
     """Run the expert for ``seed``; on success write the episode. Returns the attempt record."""
     from vihe.data.native import write_episode
-    from vihe.sim.demos import collision_labels, record_expert, render_frame, significant_keyframes
+    from vihe.sim.demos import MANISKILL_STOPPING_DELTA, demonstration_keyframes, record_expert, render_frame
     from vihe.sim.maniskill import task_spec
 
     t0 = time.perf_counter()
@@ -45,7 +45,7 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
               "frames": trajectory.num_frames}
     if not trajectory.success:
         return record
-    keyframes = significant_keyframes(trajectory, trajectory.keyframes())
+    keyframes, labels = demonstration_keyframes(trajectory)
     starts = sorted({s.frame for s in episode_samples(keyframes, trajectory.num_frames, options.frame_stride)})
     t1 = time.perf_counter()
     observations = {f: render_frame(env, trajectory, f) for f in starts}
@@ -53,12 +53,12 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
     frames = {
         "gripper_pose": trajectory.tcp_poses, "gripper_open": trajectory.gripper_open,
         "gripper_joint_positions": trajectory.finger_positions, "joint_positions": trajectory.joint_positions,
-        "joint_velocities": trajectory.joint_velocities, "ignore_collisions": collision_labels(trajectory, keyframes),
+        "joint_velocities": trajectory.joint_velocities, "ignore_collisions": labels,
     }
     spec = task_spec(task)
     write_episode(out / task / "episodes" / f"episode{seed}", task=task, seed=seed, instructions=list(spec.instructions),
                   frames=frames, keyframes=keyframes, observations=observations,
-                  extra={"collision_rule": "contact moves", "stopping_delta": 0.02})
+                  extra={"collision_rule": "contact moves", "stopping_delta": MANISKILL_STOPPING_DELTA})
     record.update(keyframes=keyframes, rendered=len(starts), render_ms_per_frame=round(render_s / len(starts) * 1e3, 1),
                   total_s=round(time.perf_counter() - t0, 2))
     return record

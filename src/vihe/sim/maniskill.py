@@ -10,6 +10,7 @@ extrinsics; depth images are millimetres (int16, 0 = no reading) and become metr
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +60,18 @@ TASKS = {
     "PlugCharger-v1": TaskSpec("PlugCharger-v1", ("plug the charger into the receptacle",),
                                direct_move="joint", joint_speed=0.5),
 }
+
+
+@contextmanager
+def sensors_off(env):
+    """Within the block ``env`` steps and resets without rendering its cameras (state-only
+    observations): the expert, the oracle and the arm's moves need no images."""
+    base = env.unwrapped
+    mode, base._obs_mode = base._obs_mode, "state_dict"
+    try:
+        yield
+    finally:
+        base._obs_mode = mode
 
 
 def task_spec(name: str) -> TaskSpec:
