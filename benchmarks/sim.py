@@ -2,7 +2,7 @@
 observation rendering per frame (stock vs low-poly arm), executor time per keypose, and oracle
 success per task. Needs the sim extra (and software Vulkan without a GPU).
 
-    .venv/bin/python benchmarks/sim.py [--tasks ...] [--episodes 25] [--json OUT]
+    .venv/bin/python benchmarks/sim.py [--tasks ...] [--episodes 25] [--oracle-frame object|tcp] [--json OUT]
 """
 
 from __future__ import annotations
@@ -42,12 +42,15 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=TASKS)
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--oracle-frame", choices=("object", "tcp"), default="object",
+                        help="held-object keyframes as object poses (default) or verbatim TCP poses")
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "sim.json"))
     args = parser.parse_args()
 
     from vihe.sim.evaluate import evaluate
 
-    report = evaluate("oracle", args.tasks, args.episodes, seed=args.seed, image_size=128, progress=True)
+    report = evaluate("oracle", args.tasks, args.episodes, seed=args.seed, image_size=128, progress=True,
+                      oracle_frame=args.oracle_frame)
     rows = []
     for task, t in report["tasks"].items():
         recs = [r for r in t["records"] if r.get("expert_success")]
@@ -61,7 +64,8 @@ def main() -> None:
     print()
     print(markdown_table(rows, list(rows[0])))
     print(f"\nobservation (4 cameras + wrist, 128 px) on {args.tasks[0]}: stock arm {stock:.0f} ms, low-poly arm {low:.0f} ms")
-    write_json(args.json, {"rows": rows, "render_ms": {"stock": stock, "lowpoly": low}, "seed": args.seed})
+    write_json(args.json, {"rows": rows, "render_ms": {"stock": stock, "lowpoly": low}, "seed": args.seed,
+                          "oracle_frame": args.oracle_frame})
 
 
 if __name__ == "__main__":

@@ -28,7 +28,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     report = evaluate(args.policy, tasks, args.episodes, seed=args.seed, device=args.device, video_dir=args.video,
-                      max_keyframe_steps=args.max_keyframe_steps, overrides=args.set)
+                      max_keyframe_steps=args.max_keyframe_steps, overrides=args.set,
+                      oracle_frame=args.oracle_frame)
     print(format_table(report))
     if args.json:
         from vihe.io import write_json
@@ -60,6 +61,9 @@ def add_sim_commands(sub) -> None:
     e.add_argument("--json", help="also write the report as JSON")
     e.add_argument("--video", help="write one video per episode into this folder")
     e.add_argument("--max-keyframe-steps", type=int, default=25, help="predicted keyposes per episode at most (default 25)")
+    e.add_argument("--oracle-frame", choices=("object", "tcp"), default="object",
+                   help="the oracle's held-object keyframes: 'object' (default) puts the object where the "
+                        "expert had it, 'tcp' replays the expert's TCP poses verbatim")
     e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="policy config override for acting, e.g. inference_stages=1 (repeatable)")
     e.set_defaults(func=_cmd_eval)

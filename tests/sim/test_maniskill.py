@@ -123,6 +123,35 @@ def test_collision_labels_follow_the_contact_moves_rule():
     assert labels.tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
 
 
+def test_held_object_target_puts_the_object_where_the_expert_had_it():
+    from scipy.spatial.transform import Rotation
+
+    from vihe.sim.evaluate import held_object_target
+
+    rng = np.random.default_rng(0)
+
+    def matrix(pose):
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = Rotation.from_quat(pose[3:]).as_matrix(), pose[:3]
+        return m
+
+    def pose(m):
+        return np.concatenate([m[:3, 3], Rotation.from_matrix(m[:3, :3]).as_quat()])
+
+    def random_pose(deg):
+        return matrix(np.concatenate([rng.uniform(-0.3, 0.3, 3), Rotation.from_rotvec(rng.normal(size=3) * np.radians(deg)).as_quat()]))
+
+    expert_tcp, in_hand, tcp = random_pose(90), random_pose(20), random_pose(90)
+    expert_object = expert_tcp @ in_hand
+    # The same grasp as the expert's: the object keyframe is the expert's TCP keyframe.
+    same = held_object_target(pose(expert_object), pose(tcp), pose(tcp @ in_hand))
+    assert np.allclose(matrix(same), expert_tcp, atol=1e-9) and same[6] >= 0
+    # A grasp that settled 1.5 degrees and 2 mm differently: the hand moves so the object lands.
+    slipped = in_hand @ matrix(np.concatenate([[0.002, 0, 0], Rotation.from_euler("y", 1.5, degrees=True).as_quat()]))
+    target = held_object_target(pose(expert_object), pose(tcp), pose(tcp @ slipped))
+    assert np.allclose(matrix(target) @ slipped, expert_object, atol=1e-9)
+
+
 @needs_sim
 def test_executor_reaches_keyposes_within_a_millimetre_and_the_oracle_succeeds(pick_cube):
     from vihe.sim.evaluate import evaluate
@@ -142,6 +171,9 @@ def test_executor_reaches_keyposes_within_a_millimetre_and_the_oracle_succeeds(p
     report = evaluate("oracle", ["PickCube-v1"], 2, seed=0, image_size=32, progress=False)
     task = report["tasks"]["PickCube-v1"]
     assert task["episodes"] == 2 and task["success"] == 1.0 and report["mean"] == 1.0
+    assert report["oracle_frame"] == "object"
+    # The carry to the goal is replayed as the cube's pose: at least one keyframe per episode.
+    assert all(r["object_keyframes"] >= 1 for r in task["records"])
 
 
 @needs_sim
@@ -207,6 +239,9 @@ def test_sim_commands_fail_clearly(tmp_path, capsys):
     assert "unknown task 'PickCub-v1'" in capsys.readouterr().err
     assert main(["sim", "eval", "--policy", "oracle", "--tasks", "Nope-v1", "--episodes", "1"]) == 2
     assert "unknown task 'Nope-v1'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["sim", "eval", "--policy", "oracle", "--tasks", "PickCube-v1", "--oracle-frame", "hand"])
+    assert "invalid choice: 'hand'" in capsys.readouterr().err
     if importlib.util.find_spec("mani_skill") is None:
         assert main(["sim", "generate", "--tasks", "PickCube-v1", "--episodes", "1", "--out", str(tmp_path)]) == 2
         assert "pip install 'vihe[sim]'" in capsys.readouterr().err

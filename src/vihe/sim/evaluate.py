@@ -12,23 +12,59 @@ from vihe.errors import ConfigError
 MAX_KEYFRAME_STEPS = 25
 
 
-def _run_oracle_episode(env, executor, task: str, seed: int) -> dict:
+ORACLE_FRAMES = ("object", "tcp")
+"""How the oracle replays a keyframe at which the gripper holds the task's object: ``object``
+puts the object where the expert had it (the TCP target follows from the in-hand transform
+measured at that moment), ``tcp`` sends the expert's TCP pose verbatim."""
+
+
+def held_object_target(expert_object: np.ndarray, tcp: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """The TCP pose that puts a held object at ``expert_object``: ``expert_object @ (tcp^-1 @ held)^-1``.
+
+    ``tcp`` and ``held`` are the gripper's and the object's poses now; all (7,) world poses,
+    xyz + xyzw. Both insertion experts aim this way: they compute their pre-insert and insert
+    poses from the held object's measured pose, so the same TCP keyframe replayed with the object
+    sitting a degree differently in the hand (a grasp can settle in two ways) misses the hole.
+    """
+    import torch
+
+    from vihe.geometry.se3 import compose_poses, invert_pose
+
+    t = {k: torch.as_tensor(np.asarray(v, dtype=np.float64)) for k, v in
+         (("expert", expert_object), ("tcp", tcp), ("held", held))}
+    in_hand = compose_poses(invert_pose(t["tcp"]), t["held"])
+    target = compose_poses(t["expert"], invert_pose(in_hand)).numpy()
+    return np.concatenate([target[:3], target[3:] if target[6] >= 0 else -target[3:]])
+
+
+def _run_oracle_episode(env, executor, task: str, seed: int, frame: str = "object") -> dict:
     from vihe.sim.demos import demonstration_keyframes, record_expert
-    from vihe.sim.maniskill import sensors_off
+    from vihe.sim.maniskill import is_grasping, object_pose, sensors_off, task_spec
 
     trajectory = record_expert(env, task, seed)
     record = {"seed": seed, "expert_success": trajectory.success}
     if not trajectory.success:
         return record
     keyframes, labels = demonstration_keyframes(trajectory)
+    held = task_spec(task).held_object if frame == "object" else None
+    expert_objects = []
+    if held:  # where the expert had the object at each keyframe
+        for k in keyframes:
+            env.unwrapped.set_state_dict(trajectory.states[k])
+            expert_objects.append(object_pose(env, held))
     with sensors_off(env):  # the oracle needs no images
         env.reset(seed=seed)
         executor.reset()
         t0 = time.perf_counter()
-        moves = [executor.execute(trajectory.tcp_poses[k], trajectory.gripper_open[k] > 0.5, labels[max(k - 1, 0)] < 0.5)
-                 for k in keyframes]
-    record.update(success=executor.success(), keyframes=len(keyframes), seconds=round(time.perf_counter() - t0, 3),
-                  failures=sum(m.status != "ok" for m in moves),
+        moves, object_keyframes = [], 0
+        for i, k in enumerate(keyframes):
+            target, closed = trajectory.tcp_poses[k], trajectory.gripper_open[k] < 0.5
+            if held and closed and executor.gripper == executor.CLOSED and is_grasping(env, held):
+                target = held_object_target(expert_objects[i], executor.tcp(), object_pose(env, held))
+                object_keyframes += 1
+            moves.append(executor.execute(target, not closed, labels[max(k - 1, 0)] < 0.5))
+    record.update(success=executor.success(), keyframes=len(keyframes), object_keyframes=object_keyframes,
+                  seconds=round(time.perf_counter() - t0, 3), failures=sum(m.status != "ok" for m in moves),
                   planning_ms=round(float(np.mean([m.planning_ms for m in moves])), 2))
     return record
 
@@ -93,13 +129,17 @@ class VideoRecorder:
 
 def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, image_size: int = 128,
              device: str | None = None, progress: bool = True, video_dir: str | None = None,
-             max_keyframe_steps: int = MAX_KEYFRAME_STEPS, overrides: list[str] | None = None) -> dict:
+             max_keyframe_steps: int = MAX_KEYFRAME_STEPS, overrides: list[str] | None = None,
+             oracle_frame: str = "object") -> dict:
     """``policy_name``: ``"oracle"`` or a run folder. Returns the JSON report; with
     ``video_dir``, one video per episode in ``video_dir/<task>/seed<S>.mp4``. A policy episode
     ends at success or after ``max_keyframe_steps`` predicted keyposes. ``overrides``: config
-    ``key=value`` changes for acting (e.g. ``inference_stages=1``)."""
+    ``key=value`` changes for acting (e.g. ``inference_stages=1``); ``oracle_frame``: one of
+    :data:`ORACLE_FRAMES`."""
     if max_keyframe_steps < 1:
         raise ConfigError(f"max_keyframe_steps: expected >= 1, got {max_keyframe_steps}")
+    if oracle_frame not in ORACLE_FRAMES:
+        raise ConfigError(f"oracle_frame: expected one of {', '.join(ORACLE_FRAMES)}, got {oracle_frame!r}")
     from tqdm import tqdm
 
     from vihe.sim.executor import KeyposeExecutor
@@ -116,6 +156,8 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
         policy = VIHEPolicy.from_pretrained(policy_name, device=device, overrides=overrides)
     report = {"policy": policy_name, "seed": seed, "max_keyframe_steps": max_keyframe_steps,
               "overrides": list(overrides or []), "tasks": {}}
+    if policy is None:
+        report["oracle_frame"] = oracle_frame
     for task in tasks:
         task_spec(task)
         extra = {"render_mode": "rgb_array", "human_render_camera_configs": {"width": 256, "height": 256}} if video_dir else {}
@@ -128,7 +170,7 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
         for s in tqdm(range(seed, seed + episodes), desc=f"eval {task}", unit="episode", disable=not progress):
             try:
                 if policy is None:
-                    records.append(_run_oracle_episode(env, executor, task, s))
+                    records.append(_run_oracle_episode(env, executor, task, s, oracle_frame))
                 else:
                     records.append(_run_policy_episode(env, executor, policy, task, s, max_keyframe_steps))
             except Exception as exc:  # noqa: BLE001 - a crash is a failed episode, never the end of the run

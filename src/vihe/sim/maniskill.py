@@ -42,23 +42,26 @@ class TaskSpec:
     ``direct_move``: how a move without collision avoidance goes (``"cartesian"`` straight line,
     or ``"joint"``: PlugCharger's recorded final pose is pushed off-axis by contact, and a
     Cartesian line at it jams); ``joint_speed``: joint velocity/acceleration limit (rad/s, rad/s^2),
-    the one ManiSkill's expert solution of the task uses.
+    the one ManiSkill's expert solution of the task uses; ``held_object``: the env attribute of the
+    object the gripper carries (None: nothing is carried), whose pose the oracle replays while held.
     """
 
     env_id: str
     instructions: tuple[str, ...]
     direct_move: str = "cartesian"
     joint_speed: float = 0.9
+    held_object: str | None = None
 
 
 TASKS = {
-    "PickCube-v1": TaskSpec("PickCube-v1", ("pick up the red cube and move it to the green target",)),
-    "StackCube-v1": TaskSpec("StackCube-v1", ("stack the red cube on top of the green cube",)),
+    "PickCube-v1": TaskSpec("PickCube-v1", ("pick up the red cube and move it to the green target",),
+                            held_object="cube"),
+    "StackCube-v1": TaskSpec("StackCube-v1", ("stack the red cube on top of the green cube",), held_object="cubeA"),
     "PushCube-v1": TaskSpec("PushCube-v1", ("push the cube to the target region",)),
     "PegInsertionSide-v1": TaskSpec("PegInsertionSide-v1", ("insert the peg into the hole in the box",),
-                                    joint_speed=0.75),
+                                    joint_speed=0.75, held_object="peg"),
     "PlugCharger-v1": TaskSpec("PlugCharger-v1", ("plug the charger into the receptacle",),
-                               direct_move="joint", joint_speed=0.5),
+                               direct_move="joint", joint_speed=0.5, held_object="charger"),
 }
 
 
@@ -140,6 +143,18 @@ def tcp_pose(env) -> np.ndarray:
     """The gripper (TCP) pose ``[x, y, z, qx, qy, qz, qw]`` in the world frame."""
     pose = env.unwrapped.agent.tcp.pose
     return np.concatenate((_np(pose.p)[0], wxyz_to_xyzw(_np(pose.q)[0])))
+
+
+def object_pose(env, name: str) -> np.ndarray:
+    """The pose ``[x, y, z, qx, qy, qz, qw]`` (world) of the env's actor attribute ``name``."""
+    pose = getattr(env.unwrapped, name).pose
+    return np.concatenate((_np(pose.p)[0], wxyz_to_xyzw(_np(pose.q)[0])))
+
+
+def is_grasping(env, name: str) -> bool:
+    """Whether the gripper holds the env's actor ``name`` (ManiSkill's finger-contact test)."""
+    base = env.unwrapped
+    return bool(_np(base.agent.is_grasping(getattr(base, name))).any())
 
 
 def to_observation(obs: dict, env, gripper_open: float) -> Observation:
