@@ -15,7 +15,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         config = load_config(str(resolve_checkpoint(args.out) / "config.json"), args.set)
     else:
-        config = load_config(args.config or "cpu-small", args.set)
+        from vihe.training.loop import load_training_config
+
+        config, declared = load_training_config(args.config or "cpu-small", args.data, args.set)
+        if declared:
+            print(f"settings the data declares (--set wins): {' '.join(declared)}")
     summary = train(
         config, args.data, args.out, args.steps, resume=args.resume, val_data=args.val_data, cache_dir=args.cache,
         device=args.device, max_minutes=args.max_minutes, progress=not args.no_progress,

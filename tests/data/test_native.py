@@ -15,7 +15,7 @@ from vihe.data.samples import cache_episodes, episode_samples
 from vihe.errors import EpisodeFormatError
 
 
-def _convert(source: RLBenchEpisode, target, stride=40):
+def _convert(source: RLBenchEpisode, target, stride=40, settings=None):
     """A native copy of an RLBench episode with images at the sample start frames only."""
     keyframes = source.keyframes
     starts = sorted({s.frame for s in episode_samples(keyframes, source.num_frames, stride)})
@@ -28,7 +28,8 @@ def _convert(source: RLBenchEpisode, target, stride=40):
     }
     observations = {f: source.observation(f, cameras=DEFAULT_CAMERAS) for f in starts}
     return write_episode(target, task="open_drawer", seed=7, instructions=source.instructions, frames=frames,
-                         keyframes=keyframes, observations=observations, variation=source.variation or 0), starts
+                         keyframes=keyframes, observations=observations, variation=source.variation or 0,
+                         settings=settings), starts
 
 
 def test_native_episode_reads_like_its_rlbench_source(episode_dir, tmp_path):
@@ -79,3 +80,24 @@ def test_native_episode_errors_name_the_problem(tmp_path):
                       frames={k: [0] for k in ("gripper_pose", "gripper_open", "gripper_joint_positions", "joint_positions",
                                                 "joint_velocities", "ignore_collisions")})
     assert not (tmp_path / "e").exists()
+
+
+def test_episodes_declare_their_scene_settings_and_training_applies_them(episode_dir, tmp_path):
+    import shutil
+
+    from vihe.data.episodes import declared_settings
+    from vihe.errors import ConfigError
+    from vihe.training.loop import load_training_config
+
+    scene = {"workspace": [-0.45, -0.5, -0.05, 0.55, 0.5, 0.95], "data.cameras": ["front", "wrist"]}
+    path, _ = _convert(RLBenchEpisode(episode_dir), tmp_path / "a" / "episode0", stride=1000, settings=scene)
+    shutil.copytree(path, tmp_path / "a" / "episode1")
+    assert declared_settings([episode_dir]) == []  # RLBench episodes declare nothing
+    assert NativeEpisode(tmp_path / "a" / "episode0").settings == scene
+    config, declared = load_training_config("cpu-small", [tmp_path / "a"], ["data.cameras=[\"front\"]"])
+    assert list(config.workspace) == scene["workspace"] and list(config.data.cameras) == ["front"]  # --set wins
+    assert declared == [f"{k}={json.dumps(v)}" for k, v in scene.items()]
+    other = shutil.copytree(path, tmp_path / "b" / "episode0") / "episode.json"
+    other.write_text(json.dumps({**json.loads(other.read_text()), "settings": {**scene, "workspace": [0, 0, 0, 1, 1, 1]}}))
+    with pytest.raises(ConfigError, match=r"workspace: the episodes disagree .*episode0 declares \[0, 0, 0, 1, 1, 1\]"):
+        declared_settings([tmp_path / "a", tmp_path / "b"])

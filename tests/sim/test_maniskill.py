@@ -91,13 +91,14 @@ def test_generate_writes_resumable_episodes_the_trainer_reads(tmp_path):
     from vihe.data.episodes import find_episodes
     from vihe.data.samples import cache_episodes
     from vihe.sim.generate import GenerateOptions, generate
-    from vihe.sim.maniskill import CAMERAS, WORKSPACE
+    from vihe.sim.maniskill import CAMERAS, SCENE_SETTINGS, WORKSPACE
 
     options = GenerateOptions(image_size=32, frame_stride=20)
     summary = generate(["PickCube-v1"], 1, tmp_path, seed=3, options=options, progress=False)
     assert summary["PickCube-v1"]["episodes"] == 1
     (episode,) = find_episodes(tmp_path / "PickCube-v1")
     assert episode.path.name == "episode3" and episode.meta["seed"] == 3
+    assert episode.settings == SCENE_SETTINGS  # training needs no --set for the scene
     keyframes = episode.find_keyframes()
     assert keyframes[-1] == episode.num_frames - 1 and len(keyframes) >= 2
     ignore = np.array([s.ignore_collisions for s in episode.states])

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
 from vihe.data.native import EPISODE_FILE, NativeEpisode
 from vihe.data.rlbench import LOW_DIM_FILE, RLBenchEpisode
-from vihe.errors import EpisodeFormatError
+from vihe.errors import ConfigError, EpisodeFormatError
 
 MARKERS = {LOW_DIM_FILE: RLBenchEpisode, EPISODE_FILE: NativeEpisode}
 
@@ -41,3 +42,23 @@ def find_episodes(path: str | Path) -> list:
     if not found:
         raise EpisodeFormatError(f"{path}: no episodes found (no {LOW_DIM_FILE} or {EPISODE_FILE} below it)")
     return [open_episode(p) for p in found]
+
+
+def declared_settings(paths) -> list[str]:
+    """The config settings (``key=value``, JSON values) the episodes under ``paths`` declare.
+
+    A native episode written from a simulator records its scene's workspace and cameras
+    (``episode.json``'s ``settings``), so training on it needs no ``--set`` for them; RLBench
+    episodes declare nothing (the presets are RLBench's). Episodes that declare different values
+    for the same key are an error naming both.
+    """
+    settings: dict[str, tuple] = {}
+    for path in paths:
+        for episode in find_episodes(path):
+            for key, value in getattr(episode, "settings", {}).items():
+                if key in settings and settings[key][0] != value:
+                    raise ConfigError(
+                        f"{key}: the episodes disagree ({settings[key][1]} declares {json.dumps(settings[key][0])}, "
+                        f"{episode.path} declares {json.dumps(value)}); train on them separately or pass --set {key}=...")
+                settings.setdefault(key, (value, episode.path))
+    return [f"{key}={json.dumps(value)}" for key, (value, _) in settings.items()]

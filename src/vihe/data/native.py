@@ -4,8 +4,9 @@
 One episode folder::
 
     episode<N>/
-      episode.json        format, task, seed, instructions, variation, keyframes, the frames that
-                          have images, and per frame: gripper pose (xyzw), gripper open, finger
+      episode.json        format, task, seed, instructions, variation, keyframes, settings (config
+                          values the scene implies: workspace, cameras), the frames that have
+                          images, and per frame: gripper pose (xyzw), gripper open, finger
                           joints, arm joints and velocities, ignore_collisions; per rendered frame
                           and camera: intrinsics, extrinsics (camera-to-world), near, far, size
       {camera}_rgb/<t>.png    uint8 RGB, only at the rendered frames
@@ -54,6 +55,11 @@ class NativeEpisode:
     @property
     def marker_file(self) -> Path:
         return self.path / EPISODE_FILE
+
+    @property
+    def settings(self) -> dict:
+        """Config settings the episode declares (``{"workspace": [...], "data.cameras": [...]}``)."""
+        return dict(self.meta.get("settings", {}))
 
     @cached_property
     def meta(self) -> dict:
@@ -180,12 +186,14 @@ class NativeEpisode:
 
 
 def write_episode(path: str | Path, *, task: str, seed: int, instructions: list[str], frames: dict, keyframes: list[int],
-                  observations: dict[int, Observation], variation: int = 0, extra: dict | None = None) -> Path:
+                  observations: dict[int, Observation], variation: int = 0, settings: dict | None = None,
+                  extra: dict | None = None) -> Path:
     """Write a native episode atomically (a temporary folder renamed into place).
 
     ``frames``: per-frame lists ``gripper_pose, gripper_open, gripper_joint_positions,
     joint_positions, joint_velocities, ignore_collisions``; ``observations``: frame -> the
-    rendered :class:`Observation`.
+    rendered :class:`Observation`; ``settings``: config settings the scene implies (workspace,
+    cameras: see :func:`vihe.data.episodes.declared_settings`).
     """
     path = Path(path)
     n = len(frames["gripper_pose"])
@@ -212,7 +220,7 @@ def write_episode(path: str | Path, *, task: str, seed: int, instructions: list[
             "variation": variation, "cameras": cameras, "keyframes": [int(k) for k in keyframes],
             "rendered": sorted(int(k) for k in observations),
             "frames": {k: np.asarray(v).tolist() for k, v in frames.items()},
-            "camera_params": params, **(extra or {}),
+            "camera_params": params, "settings": dict(settings or {}), **(extra or {}),
         }
         (tmp / EPISODE_FILE).write_text(json.dumps(meta))
         if path.exists():

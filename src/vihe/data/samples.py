@@ -75,8 +75,9 @@ def _cache_key(episode, settings: dict) -> str:
     return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
 
 
-WORKSPACE_HINT = ("set `workspace` to this data's scene (ManiSkill demonstrations: "
-                  "--set 'workspace=[-0.45,-0.5,-0.05,0.55,0.5,0.95]', see the README's Simulation section)")
+WORKSPACE_HINT = ("set `workspace` to this data's scene (ManiSkill demonstrations from `vihe sim generate` "
+                  "declare theirs; older ones need --set 'workspace=[-0.45,-0.5,-0.05,0.55,0.5,0.95]', "
+                  "see the README's Simulation section)")
 
 
 def check_targets_in_bounds(episodes: list[EpisodeSamples], bounds) -> int:

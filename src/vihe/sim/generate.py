@@ -37,7 +37,7 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
     """Run the expert for ``seed``; on success write the episode. Returns the attempt record."""
     from vihe.data.native import write_episode
     from vihe.sim.demos import MANISKILL_STOPPING_DELTA, demonstration_keyframes, record_expert, render_frame
-    from vihe.sim.maniskill import task_spec
+    from vihe.sim.maniskill import SCENE_SETTINGS, task_spec
 
     t0 = time.perf_counter()
     trajectory = record_expert(env, task, seed)
@@ -57,7 +57,7 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
     }
     spec = task_spec(task)
     write_episode(out / task / "episodes" / f"episode{seed}", task=task, seed=seed, instructions=list(spec.instructions),
-                  frames=frames, keyframes=keyframes, observations=observations,
+                  frames=frames, keyframes=keyframes, observations=observations, settings=SCENE_SETTINGS,
                   extra={"collision_rule": "contact moves", "stopping_delta": MANISKILL_STOPPING_DELTA})
     record.update(keyframes=keyframes, rendered=len(starts), render_ms_per_frame=round(render_s / len(starts) * 1e3, 1),
                   total_s=round(time.perf_counter() - t0, 2))

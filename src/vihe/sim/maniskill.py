@@ -34,6 +34,9 @@ CAMERAS = (*FIXED_CAMERAS, "wrist")
 WORKSPACE = (-0.45, -0.5, -0.05, 0.55, 0.5, 0.95)
 """Workspace cube of the ManiSkill tasks (metres, table frame)."""
 
+SCENE_SETTINGS = {"workspace": list(WORKSPACE), "data.cameras": list(CAMERAS)}
+"""Config settings every demonstration episode declares, so training on it needs no ``--set``."""
+
 
 @dataclass(frozen=True)
 class TaskSpec:

@@ -6,19 +6,9 @@
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-
-from vihe.sim.maniskill import CAMERAS, WORKSPACE
-
-
-def training_overrides() -> list[str]:
-    """``--set`` overrides that point a preset at the ManiSkill scenes: the tabletop workspace
-    and the 4 fixed cameras + wrist camera the demonstrations were recorded with."""
-    return [f"workspace={json.dumps(list(WORKSPACE))}", f"data.cameras={json.dumps(list(CAMERAS))}"]
-
 
 EVAL_SEED_OFFSET = 100_000
 """Evaluation seeds start here by default: far from the demonstration seeds (0, 1, ...)."""
@@ -39,13 +29,12 @@ class PipelineResult:
 def train_on_demos(config_name: str, demos: Path, tasks: list[str], run: Path, *, steps: int, max_minutes: float | None,
                    extra_overrides: list[str] | None = None, device: str | None = None, progress: bool = True):
     """Train ``config_name`` (a preset or JSON file) on the demonstrations of ``tasks`` under ``demos``."""
-    from vihe.policies.vihe.configuration import load_config
-    from vihe.training.loop import train
+    from vihe.training.loop import load_training_config, train
 
-    overrides = training_overrides() + [f"training.save_every={steps}"]  # one checkpoint, at the end
-    config = load_config(config_name, overrides + list(extra_overrides or []))
-    return train(config, [demos / task for task in tasks], run, steps, device=device, max_minutes=max_minutes,
-                 progress=progress)
+    data = [demos / task for task in tasks]
+    # The episodes declare the scene's workspace and cameras (SCENE_SETTINGS).
+    config, _ = load_training_config(config_name, data, [f"training.save_every={steps}"] + list(extra_overrides or []))
+    return train(config, data, run, steps, device=device, max_minutes=max_minutes, progress=progress)
 
 
 def run_pipeline(out: str | Path, *, tasks: list[str], demos_per_task: int, train_minutes: float, eval_episodes: int,

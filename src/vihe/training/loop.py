@@ -67,6 +67,17 @@ def step_generator(seed: int, step: int, rank: int | None = None) -> torch.Gener
     return torch.Generator().manual_seed(value % (2**63))
 
 
+def load_training_config(name_or_path: str, data, overrides: list[str] | None = None) -> tuple[VIHEConfig, list[str]]:
+    """A preset or JSON config with the settings the ``data`` folders declare (a simulator's
+    workspace and cameras, :func:`vihe.data.episodes.declared_settings`) applied first, then
+    ``overrides`` (which win). Returns the config and the declared settings."""
+    from vihe.data.episodes import declared_settings
+    from vihe.policies.vihe.configuration import load_config
+
+    declared = declared_settings(data)
+    return load_config(name_or_path, declared + list(overrides or [])), declared
+
+
 def load_datasets(config: VIHEConfig, data, cache_dir, keyframes_only=False, progress=True) -> SampleDataset:
     d = config.data
     episodes = cache_episodes(
