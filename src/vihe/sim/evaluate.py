@@ -159,7 +159,6 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
     if policy is None:
         report["oracle_frame"] = oracle_frame
     for task in tasks:
-        task_spec(task)
         extra = {"render_mode": "rgb_array", "human_render_camera_configs": {"width": 256, "height": 256}} if video_dir else {}
         env = make_env(task, image_size=image_size, **extra)
         spec = task_spec(task)

@@ -23,11 +23,12 @@ from tqdm import tqdm
 
 from vihe.config import to_dict
 from vihe.data.augment import scene_se3_augmentation
+from vihe.data.episodes import declared_settings
 from vihe.data.samples import SampleDataset, cache_episodes, check_targets_in_bounds
 from vihe.errors import ConfigError, VIHEError
 from vihe.evaluation.offline import evaluate_offline
 from vihe.io import write_json
-from vihe.policies.vihe.configuration import VIHEConfig
+from vihe.policies.vihe.configuration import VIHEConfig, load_config
 from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.training.checkpoint import load_training_state, resolve_checkpoint, save_checkpoint
 from vihe.training.optim import build_optimizer, build_scheduler
@@ -71,9 +72,6 @@ def load_training_config(name_or_path: str, data, overrides: list[str] | None = 
     """A preset or JSON config with the settings the ``data`` folders declare (a simulator's
     workspace and cameras, :func:`vihe.data.episodes.declared_settings`) applied first, then
     ``overrides`` (which win). Returns the config and the declared settings."""
-    from vihe.data.episodes import declared_settings
-    from vihe.policies.vihe.configuration import load_config
-
     declared = declared_settings(data)
     return load_config(name_or_path, declared + list(overrides or [])), declared
 
