@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from vihe.data.augment import scene_se3_augmentation
+from vihe.data.augment import color_noise, crop_to_bounds, scene_se3_augmentation
 from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
 from vihe.data.rlbench import RLBenchEpisode
 from vihe.data.samples import SampleDataset, cache_episodes, episode_samples
@@ -98,7 +98,7 @@ def test_scene_augmentation_moves_scene_and_action_together():
     lo, hi = torch.tensor(bounds[:3]), torch.tensor(bounds[3:])
     points = lo + (hi - lo) * torch.rand(4, 100, 3, generator=g)
     pose = torch.cat((lo + (hi - lo) * (0.2 + 0.6 * torch.rand(4, 3, generator=g)), torch.tensor([[0, 0, 0, 1.0]] * 4)), -1)
-    new_pts, new_pose, T = scene_se3_augmentation(points, pose, bounds, (0.125,) * 3, (0, 0, 45), g)
+    new_pts, new_pose, T = scene_se3_augmentation(points, pose, bounds, (0.125,) * 3, (0, 0, 45), g, pivot="workspace")
     # Distances between the action and every point are preserved (a rigid motion of both).
     torch.testing.assert_close((new_pts - new_pose[:, None, :3]).norm(dim=-1), (points - pose[:, None, :3]).norm(dim=-1),
                                atol=1e-5, rtol=1e-5)
@@ -113,6 +113,44 @@ def test_scene_augmentation_moves_scene_and_action_together():
     _, same, T_id = scene_se3_augmentation(points, corner, bounds, (0.125,) * 3, (0, 0, 45), g, tries=1)
     moved = (same[:, :3] - corner[:, :3]).norm(dim=-1) > 0
     assert ((same[moved, :3] <= hi + 1e-6).all()) and torch.allclose(T_id[~moved], torch.eye(4).expand(int((~moved).sum()), 4, 4))
+
+
+def test_scene_augmentation_pivots_about_the_action_and_turns_its_orientation():
+    from vihe.geometry.se3 import pose_to_matrix, quat_to_matrix, transform_points
+
+    g = torch.Generator().manual_seed(1)
+    bounds = DEFAULT_BOUNDS
+    lo, hi = torch.tensor(bounds[:3]), torch.tensor(bounds[3:])
+    B = 64
+    points = lo + (hi - lo) * torch.rand(B, 200, 3, generator=g)
+    q = torch.nn.functional.normalize(torch.randn(B, 4, generator=g), dim=-1)
+    pose = torch.cat((lo + (hi - lo) * (0.2 + 0.6 * torch.rand(B, 3, generator=g)), q), -1)
+    limit = torch.tensor([0.1, 0.05, 0.02])
+    new_pts, new_pose, T = scene_se3_augmentation(points, pose, bounds, tuple(limit.tolist()), (10, 20, 45), g)
+    # The pivot is the action: it moves by exactly the translation drawn, within its limit.
+    shift = new_pose[:, :3] - pose[:, :3]
+    assert (shift.abs() <= limit + 1e-6).all() and (shift.abs() > 0.5 * limit).any(0).all()
+    torch.testing.assert_close(transform_points(T, pose[:, None, :3])[:, 0] - pose[:, :3], shift, atol=1e-6, rtol=0)
+    # The orientation turns by the same rotation as the points.
+    R = T[:, :3, :3]
+    torch.testing.assert_close(quat_to_matrix(new_pose[:, 3:]), R @ quat_to_matrix(pose[:, 3:]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(new_pts, transform_points(T, points), atol=1e-6, rtol=0)
+    torch.testing.assert_close(pose_to_matrix(new_pose), T @ pose_to_matrix(pose), atol=1e-5, rtol=0)
+    assert torch.rad2deg(torch.acos(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1))).max() > 20
+    # Re-cropping drops exactly what left the workspace.
+    valid = crop_to_bounds(new_pts, torch.ones(B, 200, dtype=torch.bool), bounds)
+    inside = ((new_pts >= lo) & (new_pts <= hi)).all(-1)
+    assert torch.equal(valid, inside) and not valid.all()
+
+
+def test_color_noise_is_bounded_and_per_sample():
+    g = torch.Generator().manual_seed(0)
+    colors = torch.rand(8, 500, 3, generator=g)
+    noisy = color_noise(colors, 0.1, g)
+    assert noisy.min() >= 0 and noisy.max() <= 1
+    diff = (noisy - colors).abs()
+    assert diff.max() <= 0.1 + 1e-6 and diff.amax((1, 2)).std() > 0  # amplitudes differ per sample
+    assert color_noise(colors, 0.0, g) is colors
 
 
 def test_targets_outside_the_workspace_are_counted_and_a_wrong_workspace_is_named():

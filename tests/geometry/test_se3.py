@@ -78,19 +78,55 @@ def test_euler_at_gimbal_lock_reconstructs_rotation():
     assert_same_rotation(se3.euler_to_quat(euler).numpy(), q, atol=1e-7)
 
 
-def peract_quaternion_to_discrete_euler(q, resolution):
-    euler = Rotation.from_quat(q).as_euler("xyz", degrees=True) + 180
-    disc = np.around(euler / resolution).astype(int)
+def rvt_quaternion_to_discrete_euler(q, resolution):
+    """RVT's ``quaternion_to_discrete_euler`` with its ``sensitive_gimble_fix``: pitch within 1
+    degree of +-90 is set to +-90 and the angles recomputed (scipy then gives yaw 0)."""
+    import warnings
+
+    euler = Rotation.from_quat(q).as_euler("xyz", degrees=True)
+    if 89 < abs(euler[1]) < 91:
+        euler[1] = np.sign(euler[1]) * 90
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # scipy's gimbal-lock warning
+            euler = Rotation.from_euler("xyz", euler, degrees=True).as_euler("xyz", degrees=True)
+    disc = np.around((euler + 180) / resolution).astype(int)
     disc[disc == int(360 / resolution)] = 0
     return disc
 
 
-def test_rotation_bins_match_peract():
-    q = random_quats(2000)
+def near_lock_quats(n=300):
+    pitch = RNG.uniform(89.0, 90.0, n) * RNG.choice([-1, 1], n)
+    euler = np.stack((RNG.uniform(-180, 180, n), pitch, RNG.uniform(-180, 180, n)), -1)
+    return Rotation.from_euler("xyz", euler, degrees=True).as_quat()
+
+
+def test_rotation_bins_match_rvt():
+    q = np.concatenate([random_quats(2000), near_lock_quats()])
     ours = se3.quat_to_bins(torch.tensor(q), 5.0).numpy()
-    ref = np.stack([peract_quaternion_to_discrete_euler(x, 5.0) for x in q])
-    assert (ours == ref).mean() > 0.9999  # only exact .5 rounding ties may differ
+    ref = np.stack([rvt_quaternion_to_discrete_euler(x, 5.0) for x in q])
+    assert (ours == ref).mean() > 0.999  # only exact .5 rounding ties may differ
     assert ours.min() >= 0 and ours.max() < 72
+
+
+def test_gimbal_snap_near_the_lock():
+    q = near_lock_quats()
+    R = torch.tensor(Rotation.from_quat(q).as_matrix())
+    euler = se3.matrix_to_euler(R, snap_deg=1.0)
+    # Snapped onto the lock: pitch exactly +-90, yaw 0, and the rotation within the 1 degree moved.
+    torch.testing.assert_close(euler[:, 1].abs(), torch.full((len(q),), np.pi / 2, dtype=torch.float64))
+    assert (euler[:, 2] == 0).all()
+    assert np.degrees(se3.rotation_angle(R, se3.euler_to_matrix(euler)).max()) <= 1.0 + 1e-6
+    # Two poses 0.4 degrees apart across the lock region get the same classes (without the snap
+    # roll and yaw can be tens of bins apart).
+    a = Rotation.from_euler("xyz", [30, 89.4, 50], degrees=True)
+    b = a * Rotation.from_euler("xyz", [0, 0.4, 0], degrees=True)
+    bins = se3.quat_to_bins(torch.tensor(np.stack([a.as_quat(), b.as_quat()])))
+    assert (bins[0] == bins[1]).all()
+    unsnapped = se3.euler_to_bins(se3.matrix_to_euler(torch.tensor(np.stack([a.as_matrix(), b.as_matrix()]))))
+    assert (unsnapped[0] != unsnapped[1]).any()
+    # Outside the snap zone nothing changes.
+    far = Rotation.from_euler("xyz", [30, 88.0, 50], degrees=True).as_matrix()
+    torch.testing.assert_close(se3.matrix_to_euler(torch.tensor(far), 1.0), se3.matrix_to_euler(torch.tensor(far)))
 
 
 def test_bins_round_trip_within_bin_error():

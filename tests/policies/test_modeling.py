@@ -33,7 +33,10 @@ def _reference(net, images, positions, proprio, language):
     for s, (img, ps) in enumerate(zip(images, positions)):
         t, stem = net.patch_embed(img, proprio)
         V, T = t.shape[1:3]
-        t = (t + net.view_embed[s][None, :, None]).flatten(1, 2)
+        t = t + net.view_embed[s][None, :, None]
+        if net.patch_pos is not None:  # learned per-patch positions (RVT; no RoPE)
+            t = t + net.patch_pos[s][None]
+        t = t.flatten(1, 2)
         p = ps.flatten(1, 2)
         if s == 0 or not net.cross_stage:
             lang = net.lang_proj(language) + net.lang_pos[: language.shape[1]]
@@ -86,6 +89,20 @@ def test_stagewise_fused_attention_equals_explicit_masked_reference(tiny_config,
         ref = _reference(net, *args)
     for s in range(3):
         torch.testing.assert_close(fast[s]["heatmap"], ref[s], atol=2e-5, rtol=1e-4)
+
+
+def test_without_rotary_the_tokens_get_learned_positions(tiny_config):
+    """RVT's learned per-patch positions: on exactly when RoPE is off (``auto``), or forced."""
+    from vihe.config import apply_overrides
+
+    T = (tiny_config.rig.image_size // tiny_config.network.patch_size) ** 2
+    for overrides, shape in (
+        ([], None), (["network.rotary=false"], (3, 5, T, tiny_config.network.dim)),
+        (["network.rotary=false", "network.learned_positions=off"], None),
+        (["network.learned_positions=on"], (3, 5, T, tiny_config.network.dim)),
+    ):
+        net = VIHENetwork(apply_overrides(tiny_config, overrides))
+        assert (None if net.patch_pos is None else tuple(net.patch_pos.shape)) == shape, overrides
 
 
 def test_earlier_stages_never_see_later_ones_and_ablation_cuts_cross_stage(tiny_config):

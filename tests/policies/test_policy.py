@@ -186,13 +186,55 @@ def test_malformed_batches_are_named(tiny_config):
         policy({k: v for k, v in batch.items() if k != "proprio"})
 
 
-def test_in_hand_rotation_perturbation_is_a_world_yaw(tiny_config):
-    policy = VIHEPolicy(tiny_config)
-    gt = _random_poses(64, 5, tiny_config.workspace)
-    pose = policy.in_hand_rig_pose(gt, torch.Generator().manual_seed(0))(1, None)
+@pytest.mark.parametrize("frame", ["gripper", "world"])
+def test_in_hand_rotation_perturbation_turns_about_the_chosen_axes(tiny_config, frame):
     from vihe.geometry.se3 import quat_to_matrix
 
-    delta = quat_to_matrix(pose[:, 3:]) @ quat_to_matrix(gt[:, 3:]).transpose(-1, -2)  # world-frame rotation
-    torch.testing.assert_close(delta[:, 2], torch.tensor([0, 0, 1.0]).expand(64, 3), atol=1e-5, rtol=0)
+    policy = VIHEPolicy(apply_overrides(tiny_config, [f"augmentation.in_hand_rotation_frame={frame}"]))
+    gt = _random_poses(64, 5, tiny_config.workspace)
+    pose = policy.in_hand_rig_pose(gt, torch.Generator().manual_seed(0))(1, None)
+    R_rig, R_gt = quat_to_matrix(pose[:, 3:]), quat_to_matrix(gt[:, 3:])
+    # "gripper": R_rig = R_gt D (D about the gripper's z, the fingers); "world": R_rig = D R_gt.
+    delta = R_gt.transpose(-1, -2) @ R_rig if frame == "gripper" else R_rig @ R_gt.transpose(-1, -2)
+    torch.testing.assert_close(delta[:, :, 2], torch.tensor([0, 0, 1.0]).expand(64, 3), atol=1e-5, rtol=0)
     yaw = torch.rad2deg(torch.atan2(delta[:, 1, 0], delta[:, 0, 0]))
     assert yaw.abs().max() <= 45 + 1e-3 and yaw.abs().max() > 30
+
+
+@pytest.mark.parametrize("in_hand_frame", ["approach", "gripper"])
+def test_relative_rotation_targets_are_the_inverse_of_the_rig_offset(tiny_config, in_hand_frame):
+    """A rig placed at the ground truth composed with a known local rotation D (rig = gt D) has
+    rotation targets equal to the classes of D^T, whichever way the rig frame is turned, and its
+    reference rotation is the rig pose's own rotation."""
+    from vihe.geometry.se3 import euler_to_matrix, make_transform, matrix_to_bins, matrix_to_pose, pose_to_matrix
+
+    cfg = apply_overrides(tiny_config, [f"rig.in_hand_frame={in_hand_frame}"])
+    policy = VIHEPolicy(cfg)
+    B = 8
+    gt = _random_poses(B, 11, cfg.workspace)
+    g = torch.Generator().manual_seed(3)
+    D = euler_to_matrix(torch.deg2rad((torch.rand(B, 3, generator=g) * 2 - 1) * torch.tensor([20.0, 20.0, 60.0])))
+    rig_pose = matrix_to_pose(make_transform(pose_to_matrix(gt)[:, :3, :3] @ D, gt[:, :3]))
+    for stage in (1, 2):
+        T, half = policy.rig_frame(stage, rig_pose, B)
+        R_ref = policy.reference_rotation(stage, rig_pose, B)
+        torch.testing.assert_close(R_ref, pose_to_matrix(rig_pose)[:, :3, :3])
+        cams = stage_rig(policy.workspace, cfg.rig, stage, rig_pose, B)
+        torch.testing.assert_close(cams.T_world_cam[:, 0, :3, 3], rig_pose[:, :3], atol=1e-6, rtol=0)  # inside-out
+        result = StageResult(stage, cams, None, T, half, R_ref, None, {})
+        targets = policy.stage_targets(result, gt)
+        torch.testing.assert_close(targets["rotation"], matrix_to_bins(D.transpose(-1, -2)))
+
+
+def test_in_hand_top_view_looks_along_the_fingers(tiny_config):
+    """With the default ``approach`` frame the in-hand top camera looks along the gripper's z (the
+    approach direction); the ``gripper`` frame's looks back along -z, at the wrist."""
+    from vihe.geometry.se3 import quat_to_matrix
+
+    gt = _random_poses(4, 2, tiny_config.workspace)
+    z = quat_to_matrix(gt[:, 3:])[:, :, 2]
+    for frame, sign in (("approach", 1.0), ("gripper", -1.0)):
+        cams = stage_rig(VIHEPolicy(tiny_config).workspace, apply_overrides(tiny_config, [f"rig.in_hand_frame={frame}"]).rig,
+                         1, gt, 4)
+        look = cams.T_world_cam[:, 0, :3, 2]  # camera z = viewing direction of the "top" view
+        torch.testing.assert_close(look, sign * z, atol=1e-6, rtol=0)

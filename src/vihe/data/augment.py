@@ -1,9 +1,13 @@
-"""PerAct's scene SE(3) augmentation, batched: move the scene and the action together.
+"""Training-time scene augmentations, batched: PerAct's SE(3) perturbation and RVT's colour noise.
 
-Each sample draws a translation (uniform per axis up to ``max_translation``) and extrinsic xyz
-Euler angles (uniform up to ``max_rotation_deg``) about the workspace centre. A draw that would
-put the action's position outside the workspace is redrawn (up to ``tries`` times, as PerAct);
-a sample with no valid draw is left unperturbed.
+The SE(3) perturbation draws, per sample, a translation ``t`` (uniform per axis up to
+``max_translation``) and extrinsic xyz Euler angles (uniform up to ``max_rotation_deg``), and
+moves the scene and the action together by ``x -> R (x - c) + c + t``. The pivot ``c`` is the
+action's position (PerAct, RVT: the target moves by exactly ``t`` and the scene turns around it)
+or the workspace centre (which can carry a target near the edge ~0.3 m away). A draw that would
+put the action outside the workspace is redrawn (up to ``tries`` times, as PerAct); a sample with
+no valid draw is left unperturbed. :func:`crop_to_bounds` then drops what the transform carried
+out of the workspace cube, as PerAct re-crops after it.
 """
 
 from __future__ import annotations
@@ -23,19 +27,25 @@ def scene_se3_augmentation(
     max_rotation_deg: tuple[float, float, float],
     generator: torch.Generator | None = None,
     tries: int = 10,
+    pivot: str = "action",
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Perturb ``points (B, N, 3)`` and action ``pose (B, 7)``.
+    """Perturb ``points (B, N, 3)`` and action ``pose (B, 7)`` (``pivot``: ``action`` or ``workspace``).
 
     Returns the moved points, the moved poses and the ``(B, 4, 4)`` transforms applied.
     """
     B = points.shape[0]
     lo = torch.tensor(bounds[:3], dtype=torch.float32)
     hi = torch.tensor(bounds[3:], dtype=torch.float32)
-    center = (lo + hi) / 2
+    p = pose[:, :3].float().cpu()
+    if pivot == "action":
+        center = p
+    elif pivot == "workspace":
+        center = ((lo + hi) / 2).expand(B, 3)
+    else:
+        raise ValueError(f"pivot: expected 'action' or 'workspace', got {pivot!r}")
     t = (torch.rand(tries, B, 3, generator=generator) * 2 - 1) * torch.tensor(max_translation)
     euler = (torch.rand(tries, B, 3, generator=generator) * 2 - 1) * torch.deg2rad(torch.tensor(max_rotation_deg))
     R = euler_to_matrix(euler)  # (tries, B, 3, 3)
-    p = pose[:, :3].float().cpu()
     moved = torch.einsum("kbij,bj->kbi", R, p - center) + center + t  # (tries, B, 3)
     ok = ((moved >= lo) & (moved <= hi)).all(-1)  # (tries, B)
     first = torch.where(ok.any(0), ok.float().argmax(0), torch.full((B,), -1))
@@ -45,8 +55,27 @@ def scene_se3_augmentation(
     idx = first.clamp(min=0)
     Rb[has] = R[idx, torch.arange(B)][has]
     # Full transform: x -> R (x - c) + c + t
-    tb[has] = (center - (Rb @ center[:, None]).squeeze(-1) + t[idx, torch.arange(B)])[has]
+    tb[has] = (center - (Rb @ center[..., None]).squeeze(-1) + t[idx, torch.arange(B)])[has]
     T = make_transform(Rb, tb).to(points.device)
     new_points = points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
     new_pose = matrix_to_pose(T @ pose_to_matrix(pose.float()))
     return new_points, new_pose, T
+
+
+def crop_to_bounds(points: Tensor, valid: Tensor | None, bounds: tuple[float, ...]) -> Tensor:
+    """``valid (B, N)`` with the points outside the workspace ``bounds`` switched off."""
+    lo = torch.tensor(bounds[:3], dtype=points.dtype, device=points.device)
+    hi = torch.tensor(bounds[3:], dtype=points.dtype, device=points.device)
+    inside = ((points >= lo) & (points <= hi)).all(-1)
+    return inside if valid is None else valid & inside
+
+
+def color_noise(colors: Tensor, level: float, generator: torch.Generator | None = None) -> Tensor:
+    """RVT's image noise on ``colors (B, N, 3)`` in [0, 1]: a per-sample amplitude uniform in
+    ``[0, level]``, uniform noise of that amplitude per point and channel, clamped to [0, 1]."""
+    if level <= 0:
+        return colors
+    B = colors.shape[0]
+    amplitude = torch.rand(B, 1, 1, generator=generator) * level
+    noise = (torch.rand(colors.shape, generator=generator) * 2 - 1) * amplitude
+    return (colors + noise.to(colors.device, colors.dtype)).clamp(0.0, 1.0)

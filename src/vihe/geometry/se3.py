@@ -13,6 +13,8 @@ Conventions:
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from vihe.errors import ShapeError
@@ -22,6 +24,11 @@ Tensor = torch.Tensor
 # Below this |cos(pitch)| the roll and yaw axes coincide (gimbal lock): yaw is set to zero and
 # the whole in-plane rotation is given to roll, as scipy does.
 _GIMBAL_EPS = 1e-7
+
+GIMBAL_SNAP_DEG = 1.0
+"""Rotation targets within this many degrees of pitch +-90 are snapped onto the lock (RVT's
+``sensitive_gimble_fix``): close to it roll and yaw are ill-conditioned, so two nearly equal
+gripper poses would otherwise get far-apart classes on two axes."""
 
 
 def _last_dim(name: str, x: Tensor, size: int) -> None:
@@ -171,12 +178,14 @@ def euler_to_matrix(euler: Tensor) -> Tensor:
     return _axis_rotation(2, c) @ _axis_rotation(1, b) @ _axis_rotation(0, a)
 
 
-def matrix_to_euler(R: Tensor) -> Tensor:
+def matrix_to_euler(R: Tensor, snap_deg: float = 0.0) -> Tensor:
     """Rotation matrices to extrinsic xyz Euler angles in radians. ``(..., 3, 3) -> (..., 3)``.
 
     Roll and yaw lie in ``(-pi, pi]``, pitch in ``[-pi/2, pi/2]``. At gimbal lock (pitch = +-90
     degrees) roll and yaw turn about the same axis; yaw is then 0 and roll carries the rotation.
-    Computed in float64 so that angles stay exact close to the lock.
+    ``snap_deg > 0`` treats every pitch within that many degrees of +-90 as locked (pitch set to
+    exactly +-90; the result is then within about ``snap_deg`` of ``R``). Computed in float64 so
+    that angles stay exact close to the lock.
     """
     R = as_tensor(R)
     _last_two("rotation matrix", R, 3, 3)
@@ -185,7 +194,8 @@ def matrix_to_euler(R: Tensor) -> Tensor:
     r00, r10, r20 = R[..., 0, 0], R[..., 1, 0], R[..., 2, 0]
     cos_b = torch.sqrt(r00 * r00 + r10 * r10)
     pitch = torch.atan2(-r20, cos_b)
-    locked = cos_b < _GIMBAL_EPS
+    locked = cos_b < max(_GIMBAL_EPS, math.sin(math.radians(snap_deg)))
+    pitch = torch.where(locked, torch.copysign(torch.full_like(pitch, torch.pi / 2), pitch), pitch)
     roll = torch.where(locked, torch.atan2(-R[..., 1, 2], R[..., 1, 1]), torch.atan2(R[..., 2, 1], R[..., 2, 2]))
     yaw = torch.where(locked, torch.zeros_like(pitch), torch.atan2(r10, r00))
     return torch.stack((roll, pitch, yaw), -1).to(dtype)
@@ -219,9 +229,15 @@ def bins_to_euler(bins: Tensor, resolution_deg: float = 5.0) -> Tensor:
     return torch.deg2rad(bins.double() * resolution_deg - 180.0).float()
 
 
-def quat_to_bins(q: Tensor, resolution_deg: float = 5.0) -> Tensor:
-    """xyzw quaternions to rotation classes. ``(..., 4) -> (..., 3)`` int64."""
-    return euler_to_bins(quat_to_euler(as_tensor(q).double()), resolution_deg)
+def quat_to_bins(q: Tensor, resolution_deg: float = 5.0, snap_deg: float = GIMBAL_SNAP_DEG) -> Tensor:
+    """xyzw quaternions to rotation classes (pitch snapped at the lock). ``(..., 4) -> (..., 3)`` int64."""
+    return matrix_to_bins(quat_to_matrix(as_tensor(q).double()), resolution_deg, snap_deg)
+
+
+def matrix_to_bins(R: Tensor, resolution_deg: float = 5.0, snap_deg: float = GIMBAL_SNAP_DEG) -> Tensor:
+    """Rotation matrices to rotation classes, pitch snapped within ``snap_deg`` of the lock.
+    ``(..., 3, 3) -> (..., 3)`` int64."""
+    return euler_to_bins(matrix_to_euler(as_tensor(R).double(), snap_deg), resolution_deg)
 
 
 def bins_to_quat(bins: Tensor, resolution_deg: float = 5.0) -> Tensor:

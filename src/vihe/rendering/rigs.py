@@ -20,8 +20,13 @@ Two placements:
 * ``inside_out``: each camera sits at the rig origin and sees the half-cube in front of it
   (depth ``0 .. s``): an eye in the hand. The in-hand stages use it by default.
 
-Stage ``i >= 1`` attaches the rig to a gripper pose with ``s = workspace_half / zoom**i``; with
-``rotate_with_gripper`` the rig frame is the gripper frame, otherwise it keeps the world axes.
+Stage ``i >= 1`` attaches the rig to a gripper pose with ``s = workspace_half / zoom**i``. With
+``rotate_with_gripper`` the rig turns with the gripper, otherwise it keeps the world axes. The
+gripper frame has z along the fingers (the approach direction), so a rig in that frame would have
+its "top" view look back at the wrist and no view down the approach. ``in_hand_frame="approach"``
+(default; the authors' code flips the gripper's z likewise) turns the rig by 180 degrees about the
+gripper's x axis: the top view then looks along the approach onto what the fingers will grasp,
+with its image up along the gripper's x. ``"gripper"`` keeps the unturned frame (the old rig).
 """
 
 from __future__ import annotations
@@ -162,6 +167,28 @@ def stage_half_size(workspace: Workspace, stage: int, zoom: float = 2.0) -> floa
     return workspace.half_size / zoom**stage
 
 
+InHandFrame = Literal["approach", "gripper"]
+
+
+@functools.lru_cache(maxsize=16)
+def _flip_about_x(dtype: torch.dtype, device: str) -> Tensor:
+    return torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=dtype)).to(device)
+
+
+def in_hand_frame(pose: Tensor, rotate_with_gripper: bool = True, frame: InHandFrame = "approach") -> Tensor:
+    """The in-hand rig frame ``T_world_rig (B, 4, 4)`` at gripper poses ``(B, 7)`` (see the module
+    docstring): at the gripper position, turned with the gripper (``approach``: and by 180 degrees
+    about its x axis) or world-aligned."""
+    T = pose_to_matrix(pose)
+    if not rotate_with_gripper:
+        return make_transform(torch.eye(3, dtype=T.dtype, device=T.device).expand_as(T[:, :3, :3]), T[:, :3, 3])
+    if frame == "approach":
+        return make_transform(T[:, :3, :3] @ _flip_about_x(T.dtype, str(T.device)), T[:, :3, 3])
+    if frame != "gripper":
+        raise ConfigError(f"in-hand frame: expected 'approach' or 'gripper', got {frame!r}")
+    return T
+
+
 def in_hand_rig(
     pose: Tensor,
     workspace: Workspace,
@@ -171,6 +198,7 @@ def in_hand_rig(
     zoom: float = 2.0,
     rotate_with_gripper: bool = True,
     placement: Placement = "inside_out",
+    frame: InHandFrame = "approach",
 ) -> OrthographicCameras:
     """The virtual in-hand rig of ``stage`` attached to gripper poses.
 
@@ -181,13 +209,12 @@ def in_hand_rig(
         zoom: field-of-view shrink per stage; 1 switches zoom off (ablation).
         rotate_with_gripper: False keeps the world axes (the "fixed in-hand rotation" ablation).
         placement: ``"inside_out"`` (default) or ``"outside_in"`` (ablation).
+        frame: ``"approach"`` (default: the top view looks along the fingers) or ``"gripper"``.
     """
     pose = as_tensor(pose)
     if pose.dim() != 2 or pose.shape[-1] != 7:
         raise ShapeError(f"pose: expected (B, 7), got {tuple(pose.shape)}")
-    T = pose_to_matrix(pose)
-    if not rotate_with_gripper:
-        T = make_transform(torch.eye(3, dtype=T.dtype, device=T.device).expand_as(T[:, :3, :3]), T[:, :3, 3])
+    T = in_hand_frame(pose, rotate_with_gripper, frame)
     return cube_rig(T, stage_half_size(workspace, stage, zoom), image_size, placement)
 
 
@@ -201,6 +228,8 @@ class RigConfig:
             workspace); 1 switches zoom off.
         rotate_with_gripper: the in-hand rig turns with the gripper; False keeps world axes.
         in_hand_placement: ``"inside_out"`` (cameras at the gripper) or ``"outside_in"``.
+        in_hand_frame: ``"approach"`` (the in-hand top view looks along the fingers) or
+            ``"gripper"`` (the unturned gripper frame; its top view looks back at the wrist).
         splat_radius: point sprite radius in pixels.
     """
 
@@ -208,6 +237,7 @@ class RigConfig:
     zoom: float = 2.0
     rotate_with_gripper: bool = True
     in_hand_placement: Placement = "inside_out"
+    in_hand_frame: InHandFrame = "approach"
     splat_radius: int = 1
 
     def __post_init__(self) -> None:
@@ -219,6 +249,8 @@ class RigConfig:
             raise ConfigError(f"rig.splat_radius: expected >= 0, got {self.splat_radius}")
         if self.in_hand_placement not in ("inside_out", "outside_in"):
             raise ConfigError(f"rig.in_hand_placement: expected 'inside_out' or 'outside_in', got {self.in_hand_placement!r}")
+        if self.in_hand_frame not in ("approach", "gripper"):
+            raise ConfigError(f"rig.in_hand_frame: expected 'approach' or 'gripper', got {self.in_hand_frame!r}")
 
 
 def stage_rig(
@@ -237,4 +269,5 @@ def stage_rig(
         zoom=rig.zoom,
         rotate_with_gripper=rig.rotate_with_gripper,
         placement=rig.in_hand_placement,
+        frame=rig.in_hand_frame,
     )

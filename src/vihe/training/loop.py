@@ -22,7 +22,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from vihe.config import to_dict
-from vihe.data.augment import scene_se3_augmentation
+from vihe.data.augment import color_noise, crop_to_bounds, scene_se3_augmentation
 from vihe.data.episodes import declared_settings
 from vihe.data.samples import SampleDataset, cache_episodes, check_targets_in_bounds
 from vihe.errors import ConfigError, VIHEError
@@ -86,6 +86,20 @@ def load_datasets(config: VIHEConfig, data, cache_dir, keyframes_only=False, pro
     if outside and progress:
         print(f"note: {outside} training target(s) lie outside the workspace {list(config.workspace)}")
     return SampleDataset(episodes, d.max_points, d.max_keyframe_steps)
+
+
+def augment_batch(batch: dict, config: VIHEConfig, generator: torch.Generator) -> None:
+    """The scene augmentations of one training batch, in place (CPU tensors)."""
+    aug = config.augmentation
+    if aug.scene:
+        batch["points"], batch["pose"], _ = scene_se3_augmentation(
+            batch["points"], batch["pose"], config.workspace, aug.scene_translation, aug.scene_rotation_deg, generator,
+            pivot=aug.scene_pivot,
+        )
+        if aug.scene_recrop:
+            batch["valid"] = crop_to_bounds(batch["points"], batch.get("valid"), config.workspace)
+    if aug.color_noise > 0:
+        batch["colors"] = color_noise(batch["colors"], aug.color_noise, generator)
 
 
 def _config_diff(a: dict, b: dict, prefix="") -> list[str]:
@@ -179,7 +193,6 @@ def train(
     autocast = (
         torch.autocast(dev.type, dtype=torch.bfloat16) if tc.precision == "bf16" else nullcontext()
     )
-    aug = config.augmentation
     t0, last_loss, done = time.perf_counter(), float("nan"), start_step
     validation: dict = {}
     bar = tqdm(range(start_step, steps), desc="train", unit="step", disable=not show, initial=start_step, total=steps)
@@ -191,10 +204,7 @@ def train(
         mine = range(info.rank * tc.batch_size, (info.rank + 1) * tc.batch_size)
         seeds = [int(torch.randint(2**62, (1,), generator=step_generator(tc.seed, step, 10_000 + j))) for j in mine]
         batch = train_set.batch(indices[mine.start : mine.stop], sample_seeds=seeds)
-        if aug.scene:
-            batch["points"], batch["pose"], _ = scene_se3_augmentation(
-                batch["points"], batch["pose"], config.workspace, aug.scene_translation, aug.scene_rotation_deg, g_local
-            )
+        augment_batch(batch, config, g_local)
         batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
         with autocast:
             loss, metrics = model(batch, generator=g_local)

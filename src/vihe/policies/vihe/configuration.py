@@ -50,6 +50,11 @@ class NetworkConfig:
         rotary: 3D rotary position encoding on queries and keys.
         rotary_max_frequency: highest RoPE frequency, radians per workspace half-size.
         candidate_resolution: candidate points per axis for the translation (0 = image size).
+        detach_heatmap_weights: the heatmap weighting of the rotation/gripper features passes
+            no gradient to the translation logits (RVT, VIHE).
+        learned_positions: a learned embedding per patch of every view and stage (RVT's position
+            information); ``auto`` adds it exactly when ``rotary`` is off, so the RVT baseline and
+            the "no RoPE" ablation still know where each token is.
     """
 
     stem_channels: int = 64
@@ -68,6 +73,12 @@ class NetworkConfig:
     rotary: bool = True
     rotary_max_frequency: float = 64.0
     candidate_resolution: int = 0
+    detach_heatmap_weights: bool = True
+    learned_positions: Literal["auto", "on", "off"] = "auto"
+
+    @property
+    def uses_learned_positions(self) -> bool:
+        return self.learned_positions == "on" or (self.learned_positions == "auto" and not self.rotary)
 
     def __post_init__(self) -> None:
         for name in ("stem_channels", "patch_size", "dim", "depth", "heads", "head_dim", "ff_mult"):
@@ -79,6 +90,8 @@ class NetworkConfig:
             raise ConfigError(f"network.dropout: expected 0 <= p < 1, got {self.dropout}")
         if self.candidate_resolution < 0:
             raise ConfigError(f"network.candidate_resolution: expected >= 0, got {self.candidate_resolution}")
+        if self.learned_positions not in ("auto", "on", "off"):
+            raise ConfigError(f"network.learned_positions: expected auto, on or off, got {self.learned_positions!r}")
 
 
 @dataclass(frozen=True)
@@ -140,16 +153,36 @@ class AugmentationConfig:
         scene_rotation_deg: max rotation per extrinsic xyz axis, degrees (PerAct: yaw only).
         in_hand: place the in-hand rigs at the ground truth plus a random SE(3) perturbation.
         in_hand_translation: max translation per axis at stages 1, 2, ... (metres).
-        in_hand_rotation_deg: max rotation per world axis (extrinsic xyz) of the in-hand
-            perturbation, degrees; the default turns about the world z axis only (yaw).
+        in_hand_rotation_deg: max rotation per axis (extrinsic xyz) of the in-hand perturbation,
+            degrees; the default turns about one axis only (z: yaw).
+        in_hand_rotation_frame: the axes of that perturbation: ``gripper`` (the gripper's own;
+            z = along the fingers, as the authors' code) or ``world``.
+        scene_pivot: the point the scene rotation turns about: ``action`` (the target gripper
+            position, as PerAct and RVT) or ``workspace`` (the workspace centre).
+        scene_recrop: after the scene transform, points outside the workspace are dropped.
+        color_noise: RVT's image noise on the point colours: each sample draws a level uniform in
+            ``[0, color_noise]`` and adds uniform noise of that amplitude per channel (0 = off).
     """
 
     scene: bool = True
     scene_translation: tuple[float, float, float] = (0.125, 0.125, 0.125)
     scene_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 45.0)
+    scene_pivot: Literal["action", "workspace"] = "action"
+    scene_recrop: bool = True
+    color_noise: float = 0.0
     in_hand: bool = True
     in_hand_translation: tuple[float, ...] = (0.1, 0.05)
     in_hand_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 45.0)
+    in_hand_rotation_frame: Literal["gripper", "world"] = "gripper"
+
+    def __post_init__(self) -> None:
+        if self.scene_pivot not in ("action", "workspace"):
+            raise ConfigError(f"augmentation.scene_pivot: expected 'action' or 'workspace', got {self.scene_pivot!r}")
+        if self.in_hand_rotation_frame not in ("gripper", "world"):
+            raise ConfigError(
+                f"augmentation.in_hand_rotation_frame: expected 'gripper' or 'world', got {self.in_hand_rotation_frame!r}")
+        if not 0.0 <= self.color_noise <= 1.0:
+            raise ConfigError(f"augmentation.color_noise: expected 0 .. 1, got {self.color_noise}")
 
 
 @dataclass(frozen=True)

@@ -108,12 +108,16 @@ class ActionHead(nn.Module):
     """Rotation (3 x n_bins), gripper open (2) and collision (2) logits of one stage.
 
     Inputs are the decoder features weighted by each view's translation heatmap (softmax) and
-    max-pooled, per view, plus the max-pooled transformer tokens.
+    max-pooled, per view, plus the max-pooled transformer tokens. With ``detach_weights`` (RVT,
+    VIHE) the heatmap is only a weighting here: the rotation and gripper losses do not pull the
+    translation logits towards wherever their features happen to be useful.
     """
 
-    def __init__(self, views: int, feature_channels: int, dim: int, hidden: int, n_bins: int) -> None:
+    def __init__(self, views: int, feature_channels: int, dim: int, hidden: int, n_bins: int,
+                 detach_weights: bool = True) -> None:
         super().__init__()
         self.n_bins = n_bins
+        self.detach_weights = detach_weights
         self.mlp = nn.Sequential(
             nn.Linear(views * 2 * feature_channels + dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
             nn.Linear(hidden, 3 * n_bins + 4),
@@ -121,6 +125,8 @@ class ActionHead(nn.Module):
 
     def forward(self, heatmap: Tensor, features: Tensor, pooled: Tensor) -> dict[str, Tensor]:
         """``heatmap (B, V, H, W), features (B, V, F, H, W), pooled (B, dim)``."""
+        if self.detach_weights:
+            heatmap = heatmap.detach()
         weights = torch.softmax(heatmap.float().flatten(2), -1).to(features.dtype)  # (B, V, HW)
         feats = features.flatten(3)  # (B, V, F, HW)
         weighted = torch.einsum("bvfn,bvn->bvf", feats, weights)

@@ -179,6 +179,10 @@ class VIHENetwork(nn.Module):
         self.lang_proj = nn.Linear(config.language.embedding_dim, net.dim)
         self.lang_pos = nn.Parameter(torch.randn(config.language.max_tokens, net.dim) * 0.02)
         self.view_embed = nn.Parameter(torch.randn(config.num_stages, V, net.dim) * 0.02)
+        patches = (config.rig.image_size // net.patch_size) ** 2
+        self.patch_pos = (
+            nn.Parameter(torch.randn(config.num_stages, V, patches, net.dim) * 0.02) if net.uses_learned_positions else None
+        )
         self.rotary = Rotary3D(net.head_dim, net.rotary_max_frequency) if net.rotary else None
         # Learned 3D positions of the language tokens for RoPE (they have no place in space).
         self.lang_rotary_pos = nn.Parameter(torch.zeros(config.language.max_tokens, 3)) if net.rotary else None
@@ -220,7 +224,10 @@ class VIHENetwork(nn.Module):
         B, V = images.shape[:2]
         tokens, stem = self.patch_embed(images, proprio)  # (B, V, T, dim)
         T = tokens.shape[2]
-        tokens = (tokens + self.view_embed[stage][None, :, None].to(tokens.dtype)).flatten(1, 2)
+        tokens = tokens + self.view_embed[stage][None, :, None].to(tokens.dtype)
+        if self.patch_pos is not None:
+            tokens = tokens + self.patch_pos[stage][None].to(tokens.dtype)
+        tokens = tokens.flatten(1, 2)
         positions = patch_positions.flatten(1, 2)
         n_lang = 0
         if self.stage_has_language(stage):

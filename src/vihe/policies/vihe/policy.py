@@ -24,10 +24,9 @@ from vihe.errors import ShapeError, VIHEError
 from vihe.geometry.cameras import OrthographicCameras
 from vihe.geometry.se3 import (
     bins_to_euler,
-    euler_to_bins,
     euler_to_matrix,
     make_transform,
-    matrix_to_euler,
+    matrix_to_bins,
     matrix_to_pose,
     pose_to_matrix,
 )
@@ -36,7 +35,7 @@ from vihe.policies.vihe.configuration import VIHEConfig, load_config
 from vihe.policies.vihe.heads import ActionHead, best_candidate, classification_losses, heatmap_loss, heatmap_targets
 from vihe.policies.vihe.modeling import StageCache, VIHENetwork, patch_positions, stage_input
 from vihe.rendering.rasterizer import Render, rasterize
-from vihe.rendering.rigs import VIEW_NAMES, Workspace, stage_half_size, stage_rig
+from vihe.rendering.rigs import VIEW_NAMES, Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
 
 Tensor = torch.Tensor
 
@@ -133,7 +132,8 @@ class VIHEPolicy(nn.Module):
         nb = int(round(360.0 / config.action.rotation_resolution_deg))
         net = config.network
         self.heads = nn.ModuleList(
-            ActionHead(len(VIEW_NAMES), net.feature_channels, net.dim, net.head_hidden, nb) for _ in range(config.num_stages)
+            ActionHead(len(VIEW_NAMES), net.feature_channels, net.dim, net.head_hidden, nb, net.detach_heatmap_weights)
+            for _ in range(config.num_stages)
         )
         lang = config.language
         self.language = language or EmbeddingCache(
@@ -157,10 +157,8 @@ class VIHEPolicy(nn.Module):
         if stage == 0:
             center = torch.tensor(ws.center, dtype=torch.float32, device=device)
             return make_transform(torch.eye(3, device=device).expand(batch, 3, 3), center.expand(batch, 3)), ws.half_size
-        T = pose_to_matrix(rig_pose.float())
-        if not self.config.rig.rotate_with_gripper:
-            T = make_transform(torch.eye(3, device=device).expand(batch, 3, 3), T[:, :3, 3])
-        return T, stage_half_size(ws, stage, self.config.rig.zoom)
+        rig = self.config.rig
+        return in_hand_frame(rig_pose.float(), rig.rotate_with_gripper, rig.in_hand_frame), stage_half_size(ws, stage, rig.zoom)
 
     def reference_rotation(self, stage: int, rig_pose: Tensor | None, batch: int) -> Tensor:
         if stage == 0 or not self.config.action.relative_refinement:
@@ -199,7 +197,8 @@ class VIHEPolicy(nn.Module):
         for stage in range(num_stages):
             rig_pose = None if stage == 0 else next_rig_pose(stage, results[-1]).detach().float()
             T_world_rig, half = self.rig_frame(stage, rig_pose, B)
-            cameras = stage_rig(self.workspace, cfg.rig, stage, rig_pose, B, points.device)
+            cameras = (workspace_rig(self.workspace, cfg.rig.image_size, B, points.device) if stage == 0
+                       else cube_rig(T_world_rig, half, cfg.rig.image_size, cfg.rig.in_hand_placement))
             with torch.no_grad(), torch.autocast(points.device.type, enabled=False):
                 render = rasterize(points.float(), colors.float(), cameras, valid=valid, splat_radius=cfg.rig.splat_radius)
                 inputs = stage_input(
@@ -249,9 +248,11 @@ class VIHEPolicy(nn.Module):
             B = gt_pose.shape[0]
             limit = aug.in_hand_translation[stage - 1]
             shift = (torch.rand(B, 3, generator=generator) * 2 - 1).to(gt_pose.device) * limit
-            # About the world axes (yaw = world z, as the scene augmentation): the errors stage 0
-            # makes are world-frame errors, so this is what the in-hand stages must learn to undo.
-            R = random_rotation(B, aug.in_hand_rotation_deg, generator, gt_pose.device) @ pose_to_matrix(gt_pose.float())[:, :3, :3]
+            D = random_rotation(B, aug.in_hand_rotation_deg, generator, gt_pose.device)
+            R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
+            # "gripper": D about the gripper's own axes (yaw = about the fingers, which the in-hand
+            # top view sees as an image rotation); "world": about the world axes.
+            R = R_gt @ D if aug.in_hand_rotation_frame == "gripper" else D @ R_gt
             return matrix_to_pose(make_transform(R, gt_pose[:, :3].float() + shift))
 
         return place
@@ -265,7 +266,7 @@ class VIHEPolicy(nn.Module):
         heatmaps = heatmap_targets(uv[:, :, 0], cfg.rig.image_size, cfg.action.heatmap_sigma, cfg.action.heatmap_truncate)
         R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
         relative = result.R_reference.transpose(-1, -2) @ R_gt
-        bins = euler_to_bins(matrix_to_euler(relative), cfg.action.rotation_resolution_deg).to(gt_pose.device)
+        bins = matrix_to_bins(relative, cfg.action.rotation_resolution_deg).to(gt_pose.device)
         return {"heatmap": heatmaps, "visible": visible, "rotation": bins}
 
     def stage_losses(self, result: StageResult, gt_pose: Tensor, gt_open: Tensor, gt_collision: Tensor) -> dict[str, Tensor]:
