@@ -55,6 +55,31 @@ def test_camera_geometry_back_projects_onto_the_cube(pick_cube):
     assert np.isclose(np.linalg.norm(o.gripper_pose[3:]), 1.0) and o.gripper_pose[6] >= 0
 
 
+@needs_sim
+@pytest.mark.parametrize("task, channel", [("PickCube-v1", 1), ("PushCube-v1", 0)])
+def test_the_goal_is_in_the_point_cloud_at_the_goal(task, channel):
+    """Every task's goal marker shows in RGB and depth, so the fused cloud has points of its colour
+    at the goal: PickCube's green sphere (which ManiSkill alone hides from the sensor cameras, so
+    none were there) and PushCube's red-and-white target."""
+    from vihe.data.pointcloud import fuse_point_cloud
+    from vihe.sim.maniskill import CAMERAS, WORKSPACE, make_env, task_spec, to_observation
+
+    env = make_env(task, image_size=64)
+    try:
+        for seed in (0, 1):
+            obs, _ = env.reset(seed=seed)
+            points, colors = fuse_point_cloud(to_observation(obs, env, 1.0), CAMERAS, WORKSPACE)
+            goal = getattr(env.unwrapped, task_spec(task).goal).pose.p[0].cpu().numpy()
+            others = [c for c in range(3) if c != channel]
+            green = (colors[:, channel] > 0.5) & (colors[:, others[0]] < 0.35) & (colors[:, others[1]] < 0.35)
+            near = np.linalg.norm(points - goal, axis=1) < 0.05
+            assert (green & near).sum() >= 10, (seed, int(green.sum()))
+            # and those green points sit at the goal (centre within 1.5 cm in the plane)
+            np.testing.assert_allclose(points[green & near, :2].mean(0), goal[:2], atol=0.015)
+    finally:
+        env.close()
+
+
 def test_unknown_task_is_named():
     from vihe.sim.maniskill import task_spec
 

@@ -46,7 +46,8 @@ class TaskSpec:
     or ``"joint"``: PlugCharger's recorded final pose is pushed off-axis by contact, and a
     Cartesian line at it jams); ``joint_speed``: joint velocity/acceleration limit (rad/s, rad/s^2),
     the one ManiSkill's expert solution of the task uses; ``held_object``: the env attribute of the
-    object the gripper carries (None: nothing is carried), whose pose the oracle replays while held.
+    object the gripper carries (None: nothing is carried), whose pose the oracle replays while held;
+    ``goal``: the env attribute of the task's goal marker, if it has one (shown to the cameras).
     """
 
     env_id: str
@@ -54,13 +55,14 @@ class TaskSpec:
     direct_move: str = "cartesian"
     joint_speed: float = 0.9
     held_object: str | None = None
+    goal: str | None = None
 
 
 TASKS = {
     "PickCube-v1": TaskSpec("PickCube-v1", ("pick up the red cube and move it to the green target",),
-                            held_object="cube"),
+                            held_object="cube", goal="goal_site"),
     "StackCube-v1": TaskSpec("StackCube-v1", ("stack the red cube on top of the green cube",), held_object="cubeA"),
-    "PushCube-v1": TaskSpec("PushCube-v1", ("push the cube to the target region",)),
+    "PushCube-v1": TaskSpec("PushCube-v1", ("push the cube to the target region",), goal="goal_region"),
     "PegInsertionSide-v1": TaskSpec("PegInsertionSide-v1", ("insert the peg into the hole in the box",),
                                     joint_speed=0.75, held_object="peg"),
     "PlugCharger-v1": TaskSpec("PlugCharger-v1", ("plug the charger into the receptacle",),
@@ -98,7 +100,8 @@ def _import_maniskill():
 
 
 def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos", lowpoly_robot: bool = True, **kwargs):
-    """A ManiSkill env of ``task`` with our camera rig (4 fixed cameras + the wrist camera).
+    """A ManiSkill env of ``task`` with our camera rig (4 fixed cameras + the wrist camera), its goal
+    markers visible to every camera (ManiSkill hides PickCube's from the sensors).
 
     ``lowpoly_robot`` draws the arm with its collision meshes (:mod:`vihe.sim.assets`), about 10x
     faster to render in software; it sets the ``panda_wristcam`` agent's URDF for this process.
@@ -127,7 +130,15 @@ def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos
             for name, (eye, target) in FIXED_CAMERAS.items()
         ]
 
-    cls = type(f"VIHE{base.__name__}", (base,), {"_default_sensor_configs": property(sensors)})
+    def load_scene(self, options):
+        base._load_scene(self, options)
+        # ManiSkill hides some goal markers (PickCube's green target) from the sensor cameras and
+        # shows them only in its human render; the instruction names the goal, so a vision-only
+        # policy must see it. Only visuals change: the markers have no collision, the success
+        # rule reads poses.
+        self._hidden_objects = []
+
+    cls = type(f"VIHE{base.__name__}", (base,), {"_default_sensor_configs": property(sensors), "_load_scene": load_scene})
     return cls(obs_mode="rgbd", control_mode=control_mode, robot_uids="panda_wristcam",
                sensor_configs={WRIST_CAMERA: {"width": image_size, "height": image_size}}, **kwargs)
 
