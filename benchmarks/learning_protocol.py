@@ -6,7 +6,7 @@ variant uses the same data, steps, seed and evaluation, so rows are comparable; 
 into one JSON keyed by variant name, and a variant already there is skipped (resumable).
 
     .venv/bin/python benchmarks/learning_protocol.py --variant NAME [--set key=value ...] \
-        [--config cpu-small] [--steps 600] [--json benchmarks/results/learning_protocol.json]
+        [--config cpu-small] [--steps 400] [--json benchmarks/results/learning_protocol.json]
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def main() -> None:
     parser.add_argument("--variant", required=True, help="row name in the results")
     parser.add_argument("--config", default="cpu-small")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--train", type=int, nargs="+", default=TRAIN, help="training episode numbers")
     parser.add_argument("--test", type=int, nargs="+", default=TEST, help="evaluation episode numbers")
     parser.add_argument("--out", default=str(REPO / "outputs" / "learning_protocol"))

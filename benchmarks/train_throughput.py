@@ -1,10 +1,15 @@
-"""Training throughput: samples/s and peak memory of one optimisation step (render + forward +
-backward + LAMB), per config, VIHE against the RVT baseline, on CPU and on CUDA when present.
+"""Training throughput against the hardware: samples/s, FLOPs, achieved GFLOP/s and peak memory of
+one optimisation step (render + forward + backward + LAMB), per config and precision, VIHE against
+the RVT baseline, on CPU and on CUDA when present.
 
-    .venv/bin/python benchmarks/train_throughput.py [--configs cpu-small rvt-small paper rvt] [--steps 3] [--json OUT]
+    .venv/bin/python benchmarks/train_throughput.py [--configs cpu-small rvt-small] [--steps 3] [--json OUT]
 
-Peak memory: CUDA ``max_memory_allocated`` over a step; CPU: the most tensor bytes alive at once
-during a step (``benchmarks/memory.py``).
+FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one whole step (matmuls, convolutions,
+attention). Peaks: a square matmul in bf16 and in fp32 on the same device in the same run. The
+figure to drive down is ``ratio = step time / (FLOPs / peak of the precision used)``: 1 would be a
+step that does nothing but arithmetic at the matmul peak. ``auto`` is the precision training picks
+(``training.precision=auto``). Peak memory: CUDA ``max_memory_allocated`` over a step; CPU: the
+most tensor bytes alive at once during a step (``benchmarks/memory.py``).
 """
 
 from __future__ import annotations
@@ -39,6 +44,32 @@ CPU_BATCH = {"cpu-small": 4, "rvt-small": 4, "paper": 2, "rvt": 2}
 CUDA_BATCH = {"cpu-small": 16, "rvt-small": 16, "paper": 8, "rvt": 8}
 
 
+def matmul_peak(dtype, device, budget_s: float = 2.0) -> float:
+    """GFLOP/s of a square ``dtype`` matmul: 2048, or smaller where the device is too slow for it."""
+    for n in (256, 1024, 2048):
+        a = torch.randn(n, n, device=device).to(dtype)
+        b = torch.randn(n, n, device=device).to(dtype)
+        a @ b
+        sync(device)
+        t0 = time.perf_counter()
+        reps = 3
+        for _ in range(reps):
+            a @ b
+        sync(device)
+        dt = (time.perf_counter() - t0) / reps
+        if n == 2048 or dt * 8 * reps > budget_s:  # the next size would take 8x longer
+            return 2 * n**3 / dt / 1e9
+    return 0.0
+
+
+def step_flops(policy, optimizer, batch, precision, device, generator) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        one_step(policy, optimizer, batch, precision, device, generator)
+    return counter.get_total_flops()
+
+
 def one_step(policy, optimizer, batch, precision, device, generator):
     ctx = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
     with ctx:
@@ -50,7 +81,7 @@ def one_step(policy, optimizer, batch, precision, device, generator):
     return float(loss.detach())
 
 
-def measure(name, precision, device, steps, batch_size):
+def measure(name, precision, device, steps, batch_size, peaks):
     config = load_config(name)
     torch.manual_seed(0)
     policy = VIHEPolicy(config).to(device).train()
@@ -58,6 +89,7 @@ def measure(name, precision, device, steps, batch_size):
     batch, source = scene_batch(config, batch_size, device)
     g = torch.Generator().manual_seed(0)
     one_step(policy, optimizer, batch, precision, device, g)  # warm-up (allocations, LAMB state)
+    flops = step_flops(policy, optimizer, batch, precision, device, g)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
         base = torch.cuda.memory_allocated(device)
@@ -81,32 +113,51 @@ def measure(name, precision, device, steps, batch_size):
         "precision": precision, "batch": batch_size, "stages": config.num_stages, "image_px": S, "tokens": tokens,
         "params_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
         "ms_per_step": round(ms, 1), "samples_per_s": round(batch_size / (ms / 1e3), 2),
+        "gflop_per_step": round(flops / 1e9, 2), "achieved_gflops": round(flops / 1e9 / (ms / 1e3), 1),
+        "ratio": round((ms / 1e3) / (flops / 1e9 / peaks[precision]), 2),
         "peak_mib": round(peak / 2**20, 1), "data": source,
     }
 
 
 def main() -> None:
+    from vihe.training.optim import resolve_precision
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_common_arguments(parser, ["cpu-small", "rvt-small", "paper", "rvt"], "train_throughput")
+    add_common_arguments(parser, ["cpu-small", "rvt-small"], "train_throughput")
     parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"],
+                        help="precisions of the small configs (the large ones run in the auto precision only)")
     args = parser.parse_args()
     devices = setup_devices(args)
-    rows = []
+    rows, peaks_by_device = [], {}
     for dev in devices:
         device = torch.device(dev)
+        peaks = {"bf16": matmul_peak(torch.bfloat16, device), "fp32": matmul_peak(torch.float32, device)}
+        peaks_by_device[dev] = {k: round(v, 1) for k, v in peaks.items()}
+        auto = resolve_precision("auto", device)
+        print(f"{dev}: matmul peak bf16 {peaks['bf16']:.1f} GFLOP/s, fp32 {peaks['fp32']:.1f} GFLOP/s; "
+              f"training.precision=auto -> {auto}", flush=True)
         for name in args.configs:
-            precisions = ["bf16", "fp32"] if name in ("cpu-small", "rvt-small") else ["bf16"]
-            for precision in precisions:
+            small = name in ("cpu-small", "rvt-small") or device.type == "cuda"
+            for precision in (args.precisions if small else [auto]):
                 bs = (CUDA_BATCH if device.type == "cuda" else CPU_BATCH).get(name, 2)
                 steps = args.steps if device.type == "cuda" or name in ("cpu-small", "rvt-small") else max(2, args.steps - 1)
-                row = measure(name, precision, device, steps, bs)
+                if precision == "bf16" and device.type == "cpu" and peaks["bf16"] < 0.05 * peaks["fp32"]:
+                    steps = 2  # emulated bf16: minutes per step on the large configs, seconds on the small
+                row = measure(name, precision, device, steps, bs, peaks)
+                row["auto"] = precision == auto
                 rows.append(row)
                 print(f"{dev:>4} {name:<10} {precision}: {row['ms_per_step']:9.1f} ms/step  {row['samples_per_s']:7.2f} samples/s"
+                      f"  {row['gflop_per_step']:6.1f} GFLOP  {row['achieved_gflops']:7.1f} GFLOP/s  ratio {row['ratio']:6.2f}"
                       f"  peak {row['peak_mib']:8.1f} MiB", flush=True)
-    cols = ["device", "config", "method", "precision", "batch", "tokens", "params_M", "ms_per_step", "samples_per_s", "peak_mib"]
+    cols = ["device", "config", "method", "precision", "auto", "batch", "tokens", "params_M", "ms_per_step", "samples_per_s",
+            "gflop_per_step", "achieved_gflops", "ratio", "peak_mib"]
     print()
     print(markdown_table(rows, cols))
-    write_json(args.json, {"threads": torch.get_num_threads(), "torch": torch.__version__, "rows": rows})
+    print("\nmatmul peaks (GFLOP/s): " + "; ".join(f"{d}: bf16 {p['bf16']}, fp32 {p['fp32']}" for d, p in peaks_by_device.items()))
+    write_json(args.json, {"threads": torch.get_num_threads(), "torch": torch.__version__,
+                           "cpu_capability": torch.backends.cpu.get_cpu_capability(), "peaks_gflops": peaks_by_device,
+                           "rows": rows})
 
 
 if __name__ == "__main__":

@@ -238,3 +238,26 @@ def test_in_hand_top_view_looks_along_the_fingers(tiny_config):
                          1, gt, 4)
         look = cams.T_world_cam[:, 0, :3, 2]  # camera z = viewing direction of the "top" view
         torch.testing.assert_close(look, sign * z, atol=1e-6, rtol=0)
+
+
+def test_geometry_and_targets_stay_float32_under_bf16_autocast(tiny_config):
+    """The training step runs under a bf16 autocast, but rig placement, cameras and targets must
+    not: a bf16 world coordinate is only good to ~4 mm."""
+    policy = VIHEPolicy(tiny_config).eval()
+    batch = _fake_batch(tiny_config, B=2, seed=4)
+
+    def run():
+        results = policy.run_stages(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"],
+                                    3, policy.in_hand_rig_pose(batch["pose"], torch.Generator().manual_seed(2)), predict=False)
+        return results, [policy.stage_targets(r, batch["pose"]) for r in results]
+
+    with torch.no_grad():
+        plain, plain_targets = run()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            mixed, mixed_targets = run()
+    for a, b, ta, tb in zip(plain, mixed, plain_targets, mixed_targets):
+        assert b.T_world_rig.dtype == torch.float32 and b.R_reference.dtype == torch.float32
+        torch.testing.assert_close(b.T_world_rig, a.T_world_rig)
+        torch.testing.assert_close(b.cameras.T_world_cam, a.cameras.T_world_cam)
+        assert torch.equal(tb["rotation"], ta["rotation"])
+        torch.testing.assert_close(tb["heatmap"], ta["heatmap"])

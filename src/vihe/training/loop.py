@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +30,7 @@ from vihe.io import write_json
 from vihe.policies.vihe.configuration import VIHEConfig, load_config
 from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.training.checkpoint import load_training_state, resolve_checkpoint, save_checkpoint
-from vihe.training.optim import build_optimizer, build_scheduler
+from vihe.training.optim import autocast_for, build_optimizer, build_scheduler, resolve_precision
 
 
 @dataclass
@@ -190,9 +189,9 @@ def train(
 
         out.mkdir(parents=True, exist_ok=True)
         writer = SummaryWriter(str(out / "tensorboard"), purge_step=start_step if resume else None)
-    autocast = (
-        torch.autocast(dev.type, dtype=torch.bfloat16) if tc.precision == "bf16" else nullcontext()
-    )
+    autocast = autocast_for(tc.precision, dev)
+    if show:
+        print(f"training on {dev} in {resolve_precision(tc.precision, dev)} (training.precision={tc.precision})")
     t0, last_loss, done = time.perf_counter(), float("nan"), start_step
     validation: dict = {}
     bar = tqdm(range(start_step, steps), desc="train", unit="step", disable=not show, initial=start_step, total=steps)

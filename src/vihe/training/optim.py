@@ -1,8 +1,11 @@
-"""Optimiser and learning-rate schedule: LAMB (pytorch-optimizer) or AdamW, warm-up then cosine."""
+"""Optimiser, learning-rate schedule (LAMB or AdamW, warm-up then cosine) and training precision."""
 
 from __future__ import annotations
 
+import functools
 import math
+from contextlib import nullcontext
+from pathlib import Path
 
 import torch
 
@@ -34,3 +37,31 @@ def build_scheduler(optimizer, config: TrainingConfig, total_steps: int) -> torc
     return torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: warmup_cosine(s, total_steps, warmup, config.final_lr_fraction)
     )
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX or AVX512-BF16 in /proc/cpuinfo)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto`` -> ``bf16`` where ``device`` has native bf16 arithmetic, else ``fp32``."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    if device.type == "cpu":
+        return "bf16" if cpu_has_native_bf16() else "fp32"
+    return "fp32"
+
+
+def autocast_for(precision: str, device: torch.device):
+    """The autocast context of a training step (a no-op for fp32)."""
+    if resolve_precision(precision, device) == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return nullcontext()

@@ -219,7 +219,9 @@ class TrainingConfig:
         batch_size: samples per step per process (DDP multiplies by the world size).
         lr: peak learning rate after warm-up; cosine decay to ``lr * final_lr_fraction``.
         optimizer: ``lamb`` (pytorch-optimizer) or ``adamw``.
-        precision: ``bf16`` autocast or ``fp32``.
+        precision: ``bf16`` autocast, ``fp32``, or ``auto``: bf16 where the device multiplies bf16
+            natively (CUDA with bf16, CPUs with AMX or AVX512-BF16), else fp32. On an AVX2-only CPU
+            a bf16 matmul is emulated and ~400x slower than fp32 (``benchmarks/train_throughput.py``).
         val_every, save_every, log_every: steps between validation, checkpoints and log lines.
     """
 
@@ -230,7 +232,7 @@ class TrainingConfig:
     final_lr_fraction: float = 0.0
     optimizer: Literal["lamb", "adamw"] = "lamb"
     grad_clip: float = 1.0
-    precision: Literal["bf16", "fp32"] = "bf16"
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
     seed: int = 0
     log_every: int = 10
     val_every: int = 500

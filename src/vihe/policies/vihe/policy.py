@@ -91,6 +91,11 @@ class Prediction:
     stages: list[StageResult] = field(repr=False, default_factory=list)
 
 
+def full_precision(device: torch.device):
+    """Switch a surrounding autocast off (geometry, targets and decoding run in float32)."""
+    return torch.autocast(device.type, enabled=False)
+
+
 def random_rotation(n: int, max_deg: tuple[float, float, float], generator, device) -> Tensor:
     """Rotations from extrinsic xyz Euler angles uniform in ``[-max, max]`` per axis. ``-> (n, 3, 3)``."""
     limits = torch.deg2rad(torch.tensor(max_deg, dtype=torch.float32))
@@ -195,11 +200,13 @@ class VIHEPolicy(nn.Module):
         center = torch.tensor(self.workspace.center, dtype=torch.float32, device=points.device)
         clock = _Stopwatch(timings, points.device)
         for stage in range(num_stages):
-            rig_pose = None if stage == 0 else next_rig_pose(stage, results[-1]).detach().float()
-            T_world_rig, half = self.rig_frame(stage, rig_pose, B)
-            cameras = (workspace_rig(self.workspace, cfg.rig.image_size, B, points.device) if stage == 0
-                       else cube_rig(T_world_rig, half, cfg.rig.image_size, cfg.rig.in_hand_placement))
-            with torch.no_grad(), torch.autocast(points.device.type, enabled=False):
+            # Geometry stays in float32 under a bf16 autocast: a bf16 world coordinate is only good
+            # to ~4 mm, which would blur the in-hand rigs and the targets of the zoomed stages.
+            with torch.no_grad(), full_precision(points.device):
+                rig_pose = None if stage == 0 else next_rig_pose(stage, results[-1]).detach().float()
+                T_world_rig, half = self.rig_frame(stage, rig_pose, B)
+                cameras = (workspace_rig(self.workspace, cfg.rig.image_size, B, points.device) if stage == 0
+                           else cube_rig(T_world_rig, half, cfg.rig.image_size, cfg.rig.in_hand_placement))
                 render = rasterize(points.float(), colors.float(), cameras, valid=valid, splat_radius=cfg.rig.splat_radius)
                 inputs = stage_input(
                     render.images, render.mask, torch.linalg.inv(T_world_rig),
@@ -215,10 +222,11 @@ class VIHEPolicy(nn.Module):
             out = self.network.forward_stage(stage, inputs, positions, proprio, cache, language)
             clock.lap("network")
             logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"])
-            R_ref = self.reference_rotation(stage, rig_pose, B)
-            result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
-            if predict:
-                result.pose = self.stage_pose(result)
+            with full_precision(points.device):
+                R_ref = self.reference_rotation(stage, rig_pose, B)
+                result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
+                if predict:
+                    result.pose = self.stage_pose(result)
             clock.lap("head")
             results.append(result)
         return results
@@ -260,6 +268,11 @@ class VIHEPolicy(nn.Module):
     def stage_targets(self, result: StageResult, gt_pose: Tensor) -> dict[str, Tensor]:
         """Training targets of one stage: translation heatmaps ``(B, V, H*W)`` (+ which views see
         the target, ``(B, V)``) and rotation bins ``(B, 3)`` relative to the stage's reference."""
+        cfg = self.config
+        with torch.no_grad(), full_precision(gt_pose.device):
+            return self._stage_targets(result, gt_pose.float())
+
+    def _stage_targets(self, result: StageResult, gt_pose: Tensor) -> dict[str, Tensor]:
         cfg = self.config
         uv, depth = result.cameras.project(gt_pose[:, None, :3].float())
         visible = result.cameras.in_view(uv, depth)[..., 0]
