@@ -57,6 +57,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         zoom=args.zoom,
         rotate_with_gripper=not args.fixed_rotation,
         in_hand_placement=args.placement,
+        in_hand_frame=args.in_hand_frame,
         splat_radius=args.splat_radius,
     )
     pose = None
@@ -263,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zoom", type=float, default=2.0, help="in-hand zoom per stage (1 = no zoom)")
     p.add_argument("--fixed-rotation", action="store_true", help="in-hand rig keeps world axes")
     p.add_argument("--placement", choices=("inside_out", "outside_in"), default="inside_out", help="in-hand camera placement")
+    p.add_argument("--in-hand-frame", choices=("approach", "gripper"), default="approach",
+                   help="approach: the in-hand top view looks along the fingers; gripper: the unturned gripper frame")
     p.add_argument("--cameras", nargs="+", default=list(DEFAULT_CAMERAS), help="cameras fused into the point cloud")
     p.add_argument("--bounds", type=float, nargs=6, default=list(DEFAULT_BOUNDS), help="workspace bounds x0 y0 z0 x1 y1 z1")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
