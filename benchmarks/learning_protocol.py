@@ -38,7 +38,12 @@ def main() -> None:
     parser.add_argument("--out", default=str(REPO / "outputs" / "learning_protocol"))
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "learning_protocol.json"))
     parser.add_argument("--force", action="store_true", help="rerun a variant already in the results")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = parser.parse_args()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
     from vihe.evaluation.offline import evaluate_offline
     from vihe.policies.vihe.configuration import load_config
@@ -67,6 +72,9 @@ def main() -> None:
                                                     keyframes_only=True, progress=False), progress=False)
     row = {"config": args.config, "set": args.set, "steps": summary.steps, "train_minutes": round(minutes, 2),
            "samples_per_second": round(summary.samples_per_second, 2), "final_loss": summary.final_loss, **report}
+    protocol = results["protocol"]
+    results = json.loads(path.read_text()) if path.is_file() else {"variants": {}}  # another run may have added rows
+    results["protocol"] = protocol
     results["variants"][args.variant] = row
     write_json(path, results)
     stages = [k for k in report if k.startswith("stage")]

@@ -268,7 +268,6 @@ class VIHEPolicy(nn.Module):
     def stage_targets(self, result: StageResult, gt_pose: Tensor) -> dict[str, Tensor]:
         """Training targets of one stage: translation heatmaps ``(B, V, H*W)`` (+ which views see
         the target, ``(B, V)``) and rotation bins ``(B, 3)`` relative to the stage's reference."""
-        cfg = self.config
         with torch.no_grad(), full_precision(gt_pose.device):
             return self._stage_targets(result, gt_pose.float())
 
