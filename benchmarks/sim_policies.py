@@ -38,7 +38,12 @@ def main() -> None:
     parser.add_argument("--device", default=None)
     parser.add_argument("--out", default=str(REPO / "outputs" / "bench_sim_policies"))
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "sim_policies.json"))
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = parser.parse_args()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
     from vihe.sim.evaluate import evaluate
     from vihe.sim.generate import generate

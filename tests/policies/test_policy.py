@@ -201,6 +201,18 @@ def test_in_hand_rotation_perturbation_turns_about_the_chosen_axes(tiny_config, 
     assert yaw.abs().max() <= 45 + 1e-3 and yaw.abs().max() > 30
 
 
+def test_in_hand_rotation_offsets_are_most_likely_none_by_default(tiny_config):
+    """``normal`` (default): std a third of the limit, clipped; ``uniform``: flat over the range."""
+    from vihe.policies.vihe.policy import random_rotation
+
+    for distribution, (lo, hi) in (("normal", (0.11, 0.16)), ("uniform", (0.04, 0.07))):
+        R = random_rotation(20000, (0.0, 0.0, 45.0), torch.Generator().manual_seed(0), "cpu", distribution)
+        yaw = torch.rad2deg(torch.atan2(R[:, 1, 0], R[:, 0, 0]))
+        assert yaw.abs().max() <= 45 + 1e-3
+        near_zero = (yaw.abs() <= 2.5).float().mean()  # the identity's 5-degree bin
+        assert lo <= near_zero <= hi, (distribution, float(near_zero))
+
+
 @pytest.mark.parametrize("in_hand_frame", ["approach", "gripper"])
 def test_relative_rotation_targets_are_the_inverse_of_the_rig_offset(tiny_config, in_hand_frame):
     """A rig placed at the ground truth composed with a known local rotation D (rig = gt D) has

@@ -157,6 +157,10 @@ class AugmentationConfig:
             degrees; the default turns about one axis only (z: yaw).
         in_hand_rotation_frame: the axes of that perturbation: ``gripper`` (the gripper's own;
             z = along the fingers, as the authors' code) or ``world``.
+        in_hand_rotation_distribution: ``normal`` draws each angle from a normal of std a third of its
+            limit, clipped at the limit, so the most likely rig offset is none: a relative head
+            that cannot (yet) read the offset from its views answers "no correction" instead of an
+            arbitrary one (with ``uniform`` every offset in the range is equally likely).
         scene_pivot: the point the scene rotation turns about: ``action`` (the target gripper
             position, as PerAct and RVT) or ``workspace`` (the workspace centre).
         scene_recrop: after the scene transform, points outside the workspace are dropped.
@@ -174,6 +178,7 @@ class AugmentationConfig:
     in_hand_translation: tuple[float, ...] = (0.1, 0.05)
     in_hand_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 45.0)
     in_hand_rotation_frame: Literal["gripper", "world"] = "gripper"
+    in_hand_rotation_distribution: Literal["normal", "uniform"] = "normal"
 
     def __post_init__(self) -> None:
         if self.scene_pivot not in ("action", "workspace"):
@@ -181,6 +186,9 @@ class AugmentationConfig:
         if self.in_hand_rotation_frame not in ("gripper", "world"):
             raise ConfigError(
                 f"augmentation.in_hand_rotation_frame: expected 'gripper' or 'world', got {self.in_hand_rotation_frame!r}")
+        if self.in_hand_rotation_distribution not in ("normal", "uniform"):
+            raise ConfigError("augmentation.in_hand_rotation_distribution: expected 'normal' or 'uniform', "
+                              f"got {self.in_hand_rotation_distribution!r}")
         if not 0.0 <= self.color_noise <= 1.0:
             raise ConfigError(f"augmentation.color_noise: expected 0 .. 1, got {self.color_noise}")
 
@@ -303,7 +311,9 @@ def _cpu_small() -> VIHEConfig:
             proprio_channels=32, feature_channels=32, head_hidden=128,
         ),
         language=LanguageConfig(max_tokens=16),
-        training=TrainingConfig(batch_size=4, lr=1e-3, warmup_steps=100, val_every=200, save_every=200),
+        # lr: measured on the fixed protocol (benchmarks/learning_protocol.py, README "Learning"):
+        # LAMB at 1e-3 leaves the translation heatmaps near uniform for hundreds of steps.
+        training=TrainingConfig(batch_size=4, lr=3e-3, warmup_steps=100, val_every=200, save_every=200),
     )
 
 

@@ -96,10 +96,14 @@ def full_precision(device: torch.device):
     return torch.autocast(device.type, enabled=False)
 
 
-def random_rotation(n: int, max_deg: tuple[float, float, float], generator, device) -> Tensor:
-    """Rotations from extrinsic xyz Euler angles uniform in ``[-max, max]`` per axis. ``-> (n, 3, 3)``."""
+def random_rotation(n: int, max_deg: tuple[float, float, float], generator, device, distribution: str = "uniform") -> Tensor:
+    """Rotations from extrinsic xyz Euler angles within ``[-max, max]`` per axis: ``uniform``, or
+    ``normal`` with std ``max / 3`` clipped at ``max``. ``-> (n, 3, 3)``."""
     limits = torch.deg2rad(torch.tensor(max_deg, dtype=torch.float32))
-    euler = (torch.rand(n, 3, generator=generator) * 2 - 1) * limits
+    if distribution == "normal":
+        euler = (torch.randn(n, 3, generator=generator) * limits / 3).clamp(-limits, limits)
+    else:
+        euler = (torch.rand(n, 3, generator=generator) * 2 - 1) * limits
     return euler_to_matrix(euler).to(device)
 
 
@@ -256,7 +260,7 @@ class VIHEPolicy(nn.Module):
             B = gt_pose.shape[0]
             limit = aug.in_hand_translation[stage - 1]
             shift = (torch.rand(B, 3, generator=generator) * 2 - 1).to(gt_pose.device) * limit
-            D = random_rotation(B, aug.in_hand_rotation_deg, generator, gt_pose.device)
+            D = random_rotation(B, aug.in_hand_rotation_deg, generator, gt_pose.device, aug.in_hand_rotation_distribution)
             R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
             # "gripper": D about the gripper's own axes (yaw = about the fingers, which the in-hand
             # top view sees as an image rotation); "world": about the world axes.
