@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import EPISODES, write_json  # noqa: E402
+from benchmarks.common import EPISODES, write_json
 
 TRAIN = [0, 1, 2, 3]
 TEST = [4, 5]

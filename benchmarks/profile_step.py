@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import EPISODES, markdown_table, sync, write_json  # noqa: E402
+from benchmarks.common import EPISODES, markdown_table, sync, write_json
 
 
 def main() -> None:
