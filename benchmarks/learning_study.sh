@@ -15,10 +15,11 @@ $P --variant "sanity:stride0,lr=1e-2" --train 0 --test 0 --steps 100 --set augme
 # one switch back (uniform offsets, as at 55cf43f) and the learning-rate sweep
 $P --variant "after:lr=3e-3" --set training.lr=3e-3 --set augmentation.in_hand_rotation_distribution=uniform
 $P --variant "after:lr=1e-2" --set training.lr=1e-2 --set augmentation.in_hand_rotation_distribution=uniform
-# not run yet (the next rows of the study)
+# one switch back each
 $P --variant "after:rig.in_hand_frame=gripper" --set rig.in_hand_frame=gripper
-$P --variant "after:in_hand_rotation_frame=world" --set augmentation.in_hand_rotation_frame=world
 $P --variant "after:detach_heatmap_weights=false" --set network.detach_heatmap_weights=false
+# not run yet (the next rows of the study)
+$P --variant "after:in_hand_rotation_frame=world" --set augmentation.in_hand_rotation_frame=world
 $P --variant "after:scene_pivot=workspace,no-recrop" --set augmentation.scene_pivot=workspace --set augmentation.scene_recrop=false
 $P --variant "after-rvt" --config rvt-small
 $P --variant "after-rvt:learned_positions=off" --config rvt-small --set network.learned_positions=off
