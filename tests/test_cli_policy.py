@@ -73,3 +73,64 @@ def test_policy_command_errors_are_clear(trained_run, tmp_path, capsys):
     assert main(["predict", "--checkpoint", str(run), str(episodes / "episode4"), "--frame", "999", "--out",
                  str(tmp_path / "p.png")]) == 2
     assert "frames 0.." in capsys.readouterr().err
+
+
+def _copy_checkpoint(run, to):
+    import shutil
+
+    from vihe.training.checkpoint import resolve_checkpoint
+
+    shutil.copytree(run, to)
+    return resolve_checkpoint(to)
+
+
+def test_reachable_tracebacks_are_clear_errors(trained_run, tmp_path, capsys):
+    """Each of these ended in a raw traceback once: they must name the problem, exit code 2."""
+    import dataclasses
+    import os
+
+    import torch
+
+    from vihe.policies.vihe.policy import VIHEPolicy
+
+    run, cache, episodes = trained_run
+    ep = str(episodes / "episode4")
+    one = tmp_path / "one_stage"
+    config = dataclasses.replace(VIHEPolicy.from_pretrained(run).config, num_stages=1, inference_stages=1)
+    VIHEPolicy(config).save_pretrained(one)
+    assert main(["evaluate-offline", "--checkpoint", str(one), "--data", ep, "--cache", str(cache), "--stages", "3"]) == 2
+    assert "--stages 3" in (err := capsys.readouterr().err) and "1 stage(s)" in err
+    # an override that changes a trained size: the file and the first tensor are named
+    assert main(["evaluate-offline", "--checkpoint", str(run), "--data", ep, "--set", "network.dim=64"]) == 2
+    assert "model.safetensors" in (err := capsys.readouterr().err) and "other shapes than the config" in err
+    # 'latest' naming a folder that is not there
+    (tmp_path / "stale").mkdir()
+    (tmp_path / "stale" / "latest").write_text("step_0000099\n")
+    assert main(["evaluate-offline", "--checkpoint", str(tmp_path / "stale"), "--data", ep]) == 2
+    assert "step_0000099" in capsys.readouterr().err
+    # --resume with nothing to resume
+    assert main(["train", "--data", ep, "--steps", "1", "--out", str(tmp_path / "empty"), "--resume"]) == 2
+    assert "no checkpoint to continue" in capsys.readouterr().err
+    # a truncated model.safetensors
+    ckpt = _copy_checkpoint(run, tmp_path / "truncated")
+    data = (ckpt / "model.safetensors").read_bytes()
+    (ckpt / "model.safetensors").write_bytes(data[: len(data) // 2])
+    assert main(["evaluate-offline", "--checkpoint", str(tmp_path / "truncated"), "--data", ep]) == 2
+    assert "not a readable safetensors file" in (err := capsys.readouterr().err) and "model.safetensors" in err
+
+    # a training state that holds a pickled call: refused, and the call never runs
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {tmp_path / 'ran'}",))
+
+    ckpt = _copy_checkpoint(run, tmp_path / "malicious")
+    torch.save({"step": 1, "optimizer": Payload()}, ckpt / "training_state.pt")
+    assert main(["train", "--data", str(episodes / "episode0"), "--steps", "4", "--out", str(tmp_path / "malicious"),
+                 "--cache", str(cache), "--resume", "--no-progress"]) == 2
+    assert "training_state.pt" in (err := capsys.readouterr().err) and "refused" in err
+    assert not (tmp_path / "ran").exists()
+    # and a truncated one
+    (ckpt / "training_state.pt").write_bytes(b"PK\x03\x04 not a zip")
+    assert main(["train", "--data", str(episodes / "episode0"), "--steps", "4", "--out", str(tmp_path / "malicious"),
+                 "--cache", str(cache), "--resume", "--no-progress"]) == 2
+    assert "not a readable training state" in capsys.readouterr().err

@@ -5,14 +5,20 @@ from __future__ import annotations
 import argparse
 import json
 
+from vihe.errors import VIHEError
+
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from vihe.policies.vihe.configuration import load_config
     from vihe.training.loop import train
 
     if args.resume and args.config is None:
+        from pathlib import Path
+
         from vihe.training.checkpoint import resolve_checkpoint
 
+        if not (Path(args.out) / "latest").is_file():
+            raise VIHEError(f"--resume: {args.out} holds no checkpoint to continue (no 'latest' file)")
         config = load_config(str(resolve_checkpoint(args.out) / "config.json"), args.set)
     else:
         from vihe.training.loop import load_training_config
@@ -43,6 +49,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from vihe.training.loop import load_datasets
 
     policy = VIHEPolicy.from_pretrained(args.checkpoint, device=args.device, overrides=args.set)
+    if args.stages and args.stages > policy.config.num_stages:
+        raise VIHEError(f"--stages {args.stages}: {args.checkpoint} was trained with {policy.config.num_stages} stage(s)")
     dataset = load_datasets(policy.config, args.data, args.cache, keyframes_only=True)
     report = evaluate_offline(policy, dataset, batch_size=args.batch_size, num_stages=args.stages)
     report["checkpoint"] = str(args.checkpoint)

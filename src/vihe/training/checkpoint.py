@@ -68,4 +68,23 @@ def load_training_state(checkpoint: Path) -> dict:
     path = Path(checkpoint) / "training_state.pt"
     if not path.is_file():
         raise VIHEError(f"{path}: missing; this checkpoint cannot be resumed")
-    return torch.load(path, map_location="cpu", weights_only=True)
+    import pickle
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise VIHEError(f"{path}: holds objects other than tensors and plain values; refused, since loading "
+                        "it could run code (a training state vihe wrote never does)") from exc
+    except Exception as exc:  # truncated or not a torch file at all
+        raise VIHEError(f"{path}: not a readable training state ({type(exc).__name__}: {exc})") from exc
+
+
+def load_weights(path: str | Path) -> dict:
+    """The tensors of a ``model.safetensors`` file; a truncated or corrupt file is a clear error."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError) as exc:
+        raise VIHEError(f"{path}: not a readable safetensors file ({exc})") from exc

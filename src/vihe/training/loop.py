@@ -145,6 +145,8 @@ def train(
         raise ConfigError(f"--steps: expected >= 1, got {steps}")
     start_step, state = 0, None
     if resume:
+        if not (out / "latest").is_file():
+            raise VIHEError(f"--resume: {out} holds no checkpoint to continue (no {out / 'latest'})")
         ckpt = resolve_checkpoint(out)
         saved = json.loads((ckpt / "config.json").read_text())
         diff = _config_diff(to_dict(config), saved)

@@ -318,6 +318,8 @@ class VIHEPolicy(nn.Module):
 
         ``instructions``: B strings, or their ``(B, L, D)`` embeddings."""
         n = num_stages or self.config.inference_stages
+        if not 1 <= n <= self.config.num_stages:
+            raise VIHEError(f"num_stages: this policy has {self.config.num_stages} trained stage(s); got {n}")
         language = instructions if torch.is_tensor(instructions) else self.encode_language(instructions)
         return self.run_stages(points, colors, valid, proprio, language, n, lambda s, prev: prev.pose, timings=timings)
 
@@ -375,14 +377,21 @@ class VIHEPolicy(nn.Module):
     @classmethod
     def from_pretrained(cls, path: str | Path, device=None, overrides: list[str] | None = None) -> VIHEPolicy:
         """Load a policy from a run folder (its latest checkpoint) or a checkpoint folder."""
-        from safetensors.torch import load_file
-
-        from vihe.training.checkpoint import resolve_checkpoint
+        from vihe.training.checkpoint import load_weights, resolve_checkpoint
 
         directory = resolve_checkpoint(path)
         config = load_config(str(directory / "config.json"), overrides)
         policy = cls(config)
-        state = load_file(str(directory / "model.safetensors"))
+        state = load_weights(directory / "model.safetensors")
+        own = policy.state_dict()
+        resized = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
+        if resized:
+            k = resized[0]
+            raise VIHEError(
+                f"{directory / 'model.safetensors'}: {len(resized)} tensor(s) have other shapes than the config "
+                f"builds ({k}: {tuple(state[k].shape)} stored, {tuple(own[k].shape)} expected); "
+                "an override changed a size the weights were trained with"
+            )
         missing, unexpected = policy.load_state_dict(state, strict=False)
         if missing or unexpected:
             raise VIHEError(
