@@ -18,7 +18,10 @@ def rlbench_root() -> Path:
 def rlbench_data() -> Path:
     root = rlbench_root()
     if not (root / "open_drawer").is_dir():
-        pytest.skip(f"RLBench sample data not found at {root} (set VIHE_RLBENCH_DATA)")
+        message = f"RLBench sample data not found at {root} (set VIHE_RLBENCH_DATA)"
+        if os.environ.get("CI"):  # in CI the data is part of the setup: its absence is a failure
+            pytest.fail(message)
+        pytest.skip(message)
     return root
 
 

@@ -273,3 +273,20 @@ def test_geometry_and_targets_stay_float32_under_bf16_autocast(tiny_config):
         torch.testing.assert_close(b.cameras.T_world_cam, a.cameras.T_world_cam)
         assert torch.equal(tb["rotation"], ta["rotation"])
         torch.testing.assert_close(tb["heatmap"], ta["heatmap"])
+
+
+@pytest.mark.parametrize("name", ["paper", "cpu-small", "rvt", "rvt-small"])
+def test_every_preset_builds_the_model_it_describes(name):
+    """Each preset builds, round-trips through JSON, and has the stages and position
+    information its name promises (RVT: one stage, learned positions instead of RoPE)."""
+    from vihe.config import to_dict
+    from vihe.policies.vihe.configuration import PRESETS, from_dict, load_config
+
+    config = load_config(name)
+    assert config.name == name and from_dict(type(config), to_dict(config)) == config
+    policy = VIHEPolicy(config)
+    rvt = name.startswith("rvt")
+    assert config.num_stages == (1 if rvt else 3) and len(policy.heads) == config.num_stages
+    assert (policy.network.patch_pos is not None) == rvt and config.network.rotary == (not rvt)
+    assert config.rig.image_size % config.network.patch_size == 0
+    assert set(PRESETS) == {"paper", "cpu-small", "rvt", "rvt-small"}
