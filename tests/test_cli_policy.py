@@ -38,8 +38,31 @@ def test_evaluate_offline_json_has_every_stage_and_metric(trained_run, tmp_path,
     keys = {"trans_err_cm_mean", "trans_err_cm_median", "rot_err_deg_mean", "open_acc", "collision_acc", "within_1cm_10deg"}
     for stage in ("stage0", "stage1", "stage2"):
         assert keys <= set(report[stage])
-        assert report[stage]["trans_err_cm_mean"] >= 0 and 0 <= report[stage]["open_acc"] <= 1
     assert report["samples"] == 3  # frame 0 and the first two of episode4's three keyframes
+    # the same figures from an independent computation: one sample at a time, scipy's rotations
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from vihe.policies.vihe.policy import VIHEPolicy
+    from vihe.training.loop import load_datasets
+
+    policy = VIHEPolicy.from_pretrained(run)
+    dataset = load_datasets(policy.config, [episodes / "episode4"], cache, keyframes_only=True, progress=False)
+    errors = {s: ([], [], []) for s in range(3)}
+    for i in range(len(dataset)):
+        b = dataset.batch([i], random_instruction=False)
+        for r in policy.act(b["points"], b["colors"], b["valid"], b["proprio"], b["instruction"]):
+            pose, gt = r.pose[0].double().numpy(), b["pose"][0].double().numpy()
+            errors[r.stage][0].append(np.linalg.norm(pose[:3] - gt[:3]) * 100)
+            angle = (Rotation.from_quat(pose[3:]).inv() * Rotation.from_quat(gt[3:])).magnitude()
+            errors[r.stage][1].append(np.degrees(angle))
+            errors[r.stage][2].append(float(r.logits["open"][0].argmax() == b["open"][0]))
+    for s, (t, rot, opened) in errors.items():
+        got = report[f"stage{s}"]
+        assert got["trans_err_cm_mean"] == pytest.approx(np.mean(t), abs=1e-3)
+        assert got["trans_err_cm_median"] == pytest.approx(np.median(t), abs=1e-3)
+        assert got["rot_err_deg_mean"] == pytest.approx(np.mean(rot), abs=1e-2)
+        assert got["open_acc"] == pytest.approx(np.mean(opened))
     assert "| stage2 |" in capsys.readouterr().out
     # Stage-1 inference (the ablation) from the same checkpoint.
     assert main(["evaluate-offline", "--checkpoint", str(run), "--data", str(episodes / "episode4"), "--cache", str(cache),

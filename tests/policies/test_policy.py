@@ -65,7 +65,11 @@ def test_ablation_switches_change_the_in_hand_rig(tiny_config):
     ws_half = base.workspace.half_size
     assert half == pytest.approx(ws_half / 2) and rig([], 2)[2] == pytest.approx(ws_half / 4)
     torch.testing.assert_close(T[:, :3, 3], gt[:, :3])
-    assert not torch.allclose(T[:, :3, :3], torch.eye(3).expand(B, 3, 3))  # turns with the gripper
+    # turns with the gripper: the gripper's rotation, then 180 degrees about its x (the approach frame)
+    from vihe.geometry.se3 import quat_to_matrix
+
+    flip_x = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
+    torch.testing.assert_close(T[:, :3, :3], quat_to_matrix(gt[:, 3:]) @ flip_x, atol=1e-6, rtol=0)
     torch.testing.assert_close(cams.T_world_cam[:, :, :3, 3], gt[:, None, :3].expand(B, 5, 3))  # inside-out: at the gripper
     _, _, half_nozoom, cams_nozoom, _ = rig(["rig.zoom=1"])
     assert half_nozoom == pytest.approx(ws_half)

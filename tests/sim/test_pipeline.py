@@ -29,7 +29,8 @@ def test_quickstart_generates_trains_and_evaluates_in_simulation(tmp_path, capsy
     (run,) = [p for p in out.iterdir() if p.name.startswith("run-")]
     report = json.loads((run / "sim_eval.json").read_text())
     task = report["tasks"]["PickCube-v1"]
-    assert report["train_steps"] == 3 and task["episodes"] == 2 and 0.0 <= task["success"] <= 1.0
+    assert report["train_steps"] == 3 and task["episodes"] == 2
+    assert task["success"] == sum(bool(r["success"]) for r in task["records"]) / 2
     assert [r["seed"] for r in task["records"]] == [100_000, 100_001]  # held-out seeds, never the demos'
     assert all(1 <= r["keyframe_steps"] <= 4 and "error" not in r for r in task["records"])
     assert (run / "stages.png").stat().st_size > 1000
