@@ -255,6 +255,7 @@ def test_eval_writes_a_video_per_episode(tmp_path):
 
     report = evaluate("oracle", ["PushCube-v1"], 1, seed=0, image_size=32, progress=False, video_dir=str(tmp_path))
     (record,) = report["tasks"]["PushCube-v1"]["records"]
+    assert "error" not in record and record["success"]  # a video of an episode that ran, not of a crash
     assert record["video"] and Path(record["video"]).stat().st_size > 1000
 
 
