@@ -175,3 +175,31 @@ def test_shape_errors_name_the_argument():
         se3.pose_to_matrix(torch.zeros(3, 6))
     with pytest.raises(se3.ShapeError, match="quaternion"):
         se3.quat_to_matrix(torch.zeros(3))
+
+
+def test_slerp_against_scipy():
+    from scipy.spatial.transform import Slerp
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        pair = Rotation.random(2, random_state=rng)
+        q0, q1 = pair.as_quat()
+        q1 = -q1 if rng.random() < 0.5 else q1  # either sign of the same rotation: the short arc
+        for t in (0.0, 0.3, 0.5, 1.0):
+            ours = se3.quat_slerp(torch.tensor(q0), torch.tensor(q1), t).numpy()
+            ref = Slerp([0, 1], pair)([t]).as_quat()[0]
+            ref = ref if ref[3] >= 0 else -ref
+            np.testing.assert_allclose(ours, ref, atol=1e-9)
+    q = torch.tensor([0.0, 0.0, np.sin(1e-4), np.cos(1e-4)], dtype=torch.float64)  # nearly equal ends
+    mid = se3.quat_slerp(torch.tensor([0, 0, 0, 1.0], dtype=torch.float64), q, 0.5)
+    assert abs(float(mid.norm()) - 1) < 1e-12 and abs(float(mid[2]) - np.sin(0.5e-4)) < 1e-9
+
+
+def test_quaternion_orders_for_sapien():
+    q = np.array([0.1, -0.2, 0.3, -0.9])
+    wxyz = se3.xyzw_to_wxyz(q)
+    np.testing.assert_array_equal(wxyz, [-0.9, 0.1, -0.2, 0.3])
+    np.testing.assert_array_equal(se3.wxyz_to_xyzw(wxyz, sign_normalise=False), q)
+    np.testing.assert_array_equal(se3.wxyz_to_xyzw(wxyz), -q)  # w >= 0
+    t = se3.wxyz_to_xyzw(torch.tensor(wxyz))
+    assert torch.is_tensor(t) and t.tolist() == (-q).tolist()

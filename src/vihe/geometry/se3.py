@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from vihe.errors import ShapeError
@@ -155,6 +156,33 @@ def quat_angle(q_a: Tensor, q_b: Tensor) -> Tensor:
     """Geodesic angle in radians between unit quaternions. ``(..., 4) x2 -> (...)``."""
     dot = (as_tensor(q_a) * as_tensor(q_b)).sum(-1).abs().clamp(max=1.0)
     return 2 * torch.acos(dot)
+
+
+def quat_slerp(q0: Tensor, q1: Tensor, t: float | Tensor) -> Tensor:
+    """Spherical interpolation along the shorter arc; sign-normalised. ``(..., 4) x2, t -> (..., 4)``."""
+    q0, q1 = quat_normalize(q0), quat_normalize(as_tensor(q1, dtype=as_tensor(q0).dtype))
+    dot = (q0 * q1).sum(-1, keepdim=True)
+    q1, dot = torch.where(dot < 0, -q1, q1), dot.abs()
+    t = torch.as_tensor(t, dtype=q0.dtype, device=q0.device)
+    theta = torch.acos(dot.clamp(max=1.0))
+    near = dot > 0.9995  # nearly equal: the linear blend, normalised, avoids dividing by sin(~0)
+    sin = torch.sin(theta).clamp_min(1e-12)
+    slerp = (torch.sin((1 - t) * theta) * q0 + torch.sin(t * theta) * q1) / sin
+    return quat_normalize_nocheck(torch.where(near, q0 + t * (q1 - q0), slerp))
+
+
+def xyzw_to_wxyz(q):
+    """Reorder quaternions ``xyzw -> wxyz`` (SAPIEN's, mplib's order). Arrays or tensors, ``(..., 4)``."""
+    return q[..., [3, 0, 1, 2]]
+
+
+def wxyz_to_xyzw(q, sign_normalise: bool = True):
+    """Reorder quaternions ``wxyz -> xyzw`` (ours), with ``w >= 0`` unless ``sign_normalise`` is off."""
+    out = q[..., [1, 2, 3, 0]]
+    if not sign_normalise:
+        return out
+    flip = out[..., 3:4] < 0
+    return torch.where(flip, -out, out) if torch.is_tensor(out) else np.where(flip, -out, out)
 
 
 # ------------------------------------------------------------------------------------- Euler XYZ

@@ -23,30 +23,18 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
-
-def _xyzw_to_wxyz(q):
-    return np.array([q[3], q[0], q[1], q[2]], dtype=np.float64)
-
-
-def _wxyz_to_xyzw(q):
-    return np.array([q[1], q[2], q[3], q[0]], dtype=np.float64)
+from vihe.geometry.se3 import quat_angle, quat_normalize, quat_slerp, wxyz_to_xyzw, xyzw_to_wxyz
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
-    q0, q1 = q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)
-    dot = float(np.dot(q0, q1))
-    if dot < 0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
-        q = q0 + t * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(np.clip(dot, -1, 1))
-    return (np.sin((1 - t) * theta) * q0 + np.sin(t * theta) * q1) / np.sin(theta)
+    return quat_slerp(torch.from_numpy(q0), torch.from_numpy(q1), t).numpy()
 
 
 def _angle(q0: np.ndarray, q1: np.ndarray) -> float:
-    return float(2 * np.arccos(np.clip(abs(np.dot(q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1))), 0, 1)))
+    """Geodesic angle (radians) between two xyzw quaternions, normalised first."""
+    return float(quat_angle(quat_normalize(torch.from_numpy(q0)), quat_normalize(torch.from_numpy(q1))))
 
 
 @dataclass
@@ -116,8 +104,7 @@ class KeyposeExecutor:
         local = np.asarray(model.get_link_pose(self.planner.move_group_link_id)).reshape(-1)
         base = self.robot.pose
         world = sapien.Pose(base.p[0].cpu().numpy(), base.q[0].cpu().numpy()) * sapien.Pose(local[:3], local[3:])
-        q = _wxyz_to_xyzw(world.q)
-        return np.concatenate([world.p, q if q[3] >= 0 else -q])  # sign-normalised, as tcp_pose
+        return np.concatenate([world.p, wxyz_to_xyzw(np.asarray(world.q, dtype=np.float64))])  # w >= 0, as tcp_pose
 
     def tcp(self) -> np.ndarray:
         from vihe.sim.maniskill import tcp_pose
@@ -157,7 +144,7 @@ class KeyposeExecutor:
             self.on_step()
 
     def _ik(self, pose_xyzw: np.ndarray, seed_q: np.ndarray, restarts: int = 1):
-        goal = np.concatenate([pose_xyzw[:3], _xyzw_to_wxyz(pose_xyzw[3:])])
+        goal = np.concatenate([pose_xyzw[:3], xyzw_to_wxyz(pose_xyzw[3:])])
         goal = self.planner.transform_goal_to_wrt_base(goal)
         status, results = self.planner.IK(goal, seed_q.copy(), n_init_qpos=restarts, threshold=1e-4)
         if status != "Success" or not results:
@@ -207,7 +194,7 @@ class KeyposeExecutor:
 
     def move_rrt(self, target: np.ndarray) -> tuple[str, int]:
         t0 = time.perf_counter()
-        goal = np.concatenate([target[:3], _xyzw_to_wxyz(target[3:])])
+        goal = np.concatenate([target[:3], xyzw_to_wxyz(target[3:])])
         result = self.planner.plan_qpos_to_pose(goal, self._start_q(), time_step=self.base.control_timestep, wrt_world=True)
         self.planning_s += time.perf_counter() - t0
         if result.get("status") != "Success":

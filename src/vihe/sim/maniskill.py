@@ -18,6 +18,7 @@ import numpy as np
 from vihe.data.observation import CameraObservation, Observation
 from vihe.errors import ConfigError, VIHEError
 from vihe.geometry.cameras import PinholeCamera
+from vihe.geometry.se3 import wxyz_to_xyzw
 
 # (eye, target) of the fixed cameras in the ManiSkill table frame (table top at z = 0, robot base
 # at x = -0.615 facing +x): like RLBench's front, left/right shoulder and overhead cameras.
@@ -147,22 +148,16 @@ def _np(x) -> np.ndarray:
     return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
 
 
-def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    out = np.concatenate((q[..., 1:], q[..., :1]), -1)
-    return np.where(out[..., 3:4] < 0, -out, out)
-
-
 def tcp_pose(env) -> np.ndarray:
     """The gripper (TCP) pose ``[x, y, z, qx, qy, qz, qw]`` in the world frame."""
     pose = env.unwrapped.agent.tcp.pose
-    return np.concatenate((_np(pose.p)[0], wxyz_to_xyzw(_np(pose.q)[0])))
+    return np.concatenate((_np(pose.p)[0], wxyz_to_xyzw(_np(pose.q)[0].astype(np.float64))))
 
 
 def object_pose(env, name: str) -> np.ndarray:
     """The pose ``[x, y, z, qx, qy, qz, qw]`` (world) of the env's actor attribute ``name``."""
     pose = getattr(env.unwrapped, name).pose
-    return np.concatenate((_np(pose.p)[0], wxyz_to_xyzw(_np(pose.q)[0])))
+    return np.concatenate((_np(pose.p)[0], wxyz_to_xyzw(_np(pose.q)[0].astype(np.float64))))
 
 
 def is_grasping(env, name: str) -> bool:
