@@ -8,6 +8,7 @@ from PIL import Image
 
 from vihe.cli import main
 from vihe.data.rlbench import RLBenchEpisode
+from vihe.data.pointcloud import DEFAULT_CAMERAS
 
 
 def test_inspect_episode_json(episode_dir, capsys):
@@ -105,3 +106,25 @@ def test_quickstart_renders_trains_evaluates_and_predicts(rlbench_data, tmp_path
     (run,) = (tmp_path / "qs").glob("run-*")
     assert (run / "stages.png").is_file() and (run / "latest").is_file()
     assert "| stage2 |" in out and "done: run folder" in out
+
+
+def test_render_applies_the_settings_an_episode_declares(episode_dir, tmp_path, capsys):
+    """A native episode that declares a workspace and cameras renders with them unless
+    ``--bounds`` / ``--cameras`` say otherwise (a simulator's demonstration needs no flags)."""
+    from tests.data.test_native import _convert
+
+    small = [0.0, -0.25, 0.75, 0.5, 0.25, 1.25]
+    path, starts = _convert(RLBenchEpisode(episode_dir), tmp_path / "native" / "episode0", stride=1000,
+                            settings={"workspace": small, "data.cameras": ["front"]})
+    npz = tmp_path / "v.npz"
+    assert main(["render", str(path), "--frame", str(starts[0]), "--image-size", "32", "--out", str(tmp_path / "v.png"),
+                 "--npz", str(npz)]) == 0
+    printed = capsys.readouterr().out
+    assert "settings the episode declares" in printed and "workspace, data.cameras" in printed
+    np.testing.assert_allclose(np.load(npz)["half_extent"], 0.25)  # the declared cube, not RLBench's
+    points_declared = int(printed.split(" points)")[0].rsplit(", ", 1)[1])
+    assert main(["render", str(path), "--frame", str(starts[0]), "--image-size", "32", "--out", str(tmp_path / "w.png"),
+                 "--npz", str(npz), "--cameras", *DEFAULT_CAMERAS, "--bounds", *map(str, small)]) == 0
+    printed = capsys.readouterr().out
+    assert "settings the episode declares" not in printed
+    assert 0 < points_declared < int(printed.split(" points)")[0].rsplit(", ", 1)[1])  # one camera < all of them

@@ -45,13 +45,19 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 # -------------------------------------------------------------------------------------- render
 def _cmd_render(args: argparse.Namespace) -> int:
     from vihe.data.episodes import open_episode
-    from vihe.data.pointcloud import fuse_point_cloud
+    from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
     from vihe.rendering.rigs import RigConfig, Workspace
 
     episode = open_episode(args.episode)
     if not 0 <= args.frame < episode.num_frames:
         raise VIHEError(f"--frame {args.frame}: {episode.path} has frames 0..{episode.num_frames - 1}")
-    workspace = Workspace(tuple(args.bounds))
+    declared = episode.settings  # a simulator's demonstration declares its workspace and cameras
+    bounds = args.bounds or declared.get("workspace") or list(DEFAULT_BOUNDS)
+    cameras = args.cameras or declared.get("data.cameras") or list(DEFAULT_CAMERAS)
+    used = [k for k, flag in (("workspace", args.bounds), ("data.cameras", args.cameras)) if k in declared and not flag]
+    if used:
+        print(f"settings the episode declares (--bounds / --cameras win): {', '.join(used)}")
+    workspace = Workspace(tuple(bounds))
     rig = RigConfig(
         image_size=args.image_size,
         zoom=args.zoom,
@@ -76,8 +82,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
     elif args.pose is not None:
         raise VIHEError("--pose is only used by the in-hand stages (--stage 1 or 2)")
 
-    observation = episode.observation(args.frame, tuple(args.cameras))
-    points, colors = fuse_point_cloud(observation, args.cameras, workspace.bounds)
+    observation = episode.observation(args.frame, tuple(cameras))
+    points, colors = fuse_point_cloud(observation, cameras, workspace.bounds)
     title = f"{episode.path.name} frame {args.frame} stage {args.stage}"
     if pose is not None:
         title += f" at {pose_source} ({', '.join(f'{x:.3f}' for x in pose[:3])})"
@@ -241,7 +247,6 @@ def _keyframe_options(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from vihe import __version__
-    from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS
 
     parser = argparse.ArgumentParser(prog="vihe", description="VIHE policies: data, rendering, training, evaluation.")
     parser.add_argument("--version", action="version", version=f"vihe {__version__}")
@@ -266,8 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--placement", choices=("inside_out", "outside_in"), default="inside_out", help="in-hand camera placement")
     p.add_argument("--in-hand-frame", choices=("approach", "gripper"), default="approach",
                    help="approach: the in-hand top view looks along the fingers; gripper: the unturned gripper frame")
-    p.add_argument("--cameras", nargs="+", default=list(DEFAULT_CAMERAS), help="cameras fused into the point cloud")
-    p.add_argument("--bounds", type=float, nargs=6, default=list(DEFAULT_BOUNDS), help="workspace bounds x0 y0 z0 x1 y1 z1")
+    p.add_argument("--cameras", nargs="+", help="cameras fused into the point cloud (default: the episode's "
+                   "declared cameras, else RLBench's)")
+    p.add_argument("--bounds", type=float, nargs=6, help="workspace bounds x0 y0 z0 x1 y1 z1 (default: the episode's "
+                   "declared workspace, else RLBench's)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     p.add_argument("--out", required=True, help="contact sheet PNG")
     p.add_argument("--npz", help="also save images (5, 7, H, W), mask and camera parameters")

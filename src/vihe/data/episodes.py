@@ -55,7 +55,7 @@ def declared_settings(paths) -> list[str]:
     settings: dict[str, tuple] = {}
     for path in paths:
         for episode in find_episodes(path):
-            for key, value in getattr(episode, "settings", {}).items():
+            for key, value in episode.settings.items():
                 if key in settings and settings[key][0] != value:
                     raise ConfigError(
                         f"{key}: the episodes disagree ({settings[key][1]} declares {json.dumps(settings[key][0])}, "

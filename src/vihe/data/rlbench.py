@@ -121,6 +121,11 @@ def decode_mask(rgb_coded: np.ndarray) -> np.ndarray:
 class RLBenchEpisode:
     """One demonstration folder. Images are decoded on demand; the pickles once."""
 
+    @property
+    def settings(self) -> dict:
+        """RLBench episodes declare no config settings: the presets are RLBench's."""
+        return {}
+
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         if not self.path.is_dir():
