@@ -7,8 +7,8 @@ import pytest
 from PIL import Image
 
 from vihe.cli import main
-from vihe.data.rlbench import RLBenchEpisode
 from vihe.data.pointcloud import DEFAULT_CAMERAS
+from vihe.data.rlbench import RLBenchEpisode
 
 
 def test_inspect_episode_json(episode_dir, capsys):
