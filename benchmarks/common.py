@@ -10,7 +10,12 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-EPISODES = Path(os.environ.get("VIHE_RLBENCH_DATA", REPO.parent / "shared" / "data" / "rlbench")) / "open_drawer" / "all_variations" / "episodes"
+EPISODES = (
+    Path(os.environ.get("VIHE_RLBENCH_DATA", REPO.parent / "shared" / "data" / "rlbench"))
+    / "open_drawer"
+    / "all_variations"
+    / "episodes"
+)
 
 
 def sync(device: torch.device) -> None:
@@ -31,8 +36,13 @@ def scene_batch(config, batch_size: int, device, seed: int = 0) -> tuple[dict, s
         from vihe.data.samples import SampleDataset, cache_episodes
 
         d = config.data
-        eps = cache_episodes([EPISODES / "episode0"], cameras=d.cameras, bounds=config.workspace, frame_stride=d.frame_stride,
-                             progress=False)
+        eps = cache_episodes(
+            [EPISODES / "episode0"],
+            cameras=d.cameras,
+            bounds=config.workspace,
+            frame_stride=d.frame_stride,
+            progress=False,
+        )
         ds = SampleDataset(eps, d.max_points, d.max_keyframe_steps)
         batch = ds.batch(torch.arange(batch_size) % len(ds), g)
         source = f"{EPISODES / 'episode0'} ({len(ds)} samples, {batch['points'].shape[1]} points each)"
@@ -46,8 +56,11 @@ def scene_batch(config, batch_size: int, device, seed: int = 0) -> tuple[dict, s
             cols.append(torch.from_numpy(c))
             pose.append(torch.tensor(q, dtype=torch.float32))
         batch = {
-            "points": torch.stack(pts), "colors": torch.stack(cols), "valid": torch.ones(batch_size, len(pts[0]), dtype=torch.bool),
-            "pose": torch.stack(pose), "open": torch.zeros(batch_size, dtype=torch.long),
+            "points": torch.stack(pts),
+            "colors": torch.stack(cols),
+            "valid": torch.ones(batch_size, len(pts[0]), dtype=torch.bool),
+            "pose": torch.stack(pose),
+            "open": torch.zeros(batch_size, dtype=torch.long),
             "collision": torch.ones(batch_size, dtype=torch.long),
             "proprio": proprioception(torch.ones(batch_size), torch.zeros(batch_size, 2), torch.zeros(batch_size), 25),
         }

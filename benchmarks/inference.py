@@ -39,8 +39,8 @@ def measure(name, stages, device, repeats):
         for _ in range(repeats):
             t: dict = {}
             policy.act(*args, num_stages=stages, timings=t)
-            for k in split:
-                split[k].append(t[k])
+            for k, values in split.items():
+                values.append(t[k])
             sync(device)
             t0 = time.perf_counter()
             policy.act(*args, num_stages=stages)
@@ -48,10 +48,16 @@ def measure(name, stages, device, repeats):
             totals.append(time.perf_counter() - t0)
     med = {k: float(np.median(v)) * 1e3 for k, v in split.items()}
     return {
-        "device": device.type, "config": name, "stages": stages, "image_px": config.rig.image_size,
+        "device": device.type,
+        "config": name,
+        "stages": stages,
+        "image_px": config.rig.image_size,
         "candidates": (config.network.candidate_resolution or config.rig.image_size) ** 3,
-        "total_ms": round(float(np.median(totals)) * 1e3, 2), "render_ms": round(med["render"], 2),
-        "network_ms": round(med["network"], 2), "head_ms": round(med["head"], 2), "data": source,
+        "total_ms": round(float(np.median(totals)) * 1e3, 2),
+        "render_ms": round(med["render"], 2),
+        "network_ms": round(med["network"], 2),
+        "head_ms": round(med["head"], 2),
+        "data": source,
     }
 
 
@@ -68,10 +74,17 @@ def main() -> None:
             for stages in range(1, max_stages + 1):
                 row = measure(name, stages, torch.device(dev), args.repeats)
                 rows.append(row)
-                print(f"{dev:>4} {name:<10} {stages} stage(s): {row['total_ms']:8.1f} ms (render {row['render_ms']:.1f}, "
-                      f"network {row['network_ms']:.1f}, head {row['head_ms']:.1f})", flush=True)
+                print(
+                    f"{dev:>4} {name:<10} {stages} stage(s): {row['total_ms']:8.1f} ms (render {row['render_ms']:.1f}, "
+                    f"network {row['network_ms']:.1f}, head {row['head_ms']:.1f})",
+                    flush=True,
+                )
     print()
-    print(markdown_table(rows, ["device", "config", "stages", "image_px", "total_ms", "render_ms", "network_ms", "head_ms"]))
+    print(
+        markdown_table(
+            rows, ["device", "config", "stages", "image_px", "total_ms", "render_ms", "network_ms", "head_ms"]
+        )
+    )
     write_json(args.json, {"threads": torch.get_num_threads(), "torch": torch.__version__, "batch": 1, "rows": rows})
 
 

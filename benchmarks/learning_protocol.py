@@ -54,14 +54,24 @@ def main() -> None:
     if args.variant in results["variants"] and not args.force:
         print(f"{args.variant}: already in {path} (--force reruns it)")
         return
-    protocol = {"data": str(EPISODES), "train": args.train, "test": args.test, "steps": args.steps,
-                "evaluation": "keyframe samples of the test episodes, acting path; "
-                              "all_frames: every sample start (frame_stride) of the test episodes"}
+    protocol = {
+        "data": str(EPISODES),
+        "train": args.train,
+        "test": args.test,
+        "steps": args.steps,
+        "evaluation": "keyframe samples of the test episodes, acting path; "
+        "all_frames: every sample start (frame_stride) of the test episodes",
+    }
     old = results.get("protocol", {})
-    if old and (old.get("steps"), old.get("train"), old.get("test")) != (args.steps, args.train, args.test) \
-            and not args.variant.startswith("sanity"):
-        sys.exit(f"{path}: holds rows of another protocol ({old.get('steps')} steps, train {old.get('train')}, "
-                 f"test {old.get('test')}); pass another --json")
+    if (
+        old
+        and (old.get("steps"), old.get("train"), old.get("test")) != (args.steps, args.train, args.test)
+        and not args.variant.startswith("sanity")
+    ):
+        sys.exit(
+            f"{path}: holds rows of another protocol ({old.get('steps')} steps, train {old.get('train')}, "
+            f"test {old.get('test')}); pass another --json"
+        )
     if not args.variant.startswith("sanity"):
         results["protocol"] = protocol
     config = load_config(args.config, args.set)
@@ -77,25 +87,44 @@ def main() -> None:
 
     policy = VIHEPolicy.from_pretrained(run)
     test = [EPISODES / f"episode{i}" for i in args.test]
-    report = evaluate_offline(policy, load_datasets(policy.config, test, None, keyframes_only=True, progress=False),
-                              progress=False)
+    report = evaluate_offline(
+        policy, load_datasets(policy.config, test, None, keyframes_only=True, progress=False), progress=False
+    )
     # every sample start, as in training: more decisions, so less noise than the keyframes alone
-    report["all_frames"] = evaluate_offline(policy, load_datasets(policy.config, test, None, progress=False),
-                                            progress=False)
-    row = {"config": args.config, "set": args.set, "steps": summary.steps, "train_minutes": round(minutes, 2),
-           "samples_per_second": round(summary.samples_per_second, 2), "final_loss": summary.final_loss, **report}
+    report["all_frames"] = evaluate_offline(
+        policy, load_datasets(policy.config, test, None, progress=False), progress=False
+    )
+    row = {
+        "config": args.config,
+        "set": args.set,
+        "steps": summary.steps,
+        "train_minutes": round(minutes, 2),
+        "samples_per_second": round(summary.samples_per_second, 2),
+        "final_loss": summary.final_loss,
+        **report,
+    }
     kept = results.get("protocol", protocol)
     results = json.loads(path.read_text()) if path.is_file() else {"variants": {}}  # another run may have added rows
     results["protocol"] = kept
     results["variants"][args.variant] = row
     write_json(path, results)
     stages = [k for k in report if k.startswith("stage")]
-    print(f"{args.variant}: " + "  ".join(
-        f"{s}: {report[s]['trans_err_cm_median']:.1f} cm / {report[s]['rot_err_deg_mean']:.1f} deg / "
-        f"{report[s]['within_1cm_10deg']:.2f}" for s in stages) + f"  ({minutes:.1f} min)")
+    print(
+        f"{args.variant}: "
+        + "  ".join(
+            f"{s}: {report[s]['trans_err_cm_median']:.1f} cm / {report[s]['rot_err_deg_mean']:.1f} deg / "
+            f"{report[s]['within_1cm_10deg']:.2f}"
+            for s in stages
+        )
+        + f"  ({minutes:.1f} min)"
+    )
     every = report["all_frames"]
-    print(f"  all {every['samples']} sample starts: " + "  ".join(
-        f"{s}: {every[s]['trans_err_cm_median']:.1f} cm / {every[s]['rot_err_deg_mean']:.1f} deg" for s in stages))
+    print(
+        f"  all {every['samples']} sample starts: "
+        + "  ".join(
+            f"{s}: {every[s]['trans_err_cm_median']:.1f} cm / {every[s]['rot_err_deg_mean']:.1f} deg" for s in stages
+        )
+    )
 
 
 if __name__ == "__main__":

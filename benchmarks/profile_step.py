@@ -66,12 +66,22 @@ def main() -> None:
         timings = phases if timed else None
         with autocast:
             language = policy.encode_language(batch["instruction"])
-            results = policy.run_stages(batch["points"], batch["colors"], batch["valid"], batch["proprio"], language,
-                                        config.num_stages, policy.in_hand_rig_pose(batch["pose"], g), predict=False,
-                                        timings=timings)
+            results = policy.run_stages(
+                batch["points"],
+                batch["colors"],
+                batch["valid"],
+                batch["proprio"],
+                language,
+                config.num_stages,
+                policy.in_hand_rig_pose(batch["pose"], g),
+                predict=False,
+                timings=timings,
+            )
             t = time.perf_counter()
-            loss = sum(sum(v.mean() for v in policy.stage_losses(r, batch["pose"], batch["open"], batch["collision"]).values())
-                       for r in results)
+            loss = sum(
+                sum(v.mean() for v in policy.stage_losses(r, batch["pose"], batch["open"], batch["collision"]).values())
+                for r in results
+            )
         t = lap("loss (targets + CE)", t)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -86,11 +96,16 @@ def main() -> None:
     for k in range(1, args.steps + 1):
         step(k, True)
     total = (time.perf_counter() - t0) / args.steps
-    rows = [{"phase": name, "ms_per_step": round(1e3 * v / args.steps, 1), "share": round(v / args.steps / total, 3)}
-            for name, v in sorted(phases.items(), key=lambda kv: -kv[1])]
+    rows = [
+        {"phase": name, "ms_per_step": round(1e3 * v / args.steps, 1), "share": round(v / args.steps / total, 3)}
+        for name, v in sorted(phases.items(), key=lambda kv: -kv[1])
+    ]
     print(markdown_table(rows, ["phase", "ms_per_step", "share"]))
-    print(f"\ntotal {1e3 * total:.1f} ms per step ({args.config}, batch {tc.batch_size}, {resolve_precision(tc.precision, device)}, "
-          f"{torch.get_num_threads()} threads); render/network/head are forward only")
+    print(
+        f"\ntotal {1e3 * total:.1f} ms per step ({args.config}, batch {tc.batch_size}, "
+        f"{resolve_precision(tc.precision, device)}, "
+        f"{torch.get_num_threads()} threads); render/network/head are forward only"
+    )
     ops = ""
     if args.ops:
         from torch.profiler import ProfilerActivity, profile
@@ -100,8 +115,17 @@ def main() -> None:
             step(args.steps + 1, False)
         ops = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.ops)
         print(ops)
-    write_json(args.json, {"config": args.config, "set": args.set, "threads": torch.get_num_threads(),
-                           "ms_per_step": round(1e3 * total, 1), "phases": rows, "top_ops": ops})
+    write_json(
+        args.json,
+        {
+            "config": args.config,
+            "set": args.set,
+            "threads": torch.get_num_threads(),
+            "ms_per_step": round(1e3 * total, 1),
+            "phases": rows,
+            "top_ops": ops,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -30,9 +30,13 @@ from vihe.data.rlbench import RLBenchEpisode
 from vihe.rendering.rasterizer import rasterize
 from vihe.rendering.rigs import RigConfig, Workspace, stage_rig
 
-DEFAULT_EPISODE = Path(
-    os.environ.get("VIHE_RLBENCH_DATA", REPO.parent / "shared" / "data" / "rlbench")
-) / "open_drawer" / "all_variations" / "episodes" / "episode0"
+DEFAULT_EPISODE = (
+    Path(os.environ.get("VIHE_RLBENCH_DATA", REPO.parent / "shared" / "data" / "rlbench"))
+    / "open_drawer"
+    / "all_variations"
+    / "episodes"
+    / "episode0"
+)
 
 
 def load_scene(episode: Path):
@@ -120,16 +124,29 @@ def main() -> None:
                     res = {"ms": ms, "peak_mib": peak}
                     fb = floor_bytes(n, batch, size)
                     floor_ms = fb / (bw * 1e9) * 1e3
-                    rows.append({
-                        "device": device, "image_size": size, "batch": batch, "stage": stage, "points": n,
-                        "ms": round(res["ms"], 3), "ms_per_scene": round(res["ms"] / batch, 3),
-                        "points_per_s": round(batch * n / (res["ms"] / 1e3)),
-                        "peak_mib": round(res["peak_mib"], 1), "floor_ms": round(floor_ms, 3),
-                        "x_floor": round(res["ms"] / floor_ms, 1), "bandwidth_gbps": round(bw, 1),
-                    })
+                    rows.append(
+                        {
+                            "device": device,
+                            "image_size": size,
+                            "batch": batch,
+                            "stage": stage,
+                            "points": n,
+                            "ms": round(res["ms"], 3),
+                            "ms_per_scene": round(res["ms"] / batch, 3),
+                            "points_per_s": round(batch * n / (res["ms"] / 1e3)),
+                            "peak_mib": round(res["peak_mib"], 1),
+                            "floor_ms": round(floor_ms, 3),
+                            "x_floor": round(res["ms"] / floor_ms, 1),
+                            "bandwidth_gbps": round(bw, 1),
+                        }
+                    )
                     r = rows[-1]
-                    print(f"{device:>4} {size:>4}px batch {batch:>2} stage {stage}: {r['ms']:9.2f} ms  "
-                          f"{r['points_per_s'] / 1e6:7.1f} Mpts/s  peak {r['peak_mib']:7.1f} MiB  floor {r['floor_ms']:.3f} ms", flush=True)
+                    print(
+                        f"{device:>4} {size:>4}px batch {batch:>2} stage {stage}: {r['ms']:9.2f} ms  "
+                        f"{r['points_per_s'] / 1e6:7.1f} Mpts/s  peak {r['peak_mib']:7.1f} MiB  floor "
+                        f"{r['floor_ms']:.3f} ms",
+                        flush=True,
+                    )
 
     reference = None
     if not args.skip_reference:
@@ -139,26 +156,52 @@ def main() -> None:
         cams = stage_rig(ws, RigConfig(image_size=110), 0, None, 1)
         t0 = time.perf_counter()
         for v in range(5):
-            reference_rasterize(points.numpy(), colors.numpy(), cams.T_world_cam[0, v].numpy(), float(cams.half_extent[0, v]),
-                                float(cams.near[0, v]), float(cams.far[0, v]), 110, 1)
+            reference_rasterize(
+                points.numpy(),
+                colors.numpy(),
+                cams.T_world_cam[0, v].numpy(),
+                float(cams.half_extent[0, v]),
+                float(cams.near[0, v]),
+                float(cams.far[0, v]),
+                110,
+                1,
+            )
         ref_ms = (time.perf_counter() - t0) * 1e3
-        ours = next(r for r in rows if r["device"] == "cpu" and r["image_size"] == 110 and r["batch"] == 1 and r["stage"] == 0)
-        reference = {"image_size": 110, "batch": 1, "stage": 0, "ms": round(ref_ms, 1), "speedup": round(ref_ms / ours["ms"], 1)}
+        ours = next(
+            r for r in rows if r["device"] == "cpu" and r["image_size"] == 110 and r["batch"] == 1 and r["stage"] == 0
+        )
+        reference = {
+            "image_size": 110,
+            "batch": 1,
+            "stage": 0,
+            "ms": round(ref_ms, 1),
+            "speedup": round(ref_ms / ours["ms"], 1),
+        }
 
     print()
     print("| device | px | batch | stage | ms | ms/scene | Mpoints/s | peak MiB | floor ms | x floor |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['device']} | {r['image_size']} | {r['batch']} | {r['stage']} | {r['ms']:.2f} | {r['ms_per_scene']:.2f} | "
-              f"{r['points_per_s'] / 1e6:.1f} | {r['peak_mib']:.1f} | {r['floor_ms']:.3f} | {r['x_floor']:.0f} |")
+        print(
+            f"| {r['device']} | {r['image_size']} | {r['batch']} | {r['stage']} | {r['ms']:.2f} | "
+            f"{r['ms_per_scene']:.2f} | "
+            f"{r['points_per_s'] / 1e6:.1f} | {r['peak_mib']:.1f} | {r['floor_ms']:.3f} | {r['x_floor']:.0f} |"
+        )
     if reference:
-        print(f"\nslow reference (Python loop, 110 px, batch 1, stage 0): {reference['ms']:.0f} ms, "
-              f"vectorised is {reference['speedup']:.0f}x faster")
+        print(
+            f"\nslow reference (Python loop, 110 px, batch 1, stage 0): {reference['ms']:.0f} ms, "
+            f"vectorised is {reference['speedup']:.0f}x faster"
+        )
     result = {
         "scene": str(args.episode) if Path(args.episode).is_dir() else "synthetic tabletop",
-        "points": n, "threads": args.threads, "torch": torch.__version__, "splat_radius": 1,
-        "peak_memory": "CUDA: max_memory_allocated growth; CPU: peak RSS growth of a fresh process (large buffers mmapped)",
-        "rows": rows, "reference": reference,
+        "points": n,
+        "threads": args.threads,
+        "torch": torch.__version__,
+        "splat_radius": 1,
+        "peak_memory": "CUDA: max_memory_allocated growth; CPU: peak RSS growth of a fresh process "
+        "(large buffers mmapped)",
+        "rows": rows,
+        "reference": reference,
     }
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)

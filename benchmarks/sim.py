@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import markdown_table, write_json  # noqa: E402
+from benchmarks.common import markdown_table, write_json
 
 TASKS = ["PickCube-v1", "StackCube-v1", "PushCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
 
@@ -42,30 +42,56 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=TASKS)
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--oracle-frame", choices=("object", "tcp"), default="object",
-                        help="held-object keyframes as object poses (default) or verbatim TCP poses")
+    parser.add_argument(
+        "--oracle-frame",
+        choices=("object", "tcp"),
+        default="object",
+        help="held-object keyframes as object poses (default) or verbatim TCP poses",
+    )
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "sim.json"))
     args = parser.parse_args()
 
     from vihe.sim.evaluate import evaluate
 
-    report = evaluate("oracle", args.tasks, args.episodes, seed=args.seed, image_size=128, progress=True,
-                      oracle_frame=args.oracle_frame)
+    report = evaluate(
+        "oracle",
+        args.tasks,
+        args.episodes,
+        seed=args.seed,
+        image_size=128,
+        progress=True,
+        oracle_frame=args.oracle_frame,
+    )
     rows = []
     for task, t in report["tasks"].items():
         recs = [r for r in t["records"] if r.get("expert_success")]
-        rows.append({
-            "task": task, "oracle_success": round(t["success"], 3), "oracle_episodes": t["episodes"],
-            "expert_success": round(t["expert_success"], 3), "seeds": t["seeds"],
-            "oracle_s_per_episode": round(float(np.mean([r["seconds"] for r in recs])), 3) if recs else None,
-            "planning_ms_per_keypose": round(float(np.mean([r["planning_ms"] for r in recs])), 2) if recs else None,
-        })
+        rows.append(
+            {
+                "task": task,
+                "oracle_success": round(t["success"], 3),
+                "oracle_episodes": t["episodes"],
+                "expert_success": round(t["expert_success"], 3),
+                "seeds": t["seeds"],
+                "oracle_s_per_episode": round(float(np.mean([r["seconds"] for r in recs])), 3) if recs else None,
+                "planning_ms_per_keypose": round(float(np.mean([r["planning_ms"] for r in recs])), 2) if recs else None,
+            }
+        )
     stock, low = render_ms(args.tasks[0], False), render_ms(args.tasks[0], True)
     print()
     print(markdown_table(rows, list(rows[0])))
-    print(f"\nobservation (4 cameras + wrist, 128 px) on {args.tasks[0]}: stock arm {stock:.0f} ms, low-poly arm {low:.0f} ms")
-    write_json(args.json, {"rows": rows, "render_ms": {"stock": stock, "lowpoly": low}, "seed": args.seed,
-                          "oracle_frame": args.oracle_frame})
+    print(
+        f"\nobservation (4 cameras + wrist, 128 px) on {args.tasks[0]}: stock arm {stock:.0f} ms, "
+        f"low-poly arm {low:.0f} ms"
+    )
+    write_json(
+        args.json,
+        {
+            "rows": rows,
+            "render_ms": {"stock": stock, "lowpoly": low},
+            "seed": args.seed,
+            "oracle_frame": args.oracle_frame,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import markdown_table, write_json  # noqa: E402
+from benchmarks.common import markdown_table, write_json
 
 TASKS = ["PickCube-v1", "PushCube-v1", "StackCube-v1"]
 
@@ -55,15 +55,22 @@ def main() -> None:
     rows, results = [], {"demos": generated, "configs": {}}
     for config in args.configs:
         run = out / f"run-{config}"
-        trained = train_on_demos(config, demos, args.tasks, run, steps=args.steps, max_minutes=args.train_minutes,
-                                 device=args.device)
+        trained = train_on_demos(
+            config, demos, args.tasks, run, steps=args.steps, max_minutes=args.train_minutes, device=args.device
+        )
         report = evaluate(str(run), args.tasks, args.episodes, seed=args.eval_seed, device=args.device)
         for t in report["tasks"].values():
             t.pop("records", None)
-        results["configs"][config] = {"train_steps": trained.steps, "train_minutes": round(trained.seconds / 60, 2),
-                                      "samples_per_second": round(trained.samples_per_second, 2), "report": report}
+        results["configs"][config] = {
+            "train_steps": trained.steps,
+            "train_minutes": round(trained.seconds / 60, 2),
+            "samples_per_second": round(trained.samples_per_second, 2),
+            "report": report,
+        }
         row = {"config": config, "steps": trained.steps, "minutes": round(trained.seconds / 60, 1)}
-        row.update({task.removesuffix("-v1"): f"{t['success']:.2f} ({t['episodes']})" for task, t in report["tasks"].items()})
+        row.update(
+            {task.removesuffix("-v1"): f"{t['success']:.2f} ({t['episodes']})" for task, t in report["tasks"].items()}
+        )
         row["mean"] = round(report["mean"], 3)
         rows.append(row)
         print(markdown_table(rows, list(rows[0])), flush=True)

@@ -109,13 +109,22 @@ def measure(name, precision, device, steps, batch_size, peaks):
     S = config.rig.image_size
     tokens = config.language.max_tokens + config.num_stages * 5 * (S // config.network.patch_size) ** 2
     return {
-        "device": device.type, "config": name, "method": "RVT" if config.num_stages == 1 else "VIHE",
-        "precision": precision, "batch": batch_size, "stages": config.num_stages, "image_px": S, "tokens": tokens,
+        "device": device.type,
+        "config": name,
+        "method": "RVT" if config.num_stages == 1 else "VIHE",
+        "precision": precision,
+        "batch": batch_size,
+        "stages": config.num_stages,
+        "image_px": S,
+        "tokens": tokens,
         "params_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
-        "ms_per_step": round(ms, 1), "samples_per_s": round(batch_size / (ms / 1e3), 2),
-        "gflop_per_step": round(flops / 1e9, 2), "achieved_gflops": round(flops / 1e9 / (ms / 1e3), 1),
+        "ms_per_step": round(ms, 1),
+        "samples_per_s": round(batch_size / (ms / 1e3), 2),
+        "gflop_per_step": round(flops / 1e9, 2),
+        "achieved_gflops": round(flops / 1e9 / (ms / 1e3), 1),
         "ratio": round((ms / 1e3) / (flops / 1e9 / peaks[precision]), 2),
-        "peak_mib": round(peak / 2**20, 1), "data": source,
+        "peak_mib": round(peak / 2**20, 1),
+        "data": source,
     }
 
 
@@ -125,8 +134,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_arguments(parser, ["cpu-small", "rvt-small"], "train_throughput")
     parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"],
-                        help="precisions of the small configs (the large ones run in the auto precision only)")
+    parser.add_argument(
+        "--precisions",
+        nargs="+",
+        default=["fp32", "bf16"],
+        help="precisions of the small configs (the large ones run in the auto precision only)",
+    )
     args = parser.parse_args()
     devices = setup_devices(args)
     rows, peaks_by_device = [], {}
@@ -135,29 +148,65 @@ def main() -> None:
         peaks = {"bf16": matmul_peak(torch.bfloat16, device), "fp32": matmul_peak(torch.float32, device)}
         peaks_by_device[dev] = {k: round(v, 1) for k, v in peaks.items()}
         auto = resolve_precision("auto", device)
-        print(f"{dev}: matmul peak bf16 {peaks['bf16']:.1f} GFLOP/s, fp32 {peaks['fp32']:.1f} GFLOP/s; "
-              f"training.precision=auto -> {auto}", flush=True)
+        print(
+            f"{dev}: matmul peak bf16 {peaks['bf16']:.1f} GFLOP/s, fp32 {peaks['fp32']:.1f} GFLOP/s; "
+            f"training.precision=auto -> {auto}",
+            flush=True,
+        )
         for name in args.configs:
             small = name in ("cpu-small", "rvt-small") or device.type == "cuda"
-            for precision in (args.precisions if small else [auto]):
+            for precision in args.precisions if small else [auto]:
                 bs = (CUDA_BATCH if device.type == "cuda" else CPU_BATCH).get(name, 2)
-                steps = args.steps if device.type == "cuda" or name in ("cpu-small", "rvt-small") else max(2, args.steps - 1)
+                steps = (
+                    args.steps
+                    if device.type == "cuda" or name in ("cpu-small", "rvt-small")
+                    else max(2, args.steps - 1)
+                )
                 if precision == "bf16" and device.type == "cpu" and peaks["bf16"] < 0.05 * peaks["fp32"]:
                     steps = 2  # emulated bf16: minutes per step on the large configs, seconds on the small
                 row = measure(name, precision, device, steps, bs, peaks)
                 row["auto"] = precision == auto
                 rows.append(row)
-                print(f"{dev:>4} {name:<10} {precision}: {row['ms_per_step']:9.1f} ms/step  {row['samples_per_s']:7.2f} samples/s"
-                      f"  {row['gflop_per_step']:6.1f} GFLOP  {row['achieved_gflops']:7.1f} GFLOP/s  ratio {row['ratio']:6.2f}"
-                      f"  peak {row['peak_mib']:8.1f} MiB", flush=True)
-    cols = ["device", "config", "method", "precision", "auto", "batch", "tokens", "params_M", "ms_per_step", "samples_per_s",
-            "gflop_per_step", "achieved_gflops", "ratio", "peak_mib"]
+                print(
+                    f"{dev:>4} {name:<10} {precision}: {row['ms_per_step']:9.1f} ms/step  "
+                    f"{row['samples_per_s']:7.2f} samples/s"
+                    f"  {row['gflop_per_step']:6.1f} GFLOP  {row['achieved_gflops']:7.1f} GFLOP/s  ratio "
+                    f"{row['ratio']:6.2f}"
+                    f"  peak {row['peak_mib']:8.1f} MiB",
+                    flush=True,
+                )
+    cols = [
+        "device",
+        "config",
+        "method",
+        "precision",
+        "auto",
+        "batch",
+        "tokens",
+        "params_M",
+        "ms_per_step",
+        "samples_per_s",
+        "gflop_per_step",
+        "achieved_gflops",
+        "ratio",
+        "peak_mib",
+    ]
     print()
     print(markdown_table(rows, cols))
-    print("\nmatmul peaks (GFLOP/s): " + "; ".join(f"{d}: bf16 {p['bf16']}, fp32 {p['fp32']}" for d, p in peaks_by_device.items()))
-    write_json(args.json, {"threads": torch.get_num_threads(), "torch": torch.__version__,
-                           "cpu_capability": torch.backends.cpu.get_cpu_capability(), "peaks_gflops": peaks_by_device,
-                           "rows": rows})
+    print(
+        "\nmatmul peaks (GFLOP/s): "
+        + "; ".join(f"{d}: bf16 {p['bf16']}, fp32 {p['fp32']}" for d, p in peaks_by_device.items())
+    )
+    write_json(
+        args.json,
+        {
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "peaks_gflops": peaks_by_device,
+            "rows": rows,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -31,10 +31,23 @@ def episode_dir(rlbench_data: Path) -> Path:
 
 
 TINY = [
-    "rig.image_size=32", "network.patch_size=8", "network.dim=48", "network.depth=2", "network.heads=2",
-    "network.head_dim=24", "network.stem_channels=8", "network.proprio_channels=8", "network.feature_channels=8",
-    "network.head_hidden=32", "network.ff_mult=2", "network.dropout=0.0", "language.max_tokens=8",
-    "data.max_points=4096", "training.batch_size=2", "training.warmup_steps=2", "training.log_every=1",
+    "rig.image_size=32",
+    "network.patch_size=8",
+    "network.dim=48",
+    "network.depth=2",
+    "network.heads=2",
+    "network.head_dim=24",
+    "network.stem_channels=8",
+    "network.proprio_channels=8",
+    "network.feature_channels=8",
+    "network.head_hidden=32",
+    "network.ff_mult=2",
+    "network.dropout=0.0",
+    "language.max_tokens=8",
+    "data.max_points=4096",
+    "training.batch_size=2",
+    "training.warmup_steps=2",
+    "training.log_every=1",
 ]
 """Overrides that shrink cpu-small to a network that trains a step in well under a second."""
 

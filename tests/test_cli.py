@@ -35,7 +35,20 @@ def test_inspect_task_table_and_json(rlbench_data, capsys):
 @pytest.mark.parametrize("stage", [0, 1, 2])
 def test_render_writes_sheet_and_npz(episode_dir, tmp_path, stage, capsys):
     out, npz = tmp_path / "views.png", tmp_path / "views.npz"
-    args = ["render", str(episode_dir), "--frame", "5", "--stage", str(stage), "--image-size", "64", "--out", str(out), "--npz", str(npz)]
+    args = [
+        "render",
+        str(episode_dir),
+        "--frame",
+        "5",
+        "--stage",
+        str(stage),
+        "--image-size",
+        "64",
+        "--out",
+        str(out),
+        "--npz",
+        str(npz),
+    ]
     assert main(args) == 0
     sheet = Image.open(out)
     assert sheet.width > 5 * 64 and sheet.height > 2 * 64
@@ -51,7 +64,7 @@ def test_render_writes_sheet_and_npz(episode_dir, tmp_path, stage, capsys):
     assert (xyz >= np.array([-0.3, -0.5, 0.6]) - 1e-6).all() and (xyz <= np.array([0.7, 0.5, 1.6]) + 1e-6).all()
     if stage > 0:  # default pose: the next keyframe's gripper pose
         ep = RLBenchEpisode(episode_dir)
-        nxt = [k for k in ep.keyframes if k > 5][0]
+        nxt = next(k for k in ep.keyframes if k > 5)
         np.testing.assert_allclose(data["pose"], ep.states[nxt].gripper_pose)
         np.testing.assert_allclose(data["T_world_cam"][:, :3, 3], np.repeat(data["pose"][None, :3], 5, 0), atol=1e-6)
 
@@ -59,7 +72,25 @@ def test_render_writes_sheet_and_npz(episode_dir, tmp_path, stage, capsys):
 def test_render_explicit_pose(episode_dir, tmp_path):
     npz = tmp_path / "v.npz"
     pose = ["0.2", "0.0", "0.9", "0", "0", "0", "1"]
-    assert main(["render", str(episode_dir), "--frame", "0", "--stage", "1", "--pose", *pose, "--out", str(tmp_path / "v.png"), "--npz", str(npz)]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(episode_dir),
+                "--frame",
+                "0",
+                "--stage",
+                "1",
+                "--pose",
+                *pose,
+                "--out",
+                str(tmp_path / "v.png"),
+                "--npz",
+                str(npz),
+            ]
+        )
+        == 0
+    )
     np.testing.assert_allclose(np.load(npz)["pose"], [0.2, 0.0, 0.9, 0, 0, 0, 1])
 
 
@@ -68,13 +99,17 @@ def test_errors_are_clear_and_exit_2(episode_dir, tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main(["render", str(episode_dir), "--frame", "500", "--out", str(tmp_path / "x.png")]) == 2
     assert "frames 0..124" in capsys.readouterr().err
-    assert main(["render", str(episode_dir), "--frame", "0", "--cameras", "nose", "--out", str(tmp_path / "x.png")]) == 2
+    assert (
+        main(["render", str(episode_dir), "--frame", "0", "--cameras", "nose", "--out", str(tmp_path / "x.png")]) == 2
+    )
     assert "unknown camera 'nose'" in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists()
 
 
 def test_console_script_runs():
-    result = subprocess.run([sys.executable, "-m", "vihe.cli", "--version"], capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, "-m", "vihe.cli", "--version"], capture_output=True, text=True, check=False
+    )
     assert result.returncode == 0 and "vihe" in result.stdout
 
 
@@ -88,7 +123,27 @@ def test_render_rejects_bad_pose(episode_dir, tmp_path, capsys):
     args = ["render", str(episode_dir), "--frame", "0", "--stage", "1", "--out", str(tmp_path / "v.png")]
     assert main(args + ["--pose", "0", "0", "1", "0", "0", "0", "0"]) == 2
     assert "non-zero quaternion" in capsys.readouterr().err
-    assert main(["render", str(episode_dir), "--frame", "0", "--pose", "0", "0", "1", "0", "0", "0", "1", "--out", str(tmp_path / "v.png")]) == 2
+    assert (
+        main(
+            [
+                "render",
+                str(episode_dir),
+                "--frame",
+                "0",
+                "--pose",
+                "0",
+                "0",
+                "1",
+                "0",
+                "0",
+                "0",
+                "1",
+                "--out",
+                str(tmp_path / "v.png"),
+            ]
+        )
+        == 2
+    )
     assert "only used by the in-hand stages" in capsys.readouterr().err
 
 
@@ -99,8 +154,25 @@ def test_quickstart_renders_trains_evaluates_and_predicts(rlbench_data, tmp_path
     from vihe.policies.vihe import configuration
 
     real = configuration.load_config
-    monkeypatch.setattr(configuration, "load_config", lambda name, overrides=None: real(name, TINY + list(overrides or [])))
-    assert main(["quickstart", "--mode", "rlbench", "--image-size", "32", "--train-steps", "2", "--out", str(tmp_path / "qs")]) == 0
+    monkeypatch.setattr(
+        configuration, "load_config", lambda name, overrides=None: real(name, TINY + list(overrides or []))
+    )
+    assert (
+        main(
+            [
+                "quickstart",
+                "--mode",
+                "rlbench",
+                "--image-size",
+                "32",
+                "--train-steps",
+                "2",
+                "--out",
+                str(tmp_path / "qs"),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert (tmp_path / "qs" / "stage2.png").is_file()
     (run,) = (tmp_path / "qs").glob("run-*")
@@ -114,17 +186,55 @@ def test_render_applies_the_settings_an_episode_declares(episode_dir, tmp_path, 
     from tests.data.test_native import _convert
 
     small = [0.0, -0.25, 0.75, 0.5, 0.25, 1.25]
-    path, starts = _convert(RLBenchEpisode(episode_dir), tmp_path / "native" / "episode0", stride=1000,
-                            settings={"workspace": small, "data.cameras": ["front"]})
+    path, starts = _convert(
+        RLBenchEpisode(episode_dir),
+        tmp_path / "native" / "episode0",
+        stride=1000,
+        settings={"workspace": small, "data.cameras": ["front"]},
+    )
     npz = tmp_path / "v.npz"
-    assert main(["render", str(path), "--frame", str(starts[0]), "--image-size", "32", "--out", str(tmp_path / "v.png"),
-                 "--npz", str(npz)]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(path),
+                "--frame",
+                str(starts[0]),
+                "--image-size",
+                "32",
+                "--out",
+                str(tmp_path / "v.png"),
+                "--npz",
+                str(npz),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "settings the episode declares" in printed and "workspace, data.cameras" in printed
     np.testing.assert_allclose(np.load(npz)["half_extent"], 0.25)  # the declared cube, not RLBench's
     points_declared = int(printed.split(" points)")[0].rsplit(", ", 1)[1])
-    assert main(["render", str(path), "--frame", str(starts[0]), "--image-size", "32", "--out", str(tmp_path / "w.png"),
-                 "--npz", str(npz), "--cameras", *DEFAULT_CAMERAS, "--bounds", *map(str, small)]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(path),
+                "--frame",
+                str(starts[0]),
+                "--image-size",
+                "32",
+                "--out",
+                str(tmp_path / "w.png"),
+                "--npz",
+                str(npz),
+                "--cameras",
+                *DEFAULT_CAMERAS,
+                "--bounds",
+                *map(str, small),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "settings the episode declares" not in printed
     assert 0 < points_declared < int(printed.split(" points)")[0].rsplit(", ", 1)[1])  # one camera < all of them

@@ -23,8 +23,21 @@ def trained_run(tmp_path_factory, rlbench_data):
     episodes = rlbench_data / "open_drawer" / "all_variations" / "episodes"
     run = tmp_path_factory.mktemp("cli") / "run"
     cache = run.parent / "cache"
-    args = ["train", "--data", str(episodes / "episode0"), "--config", "cpu-small", "--steps", "2", "--out", str(run),
-            "--cache", str(cache), "--no-progress", *_sets(TINY)]
+    args = [
+        "train",
+        "--data",
+        str(episodes / "episode0"),
+        "--config",
+        "cpu-small",
+        "--steps",
+        "2",
+        "--out",
+        str(run),
+        "--cache",
+        str(cache),
+        "--no-progress",
+        *_sets(TINY),
+    ]
     assert main(args) == 0
     return run, cache, episodes
 
@@ -32,10 +45,31 @@ def trained_run(tmp_path_factory, rlbench_data):
 def test_evaluate_offline_json_has_every_stage_and_metric(trained_run, tmp_path, capsys):
     run, cache, episodes = trained_run
     out = tmp_path / "eval.json"
-    assert main(["evaluate-offline", "--checkpoint", str(run), "--data", str(episodes / "episode4"), "--cache", str(cache),
-                 "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "evaluate-offline",
+                "--checkpoint",
+                str(run),
+                "--data",
+                str(episodes / "episode4"),
+                "--cache",
+                str(cache),
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     report = json.loads(out.read_text())
-    keys = {"trans_err_cm_mean", "trans_err_cm_median", "rot_err_deg_mean", "open_acc", "collision_acc", "within_1cm_10deg"}
+    keys = {
+        "trans_err_cm_mean",
+        "trans_err_cm_median",
+        "rot_err_deg_mean",
+        "open_acc",
+        "collision_acc",
+        "within_1cm_10deg",
+    }
     for stage in ("stage0", "stage1", "stage2"):
         assert keys <= set(report[stage])
     assert report["samples"] == 3  # frame 0 and the first two of episode4's three keyframes
@@ -65,15 +99,33 @@ def test_evaluate_offline_json_has_every_stage_and_metric(trained_run, tmp_path,
         assert got["open_acc"] == pytest.approx(np.mean(opened))
     assert "| stage2 |" in capsys.readouterr().out
     # Stage-1 inference (the ablation) from the same checkpoint.
-    assert main(["evaluate-offline", "--checkpoint", str(run), "--data", str(episodes / "episode4"), "--cache", str(cache),
-                 "--stages", "2", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "evaluate-offline",
+                "--checkpoint",
+                str(run),
+                "--data",
+                str(episodes / "episode4"),
+                "--cache",
+                str(cache),
+                "--stages",
+                "2",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert "stage2" not in json.loads(out.read_text())
 
 
 def test_predict_draws_the_stages(trained_run, tmp_path, capsys):
     run, _, episodes = trained_run
     out = tmp_path / "stages.png"
-    assert main(["predict", "--checkpoint", str(run), str(episodes / "episode4"), "--frame", "0", "--out", str(out)]) == 0
+    assert (
+        main(["predict", "--checkpoint", str(run), str(episodes / "episode4"), "--frame", "0", "--out", str(out)]) == 0
+    )
     image = Image.open(out)
     assert image.width > 5 * 220 and image.height > 3 * 220
     printed = capsys.readouterr().out
@@ -83,18 +135,59 @@ def test_predict_draws_the_stages(trained_run, tmp_path, capsys):
 
 def test_policy_command_errors_are_clear(trained_run, tmp_path, capsys):
     run, _, episodes = trained_run
-    assert main(["train", "--data", str(episodes / "episode0"), "--steps", "1", "--out", str(tmp_path / "x"),
-                 "--set", "network.dpeth=2"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(episodes / "episode0"),
+                "--steps",
+                "1",
+                "--out",
+                str(tmp_path / "x"),
+                "--set",
+                "network.dpeth=2",
+            ]
+        )
+        == 2
+    )
     assert "did you mean 'depth'" in capsys.readouterr().err
-    assert main(["train", "--data", str(episodes / "episode0"), "--steps", "1", "--out", str(tmp_path / "x"),
-                 "--config", "nonexistent"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(episodes / "episode0"),
+                "--steps",
+                "1",
+                "--out",
+                str(tmp_path / "x"),
+                "--config",
+                "nonexistent",
+            ]
+        )
+        == 2
+    )
     assert "not a preset" in capsys.readouterr().err
     assert main(["train", "--data", str(tmp_path / "nothing"), "--steps", "1", "--out", str(tmp_path / "x")]) == 2
     assert "no such file" in capsys.readouterr().err
     assert main(["evaluate-offline", "--checkpoint", str(tmp_path), "--data", str(episodes / "episode4")]) == 2
     assert "no checkpoint here" in capsys.readouterr().err
-    assert main(["predict", "--checkpoint", str(run), str(episodes / "episode4"), "--frame", "999", "--out",
-                 str(tmp_path / "p.png")]) == 2
+    assert (
+        main(
+            [
+                "predict",
+                "--checkpoint",
+                str(run),
+                str(episodes / "episode4"),
+                "--frame",
+                "999",
+                "--out",
+                str(tmp_path / "p.png"),
+            ]
+        )
+        == 2
+    )
     assert "frames 0.." in capsys.readouterr().err
 
 
@@ -121,7 +214,9 @@ def test_reachable_tracebacks_are_clear_errors(trained_run, tmp_path, capsys):
     one = tmp_path / "one_stage"
     config = dataclasses.replace(VIHEPolicy.from_pretrained(run).config, num_stages=1, inference_stages=1)
     VIHEPolicy(config).save_pretrained(one)
-    assert main(["evaluate-offline", "--checkpoint", str(one), "--data", ep, "--cache", str(cache), "--stages", "3"]) == 2
+    assert (
+        main(["evaluate-offline", "--checkpoint", str(one), "--data", ep, "--cache", str(cache), "--stages", "3"]) == 2
+    )
     assert "--stages 3" in (err := capsys.readouterr().err) and "1 stage(s)" in err
     # an override that changes a trained size: the file and the first tensor are named
     assert main(["evaluate-offline", "--checkpoint", str(run), "--data", ep, "--set", "network.dim=64"]) == 2
@@ -148,12 +243,44 @@ def test_reachable_tracebacks_are_clear_errors(trained_run, tmp_path, capsys):
 
     ckpt = _copy_checkpoint(run, tmp_path / "malicious")
     torch.save({"step": 1, "optimizer": Payload()}, ckpt / "training_state.pt")
-    assert main(["train", "--data", str(episodes / "episode0"), "--steps", "4", "--out", str(tmp_path / "malicious"),
-                 "--cache", str(cache), "--resume", "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(episodes / "episode0"),
+                "--steps",
+                "4",
+                "--out",
+                str(tmp_path / "malicious"),
+                "--cache",
+                str(cache),
+                "--resume",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "training_state.pt" in (err := capsys.readouterr().err) and "refused" in err
     assert not (tmp_path / "ran").exists()
     # and a truncated one
     (ckpt / "training_state.pt").write_bytes(b"PK\x03\x04 not a zip")
-    assert main(["train", "--data", str(episodes / "episode0"), "--steps", "4", "--out", str(tmp_path / "malicious"),
-                 "--cache", str(cache), "--resume", "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(episodes / "episode0"),
+                "--steps",
+                "4",
+                "--out",
+                str(tmp_path / "malicious"),
+                "--cache",
+                str(cache),
+                "--resume",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "not a readable training state" in capsys.readouterr().err

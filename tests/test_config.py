@@ -27,7 +27,7 @@ class Top:
 
 
 def test_round_trip_through_json(tmp_path):
-    cfg = apply_overrides(Top(), ["optim.lr=3e-4", "rig.image_size=220", "cameras=[\"front\"]", "checkpoint=runs/a"])
+    cfg = apply_overrides(Top(), ["optim.lr=3e-4", "rig.image_size=220", 'cameras=["front"]', "checkpoint=runs/a"])
     assert cfg.optim.lr == 3e-4 and cfg.rig.image_size == 220 and cfg.cameras == ("front",)
     save_json(cfg, tmp_path / "config.json")
     assert load_json(Top, tmp_path / "config.json") == cfg

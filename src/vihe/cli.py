@@ -38,7 +38,10 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
         keyframes = ",".join(map(str, s["keyframes"]))
         cameras = ",".join(s["cameras"])
         variation = "-" if s["variation"] is None else s["variation"]
-        print(f"{Path(s['path']).name:<12} {variation:>3} {s['frames']:>6}  {keyframes:<24} {cameras:<44} {s['instructions'][0]}")
+        print(
+            f"{Path(s['path']).name:<12} {variation:>3} {s['frames']:>6}  {keyframes:<24} {cameras:<44} "
+            f"{s['instructions'][0]}"
+        )
     return 0
 
 
@@ -71,7 +74,10 @@ def _cmd_render(args: argparse.Namespace) -> int:
         if args.pose is not None:
             pose = np.asarray(args.pose, dtype=np.float64)
             if not np.isfinite(pose).all() or np.linalg.norm(pose[3:]) < 1e-6:
-                raise VIHEError(f"--pose {' '.join(map(str, args.pose))}: expected finite X Y Z and a non-zero quaternion QX QY QZ QW")
+                raise VIHEError(
+                    f"--pose {' '.join(map(str, args.pose))}: expected finite X Y Z and a non-zero "
+                    "quaternion QX QY QZ QW"
+                )
             pose[3:] /= np.linalg.norm(pose[3:])
             pose_source = "--pose"
         else:
@@ -116,7 +122,9 @@ def _render_views(points, colors, workspace, rig, stage, pose, title, out, npz=N
         sheet.save(handle, format="PNG")
     print(f"wrote {out} ({len(cameras.names)} views, {rig.image_size}x{rig.image_size}, {len(points)} points)")
     if npz:
-        params = {k: v[0] if v.ndim and k not in ("image_size", "view_names") else v for k, v in cameras.as_dict().items()}
+        params = {
+            k: v[0] if v.ndim and k not in ("image_size", "view_names") else v for k, v in cameras.as_dict().items()
+        }
         buffer = io.BytesIO()
         np.savez_compressed(
             buffer,
@@ -143,7 +151,9 @@ def _default_episode() -> Path | None:
         repo = Path(__file__).resolve().parents[2]  # src/vihe/cli.py -> the checkout
         roots = [Path.cwd().parent / "shared" / "data" / "rlbench", repo.parent / "shared" / "data" / "rlbench"]
     for root in roots:
-        candidates = sorted(root.glob("*/all_variations/episodes/episode0")) + sorted(root.glob("*/variation*/episodes/episode0"))
+        candidates = sorted(root.glob("*/all_variations/episodes/episode0")) + sorted(
+            root.glob("*/variation*/episodes/episode0")
+        )
         if candidates:
             return candidates[0]
     return None
@@ -160,8 +170,10 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
     if mode == "auto":
         mode = "sim" if importlib.util.find_spec("mani_skill") is not None else "rlbench"
         if mode == "rlbench":
-            print("the sim extra (ManiSkill3) is not installed, so this runs the offline RLBench quickstart; "
-                  "`bash scripts/setup.sh` installs it (VIHE_SIM=0 skips it)")
+            print(
+                "the sim extra (ManiSkill3) is not installed, so this runs the offline RLBench quickstart; "
+                "`bash scripts/setup.sh` installs it (VIHE_SIM=0 skips it)"
+            )
     return _quickstart_sim(args) if mode == "sim" else _quickstart_rlbench(args)
 
 
@@ -169,9 +181,18 @@ def _quickstart_sim(args: argparse.Namespace) -> int:
     from vihe.sim.quickstart import run_pipeline
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    result = run_pipeline(args.out, tasks=tasks, demos_per_task=args.demos, train_minutes=args.train_minutes,
-                          eval_episodes=args.eval_episodes, workers=args.workers, videos=not args.no_video,
-                          device=args.device, max_steps=args.max_steps, max_keyframe_steps=args.max_keyframe_steps)
+    result = run_pipeline(
+        args.out,
+        tasks=tasks,
+        demos_per_task=args.demos,
+        train_minutes=args.train_minutes,
+        eval_episodes=args.eval_episodes,
+        workers=args.workers,
+        videos=not args.no_video,
+        device=args.device,
+        max_steps=args.max_steps,
+        max_keyframe_steps=args.max_keyframe_steps,
+    )
     print(f"done: run folder {result.run} (checkpoints, TensorBoard events in {result.run / 'tensorboard'})")
     print(f"      success table {result.report_path}")
     print(f"      stage pictures {result.stages_png}")
@@ -194,8 +215,10 @@ def _quickstart_rlbench(args: argparse.Namespace) -> int:
         episode = RLBenchEpisode(episode_path)
         frame = 0
         pose = episode.states[episode.keyframes[0]].gripper_pose
-        print(f"episode {episode.path}: {episode.num_frames} frames, keyframes {episode.keyframes}, "
-              f"instruction {episode.instructions[0]!r}")
+        print(
+            f"episode {episode.path}: {episode.num_frames} frames, keyframes {episode.keyframes}, "
+            f"instruction {episode.instructions[0]!r}"
+        )
         points, colors = fuse_point_cloud(episode.observation(frame, DEFAULT_CAMERAS), bounds=workspace.bounds)
         name = f"{episode.path.name} frame {frame}"
     else:
@@ -204,8 +227,18 @@ def _quickstart_rlbench(args: argparse.Namespace) -> int:
         name = "synthetic tabletop"
     for stage in (0, 1, 2):
         title = f"{name} stage {stage}" + ("" if stage == 0 else " (in-hand at the next keyframe pose)")
-        _render_views(points, colors, workspace, rig, stage, None if stage == 0 else pose, title,
-                      out / f"stage{stage}.png", out / f"stage{stage}.npz", args.device)
+        _render_views(
+            points,
+            colors,
+            workspace,
+            rig,
+            stage,
+            None if stage == 0 else pose,
+            title,
+            out / f"stage{stage}.png",
+            out / f"stage{stage}.npz",
+            args.device,
+        )
     print(f"the contact sheets are in {out}/")
     if episode_path is not None and args.train_steps > 0:
         _quickstart_training(episode_path, out, args)
@@ -223,14 +256,27 @@ def _quickstart_training(episode_path: Path, out: Path, args: argparse.Namespace
     from vihe.training.loop import load_datasets, train
 
     episodes = find_episodes(episode_path.parent)
-    train_eps, val_eps = ([e.path for e in episodes[:-1]], [episodes[-1].path]) if len(episodes) > 1 else ([episodes[0].path], [episodes[0].path])
+    train_eps, val_eps = (
+        ([e.path for e in episodes[:-1]], [episodes[-1].path])
+        if len(episodes) > 1
+        else ([episodes[0].path], [episodes[0].path])
+    )
     run = out / time.strftime("run-%Y%m%d-%H%M%S")
-    config = load_config("cpu-small", [f"training.val_every={args.train_steps}", f"training.save_every={args.train_steps}"])
-    print(f"training cpu-small for {args.train_steps} steps on {len(train_eps)} episodes, validating on {val_eps[0].name} ...")
+    config = load_config(
+        "cpu-small", [f"training.val_every={args.train_steps}", f"training.save_every={args.train_steps}"]
+    )
+    print(
+        f"training cpu-small for {args.train_steps} steps on {len(train_eps)} episodes, validating on "
+        f"{val_eps[0].name} ..."
+    )
     summary = train(config, train_eps, run, args.train_steps, val_data=val_eps, device=args.device)
-    print(f"trained {summary.steps} steps in {summary.seconds / 60:.1f} min ({summary.samples_per_second:.1f} samples/s)")
+    print(
+        f"trained {summary.steps} steps in {summary.seconds / 60:.1f} min ({summary.samples_per_second:.1f} samples/s)"
+    )
     policy = VIHEPolicy.from_pretrained(run, device=args.device)
-    report = evaluate_offline(policy, load_datasets(config, val_eps, None, keyframes_only=True, progress=False), progress=False)
+    report = evaluate_offline(
+        policy, load_datasets(config, val_eps, None, keyframes_only=True, progress=False), progress=False
+    )
     print(format_report(report))
     from vihe.data.episodes import open_episode
     from vihe.evaluation.prediction_sheet import prediction_sheet
@@ -241,7 +287,9 @@ def _quickstart_training(episode_path: Path, out: Path, args: argparse.Namespace
 
 # ---------------------------------------------------------------------------------------- main
 def _keyframe_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--stopping-delta", type=float, default=0.1, help="keyframes: joint velocity tolerance of a stop (default 0.1)")
+    p.add_argument(
+        "--stopping-delta", type=float, default=0.1, help="keyframes: joint velocity tolerance of a stop (default 0.1)"
+    )
     p.add_argument("--stopped-buffer", type=int, default=4, help="keyframes: frames between two stops (default 4)")
 
 
@@ -262,46 +310,88 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("episode", help="an RLBench episode folder")
     p.add_argument("--frame", type=int, required=True, help="frame index")
     p.add_argument("--stage", type=int, choices=(0, 1, 2), default=0, help="0: workspace views, 1-2: in-hand views")
-    p.add_argument("--pose", type=float, nargs=7, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
-                   help="in-hand rig pose (default: the gripper pose of the next keyframe)")
+    p.add_argument(
+        "--pose",
+        type=float,
+        nargs=7,
+        metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
+        help="in-hand rig pose (default: the gripper pose of the next keyframe)",
+    )
     p.add_argument("--image-size", type=_positive_int, default=110, help="pixels per side (default 110)")
     p.add_argument("--splat-radius", type=int, default=1, help="point sprite radius in pixels (default 1)")
     p.add_argument("--zoom", type=float, default=2.0, help="in-hand zoom per stage (1 = no zoom)")
     p.add_argument("--fixed-rotation", action="store_true", help="in-hand rig keeps world axes")
-    p.add_argument("--placement", choices=("inside_out", "outside_in"), default="inside_out", help="in-hand camera placement")
-    p.add_argument("--in-hand-frame", choices=("approach", "gripper"), default="approach",
-                   help="approach: the in-hand top view looks along the fingers; gripper: the unturned gripper frame")
-    p.add_argument("--cameras", nargs="+", help="cameras fused into the point cloud (default: the episode's "
-                   "declared cameras, else RLBench's)")
-    p.add_argument("--bounds", type=float, nargs=6, help="workspace bounds x0 y0 z0 x1 y1 z1 (default: the episode's "
-                   "declared workspace, else RLBench's)")
+    p.add_argument(
+        "--placement", choices=("inside_out", "outside_in"), default="inside_out", help="in-hand camera placement"
+    )
+    p.add_argument(
+        "--in-hand-frame",
+        choices=("approach", "gripper"),
+        default="approach",
+        help="approach: the in-hand top view looks along the fingers; gripper: the unturned gripper frame",
+    )
+    p.add_argument(
+        "--cameras",
+        nargs="+",
+        help="cameras fused into the point cloud (default: the episode's declared cameras, else RLBench's)",
+    )
+    p.add_argument(
+        "--bounds",
+        type=float,
+        nargs=6,
+        help="workspace bounds x0 y0 z0 x1 y1 z1 (default: the episode's declared workspace, else RLBench's)",
+    )
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     p.add_argument("--out", required=True, help="contact sheet PNG")
     p.add_argument("--npz", help="also save images (5, 7, H, W), mask and camera parameters")
     _keyframe_options(p)
     p.set_defaults(func=_cmd_render)
 
-    p = sub.add_parser("quickstart", help="demonstrations -> training -> closed-loop success in simulation "
-                                          "(or, with --mode rlbench, the offline pipeline on an RLBench episode)")
-    p.add_argument("--mode", choices=("auto", "sim", "rlbench"), default="auto",
-                   help="auto (default): sim when the sim extra is installed, else rlbench")
+    p = sub.add_parser(
+        "quickstart",
+        help="demonstrations -> training -> closed-loop success in simulation "
+        "(or, with --mode rlbench, the offline pipeline on an RLBench episode)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("auto", "sim", "rlbench"),
+        default="auto",
+        help="auto (default): sim when the sim extra is installed, else rlbench",
+    )
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--out", default="outputs/quickstart", help="output folder (default outputs/quickstart)")
     g = p.add_argument_group("sim mode")
-    g.add_argument("--tasks", default="PickCube-v1,PushCube-v1", help="comma-separated tasks (default PickCube-v1,PushCube-v1)")
+    g.add_argument(
+        "--tasks", default="PickCube-v1,PushCube-v1", help="comma-separated tasks (default PickCube-v1,PushCube-v1)"
+    )
     g.add_argument("--demos", type=_positive_int, default=10, help="expert demonstrations per task (default 10)")
-    g.add_argument("--max-steps", type=_positive_int, default=800,
-                   help="training steps (default 800, about 10 min on 2 CPU cores; the LR schedule spans them)")
+    g.add_argument(
+        "--max-steps",
+        type=_positive_int,
+        default=800,
+        help="training steps (default 800, about 10 min on 2 CPU cores; the LR schedule spans them)",
+    )
     g.add_argument("--train-minutes", type=float, default=20.0, help="training time cap in minutes (default 20)")
     g.add_argument("--eval-episodes", type=_positive_int, default=5, help="evaluation episodes per task (default 5)")
-    g.add_argument("--max-keyframe-steps", type=_positive_int, default=25, help="keyposes per evaluation episode at most (default 25)")
+    g.add_argument(
+        "--max-keyframe-steps",
+        type=_positive_int,
+        default=25,
+        help="keyposes per evaluation episode at most (default 25)",
+    )
     g.add_argument("--workers", type=_positive_int, default=2, help="demonstration worker processes (default 2)")
     g.add_argument("--no-video", action="store_true", help="no evaluation videos")
     g = p.add_argument_group("rlbench mode")
-    g.add_argument("--episode", help="an RLBench episode (default: the first under $VIHE_RLBENCH_DATA, else a synthetic scene)")
+    g.add_argument(
+        "--episode", help="an RLBench episode (default: the first under $VIHE_RLBENCH_DATA, else a synthetic scene)"
+    )
     g.add_argument("--image-size", type=_positive_int, default=110)
-    g.add_argument("--train-steps", type=int, default=200,
-                   help="then train cpu-small this many steps on the episode's task and evaluate it (0: render only)")
+    g.add_argument(
+        "--train-steps",
+        type=int,
+        default=200,
+        help="then train cpu-small this many steps on the episode's task and evaluate it (0: render only)",
+    )
     p.set_defaults(func=_cmd_quickstart)
 
     from vihe.cli_policy import add_policy_commands

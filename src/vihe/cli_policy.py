@@ -27,13 +27,24 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if declared:
             print(f"settings the data declares (--set wins): {' '.join(declared)}")
     summary = train(
-        config, args.data, args.out, args.steps, resume=args.resume, val_data=args.val_data, cache_dir=args.cache,
-        device=args.device, max_minutes=args.max_minutes, progress=not args.no_progress,
+        config,
+        args.data,
+        args.out,
+        args.steps,
+        resume=args.resume,
+        val_data=args.val_data,
+        cache_dir=args.cache,
+        device=args.device,
+        max_minutes=args.max_minutes,
+        progress=not args.no_progress,
     )
     import torch.distributed as dist
 
     if not dist.is_initialized() or dist.get_rank() == 0:
-        print(f"trained {summary.steps} steps ({summary.samples_per_second:.2f} samples/s, final loss {summary.final_loss:.4f})")
+        print(
+            f"trained {summary.steps} steps ({summary.samples_per_second:.2f} samples/s, final loss "
+            f"{summary.final_loss:.4f})"
+        )
         print(f"run folder: {summary.run_dir} (TensorBoard: tensorboard --logdir {summary.run_dir}/tensorboard)")
         if summary.validation:
             from vihe.evaluation.offline import format_report
@@ -50,7 +61,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     policy = VIHEPolicy.from_pretrained(args.checkpoint, device=args.device, overrides=args.set)
     if args.stages and args.stages > policy.config.num_stages:
-        raise VIHEError(f"--stages {args.stages}: {args.checkpoint} was trained with {policy.config.num_stages} stage(s)")
+        raise VIHEError(
+            f"--stages {args.stages}: {args.checkpoint} was trained with {policy.config.num_stages} stage(s)"
+        )
     dataset = load_datasets(policy.config, args.data, args.cache, keyframes_only=True)
     report = evaluate_offline(policy, dataset, batch_size=args.batch_size, num_stages=args.stages)
     report["checkpoint"] = str(args.checkpoint)
@@ -79,7 +92,9 @@ def add_policy_commands(sub) -> None:
     p.add_argument("--data", nargs="+", required=True, help="episode, task or dataset folders")
     p.add_argument("--val-data", nargs="+", help="held-out episodes validated every training.val_every steps")
     p.add_argument("--config", help="cpu-small | paper | rvt | rvt-small | a config JSON (default cpu-small)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. training.lr=3e-4")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. training.lr=3e-4"
+    )
     p.add_argument("--steps", type=int, required=True, help="optimisation steps (the schedule's length)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, TensorBoard events, summary)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")

@@ -9,13 +9,21 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     from vihe.sim.generate import GenerateOptions, generate
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    summary = generate(tasks, args.episodes, args.out, seed=args.seed, workers=args.workers,
-                       options=GenerateOptions(image_size=args.image_size, frame_stride=args.frame_stride))
+    summary = generate(
+        tasks,
+        args.episodes,
+        args.out,
+        seed=args.seed,
+        workers=args.workers,
+        options=GenerateOptions(image_size=args.image_size, frame_stride=args.frame_stride),
+    )
     print("| task | episodes | seeds tried | expert success | expert s | render ms/frame | s/episode |")
     print("|---|---|---|---|---|---|---|")
     for task, s in summary.items():
-        print(f"| {task} | {s['episodes']} | {s['seeds_tried']} | {s['expert_success']:.2f} | {s['expert_s_mean']} | "
-              f"{s['render_ms_per_frame']} | {s['seconds_per_episode']} |")
+        print(
+            f"| {task} | {s['episodes']} | {s['seeds_tried']} | {s['expert_success']:.2f} | {s['expert_s_mean']} | "
+            f"{s['render_ms_per_frame']} | {s['seconds_per_episode']} |"
+        )
     if args.json:
         from vihe.io import write_json
 
@@ -27,9 +35,17 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from vihe.sim.evaluate import evaluate, format_table
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    report = evaluate(args.policy, tasks, args.episodes, seed=args.seed, device=args.device, video_dir=args.video,
-                      max_keyframe_steps=args.max_keyframe_steps, overrides=args.set,
-                      oracle_frame=args.oracle_frame)
+    report = evaluate(
+        args.policy,
+        tasks,
+        args.episodes,
+        seed=args.seed,
+        device=args.device,
+        video_dir=args.video,
+        max_keyframe_steps=args.max_keyframe_steps,
+        overrides=args.set,
+        oracle_frame=args.oracle_frame,
+    )
     print(format_table(report))
     if args.json:
         from vihe.io import write_json
@@ -60,10 +76,21 @@ def add_sim_commands(sub) -> None:
     e.add_argument("--device", default=None)
     e.add_argument("--json", help="also write the report as JSON")
     e.add_argument("--video", help="write one video per episode into this folder")
-    e.add_argument("--max-keyframe-steps", type=int, default=25, help="predicted keyposes per episode at most (default 25)")
-    e.add_argument("--oracle-frame", choices=("object", "tcp"), default="object",
-                   help="the oracle's held-object keyframes: 'object' (default) puts the object where the "
-                        "expert had it, 'tcp' replays the expert's TCP poses verbatim")
-    e.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="policy config override for acting, e.g. inference_stages=1 (repeatable)")
+    e.add_argument(
+        "--max-keyframe-steps", type=int, default=25, help="predicted keyposes per episode at most (default 25)"
+    )
+    e.add_argument(
+        "--oracle-frame",
+        choices=("object", "tcp"),
+        default="object",
+        help="the oracle's held-object keyframes: 'object' (default) puts the object where the "
+        "expert had it, 'tcp' replays the expert's TCP poses verbatim",
+    )
+    e.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="policy config override for acting, e.g. inference_stages=1 (repeatable)",
+    )
     e.set_defaults(func=_cmd_eval)

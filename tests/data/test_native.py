@@ -20,16 +20,25 @@ def _convert(source: RLBenchEpisode, target, stride=40, settings=None):
     keyframes = source.keyframes
     starts = sorted({s.frame for s in episode_samples(keyframes, source.num_frames, stride)})
     frames = {
-        "gripper_pose": [s.gripper_pose for s in source.states], "gripper_open": [s.gripper_open for s in source.states],
+        "gripper_pose": [s.gripper_pose for s in source.states],
+        "gripper_open": [s.gripper_open for s in source.states],
         "gripper_joint_positions": [s.gripper_joint_positions for s in source.states],
         "joint_positions": [s.joint_positions for s in source.states],
         "joint_velocities": [s.joint_velocities for s in source.states],
         "ignore_collisions": [s.ignore_collisions for s in source.states],
     }
     observations = {f: source.observation(f, cameras=DEFAULT_CAMERAS) for f in starts}
-    return write_episode(target, task="open_drawer", seed=7, instructions=source.instructions, frames=frames,
-                         keyframes=keyframes, observations=observations, variation=source.variation or 0,
-                         settings=settings), starts
+    return write_episode(
+        target,
+        task="open_drawer",
+        seed=7,
+        instructions=source.instructions,
+        frames=frames,
+        keyframes=keyframes,
+        observations=observations,
+        variation=source.variation or 0,
+        settings=settings,
+    ), starts
 
 
 def test_native_episode_reads_like_its_rlbench_source(episode_dir, tmp_path):
@@ -48,17 +57,35 @@ def test_native_episode_reads_like_its_rlbench_source(episode_dir, tmp_path):
     with pytest.raises(EpisodeFormatError, match="has no images"):
         native.observation(1)
     # The training cache reads it and gives the same samples as the source (at the rendered starts).
-    (n,) = cache_episodes([path], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=40, cache_dir=tmp_path / "c",
-                          progress=False)
-    (r,) = cache_episodes([episode_dir], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=40,
-                          cache_dir=tmp_path / "c", progress=False)
+    (n,) = cache_episodes(
+        [path],
+        cameras=DEFAULT_CAMERAS,
+        bounds=DEFAULT_BOUNDS,
+        frame_stride=40,
+        cache_dir=tmp_path / "c",
+        progress=False,
+    )
+    (r,) = cache_episodes(
+        [episode_dir],
+        cameras=DEFAULT_CAMERAS,
+        bounds=DEFAULT_BOUNDS,
+        frame_stride=40,
+        cache_dir=tmp_path / "c",
+        progress=False,
+    )
     assert [s["frame"] for s in n.samples] == [s["frame"] for s in r.samples] == starts
     for i in range(len(n)):
         np.testing.assert_array_equal(n.cloud(i)[0], r.cloud(i)[0])
         assert n.samples[i]["pose"] == r.samples[i]["pose"] and n.samples[i]["collision"] == r.samples[i]["collision"]
     # A finer stride than was rendered keeps only the frames that have images.
-    (fine,) = cache_episodes([path], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=10, cache_dir=tmp_path / "c",
-                             progress=False)
+    (fine,) = cache_episodes(
+        [path],
+        cameras=DEFAULT_CAMERAS,
+        bounds=DEFAULT_BOUNDS,
+        frame_stride=10,
+        cache_dir=tmp_path / "c",
+        progress=False,
+    )
     assert [s["frame"] for s in fine.samples] == starts
     # Both formats side by side are found.
     assert [type(e).__name__ for e in find_episodes(tmp_path / "task")] == ["NativeEpisode"]
@@ -76,9 +103,25 @@ def test_native_episode_errors_name_the_problem(tmp_path):
     with pytest.raises(EpisodeFormatError, match="format 'other'"):
         _ = NativeEpisode(folder).states
     with pytest.raises(EpisodeFormatError, match="no rendered observation"):
-        write_episode(tmp_path / "e", task="t", seed=0, instructions=["x"], keyframes=[1], observations={},
-                      frames={k: [0] for k in ("gripper_pose", "gripper_open", "gripper_joint_positions", "joint_positions",
-                                                "joint_velocities", "ignore_collisions")})
+        write_episode(
+            tmp_path / "e",
+            task="t",
+            seed=0,
+            instructions=["x"],
+            keyframes=[1],
+            observations={},
+            frames={
+                k: [0]
+                for k in (
+                    "gripper_pose",
+                    "gripper_open",
+                    "gripper_joint_positions",
+                    "joint_positions",
+                    "joint_velocities",
+                    "ignore_collisions",
+                )
+            },
+        )
     assert not (tmp_path / "e").exists()
 
 
@@ -94,10 +137,12 @@ def test_episodes_declare_their_scene_settings_and_training_applies_them(episode
     shutil.copytree(path, tmp_path / "a" / "episode1")
     assert declared_settings([episode_dir]) == []  # RLBench episodes declare nothing
     assert NativeEpisode(tmp_path / "a" / "episode0").settings == scene
-    config, declared = load_training_config("cpu-small", [tmp_path / "a"], ["data.cameras=[\"front\"]"])
+    config, declared = load_training_config("cpu-small", [tmp_path / "a"], ['data.cameras=["front"]'])
     assert list(config.workspace) == scene["workspace"] and list(config.data.cameras) == ["front"]  # --set wins
     assert declared == [f"{k}={json.dumps(v)}" for k, v in scene.items()]
     other = shutil.copytree(path, tmp_path / "b" / "episode0") / "episode.json"
-    other.write_text(json.dumps({**json.loads(other.read_text()), "settings": {**scene, "workspace": [0, 0, 0, 1, 1, 1]}}))
+    other.write_text(
+        json.dumps({**json.loads(other.read_text()), "settings": {**scene, "workspace": [0, 0, 0, 1, 1, 1]}})
+    )
     with pytest.raises(ConfigError, match=r"workspace: the episodes disagree .*episode0 declares \[0, 0, 0, 1, 1, 1\]"):
         declared_settings([tmp_path / "a", tmp_path / "b"])

@@ -182,15 +182,15 @@ def test_malicious_pickle_is_refused_and_not_run(episode_dir, tmp_path, monkeypa
     ep_dir = linked_copy(episode_dir, tmp_path / "episode0")
     replace(ep_dir / "low_dim_obs.pkl", pickle.dumps([Exploit()]))
     with pytest.raises(UnsafePickleError, match=r"low_dim_obs\.pkl.*(posix|os)\.system"):
-        RLBenchEpisode(ep_dir).num_frames
+        _ = RLBenchEpisode(ep_dir).num_frames
     assert not (tmp_path / "PWNED").exists()
     replace(ep_dir / "variation_descriptions.pkl", pickle.dumps(shutil.rmtree))
     with pytest.raises(UnsafePickleError, match="shutil.rmtree"):
-        RLBenchEpisode(ep_dir).instructions
+        _ = RLBenchEpisode(ep_dir).instructions
 
 
 def test_corrupt_pickle(episode_dir, tmp_path):
     ep_dir = linked_copy(episode_dir, tmp_path / "episode0")
     replace(ep_dir / "low_dim_obs.pkl", (episode_dir / "low_dim_obs.pkl").read_bytes()[:1000])
     with pytest.raises(EpisodeFormatError, match="cannot read the pickle"):
-        RLBenchEpisode(ep_dir).states
+        _ = RLBenchEpisode(ep_dir).states

@@ -29,8 +29,15 @@ def test_episode_samples_start_frames_and_next_keyframes():
 
 
 def _cache(episode_dir, root, **kw):
-    return cache_episodes([episode_dir], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=kw.pop("stride", 40),
-                          cache_dir=root, progress=False, **kw)
+    return cache_episodes(
+        [episode_dir],
+        cameras=DEFAULT_CAMERAS,
+        bounds=DEFAULT_BOUNDS,
+        frame_stride=kw.pop("stride", 40),
+        cache_dir=root,
+        progress=False,
+        **kw,
+    )
 
 
 def test_cache_holds_the_fused_clouds_and_rlbench_actions(episode_dir, tmp_path):
@@ -38,7 +45,9 @@ def test_cache_holds_the_fused_clouds_and_rlbench_actions(episode_dir, tmp_path)
     episode = RLBenchEpisode(episode_dir)
     assert [s["frame"] for s in cached.samples] == [0, 40, 70, 80, 85, 120]
     for i, s in enumerate(cached.samples):
-        pts, cols = fuse_point_cloud(episode.observation(s["frame"], cameras=DEFAULT_CAMERAS), DEFAULT_CAMERAS, DEFAULT_BOUNDS)
+        pts, cols = fuse_point_cloud(
+            episode.observation(s["frame"], cameras=DEFAULT_CAMERAS), DEFAULT_CAMERAS, DEFAULT_BOUNDS
+        )
         got_p, got_c = cached.cloud(i)
         np.testing.assert_array_equal(got_p, pts)
         np.testing.assert_allclose(got_c / 255.0, cols, atol=0.5 / 255)
@@ -97,11 +106,14 @@ def test_scene_augmentation_moves_scene_and_action_together():
     bounds = DEFAULT_BOUNDS
     lo, hi = torch.tensor(bounds[:3]), torch.tensor(bounds[3:])
     points = lo + (hi - lo) * torch.rand(4, 100, 3, generator=g)
-    pose = torch.cat((lo + (hi - lo) * (0.2 + 0.6 * torch.rand(4, 3, generator=g)), torch.tensor([[0, 0, 0, 1.0]] * 4)), -1)
+    pose = torch.cat(
+        (lo + (hi - lo) * (0.2 + 0.6 * torch.rand(4, 3, generator=g)), torch.tensor([[0, 0, 0, 1.0]] * 4)), -1
+    )
     new_pts, new_pose, T = scene_se3_augmentation(points, pose, bounds, (0.125,) * 3, (0, 0, 45), g, pivot="workspace")
     # Distances between the action and every point are preserved (a rigid motion of both).
-    torch.testing.assert_close((new_pts - new_pose[:, None, :3]).norm(dim=-1), (points - pose[:, None, :3]).norm(dim=-1),
-                               atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        (new_pts - new_pose[:, None, :3]).norm(dim=-1), (points - pose[:, None, :3]).norm(dim=-1), atol=1e-5, rtol=1e-5
+    )
     assert ((new_pose[:, :3] >= lo) & (new_pose[:, :3] <= hi)).all()
     angle = torch.rad2deg(quat_angle(new_pose[:, 3:], pose[:, 3:]))
     assert (angle <= 45 + 1e-3).all() and (angle > 0).any()
@@ -112,7 +124,9 @@ def test_scene_augmentation_moves_scene_and_action_together():
     corner[:, :3] = hi
     _, same, T_id = scene_se3_augmentation(points, corner, bounds, (0.125,) * 3, (0, 0, 45), g, tries=1)
     moved = (same[:, :3] - corner[:, :3]).norm(dim=-1) > 0
-    assert ((same[moved, :3] <= hi + 1e-6).all()) and torch.allclose(T_id[~moved], torch.eye(4).expand(int((~moved).sum()), 4, 4))
+    assert ((same[moved, :3] <= hi + 1e-6).all()) and torch.allclose(
+        T_id[~moved], torch.eye(4).expand(int((~moved).sum()), 4, 4)
+    )
 
 
 def test_scene_augmentation_pivots_about_the_action_and_turns_its_orientation():

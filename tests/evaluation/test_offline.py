@@ -34,22 +34,37 @@ class _KnownOffsetPolicy(torch.nn.Module):
             delta = torch.tensor([0, 0, 0, 0, 0, math.sin(half), math.cos(half)]).expand(B, 7)
             pose = compose_poses(gt, delta)
             pose[:, 0] += dx
-            logits = {"open": torch.nn.functional.one_hot(batch["open"], 2).float(),
-                      "collision": torch.nn.functional.one_hot(1 - batch["collision"] if stage == 0 else batch["collision"], 2).float()}
+            logits = {
+                "open": torch.nn.functional.one_hot(batch["open"], 2).float(),
+                "collision": torch.nn.functional.one_hot(
+                    1 - batch["collision"] if stage == 0 else batch["collision"], 2
+                ).float(),
+            }
             results.append(type("R", (), {"stage": stage, "pose": pose, "logits": logits})())
         return results
 
 
 def test_offline_metrics_from_known_errors(episode_dir, tmp_path):
-    episodes = cache_episodes([episode_dir], cameras=DEFAULT_CAMERAS, bounds=DEFAULT_BOUNDS, frame_stride=0,
-                              keyframes_only=True, cache_dir=tmp_path, progress=False)
+    episodes = cache_episodes(
+        [episode_dir],
+        cameras=DEFAULT_CAMERAS,
+        bounds=DEFAULT_BOUNDS,
+        frame_stride=0,
+        keyframes_only=True,
+        cache_dir=tmp_path,
+        progress=False,
+    )
     dataset = SampleDataset(episodes, max_points=1000)
     report = evaluate_offline(_KnownOffsetPolicy(dataset), dataset, batch_size=2, progress=False)
     assert report["samples"] == 3
     s0, s1 = report["stage0"], report["stage1"]
-    assert s0["trans_err_cm_mean"] == pytest.approx(2.0, abs=1e-3) and s0["trans_err_cm_median"] == pytest.approx(2.0, abs=1e-3)
+    assert s0["trans_err_cm_mean"] == pytest.approx(2.0, abs=1e-3) and s0["trans_err_cm_median"] == pytest.approx(
+        2.0, abs=1e-3
+    )
     assert s0["rot_err_deg_mean"] == pytest.approx(20.0, abs=1e-2)
-    assert s1["trans_err_cm_mean"] == pytest.approx(0.5, abs=1e-3) and s1["rot_err_deg_mean"] == pytest.approx(5.0, abs=1e-2)
+    assert s1["trans_err_cm_mean"] == pytest.approx(0.5, abs=1e-3) and s1["rot_err_deg_mean"] == pytest.approx(
+        5.0, abs=1e-2
+    )
     assert s0["within_1cm_10deg"] == 0.0 and s1["within_1cm_10deg"] == 1.0
     assert s0["open_acc"] == 1.0 and s0["collision_acc"] == 0.0 and s1["collision_acc"] == 1.0
     table = format_report(report)

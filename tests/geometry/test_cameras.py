@@ -37,7 +37,11 @@ def test_orthographic_project_unproject_round_trip():
     ws = Workspace()
     pose = torch.tensor([[0.2, 0.1, 1.1, 0.3, -0.2, 0.5, 0.78]])
     pose[:, 3:] /= pose[:, 3:].norm()
-    for cams in (workspace_rig(ws, 50), in_hand_rig(pose, ws, 1, 50), in_hand_rig(pose, ws, 2, 50, placement="outside_in")):
+    for cams in (
+        workspace_rig(ws, 50),
+        in_hand_rig(pose, ws, 1, 50),
+        in_hand_rig(pose, ws, 2, 50, placement="outside_in"),
+    ):
         pts = torch.randn(1, 300, 3) * 0.2 + pose[:, None, :3]
         uv, depth = cams.project(pts)
         back = cams.unproject(uv, depth)

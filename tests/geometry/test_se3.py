@@ -28,7 +28,9 @@ def assert_same_rotation(qa, qb, atol=1e-5):
 
 def test_quat_to_matrix_matches_scipy():
     q = random_quats(500)
-    np.testing.assert_allclose(se3.quat_to_matrix(torch.tensor(q)).numpy(), Rotation.from_quat(q).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(
+        se3.quat_to_matrix(torch.tensor(q)).numpy(), Rotation.from_quat(q).as_matrix(), atol=1e-12
+    )
 
 
 def test_matrix_to_quat_matches_scipy_and_is_sign_normalised():
@@ -58,7 +60,9 @@ def test_quat_multiply_and_apply_match_scipy():
     prod = se3.quat_multiply(torch.tensor(a), torch.tensor(b)).numpy()
     assert_same_rotation(prod, (Rotation.from_quat(a) * Rotation.from_quat(b)).as_quat(), atol=1e-9)
     v = RNG.normal(size=(100, 3))
-    np.testing.assert_allclose(se3.quat_apply(torch.tensor(a), torch.tensor(v)).numpy(), Rotation.from_quat(a).apply(v), atol=1e-12)
+    np.testing.assert_allclose(
+        se3.quat_apply(torch.tensor(a), torch.tensor(v)).numpy(), Rotation.from_quat(a).apply(v), atol=1e-12
+    )
 
 
 def test_euler_both_ways_match_scipy():
@@ -156,7 +160,11 @@ def test_pose_compose_invert_and_transform():
     np.testing.assert_allclose(se3.pose_to_matrix(se3.invert_pose(p1)).numpy(), np.linalg.inv(T1.numpy()), atol=1e-12)
     np.testing.assert_allclose(se3.invert_transform(T1).numpy(), np.linalg.inv(T1.numpy()), atol=1e-12)
     pts = torch.tensor(RNG.normal(size=(50, 10, 3)))
-    ref = Rotation.from_quat(q1[:, None].repeat(10, 1).reshape(-1, 4)).apply(pts.reshape(-1, 3).numpy()).reshape(50, 10, 3)
+    ref = (
+        Rotation.from_quat(q1[:, None].repeat(10, 1).reshape(-1, 4))
+        .apply(pts.reshape(-1, 3).numpy())
+        .reshape(50, 10, 3)
+    )
     np.testing.assert_allclose(se3.transform_points(T1, pts).numpy(), ref + p1[:, None, :3].numpy(), atol=1e-12)
     np.testing.assert_allclose(se3.matrix_to_pose(T1).numpy()[:, :3], p1[:, :3].numpy())
     assert_same_rotation(se3.matrix_to_pose(T1).numpy()[:, 3:], q1, atol=1e-9)

@@ -39,8 +39,9 @@ def _brute_force_scores(heatmap, placement, r):
 @pytest.mark.parametrize("r,S", [(8, 8), (8, 10), (12, 10), (16, 12)])
 def test_separable_candidate_scores_equal_point_by_point_projection(placement, r, S):
     heat = torch.randn(2, 5, S, S, generator=torch.Generator().manual_seed(r * S))
-    torch.testing.assert_close(candidate_scores(heat, placement, r), _brute_force_scores(heat, placement, r),
-                               atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(
+        candidate_scores(heat, placement, r), _brute_force_scores(heat, placement, r), atol=1e-4, rtol=1e-5
+    )
 
 
 @pytest.mark.parametrize("placement", ["outside_in", "inside_out"])
@@ -69,7 +70,9 @@ def test_heatmap_targets_are_truncated_normalised_gaussians():
     assert heatmap_loss(logits, t.flatten(2), vis) < heatmap_loss(torch.zeros_like(logits), t.flatten(2), vis)
     # Views that do not see the target do not count.
     half = torch.tensor([[True, False]])
-    torch.testing.assert_close(heatmap_loss(logits, t.flatten(2), half), heatmap_loss(logits[:, :1], t[:, :1].flatten(2), half[:, :1]))
+    torch.testing.assert_close(
+        heatmap_loss(logits, t.flatten(2), half), heatmap_loss(logits[:, :1], t[:, :1].flatten(2), half[:, :1])
+    )
 
 
 def test_classification_losses_shapes_and_values():

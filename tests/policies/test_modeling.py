@@ -78,8 +78,10 @@ def _reference(net, images, positions, proprio, language):
 def test_stagewise_fused_attention_equals_explicit_masked_reference(tiny_config, cross_stage, rotary):
     from vihe.config import apply_overrides
 
-    cfg = apply_overrides(tiny_config, [f"network.cross_stage_attention={str(cross_stage).lower()}",
-                                        f"network.rotary={str(rotary).lower()}"])
+    cfg = apply_overrides(
+        tiny_config,
+        [f"network.cross_stage_attention={str(cross_stage).lower()}", f"network.rotary={str(rotary).lower()}"],
+    )
     torch.manual_seed(0)
     net = VIHENetwork(cfg).eval()
     with torch.no_grad():
@@ -97,7 +99,8 @@ def test_without_rotary_the_tokens_get_learned_positions(tiny_config):
 
     T = (tiny_config.rig.image_size // tiny_config.network.patch_size) ** 2
     for overrides, shape in (
-        ([], None), (["network.rotary=false"], (3, 5, T, tiny_config.network.dim)),
+        ([], None),
+        (["network.rotary=false"], (3, 5, T, tiny_config.network.dim)),
         (["network.rotary=false", "network.learned_positions=off"], None),
         (["network.learned_positions=on"], (3, 5, T, tiny_config.network.dim)),
     ):

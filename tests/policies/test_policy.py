@@ -3,6 +3,8 @@ training and acting share the stage loop, persistence round-trips."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -22,10 +24,16 @@ def _random_poses(B, seed, workspace):
     return torch.cat((xyz, q.float()), -1)
 
 
-@pytest.mark.parametrize("overrides", [
-    [], ["rig.rotate_with_gripper=false"], ["rig.in_hand_placement=outside_in"], ["action.relative_refinement=false"],
-    ["rig.zoom=1"],
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        [],
+        ["rig.rotate_with_gripper=false"],
+        ["rig.in_hand_placement=outside_in"],
+        ["action.relative_refinement=false"],
+        ["rig.zoom=1"],
+    ],
+)
 def test_decoding_the_training_targets_gives_back_the_ground_truth(tiny_config, overrides):
     """One-hot logits at the targets of every stage decode to the target pose, within a grid
     cell and a rotation bin: the loss and the decoder use the same geometry."""
@@ -70,7 +78,9 @@ def test_ablation_switches_change_the_in_hand_rig(tiny_config):
 
     flip_x = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
     torch.testing.assert_close(T[:, :3, :3], quat_to_matrix(gt[:, 3:]) @ flip_x, atol=1e-6, rtol=0)
-    torch.testing.assert_close(cams.T_world_cam[:, :, :3, 3], gt[:, None, :3].expand(B, 5, 3))  # inside-out: at the gripper
+    torch.testing.assert_close(
+        cams.T_world_cam[:, :, :3, 3], gt[:, None, :3].expand(B, 5, 3)
+    )  # inside-out: at the gripper
     _, _, half_nozoom, cams_nozoom, _ = rig(["rig.zoom=1"])
     assert half_nozoom == pytest.approx(ws_half)
     torch.testing.assert_close(cams_nozoom.half_extent, torch.full((B, 5), ws_half))
@@ -88,14 +98,21 @@ def _fake_batch(cfg, B=2, seed=0):
     lo, hi = torch.tensor(cfg.workspace[:3]), torch.tensor(cfg.workspace[3:])
     points = lo + (hi - lo) * torch.rand(B, 3000, 3, generator=g)
     return {
-        "points": points, "colors": torch.rand(B, 3000, 3, generator=g), "valid": torch.ones(B, 3000, dtype=torch.bool),
-        "proprio": torch.rand(B, 4, generator=g), "pose": _random_poses(B, seed, cfg.workspace),
-        "open": torch.tensor([0, 1])[:B], "collision": torch.tensor([1, 0])[:B],
+        "points": points,
+        "colors": torch.rand(B, 3000, 3, generator=g),
+        "valid": torch.ones(B, 3000, dtype=torch.bool),
+        "proprio": torch.rand(B, 4, generator=g),
+        "pose": _random_poses(B, seed, cfg.workspace),
+        "open": torch.tensor([0, 1])[:B],
+        "collision": torch.tensor([1, 0])[:B],
         "language": torch.randn(B, cfg.language.max_tokens, cfg.language.embedding_dim, generator=g),
     }
 
 
-@pytest.mark.parametrize("overrides,stages", [([], 3), (["num_stages=1", "inference_stages=1"], 1), (["num_stages=2", "inference_stages=2"], 2)])
+@pytest.mark.parametrize(
+    "overrides,stages",
+    [([], 3), (["num_stages=1", "inference_stages=1"], 1), (["num_stages=2", "inference_stages=2"], 2)],
+)
 def test_forward_gives_a_loss_per_stage_and_gradients_everywhere(tiny_config, overrides, stages):
     cfg = apply_overrides(tiny_config, overrides)
     policy = VIHEPolicy(cfg)
@@ -119,9 +136,16 @@ def test_training_places_in_hand_rigs_near_the_ground_truth_and_acting_at_the_pr
         assert torch.rad2deg(quat_angle(pose[:, 3:], gt[:, 3:])).max() <= 45 + 1e-3
     off = VIHEPolicy(apply_overrides(cfg, ["augmentation.in_hand=false"]))
     torch.testing.assert_close(off.in_hand_rig_pose(gt, None)(1, None), gt)
-    results = policy.run_stages(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"], 3,
-                                lambda s, prev: prev.pose)
-    for prev, cur in zip(results, results[1:]):
+    results = policy.run_stages(
+        batch["points"],
+        batch["colors"],
+        batch["valid"],
+        batch["proprio"],
+        batch["language"],
+        3,
+        lambda s, prev: prev.pose,
+    )
+    for prev, cur in itertools.pairwise(results):
         torch.testing.assert_close(cur.T_world_rig[:, :3, 3], prev.pose[:, :3])
 
 
@@ -250,8 +274,13 @@ def test_in_hand_top_view_looks_along_the_fingers(tiny_config):
     gt = _random_poses(4, 2, tiny_config.workspace)
     z = quat_to_matrix(gt[:, 3:])[:, :, 2]
     for frame, sign in (("approach", 1.0), ("gripper", -1.0)):
-        cams = stage_rig(VIHEPolicy(tiny_config).workspace, apply_overrides(tiny_config, [f"rig.in_hand_frame={frame}"]).rig,
-                         1, gt, 4)
+        cams = stage_rig(
+            VIHEPolicy(tiny_config).workspace,
+            apply_overrides(tiny_config, [f"rig.in_hand_frame={frame}"]).rig,
+            1,
+            gt,
+            4,
+        )
         look = cams.T_world_cam[:, 0, :3, 2]  # camera z = viewing direction of the "top" view
         torch.testing.assert_close(look, sign * z, atol=1e-6, rtol=0)
 
@@ -263,8 +292,16 @@ def test_geometry_and_targets_stay_float32_under_bf16_autocast(tiny_config):
     batch = _fake_batch(tiny_config, B=2, seed=4)
 
     def run():
-        results = policy.run_stages(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"],
-                                    3, policy.in_hand_rig_pose(batch["pose"], torch.Generator().manual_seed(2)), predict=False)
+        results = policy.run_stages(
+            batch["points"],
+            batch["colors"],
+            batch["valid"],
+            batch["proprio"],
+            batch["language"],
+            3,
+            policy.in_hand_rig_pose(batch["pose"], torch.Generator().manual_seed(2)),
+            predict=False,
+        )
         return results, [policy.stage_targets(r, batch["pose"]) for r in results]
 
     with torch.no_grad():

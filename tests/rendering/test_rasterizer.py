@@ -1,4 +1,3 @@
-
 import numpy as np
 import pytest
 import torch
@@ -40,8 +39,14 @@ def test_matches_reference(radius, stage):
     for b in range(2):
         for v in range(cams.num_views):
             ref_img, ref_mask, ref_idx = reference_rasterize(
-                points[b].numpy(), colors[b].numpy(), cams.T_world_cam[b, v].numpy(),
-                float(cams.half_extent[b, v]), float(cams.near[b, v]), float(cams.far[b, v]), size, radius,
+                points[b].numpy(),
+                colors[b].numpy(),
+                cams.T_world_cam[b, v].numpy(),
+                float(cams.half_extent[b, v]),
+                float(cams.near[b, v]),
+                float(cams.far[b, v]),
+                size,
+                radius,
             )
             assert np.array_equal(out.mask[b, v].numpy(), ref_mask)
             assert np.array_equal(out.point_index[b, v].numpy(), ref_idx)
@@ -119,7 +124,12 @@ def test_box_faces_seen_by_side_cameras():
         assert m.sum() > 50
         torch.testing.assert_close(out.xyz[0, v, axis][m], torch.full_like(out.xyz[0, v, axis][m], float(value)))
         cam_pos = cams.T_world_cam[0, v, :3, 3]
-        torch.testing.assert_close(out.depth[0, v][m], torch.full_like(out.depth[0, v][m], abs(float(cam_pos[axis] - value))), atol=1e-5, rtol=0)
+        torch.testing.assert_close(
+            out.depth[0, v][m],
+            torch.full_like(out.depth[0, v][m], abs(float(cam_pos[axis] - value))),
+            atol=1e-5,
+            rtol=0,
+        )
 
 
 @pytest.mark.parametrize("placement", ["inside_out", "outside_in"])

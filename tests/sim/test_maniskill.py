@@ -13,7 +13,9 @@ import pytest
 
 from vihe.errors import ConfigError
 
-needs_sim = pytest.mark.skipif(importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)")
+needs_sim = pytest.mark.skipif(
+    importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)"
+)
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +97,11 @@ def test_expert_recording_finds_keyframes_and_renders_restored_states(pick_cube)
     trajectory = record_expert(env, "PickCube-v1", seed=1)
     assert trajectory.success
     n = trajectory.num_frames
-    assert trajectory.tcp_poses.shape == (n, 7) and trajectory.joint_velocities.shape == (n, 7) and len(trajectory.states) == n
+    assert (
+        trajectory.tcp_poses.shape == (n, 7)
+        and trajectory.joint_velocities.shape == (n, 7)
+        and len(trajectory.states) == n
+    )
     keyframes = trajectory.keyframes()
     assert keyframes[-1] == n - 1
     # The gripper closes once: open before the grasp, closed from then on.
@@ -132,8 +138,9 @@ def test_generate_writes_resumable_episodes_the_trainer_reads(tmp_path):
     again = generate(["PickCube-v1"], 1, tmp_path, seed=3, options=options, progress=False)  # resumes: nothing to do
     assert again["PickCube-v1"]["seeds_tried"] == 1 and episode.marker_file.stat().st_mtime_ns == stamp
     assert json.loads((tmp_path / "PickCube-v1" / "attempts.json").read_text())["3"]["success"]
-    (cached,) = cache_episodes([episode.path], cameras=CAMERAS, bounds=WORKSPACE, frame_stride=20, cache_dir=tmp_path / "c",
-                               progress=False)
+    (cached,) = cache_episodes(
+        [episode.path], cameras=CAMERAS, bounds=WORKSPACE, frame_stride=20, cache_dir=tmp_path / "c", progress=False
+    )
     assert len(cached) >= 2 and all(len(cached.cloud(i)[0]) > 100 for i in range(len(cached)))
 
 
@@ -165,7 +172,11 @@ def test_held_object_target_puts_the_object_where_the_expert_had_it():
         return np.concatenate([m[:3, 3], Rotation.from_matrix(m[:3, :3]).as_quat()])
 
     def random_pose(deg):
-        return matrix(np.concatenate([rng.uniform(-0.3, 0.3, 3), Rotation.from_rotvec(rng.normal(size=3) * np.radians(deg)).as_quat()]))
+        return matrix(
+            np.concatenate(
+                [rng.uniform(-0.3, 0.3, 3), Rotation.from_rotvec(rng.normal(size=3) * np.radians(deg)).as_quat()]
+            )
+        )
 
     expert_tcp, in_hand, tcp = random_pose(90), random_pose(20), random_pose(90)
     expert_object = expert_tcp @ in_hand

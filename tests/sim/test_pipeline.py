@@ -10,7 +10,9 @@ import json
 
 import pytest
 
-needs_sim = pytest.mark.skipif(importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)")
+needs_sim = pytest.mark.skipif(
+    importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)"
+)
 
 
 @needs_sim
@@ -18,8 +20,27 @@ def test_quickstart_generates_trains_and_evaluates_in_simulation(tmp_path, capsy
     from vihe.cli import main
 
     out = tmp_path / "qs"
-    code = main(["quickstart", "--mode", "sim", "--tasks", "PickCube-v1", "--demos", "2", "--max-steps", "3",
-                 "--eval-episodes", "2", "--max-keyframe-steps", "4", "--out", str(out), "--device", "cpu"])
+    code = main(
+        [
+            "quickstart",
+            "--mode",
+            "sim",
+            "--tasks",
+            "PickCube-v1",
+            "--demos",
+            "2",
+            "--max-steps",
+            "3",
+            "--eval-episodes",
+            "2",
+            "--max-keyframe-steps",
+            "4",
+            "--out",
+            str(out),
+            "--device",
+            "cpu",
+        ]
+    )
     assert code == 0
     printed = capsys.readouterr().out
     assert "| PickCube-v1 |" in printed and "success table" in printed

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import subprocess
 import sys
@@ -41,15 +42,24 @@ def test_resume_continues_to_the_same_result(tiny_config, episode_dir, sample_ca
     with pytest.raises(VIHEError, match="already holds a run"):
         train(cfg, [episode_dir], tmp_path / "straight", 4, cache_dir=sample_cache, progress=False)
     with pytest.raises(ConfigError, match="differs from the checkpoint"):
-        train(apply_overrides(cfg, ["training.lr=0.5"]), [episode_dir], tmp_path / "straight", 6, resume=True,
-              cache_dir=sample_cache, progress=False)
+        train(
+            apply_overrides(cfg, ["training.lr=0.5"]),
+            [episode_dir],
+            tmp_path / "straight",
+            6,
+            resume=True,
+            cache_dir=sample_cache,
+            progress=False,
+        )
 
 
 def test_tensorboard_events_and_validation(tiny_config, episode_dir, sample_cache, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     cfg = apply_overrides(tiny_config, ["training.val_every=2", "training.save_every=2", "training.precision=bf16"])
-    summary = train(cfg, [episode_dir], tmp_path / "run", 3, val_data=[episode_dir], cache_dir=sample_cache, progress=False)
+    summary = train(
+        cfg, [episode_dir], tmp_path / "run", 3, val_data=[episode_dir], cache_dir=sample_cache, progress=False
+    )
     events = EventAccumulator(str(tmp_path / "run" / "tensorboard"))
     events.Reload()
     tags = set(events.Tags()["scalars"])
@@ -66,13 +76,31 @@ def test_lamb_comes_from_pytorch_optimizer_and_the_schedule_warms_up_then_decays
     assert isinstance(opt, Lamb)
     values = [warmup_cosine(s, 100, 10, 0.0) for s in range(100)]
     assert values[0] == pytest.approx(0.1) and values[9] == pytest.approx(1.0)
-    assert all(a >= b for a, b in zip(values[10:], values[11:])) and values[-1] < 0.01
+    assert all(a >= b for a, b in itertools.pairwise(values[10:])) and values[-1] < 0.01
 
 
 def test_ddp_two_gloo_processes_match_one_process_of_twice_the_batch(tiny_config, episode_dir, sample_cache, tmp_path):
-    common = ["--data", str(episode_dir), "--config", "cpu-small", "--steps", "2", "--cache", str(sample_cache),
-              "--no-progress", "--device", "cpu", "--set", "augmentation.in_hand=false", "--set", "augmentation.scene=false",
-              "--set", "data.max_points=0", "--set", "training.precision=fp32"]
+    common = [
+        "--data",
+        str(episode_dir),
+        "--config",
+        "cpu-small",
+        "--steps",
+        "2",
+        "--cache",
+        str(sample_cache),
+        "--no-progress",
+        "--device",
+        "cpu",
+        "--set",
+        "augmentation.in_hand=false",
+        "--set",
+        "augmentation.scene=false",
+        "--set",
+        "data.max_points=0",
+        "--set",
+        "training.precision=fp32",
+    ]
     from tests.conftest import TINY
 
     for item in TINY:
@@ -80,14 +108,45 @@ def test_ddp_two_gloo_processes_match_one_process_of_twice_the_batch(tiny_config
             common += ["--set", item]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     ddp = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517", "-m", "vihe.cli", "train",
-         *common, "--set", "training.batch_size=1", "--out", str(tmp_path / "ddp")],
-        check=False, capture_output=True, text=True, env=env, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node=2",
+            "--master_port=29517",
+            "-m",
+            "vihe.cli",
+            "train",
+            *common,
+            "--set",
+            "training.batch_size=1",
+            "--out",
+            str(tmp_path / "ddp"),
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert ddp.returncode == 0, ddp.stderr[-3000:]
     single = subprocess.run(
-        [sys.executable, "-m", "vihe.cli", "train", *common, "--set", "training.batch_size=2", "--out", str(tmp_path / "one")],
-        check=False, capture_output=True, text=True, env=env, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "vihe.cli",
+            "train",
+            *common,
+            "--set",
+            "training.batch_size=2",
+            "--out",
+            str(tmp_path / "one"),
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert single.returncode == 0, single.stderr[-3000:]
     a, b = _weights(tmp_path / "ddp"), _weights(tmp_path / "one")

@@ -38,8 +38,10 @@ def fitted(episodes_dir, sample_cache, tmp_path_factory):
     policy = VIHEPolicy.from_pretrained(run)
     dataset = load_datasets(policy.config, [episode], sample_cache, keyframes_only=True, progress=False)
     report = evaluate_offline(policy, dataset, progress=False)
-    summary = {s: (round(report[s]["trans_err_cm_median"], 2), round(report[s]["rot_err_deg_mean"], 1))
-               for s in ("stage0", "stage1", "stage2")}
+    summary = {
+        s: (round(report[s]["trans_err_cm_median"], 2), round(report[s]["rot_err_deg_mean"], 1))
+        for s in ("stage0", "stage1", "stage2")
+    }
     return report, summary
 
 
@@ -51,8 +53,11 @@ def test_cpu_small_reproduces_the_keyframes_of_its_training_episode(fitted):
         assert report[stage]["open_acc"] >= 0.6, summary
 
 
-@pytest.mark.xfail(strict=True, reason="at this budget the in-hand stages do not refine yet (stage 2 1.9-4.2 cm vs stage "
-                                       "0 1.7-3.0 cm, 9.5 vs 2.6 deg): open in issue 10, item 9")
+@pytest.mark.xfail(
+    strict=True,
+    reason="at this budget the in-hand stages do not refine yet (stage 2 1.9-4.2 cm vs stage "
+    "0 1.7-3.0 cm, 9.5 vs 2.6 deg): open in issue 10, item 9",
+)
 def test_the_last_stage_is_more_precise_than_the_first(fitted):
     report, summary = fitted
     assert report["stage2"]["trans_err_cm_median"] < report["stage0"]["trans_err_cm_median"], summary

@@ -21,7 +21,9 @@ def open_episode(path: str | Path):
             return cls(path)
     if not path.is_dir():
         raise EpisodeFormatError(f"{path}: episode folder not found")
-    raise EpisodeFormatError(f"{path}: neither {LOW_DIM_FILE} (RLBench) nor {EPISODE_FILE} (vihe); not an episode folder")
+    raise EpisodeFormatError(
+        f"{path}: neither {LOW_DIM_FILE} (RLBench) nor {EPISODE_FILE} (vihe); not an episode folder"
+    )
 
 
 def _order(path: Path) -> tuple:
@@ -59,6 +61,8 @@ def declared_settings(paths) -> list[str]:
                 if key in settings and settings[key][0] != value:
                     raise ConfigError(
                         f"{key}: the episodes disagree ({settings[key][1]} declares {json.dumps(settings[key][0])}, "
-                        f"{episode.path} declares {json.dumps(value)}); train on them separately or pass --set {key}=...")
+                        f"{episode.path} declares {json.dumps(value)}); train on them separately or pass "
+                        f"--set {key}=..."
+                    )
                 settings.setdefault(key, (value, episode.path))
     return [f"{key}={json.dumps(value)}" for key, (value, _) in settings.items()]

@@ -124,19 +124,28 @@ class NativeEpisode:
 
     def _check(self, camera: str, frame: int) -> None:
         if camera not in self.cameras:
-            raise EpisodeFormatError(f"{self.path}: unknown camera {camera!r}; this episode has {', '.join(self.cameras)}")
+            raise EpisodeFormatError(
+                f"{self.path}: unknown camera {camera!r}; this episode has {', '.join(self.cameras)}"
+            )
         if not 0 <= frame < self.num_frames:
             raise EpisodeFormatError(f"{self.path}: frame {frame} out of range (0..{self.num_frames - 1})")
         if str(frame) not in self.meta["camera_params"]:
             raise EpisodeFormatError(
-                f"{self.path}: frame {frame} has no images (rendered frames: {', '.join(map(str, self.meta['rendered']))})"
+                f"{self.path}: frame {frame} has no images (rendered frames: "
+                f"{', '.join(map(str, self.meta['rendered']))})"
             )
 
     def camera(self, name: str, frame: int, size: tuple[int, int] | None = None) -> PinholeCamera:
         self._check(name, frame)
         p = self.meta["camera_params"][str(frame)][name]
-        return PinholeCamera(np.asarray(p["intrinsics"], np.float64), np.asarray(p["extrinsics"], np.float64),
-                             float(p["near"]), float(p["far"]), int(p["height"]), int(p["width"]))
+        return PinholeCamera(
+            np.asarray(p["intrinsics"], np.float64),
+            np.asarray(p["extrinsics"], np.float64),
+            float(p["near"]),
+            float(p["far"]),
+            int(p["height"]),
+            int(p["width"]),
+        )
 
     def rgb(self, name: str, frame: int) -> np.ndarray:
         self._check(name, frame)
@@ -168,26 +177,48 @@ class NativeEpisode:
         views = {}
         for name in cameras:
             camera = self.camera(name, frame)
-            views[name] = CameraObservation(rgb=self.rgb(name, frame), depth=self.depth(name, frame, camera),
-                                            camera=camera, name=name)
+            views[name] = CameraObservation(
+                rgb=self.rgb(name, frame), depth=self.depth(name, frame, camera), camera=camera, name=name
+            )
         s = self.states[frame]
-        return Observation(cameras=views, gripper_pose=s.gripper_pose, gripper_open=s.gripper_open,
-                           gripper_joint_positions=s.gripper_joint_positions, ignore_collisions=s.ignore_collisions,
-                           joint_positions=s.joint_positions, joint_velocities=s.joint_velocities)
+        return Observation(
+            cameras=views,
+            gripper_pose=s.gripper_pose,
+            gripper_open=s.gripper_open,
+            gripper_joint_positions=s.gripper_joint_positions,
+            ignore_collisions=s.ignore_collisions,
+            joint_positions=s.joint_positions,
+            joint_velocities=s.joint_velocities,
+        )
 
     def describe(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> dict:
         rendered = self.meta["rendered"]
         return {
-            "path": str(self.path), "frames": self.num_frames, "keyframes": self.keyframes,
-            "instructions": self.instructions, "variation": self.variation, "task": self.meta.get("task"),
-            "seed": self.meta.get("seed"), "rendered_frames": rendered,
+            "path": str(self.path),
+            "frames": self.num_frames,
+            "keyframes": self.keyframes,
+            "instructions": self.instructions,
+            "variation": self.variation,
+            "task": self.meta.get("task"),
+            "seed": self.meta.get("seed"),
+            "rendered_frames": rendered,
             "cameras": {name: self.camera(name, rendered[0]).to_dict() for name in self.cameras} if rendered else {},
         }
 
 
-def write_episode(path: str | Path, *, task: str, seed: int, instructions: list[str], frames: dict, keyframes: list[int],
-                  observations: dict[int, Observation], variation: int = 0, settings: dict | None = None,
-                  extra: dict | None = None) -> Path:
+def write_episode(
+    path: str | Path,
+    *,
+    task: str,
+    seed: int,
+    instructions: list[str],
+    frames: dict,
+    keyframes: list[int],
+    observations: dict[int, Observation],
+    variation: int = 0,
+    settings: dict | None = None,
+    extra: dict | None = None,
+) -> Path:
     """Write a native episode atomically (a temporary folder renamed into place).
 
     ``frames``: per-frame lists ``gripper_pose, gripper_open, gripper_joint_positions,
@@ -216,11 +247,19 @@ def write_episode(path: str | Path, *, task: str, seed: int, instructions: list[
                 np.save(tmp / f"{name}_depth" / f"{frame}.npy", view.depth.astype(np.float32))
                 params[str(frame)][name] = view.camera.to_dict()
         meta = {
-            "format": FORMAT, "version": VERSION, "task": task, "seed": seed, "instructions": list(instructions),
-            "variation": variation, "cameras": cameras, "keyframes": [int(k) for k in keyframes],
+            "format": FORMAT,
+            "version": VERSION,
+            "task": task,
+            "seed": seed,
+            "instructions": list(instructions),
+            "variation": variation,
+            "cameras": cameras,
+            "keyframes": [int(k) for k in keyframes],
             "rendered": sorted(int(k) for k in observations),
             "frames": {k: np.asarray(v).tolist() for k, v in frames.items()},
-            "camera_params": params, "settings": dict(settings or {}), **(extra or {}),
+            "camera_params": params,
+            "settings": dict(settings or {}),
+            **(extra or {}),
         }
         (tmp / EPISODE_FILE).write_text(json.dumps(meta))
         if path.exists():

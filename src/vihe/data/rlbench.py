@@ -56,7 +56,9 @@ def _field(record: PickledObservation, name: str, source: str, frame: int, shape
         return value
     array = np.asarray(value, dtype=np.float64)
     if array.shape != shape:
-        raise EpisodeFormatError(f"{source}: observation {frame} field {name!r}: expected shape {shape}, got {array.shape}")
+        raise EpisodeFormatError(
+            f"{source}: observation {frame} field {name!r}: expected shape {shape}, got {array.shape}"
+        )
     return array
 
 
@@ -194,7 +196,9 @@ class RLBenchEpisode:
     def find_keyframes(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]:
         states = self.states
         velocities = np.stack([s.joint_velocities for s in states])
-        return discover_keyframes(np.array([s.gripper_open for s in states]), velocities, stopping_delta, stopped_buffer)
+        return discover_keyframes(
+            np.array([s.gripper_open for s in states]), velocities, stopping_delta, stopped_buffer
+        )
 
     # -- per frame
     def _check(self, camera: str, frame: int) -> None:
@@ -248,7 +252,8 @@ class RLBenchEpisode:
         coded = _read_png(path, "RGB")
         if coded.shape[:2] != (camera.height, camera.width):
             raise EpisodeFormatError(
-                f"{path}: size {coded.shape[1]}x{coded.shape[0]} does not match the rgb image's {camera.width}x{camera.height}"
+                f"{path}: size {coded.shape[1]}x{coded.shape[0]} does not match the rgb image's "
+                f"{camera.width}x{camera.height}"
             )
         return decode_depth(coded, camera.near, camera.far)
 
@@ -269,7 +274,8 @@ class RLBenchEpisode:
             mask = self.mask(name, frame) if with_masks else None
             if mask is not None and mask.shape != rgb.shape[:2]:
                 raise EpisodeFormatError(
-                    f"{self.path / f'{name}_mask' / f'{frame}.png'}: size {mask.shape[::-1]} does not match the rgb image's"
+                    f"{self.path / f'{name}_mask' / f'{frame}.png'}: size {mask.shape[::-1]} does not "
+                    "match the rgb image's"
                 )
             depth = self.depth(name, frame, camera)
             views[name] = CameraObservation(rgb=rgb, depth=depth, camera=camera, mask=mask, name=name)

@@ -49,7 +49,9 @@ class SampleSpec:
     step: int
 
 
-def episode_samples(keyframes: list[int], num_frames: int, frame_stride: int, keyframes_only: bool = False) -> list[SampleSpec]:
+def episode_samples(
+    keyframes: list[int], num_frames: int, frame_stride: int, keyframes_only: bool = False
+) -> list[SampleSpec]:
     """Start frames and their next keyframe. Keyframe starts: 0 and every keyframe but the last."""
     if not keyframes:
         return []
@@ -70,14 +72,21 @@ def default_cache_dir() -> Path:
 
 def _cache_key(episode, settings: dict) -> str:
     stat = episode.marker_file.stat()
-    ident = {"v": CACHE_VERSION, "path": str(episode.path.resolve()), "size": stat.st_size,
-             "mtime": stat.st_mtime_ns, **settings}
+    ident = {
+        "v": CACHE_VERSION,
+        "path": str(episode.path.resolve()),
+        "size": stat.st_size,
+        "mtime": stat.st_mtime_ns,
+        **settings,
+    }
     return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:20]
 
 
-WORKSPACE_HINT = ("set `workspace` to this data's scene (ManiSkill demonstrations from `vihe sim generate` "
-                  "declare theirs; older ones need --set 'workspace=[-0.45,-0.5,-0.05,0.55,0.5,0.95]', "
-                  "see the README's Simulation section)")
+WORKSPACE_HINT = (
+    "set `workspace` to this data's scene (ManiSkill demonstrations from `vihe sim generate` "
+    "declare theirs; older ones need --set 'workspace=[-0.45,-0.5,-0.05,0.55,0.5,0.95]', "
+    "see the README's Simulation section)"
+)
 
 
 def check_targets_in_bounds(episodes: list[EpisodeSamples], bounds) -> int:
@@ -89,7 +98,9 @@ def check_targets_in_bounds(episodes: list[EpisodeSamples], bounds) -> int:
     if len(positions) and outside > len(positions) / 2:
         raise ConfigError(
             f"{outside} of {len(positions)} training targets lie outside the workspace {list(bounds)} "
-            f"(targets span {positions.min(0).round(3).tolist()} .. {positions.max(0).round(3).tolist()}); {WORKSPACE_HINT}")
+            f"(targets span {positions.min(0).round(3).tolist()} .. "
+            f"{positions.max(0).round(3).tolist()}); {WORKSPACE_HINT}"
+        )
     return outside
 
 
@@ -120,19 +131,27 @@ def _write_episode(episode, specs: list[SampleSpec], cameras, bounds, target: Pa
         obs = episode.observation(spec.frame, cameras=tuple(cameras))
         pts, cols = fuse_point_cloud(obs, cameras, bounds)
         if len(pts) == 0:
-            raise EpisodeFormatError(f"{episode.path}: frame {spec.frame} has no point inside the workspace bounds {bounds}; "
-                                     f"{WORKSPACE_HINT}")
+            raise EpisodeFormatError(
+                f"{episode.path}: frame {spec.frame} has no point inside the workspace bounds {bounds}; "
+                f"{WORKSPACE_HINT}"
+            )
         clouds.append(pts)
         colors.append(np.round(cols * 255).astype(np.uint8))
         key = states[spec.keyframe]
         before = states[max(0, spec.keyframe - 1)]
         start = states[spec.frame]
-        samples.append({
-            "frame": spec.frame, "keyframe": spec.keyframe, "step": spec.step,
-            "pose": key.gripper_pose.tolist(), "open": float(key.gripper_open),
-            "collision": 1.0 - float(before.ignore_collisions),
-            "gripper_open": float(start.gripper_open), "finger_joints": start.gripper_joint_positions.tolist(),
-        })
+        samples.append(
+            {
+                "frame": spec.frame,
+                "keyframe": spec.keyframe,
+                "step": spec.step,
+                "pose": key.gripper_pose.tolist(),
+                "open": float(key.gripper_open),
+                "collision": 1.0 - float(before.ignore_collisions),
+                "gripper_open": float(start.gripper_open),
+                "finger_joints": start.gripper_joint_positions.tolist(),
+            }
+        )
     offsets = np.cumsum([0] + [len(c) for c in clouds]).astype(np.int64)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
@@ -140,7 +159,12 @@ def _write_episode(episode, specs: list[SampleSpec], cameras, bounds, target: Pa
         np.save(tmp / "points.npy", np.concatenate(clouds))
         np.save(tmp / "colors.npy", np.concatenate(colors))
         np.save(tmp / "offsets.npy", offsets)
-        meta = {"episode": str(episode.path), "instructions": episode.instructions, "samples": samples, "settings": settings}
+        meta = {
+            "episode": str(episode.path),
+            "instructions": episode.instructions,
+            "samples": samples,
+            "settings": settings,
+        }
         (tmp / "samples.json").write_text(json.dumps(meta))
         try:
             os.rename(tmp, target)
@@ -183,8 +207,14 @@ def cache_episodes(
 
     episodes = [e for path in data for e in find_episodes(path)]
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    settings = {"cameras": list(cameras), "bounds": list(bounds), "frame_stride": frame_stride,
-                "stopping_delta": stopping_delta, "stopped_buffer": stopped_buffer, "keyframes_only": keyframes_only}
+    settings = {
+        "cameras": list(cameras),
+        "bounds": list(bounds),
+        "frame_stride": frame_stride,
+        "stopping_delta": stopping_delta,
+        "stopped_buffer": stopped_buffer,
+        "keyframes_only": keyframes_only,
+    }
     out = []
     for episode in tqdm(episodes, desc="caching samples", unit="episode", disable=not progress, leave=False):
         folder = root / _cache_key(episode, settings)
@@ -234,8 +264,13 @@ class SampleDataset:
     def instructions(self) -> list[str]:
         return sorted({t for ep in self.episodes for t in ep.instructions})
 
-    def batch(self, indices, generator: torch.Generator | None = None, random_instruction: bool = True,
-              sample_seeds: list[int] | None = None) -> dict:
+    def batch(
+        self,
+        indices,
+        generator: torch.Generator | None = None,
+        random_instruction: bool = True,
+        sample_seeds: list[int] | None = None,
+    ) -> dict:
         """Padded tensors of samples ``indices``. Randomness (point subset, which instruction)
         comes from ``generator``, or per sample from ``sample_seeds`` (then a sample's draw does not
         depend on which process or batch position it lands in)."""
@@ -265,13 +300,17 @@ class SampleDataset:
             points[b, : len(c)], color[b, : len(c)], valid[b, : len(c)] = c, k, True
         s = [r[0] for r in rows]
         return {
-            "points": points, "colors": color, "valid": valid,
+            "points": points,
+            "colors": color,
+            "valid": valid,
             "pose": torch.tensor([x["pose"] for x in s], dtype=torch.float32),
             "open": torch.tensor([x["open"] for x in s]).round().long(),
             "collision": torch.tensor([x["collision"] for x in s]).round().long(),
             "proprio": proprioception(
-                torch.tensor([x["gripper_open"] for x in s]), torch.tensor([x["finger_joints"] for x in s]),
-                torch.tensor([x["step"] for x in s]), self.max_keyframe_steps,
+                torch.tensor([x["gripper_open"] for x in s]),
+                torch.tensor([x["finger_joints"] for x in s]),
+                torch.tensor([x["step"] for x in s]),
+                self.max_keyframe_steps,
             ),
             "instruction": [r[1] for r in rows],
             "episode": [r[2] for r in rows],

@@ -24,9 +24,7 @@ def tabletop_scene(seed: int = 0, n_points: int = 65536) -> tuple[np.ndarray, np
     """
     rng = np.random.default_rng(seed)
     n_table = n_points // 2
-    table = np.column_stack(
-        (rng.uniform(-0.3, 0.7, n_table), rng.uniform(-0.5, 0.5, n_table), np.full(n_table, 0.752))
-    )
+    table = np.column_stack((rng.uniform(-0.3, 0.7, n_table), rng.uniform(-0.5, 0.5, n_table), np.full(n_table, 0.752)))
     parts, colors = [table], [np.tile([0.62, 0.47, 0.32], (n_table, 1)) + rng.normal(0, 0.03, (n_table, 3))]
     boxes = [
         ((0.15, -0.15, 0.752), (0.25, -0.05, 0.85), (0.85, 0.15, 0.15)),

@@ -17,8 +17,9 @@ from vihe.geometry.se3 import quat_angle
 
 
 @torch.no_grad()
-def evaluate_offline(policy, dataset: SampleDataset, batch_size: int = 4, num_stages: int | None = None,
-                     progress: bool = True) -> dict:
+def evaluate_offline(
+    policy, dataset: SampleDataset, batch_size: int = 4, num_stages: int | None = None, progress: bool = True
+) -> dict:
     """``-> {"samples": n, "stage0": {...}, "stage1": {...}, ...}`` (one entry per stage run)."""
     was_training = policy.training
     policy.eval()
@@ -29,8 +30,12 @@ def evaluate_offline(policy, dataset: SampleDataset, batch_size: int = 4, num_st
     for start in tqdm(order, desc="offline eval", unit="batch", disable=not progress, leave=False):
         batch = dataset.batch(range(start, min(len(dataset), start + batch_size)), random_instruction=False)
         results = policy.act(
-            batch["points"].to(device), batch["colors"].to(device), batch["valid"].to(device),
-            batch["proprio"].to(device), batch["instruction"], num_stages=n_stages,
+            batch["points"].to(device),
+            batch["colors"].to(device),
+            batch["valid"].to(device),
+            batch["proprio"].to(device),
+            batch["instruction"],
+            num_stages=n_stages,
         )
         gt = batch["pose"].to(device)
         for r in results:
@@ -57,7 +62,14 @@ def evaluate_offline(policy, dataset: SampleDataset, batch_size: int = 4, num_st
 
 def format_report(report: dict) -> str:
     """Markdown table of an offline report."""
-    keys = ["trans_err_cm_mean", "trans_err_cm_median", "rot_err_deg_mean", "open_acc", "collision_acc", "within_1cm_10deg"]
+    keys = [
+        "trans_err_cm_mean",
+        "trans_err_cm_median",
+        "rot_err_deg_mean",
+        "open_acc",
+        "collision_acc",
+        "within_1cm_10deg",
+    ]
     lines = ["| stage | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
     for name in sorted(k for k in report if k.startswith("stage")):
         lines.append(f"| {name} | " + " | ".join(f"{report[name][k]:.3f}" for k in keys) + " |")

@@ -32,9 +32,13 @@ class PredictionSheet:
 
     def summary(self) -> dict:
         a = self.prediction.action
-        return {"pose": a.pose.tolist(), "gripper_open": a.gripper_open, "collision_avoidance": a.collision_avoidance,
-                "stage_poses": [p.tolist() for p in self.prediction.stage_poses],
-                "target_pose": None if self.target_pose is None else np.asarray(self.target_pose).tolist()}
+        return {
+            "pose": a.pose.tolist(),
+            "gripper_open": a.gripper_open,
+            "collision_avoidance": a.collision_avoidance,
+            "stage_poses": [p.tolist() for p in self.prediction.stage_poses],
+            "target_pose": None if self.target_pose is None else np.asarray(self.target_pose).tolist(),
+        }
 
 
 def prediction_sheet(policy, episode, frame: int, instruction: str | None = None, tile: int = 220) -> PredictionSheet:
@@ -61,11 +65,15 @@ def prediction_sheet(policy, episode, frame: int, instruction: str | None = None
 
     rows, names = [], []
     for result, heat, views in zip(prediction.stages, prediction.heatmaps, prediction.views):
-        pose = torch.as_tensor(prediction.stage_poses[result.stage], dtype=torch.float32, device=policy.device)[None, None, :3]
+        pose = torch.as_tensor(prediction.stage_poses[result.stage], dtype=torch.float32, device=policy.device)[
+            None, None, :3
+        ]
         uv, _ = result.cameras.project(pose)
         gt_uv = None
         if target is not None:
-            gt_uv, _ = result.cameras.project(torch.as_tensor(target[:3], dtype=torch.float32, device=policy.device)[None, None])
+            gt_uv, _ = result.cameras.project(
+                torch.as_tensor(target[:3], dtype=torch.float32, device=policy.device)[None, None]
+            )
         row = []
         scale = tile / views.shape[-1]
         for v in range(views.shape[0]):
@@ -82,7 +90,9 @@ def prediction_sheet(policy, episode, frame: int, instruction: str | None = None
         rows.append(row)
         names.append(f"stage {result.stage}")
     a = prediction.action
-    title = (f"{instruction!r} frame {frame}: xyz {np.round(a.position, 3).tolist()} open={a.gripper_open} "
-             f"collision_avoidance={a.collision_avoidance} (green: prediction, blue cross: recorded keyframe)")
+    title = (
+        f"{instruction!r} frame {frame}: xyz {np.round(a.position, 3).tolist()} open={a.gripper_open} "
+        f"collision_avoidance={a.collision_avoidance} (green: prediction, blue cross: recorded keyframe)"
+    )
     sheet = contact_sheet(rows, list(prediction.stages[0].cameras.names), names, title)
     return PredictionSheet(sheet, prediction, target, instruction)

@@ -220,6 +220,8 @@ class OrthographicCameras:
         """Continuous coordinates of every pixel centre, row-major. ``-> (H * W, 2)``."""
         n = self.image_size
         v, u = torch.meshgrid(
-            torch.arange(n, device=self.device, dtype=dtype), torch.arange(n, device=self.device, dtype=dtype), indexing="ij"
+            torch.arange(n, device=self.device, dtype=dtype),
+            torch.arange(n, device=self.device, dtype=dtype),
+            indexing="ij",
         )
         return torch.stack((u.reshape(-1), v.reshape(-1)), -1)

@@ -277,7 +277,7 @@ def bins_per_axis(resolution_deg: float) -> int:
     n = 360.0 / resolution_deg
     if abs(n - round(n)) > 1e-9:
         raise ValueError(f"rotation resolution {resolution_deg} deg does not divide 360")
-    return int(round(n))
+    return round(n)
 
 
 # ----------------------------------------------------------------------------------------- poses
@@ -338,4 +338,3 @@ def transform_points(T: Tensor, points: Tensor) -> Tensor:
     _last_two("transform", T, 4, 4)
     _last_dim("points", points, 3)
     return points @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
-

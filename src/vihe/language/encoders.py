@@ -161,7 +161,9 @@ class EmbeddingCache:
                 out = self._encoder.encode(missing)
                 self.encoder_calls += 1
                 if out.shape[1:] != (self.max_tokens, self.dim):
-                    raise VIHEError(f"language encoder returned {tuple(out.shape)}, expected (B, {self.max_tokens}, {self.dim})")
+                    raise VIHEError(
+                        f"language encoder returned {tuple(out.shape)}, expected (B, {self.max_tokens}, {self.dim})"
+                    )
                 for text, emb in zip(missing, out):
                     self._store[text] = emb.clone()
             return torch.stack([self._store[t] for t in texts])

@@ -6,9 +6,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 # Anchor colours of a perceptually ordered map (near = yellow, far = dark blue).
-_DEPTH_ANCHORS = np.array(
-    [[253, 231, 37], [94, 201, 98], [33, 145, 140], [59, 82, 139], [68, 1, 84]], dtype=np.float32
-)
+_DEPTH_ANCHORS = np.array([[253, 231, 37], [94, 201, 98], [33, 145, 140], [59, 82, 139], [68, 1, 84]], dtype=np.float32)
 
 
 def colorize_depth(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -248,7 +248,9 @@ class RigConfig:
         if self.splat_radius < 0:
             raise ConfigError(f"rig.splat_radius: expected >= 0, got {self.splat_radius}")
         if self.in_hand_placement not in ("inside_out", "outside_in"):
-            raise ConfigError(f"rig.in_hand_placement: expected 'inside_out' or 'outside_in', got {self.in_hand_placement!r}")
+            raise ConfigError(
+                f"rig.in_hand_placement: expected 'inside_out' or 'outside_in', got {self.in_hand_placement!r}"
+            )
         if self.in_hand_frame not in ("approach", "gripper"):
             raise ConfigError(f"rig.in_hand_frame: expected 'approach' or 'gripper', got {self.in_hand_frame!r}")
 

@@ -105,10 +105,16 @@ def record_expert(env, task: str, seed: int) -> Trajectory:
     value = info.get("success", False)  # the expert returns env.step's tuple, or -1 when planning failed
     success = bool(np.asarray(value.cpu() if hasattr(value, "cpu") else value).any())
     return Trajectory(
-        task=task, seed=seed, success=success, seconds=seconds,
-        joint_positions=np.array(frames["q"]), joint_velocities=np.array(frames["dq"]),
-        finger_positions=np.array(frames["fingers"]), tcp_poses=np.array(frames["tcp"]),
-        gripper_open=np.array(frames["open"]), states=frames["state"],
+        task=task,
+        seed=seed,
+        success=success,
+        seconds=seconds,
+        joint_positions=np.array(frames["q"]),
+        joint_velocities=np.array(frames["dq"]),
+        finger_positions=np.array(frames["fingers"]),
+        tcp_poses=np.array(frames["tcp"]),
+        gripper_open=np.array(frames["open"]),
+        states=frames["state"],
     )
 
 
@@ -157,7 +163,10 @@ def collision_labels(trajectory: Trajectory, keyframes: list[int]) -> np.ndarray
     for k in keyframes:
         segment = slice(start, k + 1)
         closed = (trajectory.gripper_open[segment] < 0.5).any()
-        changes = k + 1 < trajectory.num_frames and trajectory.gripper_open[min(k + 1, trajectory.num_frames - 1)] != trajectory.gripper_open[k]
+        changes = (
+            k + 1 < trajectory.num_frames
+            and trajectory.gripper_open[min(k + 1, trajectory.num_frames - 1)] != trajectory.gripper_open[k]
+        )
         changes = changes or trajectory.gripper_open[k] != trajectory.gripper_open[max(start - 1, 0)]
         ignore[segment] = 1.0 if (closed or changes) else 0.0
         start = k + 1

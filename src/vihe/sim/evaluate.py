@@ -30,8 +30,10 @@ def held_object_target(expert_object: np.ndarray, tcp: np.ndarray, held: np.ndar
 
     from vihe.geometry.se3 import compose_poses, invert_pose
 
-    t = {k: torch.as_tensor(np.asarray(v, dtype=np.float64)) for k, v in
-         (("expert", expert_object), ("tcp", tcp), ("held", held))}
+    t = {
+        k: torch.as_tensor(np.asarray(v, dtype=np.float64))
+        for k, v in (("expert", expert_object), ("tcp", tcp), ("held", held))
+    }
     in_hand = compose_poses(invert_pose(t["tcp"]), t["held"])
     target = compose_poses(t["expert"], invert_pose(in_hand)).numpy()
     return np.concatenate([target[:3], target[3:] if target[6] >= 0 else -target[3:]])
@@ -63,9 +65,14 @@ def _run_oracle_episode(env, executor, task: str, seed: int, frame: str = "objec
                 target = held_object_target(expert_objects[i], executor.tcp(), object_pose(env, held))
                 object_keyframes += 1
             moves.append(executor.execute(target, not closed, labels[max(k - 1, 0)] < 0.5))
-    record.update(success=executor.success(), keyframes=len(keyframes), object_keyframes=object_keyframes,
-                  seconds=round(time.perf_counter() - t0, 3), failures=sum(m.status != "ok" for m in moves),
-                  planning_ms=round(float(np.mean([m.planning_ms for m in moves])), 2))
+    record.update(
+        success=executor.success(),
+        keyframes=len(keyframes),
+        object_keyframes=object_keyframes,
+        seconds=round(time.perf_counter() - t0, 3),
+        failures=sum(m.status != "ok" for m in moves),
+        planning_ms=round(float(np.mean([m.planning_ms for m in moves])), 2),
+    )
     return record
 
 
@@ -87,8 +94,14 @@ def _run_policy_episode(env, executor, policy, task: str, seed: int, max_steps: 
         if executor.success():
             success = True
             break
-    return {"seed": seed, "success": success, "keyframe_steps": step + 1, "failures": failures,
-            "timed_out": not success, "seconds": round(time.perf_counter() - t0, 3)}
+    return {
+        "seed": seed,
+        "success": success,
+        "keyframe_steps": step + 1,
+        "failures": failures,
+        "timed_out": not success,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
 
 
 class VideoRecorder:
@@ -127,10 +140,19 @@ class VideoRecorder:
         return str(out)
 
 
-def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, image_size: int = 128,
-             device: str | None = None, progress: bool = True, video_dir: str | None = None,
-             max_keyframe_steps: int = MAX_KEYFRAME_STEPS, overrides: list[str] | None = None,
-             oracle_frame: str = "object") -> dict:
+def evaluate(
+    policy_name: str,
+    tasks: list[str],
+    episodes: int,
+    seed: int = 0,
+    image_size: int = 128,
+    device: str | None = None,
+    progress: bool = True,
+    video_dir: str | None = None,
+    max_keyframe_steps: int = MAX_KEYFRAME_STEPS,
+    overrides: list[str] | None = None,
+    oracle_frame: str = "object",
+) -> dict:
     """``policy_name``: ``"oracle"`` or a run folder. Returns the JSON report; with
     ``video_dir``, one video per episode in ``video_dir/<task>/seed<S>.mp4``. A policy episode
     ends at success or after ``max_keyframe_steps`` predicted keyposes. ``overrides``: config
@@ -154,12 +176,21 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
         from vihe.policies.vihe.policy import VIHEPolicy
 
         policy = VIHEPolicy.from_pretrained(policy_name, device=device, overrides=overrides)
-    report = {"policy": policy_name, "seed": seed, "max_keyframe_steps": max_keyframe_steps,
-              "overrides": list(overrides or []), "tasks": {}}
+    report = {
+        "policy": policy_name,
+        "seed": seed,
+        "max_keyframe_steps": max_keyframe_steps,
+        "overrides": list(overrides or []),
+        "tasks": {},
+    }
     if policy is None:
         report["oracle_frame"] = oracle_frame
     for task in tasks:
-        extra = {"render_mode": "rgb_array", "human_render_camera_configs": {"width": 256, "height": 256}} if video_dir else {}
+        extra = (
+            {"render_mode": "rgb_array", "human_render_camera_configs": {"width": 256, "height": 256}}
+            if video_dir
+            else {}
+        )
         env = make_env(task, image_size=image_size, **extra)
         spec = task_spec(task)
         executor = KeyposeExecutor(env, direct_move=spec.direct_move, speed=spec.joint_speed)
@@ -178,11 +209,15 @@ def evaluate(policy_name: str, tasks: list[str], episodes: int, seed: int = 0, i
                 records[-1]["video"] = recorder.save(f"{video_dir}/{task}/seed{s}")
         env.close()
         counted = [r for r in records if policy is not None or r.get("expert_success")]
-        entry = {"success": float(np.mean([bool(r.get("success")) for r in counted])) if counted else 0.0,
-                 "episodes": len(counted), "seeds": len(records),
-                 "failures": int(sum(r.get("failures", 0) for r in records)),
-                 "timeouts": int(sum(bool(r.get("timed_out")) for r in records)),
-                 "errors": int(sum("error" in r for r in records)), "records": records}
+        entry = {
+            "success": float(np.mean([bool(r.get("success")) for r in counted])) if counted else 0.0,
+            "episodes": len(counted),
+            "seeds": len(records),
+            "failures": int(sum(r.get("failures", 0) for r in records)),
+            "timeouts": int(sum(bool(r.get("timed_out")) for r in records)),
+            "errors": int(sum("error" in r for r in records)),
+            "records": records,
+        }
         if policy is None:
             entry["expert_success"] = float(np.mean([bool(r.get("expert_success")) for r in records]))
         report["tasks"][task] = entry
@@ -194,6 +229,8 @@ def format_table(report: dict) -> str:
     lines = ["| task | success | episodes | expert success | move failures | timeouts |", "|---|---|---|---|---|---|"]
     for task, t in report["tasks"].items():
         expert = f"{t['expert_success']:.2f}" if "expert_success" in t else "-"
-        lines.append(f"| {task} | {t['success']:.2f} | {t['episodes']} | {expert} | {t['failures']} | {t.get('timeouts', 0)} |")
+        lines.append(
+            f"| {task} | {t['success']:.2f} | {t['episodes']} | {expert} | {t['failures']} | {t.get('timeouts', 0)} |"
+        )
     lines.append(f"| mean | {report['mean']:.2f} | | | | |")
     return "\n".join(lines)

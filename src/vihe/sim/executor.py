@@ -51,9 +51,20 @@ class KeyposeExecutor:
 
     OPEN, CLOSED = 1.0, -1.0
 
-    def __init__(self, env, *, step_m: float = 0.005, step_deg: float = 1.0, corrections: int = 3,
-                 tolerance_m: float = 1e-3, settle_steps: int = 5, gripper_steps: int = 6,
-                 direct_move: str = "cartesian", speed: float = 0.9, max_lag_m: float = 0.02) -> None:
+    def __init__(
+        self,
+        env,
+        *,
+        step_m: float = 0.005,
+        step_deg: float = 1.0,
+        corrections: int = 3,
+        tolerance_m: float = 1e-3,
+        settle_steps: int = 5,
+        gripper_steps: int = 6,
+        direct_move: str = "cartesian",
+        speed: float = 0.9,
+        max_lag_m: float = 0.02,
+    ) -> None:
         import mplib
 
         self.env, self.base = env, env.unwrapped
@@ -61,7 +72,8 @@ class KeyposeExecutor:
         robot = agent.robot
         urdf = str(getattr(agent, "vihe_planning_urdf", agent.urdf_path))  # the stock file, not the low-poly one
         self.planner = mplib.Planner(
-            urdf=urdf, srdf=urdf.replace(".urdf", ".srdf"),
+            urdf=urdf,
+            srdf=urdf.replace(".urdf", ".srdf"),
             user_link_names=[link.get_name() for link in robot.get_links()],
             user_joint_names=[j.get_name() for j in robot.get_active_joints()],
             move_group="panda_hand_tcp",
@@ -195,7 +207,9 @@ class KeyposeExecutor:
     def move_rrt(self, target: np.ndarray) -> tuple[str, int]:
         t0 = time.perf_counter()
         goal = np.concatenate([target[:3], xyzw_to_wxyz(target[3:])])
-        result = self.planner.plan_qpos_to_pose(goal, self._start_q(), time_step=self.base.control_timestep, wrt_world=True)
+        result = self.planner.plan_qpos_to_pose(
+            goal, self._start_q(), time_step=self.base.control_timestep, wrt_world=True
+        )
         self.planning_s += time.perf_counter() - t0
         if result.get("status") != "Success":
             return "plan_failed", 0
@@ -266,8 +280,13 @@ class KeyposeExecutor:
         planning_ms = self.planning_s * 1e3
         steps += self.set_gripper(gripper_open)
         achieved = self.tcp()
-        return MoveResult(status, planning_ms, steps, float(np.linalg.norm(achieved[:3] - pose[:3]) * 1e3),
-                          float(np.degrees(_angle(achieved[3:], pose[3:]))))
+        return MoveResult(
+            status,
+            planning_ms,
+            steps,
+            float(np.linalg.norm(achieved[:3] - pose[:3]) * 1e3),
+            float(np.degrees(_angle(achieved[3:], pose[3:]))),
+        )
 
     def success(self) -> bool:
         info = self.base.evaluate()

@@ -41,8 +41,12 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
 
     t0 = time.perf_counter()
     trajectory = record_expert(env, task, seed)
-    record = {"seed": seed, "success": trajectory.success, "expert_s": round(trajectory.seconds, 3),
-              "frames": trajectory.num_frames}
+    record = {
+        "seed": seed,
+        "success": trajectory.success,
+        "expert_s": round(trajectory.seconds, 3),
+        "frames": trajectory.num_frames,
+    }
     if not trajectory.success:
         return record
     keyframes, labels = demonstration_keyframes(trajectory)
@@ -51,16 +55,31 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
     observations = {f: render_frame(env, trajectory, f) for f in starts}
     render_s = time.perf_counter() - t1
     frames = {
-        "gripper_pose": trajectory.tcp_poses, "gripper_open": trajectory.gripper_open,
-        "gripper_joint_positions": trajectory.finger_positions, "joint_positions": trajectory.joint_positions,
-        "joint_velocities": trajectory.joint_velocities, "ignore_collisions": labels,
+        "gripper_pose": trajectory.tcp_poses,
+        "gripper_open": trajectory.gripper_open,
+        "gripper_joint_positions": trajectory.finger_positions,
+        "joint_positions": trajectory.joint_positions,
+        "joint_velocities": trajectory.joint_velocities,
+        "ignore_collisions": labels,
     }
     spec = task_spec(task)
-    write_episode(out / task / "episodes" / f"episode{seed}", task=task, seed=seed, instructions=list(spec.instructions),
-                  frames=frames, keyframes=keyframes, observations=observations, settings=SCENE_SETTINGS,
-                  extra={"collision_rule": "contact moves", "stopping_delta": MANISKILL_STOPPING_DELTA})
-    record.update(keyframes=keyframes, rendered=len(starts), render_ms_per_frame=round(render_s / len(starts) * 1e3, 1),
-                  total_s=round(time.perf_counter() - t0, 2))
+    write_episode(
+        out / task / "episodes" / f"episode{seed}",
+        task=task,
+        seed=seed,
+        instructions=list(spec.instructions),
+        frames=frames,
+        keyframes=keyframes,
+        observations=observations,
+        settings=SCENE_SETTINGS,
+        extra={"collision_rule": "contact moves", "stopping_delta": MANISKILL_STOPPING_DELTA},
+    )
+    record.update(
+        keyframes=keyframes,
+        rendered=len(starts),
+        render_ms_per_frame=round(render_s / len(starts) * 1e3, 1),
+        total_s=round(time.perf_counter() - t0, 2),
+    )
     return record
 
 
@@ -85,8 +104,16 @@ def _worker(task: str, seeds: list[int], out: str, options: GenerateOptions, que
         queue.put(None)
 
 
-def generate(tasks: list[str], episodes: int, out: str | Path, *, seed: int = 0, workers: int = 1,
-             options: GenerateOptions | None = None, progress: bool = True) -> dict:
+def generate(
+    tasks: list[str],
+    episodes: int,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    workers: int = 1,
+    options: GenerateOptions | None = None,
+    progress: bool = True,
+) -> dict:
     """Write ``episodes`` successful demonstrations per task. ``-> {task: summary}``."""
     from tqdm import tqdm
 
@@ -101,7 +128,11 @@ def generate(tasks: list[str], episodes: int, out: str | Path, *, seed: int = 0,
     for task in tasks:
         task_spec(task)
         attempts = _load_attempts(out, task)
-        have = sum(1 for a in attempts.values() if a.get("success") and (out / task / "episodes" / f"episode{a['seed']}").is_dir())
+        have = sum(
+            1
+            for a in attempts.values()
+            if a.get("success") and (out / task / "episodes" / f"episode{a['seed']}").is_dir()
+        )
         bar = tqdm(total=episodes, initial=min(have, episodes), desc=f"demos {task}", unit="demo", disable=not progress)
         next_seed = seed
         limit = seed + episodes * options.max_attempts_factor
@@ -135,7 +166,9 @@ def generate(tasks: list[str], episodes: int, out: str | Path, *, seed: int = 0,
         bar.close()
         tried = list(attempts.values())
         summary[task] = {
-            "episodes": have, "seeds_tried": len(tried), "expert_success": sum(a.get("success", False) for a in tried) / max(1, len(tried)),
+            "episodes": have,
+            "seeds_tried": len(tried),
+            "expert_success": sum(a.get("success", False) for a in tried) / max(1, len(tried)),
             "expert_s_mean": _mean([a.get("expert_s") for a in tried]),
             "render_ms_per_frame": _mean([a.get("render_ms_per_frame") for a in tried]),
             "seconds_per_episode": _mean([a.get("total_s") for a in tried]),

@@ -60,14 +60,21 @@ class TaskSpec:
 
 
 TASKS = {
-    "PickCube-v1": TaskSpec("PickCube-v1", ("pick up the red cube and move it to the green target",),
-                            held_object="cube", goal="goal_site"),
+    "PickCube-v1": TaskSpec(
+        "PickCube-v1", ("pick up the red cube and move it to the green target",), held_object="cube", goal="goal_site"
+    ),
     "StackCube-v1": TaskSpec("StackCube-v1", ("stack the red cube on top of the green cube",), held_object="cubeA"),
     "PushCube-v1": TaskSpec("PushCube-v1", ("push the cube to the target region",), goal="goal_region"),
-    "PegInsertionSide-v1": TaskSpec("PegInsertionSide-v1", ("insert the peg into the hole in the box",),
-                                    joint_speed=0.75, held_object="peg"),
-    "PlugCharger-v1": TaskSpec("PlugCharger-v1", ("plug the charger into the receptacle",),
-                               direct_move="joint", joint_speed=0.5, held_object="charger"),
+    "PegInsertionSide-v1": TaskSpec(
+        "PegInsertionSide-v1", ("insert the peg into the hole in the box",), joint_speed=0.75, held_object="peg"
+    ),
+    "PlugCharger-v1": TaskSpec(
+        "PlugCharger-v1",
+        ("plug the charger into the receptacle",),
+        direct_move="joint",
+        joint_speed=0.5,
+        held_object="charger",
+    ),
 }
 
 
@@ -97,10 +104,14 @@ def _import_maniskill():
         import gymnasium  # noqa: F401
         import mani_skill.envs  # noqa: F401  (registers the tasks)
     except ImportError as exc:
-        raise VIHEError("simulation needs the sim extra: pip install 'vihe[sim]' (then scripts/fetch_vulkan.sh)") from exc
+        raise VIHEError(
+            "simulation needs the sim extra: pip install 'vihe[sim]' (then scripts/fetch_vulkan.sh)"
+        ) from exc
 
 
-def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos", lowpoly_robot: bool = True, **kwargs):
+def make_env(
+    task: str, image_size: int = 128, control_mode: str = "pd_joint_pos", lowpoly_robot: bool = True, **kwargs
+):
     """A ManiSkill env of ``task`` with our camera rig (4 fixed cameras + the wrist camera), its goal
     markers visible to every camera (ManiSkill hides PickCube's from the sensors).
 
@@ -139,9 +150,16 @@ def make_env(task: str, image_size: int = 128, control_mode: str = "pd_joint_pos
         # rule reads poses.
         self._hidden_objects = []
 
-    cls = type(f"VIHE{base.__name__}", (base,), {"_default_sensor_configs": property(sensors), "_load_scene": load_scene})
-    return cls(obs_mode="rgbd", control_mode=control_mode, robot_uids="panda_wristcam",
-               sensor_configs={WRIST_CAMERA: {"width": image_size, "height": image_size}}, **kwargs)
+    cls = type(
+        f"VIHE{base.__name__}", (base,), {"_default_sensor_configs": property(sensors), "_load_scene": load_scene}
+    )
+    return cls(
+        obs_mode="rgbd",
+        control_mode=control_mode,
+        robot_uids="panda_wristcam",
+        sensor_configs={WRIST_CAMERA: {"width": image_size, "height": image_size}},
+        **kwargs,
+    )
 
 
 def _np(x) -> np.ndarray:
@@ -178,13 +196,20 @@ def to_observation(obs: dict, env, gripper_open: float) -> Observation:
         T_cam_world = np.eye(4)
         T_cam_world[:3] = _np(params["extrinsic_cv"])[0]
         camera = PinholeCamera(
-            intrinsics=_np(params["intrinsic_cv"])[0].astype(np.float64), extrinsics=np.linalg.inv(T_cam_world),
-            near=0.01, far=10.0, height=rgb.shape[0], width=rgb.shape[1],
+            intrinsics=_np(params["intrinsic_cv"])[0].astype(np.float64),
+            extrinsics=np.linalg.inv(T_cam_world),
+            near=0.01,
+            far=10.0,
+            height=rgb.shape[0],
+            width=rgb.shape[1],
         )
         views[name] = CameraObservation(rgb=rgb, depth=depth, camera=camera, name=name)
     qpos = _np(obs["agent"]["qpos"])[0]
     return Observation(
-        cameras=views, gripper_pose=tcp_pose(env), gripper_open=float(gripper_open),
-        gripper_joint_positions=qpos[7:9].astype(np.float64), joint_positions=qpos[:7].astype(np.float64),
+        cameras=views,
+        gripper_pose=tcp_pose(env),
+        gripper_open=float(gripper_open),
+        gripper_joint_positions=qpos[7:9].astype(np.float64),
+        joint_positions=qpos[:7].astype(np.float64),
         joint_velocities=_np(obs["agent"]["qvel"])[0][:7].astype(np.float64),
     )

@@ -26,8 +26,18 @@ class PipelineResult:
     stages_png: Path | None
 
 
-def train_on_demos(config_name: str, demos: Path, tasks: list[str], run: Path, *, steps: int, max_minutes: float | None,
-                   extra_overrides: list[str] | None = None, device: str | None = None, progress: bool = True):
+def train_on_demos(
+    config_name: str,
+    demos: Path,
+    tasks: list[str],
+    run: Path,
+    *,
+    steps: int,
+    max_minutes: float | None,
+    extra_overrides: list[str] | None = None,
+    device: str | None = None,
+    progress: bool = True,
+):
     """Train ``config_name`` (a preset or JSON file) on the demonstrations of ``tasks`` under ``demos``."""
     from vihe.training.loop import load_training_config, train
 
@@ -37,10 +47,22 @@ def train_on_demos(config_name: str, demos: Path, tasks: list[str], run: Path, *
     return train(config, data, run, steps, device=device, max_minutes=max_minutes, progress=progress)
 
 
-def run_pipeline(out: str | Path, *, tasks: list[str], demos_per_task: int, train_minutes: float, eval_episodes: int,
-                 config: str = "cpu-small", max_steps: int = 800, workers: int = 2, eval_seed: int = EVAL_SEED_OFFSET,
-                 videos: bool = True, device: str | None = None, max_keyframe_steps: int = 25,
-                 log=print) -> PipelineResult:
+def run_pipeline(
+    out: str | Path,
+    *,
+    tasks: list[str],
+    demos_per_task: int,
+    train_minutes: float,
+    eval_episodes: int,
+    config: str = "cpu-small",
+    max_steps: int = 800,
+    workers: int = 2,
+    eval_seed: int = EVAL_SEED_OFFSET,
+    videos: bool = True,
+    device: str | None = None,
+    max_keyframe_steps: int = 25,
+    log=print,
+) -> PipelineResult:
     """Generate (resumable), train ``max_steps`` steps (stopping early after ``train_minutes``),
     evaluate ``eval_episodes`` per task on seeds from ``eval_seed``."""
     from vihe.io import write_json
@@ -62,11 +84,25 @@ def run_pipeline(out: str | Path, *, tasks: list[str], demos_per_task: int, trai
     log(f"      {trained.steps} steps in {trained.seconds / 60:.1f} min ({trained.samples_per_second:.1f} samples/s)")
     stages_png = _stage_pictures(run, demos / tasks[0], device, log)
     video_dir = out / "videos" if videos else None
-    log(f"[4/4] closed-loop evaluation: {eval_episodes} episodes per task, seeds {eval_seed}..{eval_seed + eval_episodes - 1}")
-    report = evaluate(str(run), tasks, eval_episodes, seed=eval_seed, device=device,
-                      video_dir=str(video_dir) if video_dir else None, max_keyframe_steps=max_keyframe_steps)
-    report.update(train_steps=trained.steps, train_minutes=round(trained.seconds / 60, 2), config=config,
-                  demos_per_task=demos_per_task)
+    log(
+        f"[4/4] closed-loop evaluation: {eval_episodes} episodes per task, seeds "
+        f"{eval_seed}..{eval_seed + eval_episodes - 1}"
+    )
+    report = evaluate(
+        str(run),
+        tasks,
+        eval_episodes,
+        seed=eval_seed,
+        device=device,
+        video_dir=str(video_dir) if video_dir else None,
+        max_keyframe_steps=max_keyframe_steps,
+    )
+    report.update(
+        train_steps=trained.steps,
+        train_minutes=round(trained.seconds / 60, 2),
+        config=config,
+        demos_per_task=demos_per_task,
+    )
     report_path = run / "sim_eval.json"
     write_json(report_path, report)
     log(format_table(report))

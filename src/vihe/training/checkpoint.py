@@ -31,7 +31,12 @@ def save_checkpoint(run_dir: str | Path, policy, optimizer, scheduler, step: int
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=root))
     try:
         policy.save_pretrained(tmp)
-        state = {"step": step, "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "extra": extra or {}}
+        state = {
+            "step": step,
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "extra": extra or {},
+        }
         with atomic_open(tmp / "training_state.pt") as handle:
             torch.save(state, handle)
         final = root / name
@@ -61,7 +66,9 @@ def resolve_checkpoint(path: str | Path) -> Path:
         raise VIHEError(f"{latest}: names {target}, which has no model.safetensors")
     if not path.exists():
         raise VIHEError(f"{path}: no such run or checkpoint folder")
-    raise VIHEError(f"{path}: no checkpoint here (expected model.safetensors + config.json, or a run folder with 'latest')")
+    raise VIHEError(
+        f"{path}: no checkpoint here (expected model.safetensors + config.json, or a run folder with 'latest')"
+    )
 
 
 def load_training_state(checkpoint: Path) -> dict:
@@ -73,8 +80,10 @@ def load_training_state(checkpoint: Path) -> dict:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        raise VIHEError(f"{path}: holds objects other than tensors and plain values; refused, since loading "
-                        "it could run code (a training state vihe wrote never does)") from exc
+        raise VIHEError(
+            f"{path}: holds objects other than tensors and plain values; refused, since loading "
+            "it could run code (a training state vihe wrote never does)"
+        ) from exc
     except Exception as exc:  # truncated or not a torch file at all
         raise VIHEError(f"{path}: not a readable training state ({type(exc).__name__}: {exc})") from exc
 

@@ -78,8 +78,15 @@ def load_training_config(name_or_path: str, data, overrides: list[str] | None = 
 def load_datasets(config: VIHEConfig, data, cache_dir, keyframes_only=False, progress=True) -> SampleDataset:
     d = config.data
     episodes = cache_episodes(
-        data, cameras=d.cameras, bounds=config.workspace, frame_stride=d.frame_stride, stopping_delta=d.stopping_delta,
-        stopped_buffer=d.stopped_buffer, keyframes_only=keyframes_only, cache_dir=cache_dir, progress=progress,
+        data,
+        cameras=d.cameras,
+        bounds=config.workspace,
+        frame_stride=d.frame_stride,
+        stopping_delta=d.stopping_delta,
+        stopped_buffer=d.stopped_buffer,
+        keyframes_only=keyframes_only,
+        cache_dir=cache_dir,
+        progress=progress,
     )
     outside = check_targets_in_bounds(episodes, config.workspace)
     if outside and progress:
@@ -92,7 +99,12 @@ def augment_batch(batch: dict, config: VIHEConfig, generator: torch.Generator) -
     aug = config.augmentation
     if aug.scene:
         batch["points"], batch["pose"], _ = scene_se3_augmentation(
-            batch["points"], batch["pose"], config.workspace, aug.scene_translation, aug.scene_rotation_deg, generator,
+            batch["points"],
+            batch["pose"],
+            config.workspace,
+            aug.scene_translation,
+            aug.scene_rotation_deg,
+            generator,
             pivot=aug.scene_pivot,
         )
         if aug.scene_recrop:
@@ -164,7 +176,11 @@ def train(
         dist.barrier()  # rank 0 writes the cache; the others then only read it
     if not info.main:
         train_set = load_datasets(config, data, cache_dir, progress=False)
-    val_set = load_datasets(config, val_data, cache_dir, keyframes_only=True, progress=show) if val_data and info.main else None
+    val_set = (
+        load_datasets(config, val_data, cache_dir, keyframes_only=True, progress=show)
+        if val_data and info.main
+        else None
+    )
     if len(train_set) == 0:
         raise VIHEError("no training samples found in --data")
 
@@ -178,7 +194,9 @@ def train(
         policy.load_state_dict(load_file(str(resolve_checkpoint(out) / "model.safetensors")))
     model = policy
     if info.world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(policy, device_ids=[dev.index] if dev.type == "cuda" else None)
+        model = torch.nn.parallel.DistributedDataParallel(
+            policy, device_ids=[dev.index] if dev.type == "cuda" else None
+        )
     optimizer = build_optimizer(policy.parameters(), tc)
     scheduler = build_scheduler(optimizer, tc, steps)
     if state is not None:
@@ -200,7 +218,9 @@ def train(
     model.train()
     for step in bar:
         g_global, g_local = step_generator(tc.seed, step), step_generator(tc.seed, step, info.rank)
-        torch.manual_seed(int(torch.randint(2**62, (1,), generator=step_generator(tc.seed, step, 20_000 + info.rank))))  # dropout
+        torch.manual_seed(
+            int(torch.randint(2**62, (1,), generator=step_generator(tc.seed, step, 20_000 + info.rank)))
+        )  # dropout
         indices = torch.randint(len(train_set), (tc.batch_size * info.world,), generator=g_global)
         mine = range(info.rank * tc.batch_size, (info.rank + 1) * tc.batch_size)
         seeds = [int(torch.randint(2**62, (1,), generator=step_generator(tc.seed, step, 10_000 + j))) for j in mine]
@@ -210,7 +230,9 @@ def train(
         with autocast:
             loss, metrics = model(batch, generator=g_local)
         if not torch.isfinite(loss):
-            raise VIHEError(f"step {step}: the loss is {float(loss)}; lower training.lr or use --set training.precision=fp32")
+            raise VIHEError(
+                f"step {step}: the loss is {float(loss)}; lower training.lr or use --set training.precision=fp32"
+            )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip) if tc.grad_clip > 0 else None
@@ -246,9 +268,13 @@ def train(
     bar.close()
     seconds = time.perf_counter() - t0
     summary = TrainSummary(
-        run_dir=str(out), steps=done, start_step=start_step, seconds=seconds,
+        run_dir=str(out),
+        steps=done,
+        start_step=start_step,
+        seconds=seconds,
         samples_per_second=(done - start_step) * tc.batch_size * info.world / max(seconds, 1e-9),
-        final_loss=last_loss, validation=validation,
+        final_loss=last_loss,
+        validation=validation,
     )
     if writer is not None:
         writer.close()

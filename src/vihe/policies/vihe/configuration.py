@@ -185,10 +185,14 @@ class AugmentationConfig:
             raise ConfigError(f"augmentation.scene_pivot: expected 'action' or 'workspace', got {self.scene_pivot!r}")
         if self.in_hand_rotation_frame not in ("gripper", "world"):
             raise ConfigError(
-                f"augmentation.in_hand_rotation_frame: expected 'gripper' or 'world', got {self.in_hand_rotation_frame!r}")
+                "augmentation.in_hand_rotation_frame: expected 'gripper' or 'world', got "
+                f"{self.in_hand_rotation_frame!r}"
+            )
         if self.in_hand_rotation_distribution not in ("normal", "uniform"):
-            raise ConfigError("augmentation.in_hand_rotation_distribution: expected 'normal' or 'uniform', "
-                              f"got {self.in_hand_rotation_distribution!r}")
+            raise ConfigError(
+                "augmentation.in_hand_rotation_distribution: expected 'normal' or 'uniform', "
+                f"got {self.in_hand_rotation_distribution!r}"
+            )
         if not 0.0 <= self.color_noise <= 1.0:
             raise ConfigError(f"augmentation.color_noise: expected 0 .. 1, got {self.color_noise}")
 
@@ -284,7 +288,9 @@ class VIHEConfig:
         if not 1 <= self.num_stages <= 3:
             raise ConfigError(f"num_stages: expected 1, 2 or 3, got {self.num_stages}")
         if not 1 <= self.inference_stages <= self.num_stages:
-            raise ConfigError(f"inference_stages: expected 1..num_stages ({self.num_stages}), got {self.inference_stages}")
+            raise ConfigError(
+                f"inference_stages: expected 1..num_stages ({self.num_stages}), got {self.inference_stages}"
+            )
         if self.rig.image_size % self.network.patch_size:
             raise ConfigError(
                 f"network.patch_size: {self.network.patch_size} does not divide rig.image_size {self.rig.image_size}"
@@ -307,8 +313,17 @@ def _cpu_small() -> VIHEConfig:
         name="cpu-small",
         rig=RigConfig(image_size=48),
         network=NetworkConfig(
-            stem_channels=32, patch_size=8, dim=128, depth=4, heads=4, head_dim=36, ff_mult=2, dropout=0.0,
-            proprio_channels=32, feature_channels=32, head_hidden=128,
+            stem_channels=32,
+            patch_size=8,
+            dim=128,
+            depth=4,
+            heads=4,
+            head_dim=36,
+            ff_mult=2,
+            dropout=0.0,
+            proprio_channels=32,
+            feature_channels=32,
+            head_hidden=128,
         ),
         language=LanguageConfig(max_tokens=16),
         # lr: measured on the fixed protocol (benchmarks/learning_protocol.py, README "Learning"):
@@ -331,8 +346,13 @@ def _rvt() -> VIHEConfig:
 def _rvt_small() -> VIHEConfig:
     # The RVT baseline at cpu-small's width, for like-for-like comparisons on a CPU.
     small = _cpu_small()
-    return small.replace(name="rvt-small", num_stages=1, inference_stages=1, rig=RigConfig(image_size=96),
-                         network=dataclasses.replace(small.network, rotary=False))
+    return small.replace(
+        name="rvt-small",
+        num_stages=1,
+        inference_stages=1,
+        rig=RigConfig(image_size=96),
+        network=dataclasses.replace(small.network, rotary=False),
+    )
 
 
 PRESETS = {"paper": _paper, "cpu-small": _cpu_small, "rvt": _rvt, "rvt-small": _rvt_small}

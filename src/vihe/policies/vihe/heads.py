@@ -113,13 +113,17 @@ class ActionHead(nn.Module):
     translation logits towards wherever their features happen to be useful.
     """
 
-    def __init__(self, views: int, feature_channels: int, dim: int, hidden: int, n_bins: int,
-                 detach_weights: bool = True) -> None:
+    def __init__(
+        self, views: int, feature_channels: int, dim: int, hidden: int, n_bins: int, detach_weights: bool = True
+    ) -> None:
         super().__init__()
         self.n_bins = n_bins
         self.detach_weights = detach_weights
         self.mlp = nn.Sequential(
-            nn.Linear(views * 2 * feature_channels + dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+            nn.Linear(views * 2 * feature_channels + dim, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, hidden),
+            nn.GELU(),
             nn.Linear(hidden, 3 * n_bins + 4),
         )
 
@@ -141,10 +145,14 @@ class ActionHead(nn.Module):
         }
 
 
-def classification_losses(logits: dict[str, Tensor], rot_bins: Tensor, open_: Tensor, collision: Tensor) -> dict[str, Tensor]:
+def classification_losses(
+    logits: dict[str, Tensor], rot_bins: Tensor, open_: Tensor, collision: Tensor
+) -> dict[str, Tensor]:
     """Per-sample CE: rotation summed over the 3 axes, gripper open, collision. Each ``(B,)``."""
     nb = logits["rotation"].shape[-1]
-    rot = F.cross_entropy(logits["rotation"].reshape(-1, nb), rot_bins.reshape(-1), reduction="none").view(-1, 3).sum(-1)
+    rot = (
+        F.cross_entropy(logits["rotation"].reshape(-1, nb), rot_bins.reshape(-1), reduction="none").view(-1, 3).sum(-1)
+    )
     return {
         "rotation": rot,
         "open": F.cross_entropy(logits["open"], open_.long(), reduction="none"),

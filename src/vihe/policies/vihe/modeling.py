@@ -131,9 +131,13 @@ class PatchEmbedding(nn.Module):
 
     def __init__(self, stem: int, patch: int, proprio_channels: int, dim: int) -> None:
         super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(INPUT_CHANNELS, stem, 1), nn.GELU(), nn.Conv2d(stem, stem, 3, padding=1), nn.GELU())
+        self.stem = nn.Sequential(
+            nn.Conv2d(INPUT_CHANNELS, stem, 1), nn.GELU(), nn.Conv2d(stem, stem, 3, padding=1), nn.GELU()
+        )
         self.patchify = nn.Conv2d(stem, stem, patch, stride=patch)
-        self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, proprio_channels), nn.GELU(), nn.Linear(proprio_channels, proprio_channels))
+        self.proprio = nn.Sequential(
+            nn.Linear(PROPRIO_DIM, proprio_channels), nn.GELU(), nn.Linear(proprio_channels, proprio_channels)
+        )
         self.fuse = nn.Linear(stem + proprio_channels, dim)
 
     def forward(self, images: Tensor, proprio: Tensor) -> tuple[Tensor, Tensor]:
@@ -159,7 +163,7 @@ class HeatmapDecoder(nn.Module):
     def forward(self, tokens: Tensor, stem: Tensor) -> tuple[Tensor, Tensor]:
         """``tokens (B, V, T, dim), stem (B*V, c, H, W) -> logits (B, V, H, W), features (B, V, F, H, W)``."""
         B, V, T, _ = tokens.shape
-        g = int(round(math.sqrt(T)))
+        g = round(math.sqrt(T))
         x = self.expand(tokens.flatten(0, 1)).transpose(1, 2).unflatten(-1, (g, g))  # (BV, c*p*p, g, g)
         x = F.pixel_shuffle(x, self.patch)  # (BV, c, H, W)
         out = self.refine(torch.cat((x, stem.to(x.dtype)), 1)).unflatten(0, (B, V))
@@ -181,13 +185,16 @@ class VIHENetwork(nn.Module):
         self.view_embed = nn.Parameter(torch.randn(config.num_stages, V, net.dim) * 0.02)
         patches = (config.rig.image_size // net.patch_size) ** 2
         self.patch_pos = (
-            nn.Parameter(torch.randn(config.num_stages, V, patches, net.dim) * 0.02) if net.uses_learned_positions else None
+            nn.Parameter(torch.randn(config.num_stages, V, patches, net.dim) * 0.02)
+            if net.uses_learned_positions
+            else None
         )
         self.rotary = Rotary3D(net.head_dim, net.rotary_max_frequency) if net.rotary else None
         # Learned 3D positions of the language tokens for RoPE (they have no place in space).
         self.lang_rotary_pos = nn.Parameter(torch.zeros(config.language.max_tokens, 3)) if net.rotary else None
         self.blocks = nn.ModuleList(
-            AttentionBlock(net.dim, net.heads, net.head_dim, net.ff_mult, net.feed_forward, net.dropout) for _ in range(net.depth)
+            AttentionBlock(net.dim, net.heads, net.head_dim, net.ff_mult, net.feed_forward, net.dropout)
+            for _ in range(net.depth)
         )
         self.norm = nn.LayerNorm(net.dim)
         self.decoder = HeatmapDecoder(net.dim, net.stem_channels, net.patch_size, net.feature_channels)
@@ -279,9 +286,7 @@ def stage_input(render_images: Tensor, mask: Tensor, T_rig_world: Tensor, half_s
     return torch.cat((rgb * m, depth * m, local * m, m, pix), 2)
 
 
-def patch_positions(
-    xyz: Tensor, mask: Tensor, patch: int, fallback: Tensor, center: Tensor, half: float
-) -> Tensor:
+def patch_positions(xyz: Tensor, mask: Tensor, patch: int, fallback: Tensor, center: Tensor, half: float) -> Tensor:
     """3D location of every patch in workspace units: the mean of its drawn points, or ``fallback``.
 
     Args:

@@ -96,7 +96,9 @@ def full_precision(device: torch.device):
     return torch.autocast(device.type, enabled=False)
 
 
-def random_rotation(n: int, max_deg: tuple[float, float, float], generator, device, distribution: str = "uniform") -> Tensor:
+def random_rotation(
+    n: int, max_deg: tuple[float, float, float], generator, device, distribution: str = "uniform"
+) -> Tensor:
     """Rotations from extrinsic xyz Euler angles within ``[-max, max]`` per axis: ``uniform``, or
     ``normal`` with std ``max / 3`` clipped at ``max``. ``-> (n, 3, 3)``."""
     limits = torch.deg2rad(torch.tensor(max_deg, dtype=torch.float32))
@@ -138,7 +140,7 @@ class VIHEPolicy(nn.Module):
         self.config = config
         self.workspace = Workspace(tuple(config.workspace))
         self.network = VIHENetwork(config)
-        nb = int(round(360.0 / config.action.rotation_resolution_deg))
+        nb = round(360.0 / config.action.rotation_resolution_deg)
         net = config.network
         self.heads = nn.ModuleList(
             ActionHead(len(VIEW_NAMES), net.feature_channels, net.dim, net.head_hidden, nb, net.detach_heatmap_weights)
@@ -165,9 +167,13 @@ class VIHEPolicy(nn.Module):
         ws, device = self.workspace, self.device
         if stage == 0:
             center = torch.tensor(ws.center, dtype=torch.float32, device=device)
-            return make_transform(torch.eye(3, device=device).expand(batch, 3, 3), center.expand(batch, 3)), ws.half_size
+            return make_transform(
+                torch.eye(3, device=device).expand(batch, 3, 3), center.expand(batch, 3)
+            ), ws.half_size
         rig = self.config.rig
-        return in_hand_frame(rig_pose.float(), rig.rotate_with_gripper, rig.in_hand_frame), stage_half_size(ws, stage, rig.zoom)
+        return in_hand_frame(rig_pose.float(), rig.rotate_with_gripper, rig.in_hand_frame), stage_half_size(
+            ws, stage, rig.zoom
+        )
 
     def reference_rotation(self, stage: int, rig_pose: Tensor | None, batch: int) -> Tensor:
         if stage == 0 or not self.config.action.relative_refinement:
@@ -209,12 +215,20 @@ class VIHEPolicy(nn.Module):
             with torch.no_grad(), full_precision(points.device):
                 rig_pose = None if stage == 0 else next_rig_pose(stage, results[-1]).detach().float()
                 T_world_rig, half = self.rig_frame(stage, rig_pose, B)
-                cameras = (workspace_rig(self.workspace, cfg.rig.image_size, B, points.device) if stage == 0
-                           else cube_rig(T_world_rig, half, cfg.rig.image_size, cfg.rig.in_hand_placement))
-                render = rasterize(points.float(), colors.float(), cameras, valid=valid, splat_radius=cfg.rig.splat_radius)
+                cameras = (
+                    workspace_rig(self.workspace, cfg.rig.image_size, B, points.device)
+                    if stage == 0
+                    else cube_rig(T_world_rig, half, cfg.rig.image_size, cfg.rig.in_hand_placement)
+                )
+                render = rasterize(
+                    points.float(), colors.float(), cameras, valid=valid, splat_radius=cfg.rig.splat_radius
+                )
                 inputs = stage_input(
-                    render.images, render.mask, torch.linalg.inv(T_world_rig),
-                    torch.full((B,), half, device=points.device), cameras.far,
+                    render.images,
+                    render.mask,
+                    torch.linalg.inv(T_world_rig),
+                    torch.full((B,), half, device=points.device),
+                    cameras.far,
                 )
                 S = cfg.rig.image_size
                 c = torch.arange(S // p, device=points.device, dtype=torch.float32) * p + (p - 1) / 2
@@ -243,7 +257,9 @@ class VIHEPolicy(nn.Module):
         T = result.T_world_rig
         position = (T[:, :3, :3] @ local[..., None]).squeeze(-1) + T[:, :3, 3]
         bins = result.logits["rotation"].argmax(-1)
-        R = result.R_reference @ euler_to_matrix(bins_to_euler(bins, self.config.action.rotation_resolution_deg)).to(T.device)
+        R = result.R_reference @ euler_to_matrix(bins_to_euler(bins, self.config.action.rotation_resolution_deg)).to(
+            T.device
+        )
         return matrix_to_pose(make_transform(R, position))
 
     # --------------------------------------------------------------------------- training
@@ -260,7 +276,9 @@ class VIHEPolicy(nn.Module):
             B = gt_pose.shape[0]
             limit = aug.in_hand_translation[stage - 1]
             shift = (torch.rand(B, 3, generator=generator) * 2 - 1).to(gt_pose.device) * limit
-            D = random_rotation(B, aug.in_hand_rotation_deg, generator, gt_pose.device, aug.in_hand_rotation_distribution)
+            D = random_rotation(
+                B, aug.in_hand_rotation_deg, generator, gt_pose.device, aug.in_hand_rotation_distribution
+            )
             R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
             # "gripper": D about the gripper's own axes (yaw = about the fingers, which the in-hand
             # top view sees as an image rotation); "world": about the world axes.
@@ -279,13 +297,17 @@ class VIHEPolicy(nn.Module):
         cfg = self.config
         uv, depth = result.cameras.project(gt_pose[:, None, :3].float())
         visible = result.cameras.in_view(uv, depth)[..., 0]
-        heatmaps = heatmap_targets(uv[:, :, 0], cfg.rig.image_size, cfg.action.heatmap_sigma, cfg.action.heatmap_truncate)
+        heatmaps = heatmap_targets(
+            uv[:, :, 0], cfg.rig.image_size, cfg.action.heatmap_sigma, cfg.action.heatmap_truncate
+        )
         R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
         relative = result.R_reference.transpose(-1, -2) @ R_gt
         bins = matrix_to_bins(relative, cfg.action.rotation_resolution_deg).to(gt_pose.device)
         return {"heatmap": heatmaps, "visible": visible, "rotation": bins}
 
-    def stage_losses(self, result: StageResult, gt_pose: Tensor, gt_open: Tensor, gt_collision: Tensor) -> dict[str, Tensor]:
+    def stage_losses(
+        self, result: StageResult, gt_pose: Tensor, gt_open: Tensor, gt_collision: Tensor
+    ) -> dict[str, Tensor]:
         """Per-sample losses of one stage, each ``(B,)``."""
         targets = self.stage_targets(result, gt_pose)
         losses = classification_losses(result.logits, targets["rotation"], gt_open, gt_collision)
@@ -298,8 +320,14 @@ class VIHEPolicy(nn.Module):
         check_batch(batch)
         language = batch["language"] if "language" in batch else self.encode_language(batch["instruction"])
         results = self.run_stages(
-            batch["points"], batch["colors"], batch.get("valid"), batch["proprio"], language,
-            self.config.num_stages, self.in_hand_rig_pose(batch["pose"], generator), predict=False,
+            batch["points"],
+            batch["colors"],
+            batch.get("valid"),
+            batch["proprio"],
+            language,
+            self.config.num_stages,
+            self.in_hand_rig_pose(batch["pose"], generator),
+            predict=False,
         )
         total, info = 0.0, {}
         for result in results:
@@ -312,8 +340,16 @@ class VIHEPolicy(nn.Module):
 
     # ----------------------------------------------------------------------------- acting
     @torch.no_grad()
-    def act(self, points: Tensor, colors: Tensor, valid: Tensor | None, proprio: Tensor, instructions: list[str] | Tensor,
-            num_stages: int | None = None, timings: dict | None = None) -> list[StageResult]:
+    def act(
+        self,
+        points: Tensor,
+        colors: Tensor,
+        valid: Tensor | None,
+        proprio: Tensor,
+        instructions: list[str] | Tensor,
+        num_stages: int | None = None,
+        timings: dict | None = None,
+    ) -> list[StageResult]:
         """Batched inference: each in-hand rig at the previous stage's prediction.
 
         ``instructions``: B strings, or their ``(B, L, D)`` embeddings."""
@@ -339,8 +375,10 @@ class VIHEPolicy(nn.Module):
         pts = torch.from_numpy(points)[None].to(device)
         cols = torch.from_numpy(colors)[None].to(device)
         proprio = proprioception(
-            torch.tensor([observation.gripper_open]), torch.from_numpy(observation.gripper_joint_positions)[None],
-            torch.tensor([step]), cfg.data.max_keyframe_steps,
+            torch.tensor([observation.gripper_open]),
+            torch.from_numpy(observation.gripper_joint_positions)[None],
+            torch.tensor([step]),
+            cfg.data.max_keyframe_steps,
         ).to(device)
         results = self.act(pts, cols, None, proprio, [instruction])
         self.train(was_training)
@@ -411,7 +449,14 @@ def check_batch(batch: dict) -> None:
     if pts.dim() != 3 or pts.shape[-1] != 3:
         raise ShapeError(f"batch points: expected (B, N, 3), got {tuple(pts.shape)}")
     B, N = pts.shape[:2]
-    expected = {"colors": (B, N, 3), "valid": (B, N), "pose": (B, 7), "proprio": (B, 4), "open": (B,), "collision": (B,)}
+    expected = {
+        "colors": (B, N, 3),
+        "valid": (B, N),
+        "pose": (B, 7),
+        "proprio": (B, 4),
+        "open": (B,),
+        "collision": (B,),
+    }
     for key, shape in expected.items():
         if key in batch and batch[key] is not None and tuple(batch[key].shape) != shape:
             raise ShapeError(f"batch {key}: expected {shape}, got {tuple(batch[key].shape)}")
