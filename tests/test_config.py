@@ -75,3 +75,31 @@ def test_missing_and_broken_files(tmp_path):
 def test_to_dict_is_plain():
     d = to_dict(Top())
     assert d["cameras"] == ["front", "wrist"] and isinstance(d["rig"], dict)
+
+
+def test_a_checkpoint_config_without_a_version_keeps_the_behaviour_it_was_trained_with(tmp_path):
+    """Version-1 checkpoints (before the issue-10 switches) read with their own behaviour, not
+    today's defaults; a current one round-trips; a newer version is a clear error."""
+    from vihe.policies.vihe.configuration import CONFIG_VERSION, load_config, load_saved_config
+
+    current = to_dict(load_config("cpu-small"))
+    old = json.loads(json.dumps(current))
+    del old["version"], old["rig"]["in_hand_frame"], old["network"]["learned_positions"]
+    del old["augmentation"]["in_hand_rotation_frame"], old["augmentation"]["scene_pivot"]
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    config = load_saved_config(tmp_path / "old.json")
+    assert config.version == CONFIG_VERSION
+    assert config.rig.in_hand_frame == "gripper" and config.network.learned_positions == "off"
+    assert config.augmentation.in_hand_rotation_frame == "world" and config.augmentation.scene_pivot == "workspace"
+    assert config.network.detach_heatmap_weights is True  # present in the file: the file wins
+    (tmp_path / "now.json").write_text(json.dumps(current))
+    assert to_dict(load_saved_config(tmp_path / "now.json", ["rig.in_hand_frame=gripper"]))["rig"]["in_hand_frame"] == (
+        "gripper"
+    )
+    assert to_dict(load_saved_config(tmp_path / "now.json")) == current
+    (tmp_path / "new.json").write_text(json.dumps({**current, "version": CONFIG_VERSION + 1}))
+    with pytest.raises(ConfigError, match=r"new\.json: version 3: this vihe reads versions 1\.\.2"):
+        load_saved_config(tmp_path / "new.json")
+    # a hand-written partial config takes today's defaults, whatever its age
+    (tmp_path / "partial.json").write_text(json.dumps({"num_stages": 1, "inference_stages": 1}))
+    assert load_config(str(tmp_path / "partial.json")).rig.in_hand_frame == "approach"

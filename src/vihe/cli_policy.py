@@ -9,7 +9,6 @@ from vihe.errors import VIHEError
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from vihe.policies.vihe.configuration import load_config
     from vihe.training.loop import train
 
     if args.resume and args.config is None:
@@ -19,7 +18,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         if not (Path(args.out) / "latest").is_file():
             raise VIHEError(f"--resume: {args.out} holds no checkpoint to continue (no 'latest' file)")
-        config = load_config(str(resolve_checkpoint(args.out) / "config.json"), args.set)
+        from vihe.policies.vihe.configuration import load_saved_config
+
+        config = load_saved_config(resolve_checkpoint(args.out) / "config.json", args.set)
     else:
         from vihe.training.loop import load_training_config
 

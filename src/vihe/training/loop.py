@@ -10,7 +10,6 @@ the (per-rank) augmentations N ranks of batch b compute exactly what one process
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ from vihe.data.samples import SampleDataset, cache_episodes, check_targets_in_bo
 from vihe.errors import ConfigError, VIHEError
 from vihe.evaluation.offline import evaluate_offline
 from vihe.io import write_json
-from vihe.policies.vihe.configuration import VIHEConfig, load_config
+from vihe.policies.vihe.configuration import VIHEConfig, load_config, load_saved_config
 from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.training.checkpoint import load_training_state, resolve_checkpoint, save_checkpoint
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler, resolve_precision
@@ -160,7 +159,7 @@ def train(
         if not (out / "latest").is_file():
             raise VIHEError(f"--resume: {out} holds no checkpoint to continue (no {out / 'latest'})")
         ckpt = resolve_checkpoint(out)
-        saved = json.loads((ckpt / "config.json").read_text())
+        saved = to_dict(load_saved_config(ckpt / "config.json"))
         diff = _config_diff(to_dict(config), saved)
         if diff:
             raise ConfigError(f"--resume: the config differs from the checkpoint's ({'; '.join(diff[:5])})")

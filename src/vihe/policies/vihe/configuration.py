@@ -21,6 +21,7 @@ The config is saved as JSON beside the weights and is all that ``from_pretrained
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -266,12 +267,15 @@ class VIHEConfig:
     """Everything that defines a VIHE policy and how it is trained.
 
     Attributes:
+        version: the layout of a saved config (:data:`CONFIG_VERSION`); older checkpoints are
+            read with the behaviour they were trained with (:func:`load_saved_config`).
         name: the preset it came from (informative).
         num_stages: 1 (RVT: the global stage only) .. 3 (VIHE: global + two in-hand stages).
         inference_stages: stages run when acting (``<= num_stages``); the last one's pose is the action.
         workspace: cube bounds ``[x_min, y_min, z_min, x_max, y_max, z_max]`` (metres).
     """
 
+    version: int = 2
     name: str = "paper"
     num_stages: int = 3
     inference_stages: int = 3
@@ -285,6 +289,11 @@ class VIHEConfig:
     training: TrainingConfig = field(default_factory=TrainingConfig)
 
     def __post_init__(self) -> None:
+        if self.version != CONFIG_VERSION:
+            raise ConfigError(
+                f"version: this vihe reads configs of version {CONFIG_VERSION}, got {self.version} "
+                "(a checkpoint's config is migrated by load_saved_config)"
+            )
         if not 1 <= self.num_stages <= 3:
             raise ConfigError(f"num_stages: expected 1, 2 or 3, got {self.num_stages}")
         if not 1 <= self.inference_stages <= self.num_stages:
@@ -355,6 +364,61 @@ def _rvt_small() -> VIHEConfig:
     )
 
 
+CONFIG_VERSION = 2
+"""Version 1: checkpoints written before the issue-10 switches existed (no ``version`` key)."""
+
+LEGACY_BEHAVIOUR = {
+    1: {
+        "rig.in_hand_frame": "gripper",
+        "network.detach_heatmap_weights": False,
+        "network.learned_positions": "off",
+        "augmentation.scene_pivot": "workspace",
+        "augmentation.scene_recrop": False,
+        "augmentation.color_noise": 0.0,
+        "augmentation.in_hand_rotation_frame": "world",
+        "augmentation.in_hand_rotation_distribution": "uniform",
+    },
+}
+"""For each old version, how it behaved where a later key is missing: a checkpoint is read with
+the behaviour it was trained with, not with today's defaults."""
+
+
+def migrate_saved_config(data: dict) -> dict:
+    """A saved config dict of any version as the current version (missing keys keep their old
+    behaviour). Only for configs vihe saved: a hand-written partial JSON takes today's defaults."""
+    import copy
+
+    version = data.get("version", 1)
+    if not isinstance(version, int) or not 1 <= version <= CONFIG_VERSION:
+        raise ConfigError(f"version {version!r}: this vihe reads versions 1..{CONFIG_VERSION} (upgrade vihe?)")
+    data = copy.deepcopy(data)
+    for old in range(version, CONFIG_VERSION):
+        for dotted, value in LEGACY_BEHAVIOUR[old].items():
+            section, key = dotted.split(".")
+            if isinstance(data.get(section, {}), dict):
+                data.setdefault(section, {}).setdefault(key, value)
+    data["version"] = CONFIG_VERSION
+    return data
+
+
+def load_saved_config(path: str | Path, overrides: list[str] | None = None) -> VIHEConfig:
+    """The config a checkpoint saved (``config.json``), migrated to this version, plus overrides."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a JSON object")
+    try:
+        config = from_dict(VIHEConfig, migrate_saved_config(data))
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    return apply_overrides(config, overrides or [])
+
+
 PRESETS = {"paper": _paper, "cpu-small": _cpu_small, "rvt": _rvt, "rvt-small": _rvt_small}
 
 
@@ -370,6 +434,7 @@ def load_config(name_or_path: str, overrides: list[str] | None = None) -> VIHECo
 
 
 __all__ = [
+    "CONFIG_VERSION",
     "PRESETS",
     "ActionConfig",
     "AugmentationConfig",
@@ -380,4 +445,6 @@ __all__ = [
     "VIHEConfig",
     "from_dict",
     "load_config",
+    "load_saved_config",
+    "migrate_saved_config",
 ]

@@ -31,7 +31,7 @@ from vihe.geometry.se3 import (
     pose_to_matrix,
 )
 from vihe.language.encoders import EmbeddingCache, build_encoder
-from vihe.policies.vihe.configuration import VIHEConfig, load_config
+from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
 from vihe.policies.vihe.heads import ActionHead, best_candidate, classification_losses, heatmap_loss, heatmap_targets
 from vihe.policies.vihe.modeling import StageCache, VIHENetwork, patch_positions, stage_input
 from vihe.rendering.rasterizer import Render, rasterize
@@ -418,7 +418,7 @@ class VIHEPolicy(nn.Module):
         from vihe.training.checkpoint import load_weights, resolve_checkpoint
 
         directory = resolve_checkpoint(path)
-        config = load_config(str(directory / "config.json"), overrides)
+        config = load_saved_config(directory / "config.json", overrides)
         policy = cls(config)
         state = load_weights(directory / "model.safetensors")
         own = policy.state_dict()
