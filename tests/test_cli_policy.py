@@ -194,7 +194,7 @@ def test_policy_command_errors_are_clear(trained_run, tmp_path, capsys):
 def _copy_checkpoint(run, to):
     import shutil
 
-    from vihe.training.checkpoint import resolve_checkpoint
+    from vihe.checkpoint import resolve_checkpoint
 
     shutil.copytree(run, to)
     return resolve_checkpoint(to)

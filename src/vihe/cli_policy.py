@@ -14,7 +14,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.resume and args.config is None:
         from pathlib import Path
 
-        from vihe.training.checkpoint import resolve_checkpoint
+        from vihe.checkpoint import resolve_checkpoint
 
         if not (Path(args.out) / "latest").is_file():
             raise VIHEError(f"--resume: {args.out} holds no checkpoint to continue (no 'latest' file)")

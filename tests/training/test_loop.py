@@ -11,9 +11,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from vihe.checkpoint import resolve_checkpoint
 from vihe.config import apply_overrides
 from vihe.errors import ConfigError, VIHEError
-from vihe.training.checkpoint import resolve_checkpoint
 from vihe.training.loop import train
 from vihe.training.optim import build_optimizer, warmup_cosine
 

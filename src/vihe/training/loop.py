@@ -19,6 +19,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from vihe.checkpoint import load_training_state, resolve_checkpoint, save_checkpoint
 from vihe.config import to_dict
 from vihe.data.augment import color_noise, crop_to_bounds, scene_se3_augmentation
 from vihe.data.episodes import declared_settings
@@ -28,7 +29,6 @@ from vihe.evaluation.offline import evaluate_offline
 from vihe.io import write_json
 from vihe.policies.vihe.configuration import VIHEConfig, load_config, load_saved_config
 from vihe.policies.vihe.policy import VIHEPolicy
-from vihe.training.checkpoint import load_training_state, resolve_checkpoint, save_checkpoint
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler, resolve_precision
 
 

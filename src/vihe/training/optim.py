@@ -6,13 +6,22 @@ import functools
 import math
 from contextlib import nullcontext
 from pathlib import Path
+from typing import Protocol
 
 import torch
 
-from vihe.policies.vihe.configuration import TrainingConfig
+
+class OptimizerSettings(Protocol):
+    """What the optimiser and the schedule read from a training config (any policy's)."""
+
+    optimizer: str
+    lr: float
+    weight_decay: float
+    warmup_steps: int
+    final_lr_fraction: float
 
 
-def build_optimizer(params, config: TrainingConfig) -> torch.optim.Optimizer:
+def build_optimizer(params, config: OptimizerSettings) -> torch.optim.Optimizer:
     params = [p for p in params if p.requires_grad]
     if config.optimizer == "lamb":
         from pytorch_optimizer import Lamb
@@ -31,7 +40,7 @@ def warmup_cosine(step: int, total: int, warmup: int, final_fraction: float) -> 
     return final_fraction + (1 - final_fraction) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-def build_scheduler(optimizer, config: TrainingConfig, total_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+def build_scheduler(optimizer, config: OptimizerSettings, total_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
     # A run shorter than 5 warm-ups warms up over its first fifth, so it still reaches the peak LR.
     warmup = min(config.warmup_steps, total_steps // 5)
     return torch.optim.lr_scheduler.LambdaLR(

@@ -415,7 +415,7 @@ class VIHEPolicy(nn.Module):
     @classmethod
     def from_pretrained(cls, path: str | Path, device=None, overrides: list[str] | None = None) -> VIHEPolicy:
         """Load a policy from a run folder (its latest checkpoint) or a checkpoint folder."""
-        from vihe.training.checkpoint import load_weights, resolve_checkpoint
+        from vihe.checkpoint import load_weights, resolve_checkpoint
 
         directory = resolve_checkpoint(path)
         config = load_saved_config(directory / "config.json", overrides)
