@@ -102,6 +102,9 @@ def test_native_episode_errors_name_the_problem(tmp_path):
     (folder / "episode.json").write_text(json.dumps({"format": "other"}))
     with pytest.raises(EpisodeFormatError, match="format 'other'"):
         _ = NativeEpisode(folder).states
+    (folder / "episode.json").write_text(json.dumps({"format": "vihe-episode", "version": 2}))
+    with pytest.raises(EpisodeFormatError, match=r"episode\.json: version 2; this vihe reads versions 1\.\.1"):
+        _ = NativeEpisode(folder).states
     with pytest.raises(EpisodeFormatError, match="no rendered observation"):
         write_episode(
             tmp_path / "e",

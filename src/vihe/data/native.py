@@ -12,6 +12,8 @@ One episode folder::
       {camera}_rgb/<t>.png    uint8 RGB, only at the rendered frames
       {camera}_depth/<t>.npy  float32 metres, NaN where there is no reading
 
+The schema, versioned, is documented in ``docs/EPISODE_FORMAT.md``.
+
 Low-dimensional data covers every control step (for keyframe discovery); images only the frames
 training and evaluation need. Keyframes found when the episode was recorded are stored and
 returned by :meth:`NativeEpisode.find_keyframes`.
@@ -68,8 +70,13 @@ class NativeEpisode:
             meta = json.loads(path.read_text())
         except json.JSONDecodeError as exc:
             raise EpisodeFormatError(f"{path}: not valid JSON ({exc})") from exc
-        if meta.get("format") != FORMAT:
-            raise EpisodeFormatError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+            raise EpisodeFormatError(f"{path}: format {found!r}, expected {FORMAT!r}")
+        if not isinstance(meta.get("version"), int) or not 1 <= meta["version"] <= VERSION:
+            raise EpisodeFormatError(
+                f"{path}: version {meta.get('version')!r}; this vihe reads versions 1..{VERSION} (upgrade vihe?)"
+            )
         for key in ("frames", "instructions", "keyframes", "rendered", "cameras", "camera_params"):
             if key not in meta:
                 raise EpisodeFormatError(f"{path}: missing key {key!r}")
