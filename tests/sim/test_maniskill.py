@@ -223,7 +223,7 @@ def test_executor_kinematics_time_profile_and_load_offset(pick_cube):
     assert np.abs(executor.forward_kinematics(executor.qpos()[:7]) - executor.tcp()).max() < 1e-4
     # A time-parameterised path starts and ends at rest: its first and last steps are the smallest.
     path = np.linspace(executor.qpos()[:7], executor.qpos()[:7] + 0.3, 20)
-    timed = executor._time_parameterise(path)
+    timed = executor.time_parameterise(path)
     steps = np.abs(np.diff(np.vstack([path[:1], timed]), axis=0)).max(axis=1)
     assert np.allclose(timed[-1], path[-1], atol=1e-6) and steps.max() <= 0.5 * env.unwrapped.control_timestep * 1.05
     assert steps[0] < 0.5 * steps.max() and steps[-1] < 0.5 * steps.max()
@@ -232,7 +232,7 @@ def test_executor_kinematics_time_profile_and_load_offset(pick_cube):
     executor.corrections, executor.offset = 0, np.array([0.0, 0.0, 0.003])
     target = executor.tcp() + np.array([0.03, 0.0, 0.0, 0, 0, 0, 0])
     assert executor.execute(target, gripper_open=False, collision_avoidance=False).status == "ok"
-    np.testing.assert_allclose(executor._start_q()[:7], executor.command)  # paths start at the command
+    np.testing.assert_allclose(executor.start_configuration()[:7], executor.command)  # paths start at the command
     assert 0.002 < executor.tcp()[2] - target[2] < 0.004  # aimed 3 mm above the target
     executor.corrections = 3
     move = executor.execute(target + np.array([0, 0.02, 0, 0, 0, 0, 0]), gripper_open=False, collision_avoidance=False)

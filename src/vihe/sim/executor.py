@@ -128,7 +128,7 @@ class KeyposeExecutor:
         self.command = None  # the arm joint targets last sent (None: use the measured joints)
         self.offset = np.zeros(3)  # learned sag of the current load (m): added to every aim
 
-    def _start_q(self) -> np.ndarray:
+    def start_configuration(self) -> np.ndarray:
         """Where a new path starts: the last command, unless contact left the arm far from it.
 
         Starting from the measured joints would drop the command by the sag the corrections
@@ -171,7 +171,7 @@ class KeyposeExecutor:
     # -- moves (``target`` is already the aim: the keypose plus the sag offset)
     def move_straight(self, target: np.ndarray) -> tuple[str, int]:
         t0 = time.perf_counter()
-        q = self._start_q()
+        q = self.start_configuration()
         start = self.forward_kinematics(q)
         dist = np.linalg.norm(target[:3] - start[:3])
         n = max(1, int(np.ceil(max(dist / self.step_m, _angle(start[3:], target[3:]) / self.step_rad))))
@@ -185,7 +185,7 @@ class KeyposeExecutor:
                 return "ik_failed", 0
             q = np.asarray(sol)
             path.append(q[:7])
-        timed = self._time_parameterise(np.vstack(path))
+        timed = self.time_parameterise(np.vstack(path))
         self.planning_s += time.perf_counter() - t0
         return "ok", self._follow(timed)
 
@@ -193,14 +193,14 @@ class KeyposeExecutor:
         """IK at the target, then a straight line in joint space (what the plug needs: its recorded
         final pose is pushed off-axis by contact, and a Cartesian line jams)."""
         t0 = time.perf_counter()
-        q0 = self._start_q()
+        q0 = self.start_configuration()
         sol = self._ik_or_restart(target, q0)
         if sol is None:
             self.planning_s += time.perf_counter() - t0
             return "ik_failed", 0
         sol = np.asarray(sol)[:7]
         n = max(1, int(np.ceil(np.abs(sol - q0[:7]).max() / np.radians(1.0))))
-        timed = self._time_parameterise(q0[:7] + (sol - q0[:7]) * np.linspace(0, 1, n + 1)[:, None])
+        timed = self.time_parameterise(q0[:7] + (sol - q0[:7]) * np.linspace(0, 1, n + 1)[:, None])
         self.planning_s += time.perf_counter() - t0
         return "ok", self._follow(timed)
 
@@ -208,14 +208,14 @@ class KeyposeExecutor:
         t0 = time.perf_counter()
         goal = np.concatenate([target[:3], xyzw_to_wxyz(target[3:])])
         result = self.planner.plan_qpos_to_pose(
-            goal, self._start_q(), time_step=self.base.control_timestep, wrt_world=True
+            goal, self.start_configuration(), time_step=self.base.control_timestep, wrt_world=True
         )
         self.planning_s += time.perf_counter() - t0
         if result.get("status") != "Success":
             return "plan_failed", 0
         return "ok", self._follow(result["position"])
 
-    def _time_parameterise(self, path: np.ndarray) -> np.ndarray:
+    def time_parameterise(self, path: np.ndarray) -> np.ndarray:
         """(N, 7) joint waypoints -> (M, 7) joint targets, one per control step, under the
         velocity/acceleration limits (TOPP-RA through mplib)."""
         keep = np.concatenate([[True], np.abs(np.diff(path, axis=0)).max(axis=1) > 1e-6])
@@ -244,7 +244,7 @@ class KeyposeExecutor:
             if np.linalg.norm(err) < self.tolerance or np.linalg.norm(self.offset + err) > self.max_lag_m:
                 break
             self.offset = self.offset + err
-            sol = self._ik(self._aim(target), self._start_q())
+            sol = self._ik(self._aim(target), self.start_configuration())
             if sol is None:
                 break
             for _ in range(self.settle_steps):
@@ -257,7 +257,7 @@ class KeyposeExecutor:
         if want == self.gripper:
             return 0
         self.gripper = want
-        hold = self._start_q()
+        hold = self.start_configuration()
         if open_:
             self.offset = np.zeros(3)  # the load is gone, and with it the sag
         for _ in range(self.gripper_steps):
