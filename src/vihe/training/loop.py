@@ -10,6 +10,7 @@ the (per-rank) augmentations N ranks of batch b compute exactly what one process
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -30,6 +31,8 @@ from vihe.io import write_json
 from vihe.policies.vihe.configuration import VIHEConfig, load_config, load_saved_config
 from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler, resolve_precision
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -89,7 +92,7 @@ def load_datasets(config: VIHEConfig, data, cache_dir, keyframes_only=False, pro
     )
     outside = check_targets_in_bounds(episodes, config.workspace)
     if outside and progress:
-        print(f"note: {outside} training target(s) lie outside the workspace {list(config.workspace)}")
+        logger.warning("note: %d training target(s) lie outside the workspace %s", outside, list(config.workspace))
     return SampleDataset(episodes, d.max_points, d.max_keyframe_steps)
 
 
@@ -210,7 +213,9 @@ def train(
         writer = SummaryWriter(str(out / "tensorboard"), purge_step=start_step if resume else None)
     autocast = autocast_for(tc.precision, dev)
     if show:
-        print(f"training on {dev} in {resolve_precision(tc.precision, dev)} (training.precision={tc.precision})")
+        logger.info(
+            "training on %s in %s (training.precision=%s)", dev, resolve_precision(tc.precision, dev), tc.precision
+        )
     t0, last_loss, done = time.perf_counter(), float("nan"), start_step
     validation: dict = {}
     bar = tqdm(range(start_step, steps), desc="train", unit="step", disable=not show, initial=start_step, total=steps)
