@@ -10,14 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vihe.cli_args import add_device, add_tasks, positive_int
 from vihe.errors import VIHEError
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
 
 
 # ------------------------------------------------------------------------------------- inspect
@@ -180,7 +174,7 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
 def _quickstart_sim(args: argparse.Namespace) -> int:
     from vihe.sim.quickstart import run_pipeline
 
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    tasks = args.tasks
     result = run_pipeline(
         args.out,
         tasks=tasks,
@@ -317,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
         help="in-hand rig pose (default: the gripper pose of the next keyframe)",
     )
-    p.add_argument("--image-size", type=_positive_int, default=110, help="pixels per side (default 110)")
+    p.add_argument("--image-size", type=positive_int, default=110, help="pixels per side (default 110)")
     p.add_argument("--splat-radius", type=int, default=1, help="point sprite radius in pixels (default 1)")
     p.add_argument("--zoom", type=float, default=2.0, help="in-hand zoom per stage (1 = no zoom)")
     p.add_argument("--fixed-rotation", action="store_true", help="in-hand rig keeps world axes")
@@ -341,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=6,
         help="workspace bounds x0 y0 z0 x1 y1 z1 (default: the episode's declared workspace, else RLBench's)",
     )
-    p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    add_device(p, default="cpu")
     p.add_argument("--out", required=True, help="contact sheet PNG")
     p.add_argument("--npz", help="also save images (5, 7, H, W), mask and camera parameters")
     _keyframe_options(p)
@@ -358,34 +352,32 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="auto (default): sim when the sim extra is installed, else rlbench",
     )
-    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    add_device(p)
     p.add_argument("--out", default="outputs/quickstart", help="output folder (default outputs/quickstart)")
     g = p.add_argument_group("sim mode")
-    g.add_argument(
-        "--tasks", default="PickCube-v1,PushCube-v1", help="comma-separated tasks (default PickCube-v1,PushCube-v1)"
-    )
-    g.add_argument("--demos", type=_positive_int, default=10, help="expert demonstrations per task (default 10)")
+    add_tasks(g, default="PickCube-v1,PushCube-v1")
+    g.add_argument("--demos", type=positive_int, default=10, help="expert demonstrations per task (default 10)")
     g.add_argument(
         "--max-steps",
-        type=_positive_int,
+        type=positive_int,
         default=800,
         help="training steps (default 800, about 10 min on 2 CPU cores; the LR schedule spans them)",
     )
     g.add_argument("--train-minutes", type=float, default=20.0, help="training time cap in minutes (default 20)")
-    g.add_argument("--eval-episodes", type=_positive_int, default=5, help="evaluation episodes per task (default 5)")
+    g.add_argument("--eval-episodes", type=positive_int, default=5, help="evaluation episodes per task (default 5)")
     g.add_argument(
         "--max-keyframe-steps",
-        type=_positive_int,
+        type=positive_int,
         default=25,
         help="keyposes per evaluation episode at most (default 25)",
     )
-    g.add_argument("--workers", type=_positive_int, default=2, help="demonstration worker processes (default 2)")
+    g.add_argument("--workers", type=positive_int, default=2, help="demonstration worker processes (default 2)")
     g.add_argument("--no-video", action="store_true", help="no evaluation videos")
     g = p.add_argument_group("rlbench mode")
     g.add_argument(
         "--episode", help="an RLBench episode (default: the first under $VIHE_RLBENCH_DATA, else a synthetic scene)"
     )
-    g.add_argument("--image-size", type=_positive_int, default=110)
+    g.add_argument("--image-size", type=positive_int, default=110)
     g.add_argument(
         "--train-steps",
         type=int,

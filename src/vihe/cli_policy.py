@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from vihe.cli_args import add_device, add_set
 from vihe.errors import VIHEError
 
 
@@ -93,15 +94,13 @@ def add_policy_commands(sub) -> None:
     p.add_argument("--data", nargs="+", required=True, help="episode, task or dataset folders")
     p.add_argument("--val-data", nargs="+", help="held-out episodes validated every training.val_every steps")
     p.add_argument("--config", help="cpu-small | paper | rvt | rvt-small | a config JSON (default cpu-small)")
-    p.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. training.lr=3e-4"
-    )
+    add_set(p)
     p.add_argument("--steps", type=int, required=True, help="optimisation steps (the schedule's length)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, TensorBoard events, summary)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     p.add_argument("--max-minutes", type=float, help="stop (and checkpoint) after this much wall time")
     p.add_argument("--cache", help="preprocessing cache folder (default $VIHE_CACHE_DIR or ~/.cache/vihe/samples)")
-    p.add_argument("--device", help="torch device (default: cuda when present, else cpu)")
+    add_device(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
 
@@ -111,9 +110,9 @@ def add_policy_commands(sub) -> None:
     p.add_argument("--json", help="also write the report as JSON")
     p.add_argument("--stages", type=int, choices=(1, 2, 3), help="run this many stages (default: all trained)")
     p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    add_set(p)
     p.add_argument("--cache", help="preprocessing cache folder")
-    p.add_argument("--device", default=None)
+    add_device(p)
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("predict", help="draw every stage's views, heatmaps and predicted gripper for one frame")
@@ -122,6 +121,6 @@ def add_policy_commands(sub) -> None:
     p.add_argument("--frame", type=int, required=True)
     p.add_argument("--instruction", help="default: the episode's first instruction")
     p.add_argument("--out", required=True, help="PNG of the stages")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
-    p.add_argument("--device", default=None)
+    add_set(p)
+    add_device(p)
     p.set_defaults(func=_cmd_predict)

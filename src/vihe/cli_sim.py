@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 
+from vihe.cli_args import add_device, add_set, add_tasks
+
 
 def _cmd_generate(args: argparse.Namespace) -> int:
     from vihe.sim.generate import GenerateOptions, generate
 
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     summary = generate(
-        tasks,
+        args.tasks,
         args.episodes,
         args.out,
         seed=args.seed,
@@ -34,10 +35,9 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from vihe.sim.evaluate import evaluate, format_table
 
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     report = evaluate(
         args.policy,
-        tasks,
+        args.tasks,
         args.episodes,
         seed=args.seed,
         device=args.device,
@@ -59,7 +59,7 @@ def add_sim_commands(sub) -> None:
     p = sub.add_parser("sim", help="simulation (ManiSkill3): generate demonstrations")
     simsub = p.add_subparsers(dest="sim_command", required=True)
     g = simsub.add_parser("generate", help="successful expert demonstrations as episodes the train command reads")
-    g.add_argument("--tasks", required=True, help="comma-separated ManiSkill task ids, e.g. PickCube-v1,StackCube-v1")
+    add_tasks(g)
     g.add_argument("--episodes", type=int, required=True, help="successful demonstrations per task")
     g.add_argument("--out", required=True, help="dataset folder (OUT/<task>/episodes/episode<seed>)")
     g.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
@@ -70,10 +70,10 @@ def add_sim_commands(sub) -> None:
     g.set_defaults(func=_cmd_generate)
     e = simsub.add_parser("eval", help="closed-loop success per task: the oracle or a trained policy")
     e.add_argument("--policy", required=True, help="'oracle' (expert keyframes through the executor) or a run folder")
-    e.add_argument("--tasks", required=True, help="comma-separated task ids")
+    add_tasks(e)
     e.add_argument("--episodes", type=int, default=25)
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--device", default=None)
+    add_device(e)
     e.add_argument("--json", help="also write the report as JSON")
     e.add_argument("--video", help="write one video per episode into this folder")
     e.add_argument(
@@ -86,11 +86,5 @@ def add_sim_commands(sub) -> None:
         help="the oracle's held-object keyframes: 'object' (default) puts the object where the "
         "expert had it, 'tcp' replays the expert's TCP poses verbatim",
     )
-    e.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="policy config override for acting, e.g. inference_stages=1 (repeatable)",
-    )
+    add_set(e, help="policy config override for acting, e.g. inference_stages=1 (repeatable)")
     e.set_defaults(func=_cmd_eval)
