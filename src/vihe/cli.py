@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import sys
 from pathlib import Path
@@ -92,67 +91,13 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _render_views(points, colors, workspace, rig, stage, pose, title, out, npz=None, device="cpu") -> None:
-    """Render one stage's views of a cloud and write the contact sheet (and the npz)."""
-    import torch
+    from vihe.rendering.stage_views import describe, write_stage_views
 
-    from vihe.io import atomic_open
-    from vihe.rendering.contact_sheet import render_sheet
-    from vihe.rendering.rasterizer import CHANNELS, rasterize
-    from vihe.rendering.rigs import stage_rig
-
-    device = torch.device(device)
-    pose_t = None if pose is None else torch.tensor(np.asarray(pose)[None], dtype=torch.float32)
-    cameras = stage_rig(workspace, rig, stage, pose_t, 1, device)
-    render = rasterize(
-        torch.from_numpy(points)[None].to(device),
-        torch.from_numpy(colors)[None].to(device),
-        cameras,
-        splat_radius=rig.splat_radius,
-    )
-    images = render.images[0].cpu().numpy().astype(np.float32)
-    mask = render.mask[0].cpu().numpy()
-    sheet = render_sheet(images, mask, list(cameras.names), f"{title} - {len(points)} points")
-    with atomic_open(out) as handle:
-        sheet.save(handle, format="PNG")
-    print(f"wrote {out} ({len(cameras.names)} views, {rig.image_size}x{rig.image_size}, {len(points)} points)")
-    if npz:
-        params = {
-            k: v[0] if v.ndim and k not in ("image_size", "view_names") else v for k, v in cameras.as_dict().items()
-        }
-        buffer = io.BytesIO()
-        np.savez_compressed(
-            buffer,
-            images=images,
-            mask=mask,
-            channels=np.asarray(CHANNELS),
-            stage=np.asarray(stage),
-            pose=np.asarray(pose if pose is not None else np.full(7, np.nan), np.float64),
-            **params,
-        )
-        with atomic_open(npz) as handle:
-            handle.write(buffer.getvalue())
-        print(f"wrote {npz} (images {images.shape} float32, mask {mask.shape} bool)")
+    for line in describe(write_stage_views(points, colors, workspace, rig, stage, pose, title, out, npz, device)):
+        print(line)
 
 
 # ---------------------------------------------------------------------------------- quickstart
-def _default_episode() -> Path | None:
-    """The first sample episode: under $VIHE_RLBENCH_DATA, else ../shared/data/rlbench."""
-    import os
-
-    if os.environ.get("VIHE_RLBENCH_DATA"):
-        roots = [Path(os.environ["VIHE_RLBENCH_DATA"])]
-    else:
-        repo = Path(__file__).resolve().parents[2]  # src/vihe/cli.py -> the checkout
-        roots = [Path.cwd().parent / "shared" / "data" / "rlbench", repo.parent / "shared" / "data" / "rlbench"]
-    for root in roots:
-        candidates = sorted(root.glob("*/all_variations/episodes/episode0")) + sorted(
-            root.glob("*/variation*/episodes/episode0")
-        )
-        if candidates:
-            return candidates[0]
-    return None
-
-
 def _cmd_quickstart(args: argparse.Namespace) -> int:
     import importlib.util
 
@@ -197,86 +142,10 @@ def _quickstart_sim(args: argparse.Namespace) -> int:
 
 
 def _quickstart_rlbench(args: argparse.Namespace) -> int:
-    from vihe.data.pointcloud import DEFAULT_CAMERAS, fuse_point_cloud
-    from vihe.data.rlbench import RLBenchEpisode
-    from vihe.data.synthetic import tabletop_scene
-    from vihe.rendering.rigs import RigConfig, Workspace
+    from vihe.quickstart import run_rlbench_quickstart
 
-    out = Path(args.out)
-    workspace, rig = Workspace(), RigConfig(image_size=args.image_size)
-    episode_path = Path(args.episode) if args.episode else _default_episode()
-    if episode_path is not None:
-        episode = RLBenchEpisode(episode_path)
-        frame = 0
-        pose = episode.states[episode.keyframes[0]].gripper_pose
-        print(
-            f"episode {episode.path}: {episode.num_frames} frames, keyframes {episode.keyframes}, "
-            f"instruction {episode.instructions[0]!r}"
-        )
-        points, colors = fuse_point_cloud(episode.observation(frame, DEFAULT_CAMERAS), bounds=workspace.bounds)
-        name = f"{episode.path.name} frame {frame}"
-    else:
-        print("no RLBench episodes found (set VIHE_RLBENCH_DATA); rendering the built-in synthetic tabletop")
-        points, colors, pose = tabletop_scene()
-        name = "synthetic tabletop"
-    for stage in (0, 1, 2):
-        title = f"{name} stage {stage}" + ("" if stage == 0 else " (in-hand at the next keyframe pose)")
-        _render_views(
-            points,
-            colors,
-            workspace,
-            rig,
-            stage,
-            None if stage == 0 else pose,
-            title,
-            out / f"stage{stage}.png",
-            out / f"stage{stage}.npz",
-            args.device,
-        )
-    print(f"the contact sheets are in {out}/")
-    if episode_path is not None and args.train_steps > 0:
-        _quickstart_training(episode_path, out, args)
+    run_rlbench_quickstart(args.out, args.episode, args.image_size, args.train_steps, args.device)
     return 0
-
-
-def _quickstart_training(episode_path: Path, out: Path, args: argparse.Namespace) -> None:
-    """Train cpu-small briefly on the task's episodes (the last one held out), evaluate, predict."""
-    import time
-
-    from vihe.data.episodes import find_episodes
-    from vihe.evaluation.offline import evaluate_offline, format_report
-    from vihe.policies.vihe.configuration import load_config
-    from vihe.policies.vihe.policy import VIHEPolicy
-    from vihe.training.loop import load_datasets, train
-
-    episodes = find_episodes(episode_path.parent)
-    train_eps, val_eps = (
-        ([e.path for e in episodes[:-1]], [episodes[-1].path])
-        if len(episodes) > 1
-        else ([episodes[0].path], [episodes[0].path])
-    )
-    run = out / time.strftime("run-%Y%m%d-%H%M%S")
-    config = load_config(
-        "cpu-small", [f"training.val_every={args.train_steps}", f"training.save_every={args.train_steps}"]
-    )
-    print(
-        f"training cpu-small for {args.train_steps} steps on {len(train_eps)} episodes, validating on "
-        f"{val_eps[0].name} ..."
-    )
-    summary = train(config, train_eps, run, args.train_steps, val_data=val_eps, device=args.device)
-    print(
-        f"trained {summary.steps} steps in {summary.seconds / 60:.1f} min ({summary.samples_per_second:.1f} samples/s)"
-    )
-    policy = VIHEPolicy.from_pretrained(run, device=args.device)
-    report = evaluate_offline(
-        policy, load_datasets(config, val_eps, None, keyframes_only=True, progress=False), progress=False
-    )
-    print(format_report(report))
-    from vihe.data.episodes import open_episode
-    from vihe.evaluation.prediction_sheet import prediction_sheet
-
-    prediction_sheet(policy, open_episode(val_eps[0]), frame=0).save(run / "stages.png")
-    print(f"done: run folder {run} (checkpoints, TensorBoard events in {run / 'tensorboard'}, stages.png)")
 
 
 # ---------------------------------------------------------------------------------------- main
