@@ -18,8 +18,24 @@ $P --variant "after:lr=1e-2" --set training.lr=1e-2 --set augmentation.in_hand_r
 # one switch back each
 $P --variant "after:rig.in_hand_frame=gripper" --set rig.in_hand_frame=gripper
 $P --variant "after:detach_heatmap_weights=false" --set network.detach_heatmap_weights=false
-# not run yet (the next rows of the study)
+# not run (the 400-step protocol cannot resolve them; see the 1200-step rows below)
 $P --variant "after:in_hand_rotation_frame=world" --set augmentation.in_hand_rotation_frame=world
 $P --variant "after:scene_pivot=workspace,no-recrop" --set augmentation.scene_pivot=workspace --set augmentation.scene_recrop=false
 $P --variant "after-rvt" --config rvt-small
 $P --variant "after-rvt:learned_positions=off" --config rvt-small --set network.learned_positions=off
+
+# The 1200-step protocol (benchmarks/results/learning_protocol_1200.json): long enough for the
+# in-hand stages to refine. Run with --threads 1, two rows side by side on the 2 cores.
+J="--steps 1200 --json benchmarks/results/learning_protocol_1200.json"
+$P --variant current $J
+$P --variant rvt-small --config rvt-small $J
+$P --variant "current:in_hand_rotation_deg=20,20,45" --set "augmentation.in_hand_rotation_deg=[20,20,45]" $J
+#   before (49acc0b): as above, in a checkout of that commit with this script copied in:
+#   $P --variant before --set training.precision=fp32 $J
+# not run yet
+$P --variant "current:relative_refinement=false" --set action.relative_refinement=false $J
+
+# The warm-up and batch sweep at 400 steps (item 7)
+$P --variant "after:warmup=0" --set training.warmup_steps=0
+$P --variant "after:warmup=300" --set training.warmup_steps=300
+$P --variant "after:batch=8" --set training.batch_size=8

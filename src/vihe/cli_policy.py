@@ -58,10 +58,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from vihe.evaluation.offline import evaluate_offline, format_report
     from vihe.io import write_json
-    from vihe.policies.vihe.policy import VIHEPolicy
+    from vihe.policies.factory import make_policy
     from vihe.training.loop import load_datasets
 
-    policy = VIHEPolicy.from_pretrained(args.checkpoint, device=args.device, overrides=args.set)
+    policy = make_policy(args.checkpoint, device=args.device, overrides=args.set)
     if args.stages and args.stages > policy.config.num_stages:
         raise VIHEError(
             f"--stages {args.stages}: {args.checkpoint} was trained with {policy.config.num_stages} stage(s)"
@@ -79,9 +79,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_predict(args: argparse.Namespace) -> int:
     from vihe.data.episodes import open_episode
     from vihe.evaluation.prediction_sheet import prediction_sheet
-    from vihe.policies.vihe.policy import VIHEPolicy
+    from vihe.policies.factory import make_policy
 
-    policy = VIHEPolicy.from_pretrained(args.checkpoint, device=args.device, overrides=args.set)
+    policy = make_policy(args.checkpoint, device=args.device, overrides=args.set)
     sheet = prediction_sheet(policy, open_episode(args.episode), args.frame, args.instruction)
     sheet.save(args.out)
     print(json.dumps(sheet.summary(), indent=2))
@@ -105,7 +105,9 @@ def add_policy_commands(sub) -> None:
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate-offline", help="per-stage keyframe errors of a checkpoint on recorded episodes")
-    p.add_argument("--checkpoint", required=True, help="a run folder or a checkpoint folder")
+    p.add_argument(
+        "--checkpoint", required=True, help="a run folder, a checkpoint folder, pretrained or pretrained:<name>"
+    )
     p.add_argument("--data", nargs="+", required=True, help="episode, task or dataset folders")
     p.add_argument("--json", help="also write the report as JSON")
     p.add_argument("--stages", type=int, choices=(1, 2, 3), help="run this many stages (default: all trained)")
@@ -116,7 +118,9 @@ def add_policy_commands(sub) -> None:
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("predict", help="draw every stage's views, heatmaps and predicted gripper for one frame")
-    p.add_argument("--checkpoint", required=True, help="a run folder or a checkpoint folder")
+    p.add_argument(
+        "--checkpoint", required=True, help="a run folder, a checkpoint folder, pretrained or pretrained:<name>"
+    )
     p.add_argument("episode", help="an RLBench episode folder")
     p.add_argument("--frame", type=int, required=True)
     p.add_argument("--instruction", help="default: the episode's first instruction")

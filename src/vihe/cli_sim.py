@@ -69,7 +69,11 @@ def add_sim_commands(sub) -> None:
     g.add_argument("--json", help="also write the summary as JSON")
     g.set_defaults(func=_cmd_generate)
     e = simsub.add_parser("eval", help="closed-loop success per task: the oracle or a trained policy")
-    e.add_argument("--policy", required=True, help="'oracle' (expert keyframes through the executor) or a run folder")
+    e.add_argument(
+        "--policy",
+        required=True,
+        help="'oracle' (expert keyframes through the executor), a run or checkpoint folder, pretrained[:<name>]",
+    )
     add_tasks(e)
     e.add_argument("--episodes", type=int, default=25)
     e.add_argument("--seed", type=int, default=0)

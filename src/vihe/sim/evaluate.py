@@ -81,13 +81,14 @@ def _run_policy_episode(env, executor, policy, task: str, seed: int, max_steps: 
 
     env.reset(seed=seed)
     executor.reset()
+    policy.reset()
     instruction = task_spec(task).instructions[0]
     t0 = time.perf_counter()
     failures = 0
     success = False
     for step in range(max_steps):
         obs = to_observation(env.unwrapped.get_obs(unflattened=True), env, executor.gripper > 0)
-        action = policy.predict(obs, instruction, step=step).action
+        action = policy.select_action(obs, instruction)
         with sensors_off(env):  # no rendering while the arm moves
             move = executor.execute(action.pose, action.gripper_open, action.collision_avoidance)
         failures += move.status != "ok"
@@ -173,9 +174,9 @@ def evaluate(
 
     policy = None
     if policy_name != "oracle":
-        from vihe.policies.vihe.policy import VIHEPolicy
+        from vihe.policies.factory import make_policy
 
-        policy = VIHEPolicy.from_pretrained(policy_name, device=device, overrides=overrides)
+        policy = make_policy(policy_name, device=device, overrides=overrides)
     report = {
         "policy": policy_name,
         "seed": seed,

@@ -31,6 +31,7 @@ from vihe.geometry.se3 import (
     pose_to_matrix,
 )
 from vihe.language.encoders import EmbeddingCache, build_encoder
+from vihe.policies.base import Action
 from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
 from vihe.policies.vihe.heads import ActionHead, best_candidate, classification_losses, heatmap_loss, heatmap_targets
 from vihe.policies.vihe.modeling import StageCache, VIHENetwork, patch_positions, stage_input
@@ -38,23 +39,6 @@ from vihe.rendering.rasterizer import Render, rasterize
 from vihe.rendering.rigs import VIEW_NAMES, Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
 
 Tensor = torch.Tensor
-
-
-@dataclass
-class Action:
-    """One keyframe decision: gripper pose (xyz + xyzw), gripper open, use collision avoidance."""
-
-    pose: np.ndarray
-    gripper_open: bool
-    collision_avoidance: bool
-
-    @property
-    def position(self) -> np.ndarray:
-        return self.pose[:3]
-
-    @property
-    def quaternion(self) -> np.ndarray:
-        return self.pose[3:]
 
 
 @dataclass
@@ -138,6 +122,7 @@ class VIHEPolicy(nn.Module):
     def __init__(self, config: VIHEConfig, language: EmbeddingCache | None = None) -> None:
         super().__init__()
         self.config = config
+        self.decisions = 0  # keyframe decisions since reset() (the proprioception's time input)
         self.workspace = Workspace(tuple(config.workspace))
         self.network = VIHENetwork(config)
         nb = round(360.0 / config.action.rotation_resolution_deg)
@@ -359,9 +344,15 @@ class VIHEPolicy(nn.Module):
         language = instructions if torch.is_tensor(instructions) else self.encode_language(instructions)
         return self.run_stages(points, colors, valid, proprio, language, n, lambda s, prev: prev.pose, timings=timings)
 
+    def reset(self) -> None:
+        """Start a new episode: the decision count (the proprioception's time input) goes to 0."""
+        self.decisions = 0
+
     @torch.no_grad()
-    def predict(self, observation: Observation, instruction: str, step: int = 0) -> Prediction:
-        """Decide the next keyframe action for one observation (``step``: decisions made so far)."""
+    def predict(self, observation: Observation, instruction: str, step: int | None = None) -> Prediction:
+        """Decide the next keyframe action for one observation (``step``: decisions made so far;
+        default: those since :meth:`reset` made through :meth:`select_action`)."""
+        step = self.decisions if step is None else step
         was_training = self.training
         self.eval()
         cfg = self.config
@@ -396,8 +387,11 @@ class VIHEPolicy(nn.Module):
             stages=results,
         )
 
-    def select_action(self, observation: Observation, instruction: str, step: int = 0) -> Action:
-        return self.predict(observation, instruction, step).action
+    def select_action(self, observation: Observation, instruction: str, step: int | None = None) -> Action:
+        """The next keyframe action; counts one decision of the episode."""
+        action = self.predict(observation, instruction, step).action
+        self.decisions = (self.decisions if step is None else step) + 1
+        return action
 
     # ------------------------------------------------------------------------ persistence
     def save_pretrained(self, directory: str | Path) -> None:
