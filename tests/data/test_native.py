@@ -149,3 +149,12 @@ def test_episodes_declare_their_scene_settings_and_training_applies_them(episode
     )
     with pytest.raises(ConfigError, match=r"workspace: the episodes disagree .*episode0 declares \[0, 0, 0, 1, 1, 1\]"):
         declared_settings([tmp_path / "a", tmp_path / "b"])
+
+
+def test_both_formats_implement_the_episode_interface(episode_dir, tmp_path):
+    from vihe.data.episodes import Episode
+
+    path, _ = _convert(RLBenchEpisode(episode_dir), tmp_path / "n" / "episode0", stride=1000)
+    for episode in (RLBenchEpisode(episode_dir), NativeEpisode(path)):
+        assert isinstance(episode, Episode), type(episode).__name__
+        assert episode.settings == {} and episode.keyframes == RLBenchEpisode(episode_dir).keyframes

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from vihe.data.episodes import find_episodes
 from vihe.data.pointcloud import DEFAULT_BOUNDS, fuse_point_cloud
-from vihe.data.rlbench import RLBenchEpisode, decode_depth, find_episodes
+from vihe.data.rlbench import RLBenchEpisode, decode_depth
 from vihe.data.safe_pickle import load_pickle
 from vihe.errors import EpisodeFormatError, UnsafePickleError
 
@@ -141,7 +142,7 @@ def test_missing_folder_and_pickle(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(EpisodeFormatError, match="low_dim_obs.pkl"):
         RLBenchEpisode(tmp_path / "empty")
-    with pytest.raises(EpisodeFormatError, match="no RLBench episodes"):
+    with pytest.raises(EpisodeFormatError, match="no episodes found"):
         find_episodes(tmp_path / "empty")
 
 

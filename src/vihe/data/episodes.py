@@ -1,10 +1,14 @@
-"""Finding episodes of either on-disk format: RLBench (PerAct) and vihe's native format."""
+"""The episode interface and finding episodes of either on-disk format: RLBench (PerAct) and
+vihe's native format (``docs/EPISODE_FORMAT.md``)."""
 
 from __future__ import annotations
 
 import json
 import re
 from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
 
 from vihe.data.native import EPISODE_FILE, NativeEpisode
 from vihe.data.rlbench import LOW_DIM_FILE, RLBenchEpisode
@@ -13,7 +17,37 @@ from vihe.errors import ConfigError, EpisodeFormatError
 MARKERS = {LOW_DIM_FILE: RLBenchEpisode, EPISODE_FILE: NativeEpisode}
 
 
-def open_episode(path: str | Path):
+@runtime_checkable
+class Episode(Protocol):
+    """One recorded demonstration, whatever its format; what the data pipeline and the
+    commands read. ``states[t]`` is a :class:`~vihe.data.rlbench.LowDimState` per frame."""
+
+    path: Path
+
+    @property
+    def marker_file(self) -> Path: ...  # the file that makes the folder an episode
+    @property
+    def settings(self) -> dict: ...  # config settings the episode declares (may be empty)
+    @property
+    def states(self) -> list: ...
+    @property
+    def num_frames(self) -> int: ...
+    @property
+    def instructions(self) -> list[str]: ...
+    @property
+    def variation(self) -> int | None: ...
+    @property
+    def cameras(self) -> tuple[str, ...]: ...
+    @property
+    def keyframes(self) -> list[int]: ...
+    def find_keyframes(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]: ...
+    def has_images(self, frame: int) -> bool: ...
+    def rgb(self, name: str, frame: int) -> np.ndarray: ...
+    def observation(self, frame: int, cameras: tuple[str, ...] | None = None): ...
+    def describe(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> dict: ...
+
+
+def open_episode(path: str | Path) -> Episode:
     """An :class:`RLBenchEpisode` or a :class:`NativeEpisode`, by the file the folder holds."""
     path = Path(path)
     for marker, cls in MARKERS.items():
@@ -31,7 +65,7 @@ def _order(path: Path) -> tuple:
     return (str(path.parent), int(match.group(1)) if match else -1, path.name)
 
 
-def find_episodes(path: str | Path) -> list:
+def find_episodes(path: str | Path) -> list[Episode]:
     """Every episode under ``path`` (an episode, a task or a dataset folder), in either format."""
     path = Path(path)
     if not path.exists():

@@ -300,24 +300,3 @@ class RLBenchEpisode:
             "variation": self.variation,
             "cameras": {name: self.camera(name, 0).to_dict() for name in self.cameras},
         }
-
-
-def _episode_number(path: Path) -> tuple[int, str]:
-    match = re.search(r"(\d+)$", path.name)
-    return (int(match.group(1)) if match else -1, path.name)
-
-
-def find_episodes(path: str | Path) -> list[RLBenchEpisode]:
-    """Every episode under ``path``: an episode, an ``episodes`` folder, a variation or a task
-    folder, or a folder of tasks. Sorted by task, variation and episode number."""
-    path = Path(path)
-    if not path.exists():
-        raise EpisodeFormatError(f"{path}: no such file or folder")
-    if not path.is_dir():
-        raise EpisodeFormatError(f"{path}: expected a folder")
-    if (path / LOW_DIM_FILE).is_file():
-        return [RLBenchEpisode(path)]
-    found = sorted({p.parent for p in path.rglob(LOW_DIM_FILE)}, key=lambda p: (str(p.parent), _episode_number(p)))
-    if not found:
-        raise EpisodeFormatError(f"{path}: no RLBench episodes found (no {LOW_DIM_FILE} below it)")
-    return [RLBenchEpisode(p) for p in found]
