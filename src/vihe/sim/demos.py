@@ -72,34 +72,15 @@ def record_expert(env, task: str, seed: int) -> Trajectory:
         raise ConfigError(f"no expert solution for task {task!r}; available: {', '.join(EXPERTS)}")
     from mani_skill.examples.motionplanning.panda import solutions
 
+    from vihe.sim.recording import ExpertRecorder
+
     solve = getattr(solutions, EXPERTS[task])
-    base = env.unwrapped
     frames = {k: [] for k in ("q", "dq", "fingers", "tcp", "open", "state")}
-    original_step, original_reset = base.step, base.reset
-    command = {"open": 1.0}
-
-    def step(action):
-        out = original_step(action)
-        a = np.asarray(action.cpu() if hasattr(action, "cpu") else action, dtype=np.float64).reshape(-1)
-        command["open"] = 1.0 if a[-1] > 0 else 0.0
-        _snapshot(base, frames, command["open"])
-        return out
-
-    def reset(*args, **kwargs):
-        out = original_reset(*args, **kwargs)
-        for v in frames.values():
-            v.clear()
-        command["open"] = 1.0
-        _snapshot(base, frames, 1.0)
-        return out
-
     t0 = time.perf_counter()
-    base.step, base.reset = step, reset
-    try:
-        with sensors_off(env):  # no sensor rendering while the expert acts
-            result = solve(base, seed=seed, debug=False, vis=False)
-    finally:
-        base.step, base.reset = original_step, original_reset
+    with sensors_off(env):  # no sensor rendering while the expert acts
+        # The solutions reset and step the env they are given: a recording wrapper around the
+        # unwrapped env sees every step (and bypasses wrappers such as a time limit, as before).
+        result = solve(ExpertRecorder(env.unwrapped, frames, _snapshot), seed=seed, debug=False, vis=False)
     seconds = time.perf_counter() - t0
     info = result[-1] if isinstance(result, tuple) and len(result) >= 5 and isinstance(result[-1], dict) else {}
     value = info.get("success", False)  # the expert returns env.step's tuple, or -1 when planning failed

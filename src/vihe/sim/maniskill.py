@@ -83,6 +83,9 @@ def sensors_off(env):
     """Within the block ``env`` steps and resets without rendering its cameras (state-only
     observations): the expert, the oracle and the arm's moves need no images."""
     base = env.unwrapped
+    # ManiSkill 3.0.1 fixes the observation mode at construction and has no public switch; its
+    # obs dispatch reads ``_obs_mode`` on every step, so flipping it (and restoring it) is the one
+    # way to step without rendering. This is the only place vihe touches the private attribute.
     mode, base._obs_mode = base._obs_mode, "state_dict"
     try:
         yield
@@ -121,6 +124,9 @@ def make_env(
     _import_maniskill()
     from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 
+    # The tasks branch on the robot uid "panda_wristcam" (initial poses, supported robots), so a
+    # differently named registered agent would not load; the low-poly description therefore
+    # replaces that agent's URDF for this process (the stock file stays known for planning).
     if not hasattr(PandaWristCam, "vihe_planning_urdf"):
         PandaWristCam.vihe_planning_urdf = str(PandaWristCam.urdf_path)  # the stock file (planning)
     if lowpoly_robot:
