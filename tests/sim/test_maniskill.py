@@ -283,3 +283,46 @@ def test_sim_commands_fail_clearly(tmp_path, capsys):
     if importlib.util.find_spec("mani_skill") is None:
         assert main(["sim", "generate", "--tasks", "PickCube-v1", "--episodes", "1", "--out", str(tmp_path)]) == 2
         assert "pip install 'vihe[sim]'" in capsys.readouterr().err
+
+
+@needs_sim
+def test_every_started_episode_counts(monkeypatch):
+    """A policy that raises fails its episodes (errors counted, denominator kept); an oracle
+    episode that raises after its expert succeeded is a failure, not left out of the rate."""
+    from vihe.sim import evaluate as ev
+
+    class Raising:
+        def reset(self):
+            pass
+
+        def select_action(self, observation, instruction):
+            raise RuntimeError("broken policy")
+
+    report = ev.evaluate(Raising(), ["PushCube-v1"], 2, seed=0, image_size=32, progress=False)
+    task = report["tasks"]["PushCube-v1"]
+    assert (task["success"], task["episodes"], task["seeds"], task["errors"]) == (0.0, 2, 2, 2)
+    assert all("broken policy" in r["error"] for r in task["records"]) and report["policy"] == "Raising"
+
+    from vihe.sim import executor as ex
+
+    calls = {"seed": None}
+    original = ex.KeyposeExecutor.execute
+
+    def flaky(self, *args, **kwargs):  # the second episode's replay crashes after its expert ran
+        if calls["seed"] == 1:
+            raise RuntimeError("executor crashed")
+        return original(self, *args, **kwargs)
+
+    original_run = ev._run_oracle_episode
+
+    def run(env, executor, task, seed, frame="object", record=None):
+        calls["seed"] = seed
+        return original_run(env, executor, task, seed, frame, record)
+
+    monkeypatch.setattr(ex.KeyposeExecutor, "execute", flaky)
+    monkeypatch.setattr(ev, "_run_oracle_episode", run)
+    report = ev.evaluate("oracle", ["PushCube-v1"], 2, seed=0, image_size=32, progress=False)
+    task = report["tasks"]["PushCube-v1"]
+    first, second = task["records"]
+    assert first["expert_success"] and first["success"] and second["expert_success"] and not second["success"]
+    assert "executor crashed" in second["error"] and (task["success"], task["episodes"], task["errors"]) == (0.5, 2, 1)

@@ -39,12 +39,15 @@ def held_object_target(expert_object: np.ndarray, tcp: np.ndarray, held: np.ndar
     return np.concatenate([target[:3], target[3:] if target[6] >= 0 else -target[3:]])
 
 
-def _run_oracle_episode(env, executor, task: str, seed: int, frame: str = "object") -> dict:
+def _run_oracle_episode(env, executor, task: str, seed: int, frame: str = "object", record: dict | None = None) -> dict:
+    """Replay the expert's keyframes of ``seed``; fills ``record`` as it goes, so an exception
+    after the expert ran still leaves ``expert_success`` in it (the episode then counts as failed)."""
     from vihe.sim.demos import demonstration_keyframes, record_expert
     from vihe.sim.maniskill import is_grasping, object_pose, sensors_off, task_spec
 
+    record = {"seed": seed} if record is None else record
     trajectory = record_expert(env, task, seed)
-    record = {"seed": seed, "expert_success": trajectory.success}
+    record["expert_success"] = trajectory.success
     if not trajectory.success:
         return record
     keyframes, labels = demonstration_keyframes(trajectory)
@@ -142,7 +145,7 @@ class VideoRecorder:
 
 
 def evaluate(
-    policy_name: str,
+    policy_name,
     tasks: list[str],
     episodes: int,
     seed: int = 0,
@@ -154,7 +157,8 @@ def evaluate(
     overrides: list[str] | None = None,
     oracle_frame: str = "object",
 ) -> dict:
-    """``policy_name``: ``"oracle"`` or a run folder. Returns the JSON report; with
+    """``policy_name``: ``"oracle"``, a name :func:`vihe.policies.factory.make_policy` resolves,
+    or a policy object. Returns the JSON report; with
     ``video_dir``, one video per episode in ``video_dir/<task>/seed<S>.mp4``. A policy episode
     ends at success or after ``max_keyframe_steps`` predicted keyposes. ``overrides``: config
     ``key=value`` changes for acting (e.g. ``inference_stages=1``); ``oracle_frame``: one of
@@ -173,7 +177,9 @@ def evaluate(
     _import_maniskill()
 
     policy = None
-    if policy_name != "oracle":
+    if not isinstance(policy_name, str):  # a policy object (anything with the Policy interface)
+        policy, policy_name = policy_name, type(policy_name).__name__
+    elif policy_name != "oracle":
         from vihe.policies.factory import make_policy
 
         policy = make_policy(policy_name, device=device, overrides=overrides)
@@ -199,16 +205,20 @@ def evaluate(
         executor.on_step = recorder  # frames only while the executor moves the arm
         records = []
         for s in tqdm(range(seed, seed + episodes), desc=f"eval {task}", unit="episode", disable=not progress):
+            record = {"seed": s}
             try:
                 if policy is None:
-                    records.append(_run_oracle_episode(env, executor, task, s, oracle_frame))
+                    _run_oracle_episode(env, executor, task, s, oracle_frame, record)
                 else:
-                    records.append(_run_policy_episode(env, executor, policy, task, s, max_keyframe_steps))
+                    record.update(_run_policy_episode(env, executor, policy, task, s, max_keyframe_steps))
             except Exception as exc:  # noqa: BLE001 - a crash is a failed episode, never the end of the run
-                records.append({"seed": s, "success": False, "error": f"{type(exc).__name__}: {exc}"})
+                record.update(success=False, error=f"{type(exc).__name__}: {exc}")
+            records.append(record)
             if recorder is not None:
                 records[-1]["video"] = recorder.save(f"{video_dir}/{task}/seed{s}")
         env.close()
+        # Every started episode counts; the oracle's denominator is the seeds its expert solved
+        # (one that crashes after the expert succeeded is a failure, not left out).
         counted = [r for r in records if policy is not None or r.get("expert_success")]
         entry = {
             "success": float(np.mean([bool(r.get("success")) for r in counted])) if counted else 0.0,
