@@ -243,44 +243,12 @@ def test_reachable_tracebacks_are_clear_errors(trained_run, tmp_path, capsys):
 
     ckpt = _copy_checkpoint(run, tmp_path / "malicious")
     torch.save({"step": 1, "optimizer": Payload()}, ckpt / "training_state.pt")
-    assert (
-        main(
-            [
-                "train",
-                "--data",
-                str(episodes / "episode0"),
-                "--steps",
-                "4",
-                "--out",
-                str(tmp_path / "malicious"),
-                "--cache",
-                str(cache),
-                "--resume",
-                "--no-progress",
-            ]
-        )
-        == 2
-    )
+    resume = ["train", "--data", str(episodes / "episode0"), "--steps", "4", "--out", str(tmp_path / "malicious")]
+    resume += ["--cache", str(cache), "--resume", "--no-progress"]
+    assert main(resume) == 2
     assert "training_state.pt" in (err := capsys.readouterr().err) and "refused" in err
     assert not (tmp_path / "ran").exists()
     # and a truncated one
     (ckpt / "training_state.pt").write_bytes(b"PK\x03\x04 not a zip")
-    assert (
-        main(
-            [
-                "train",
-                "--data",
-                str(episodes / "episode0"),
-                "--steps",
-                "4",
-                "--out",
-                str(tmp_path / "malicious"),
-                "--cache",
-                str(cache),
-                "--resume",
-                "--no-progress",
-            ]
-        )
-        == 2
-    )
+    assert main(resume) == 2
     assert "not a readable training state" in capsys.readouterr().err

@@ -188,15 +188,7 @@ class NativeEpisode:
                 rgb=self.rgb(name, frame), depth=self.depth(name, frame, camera), camera=camera, name=name
             )
         s = self.states[frame]
-        return Observation(
-            cameras=views,
-            gripper_pose=s.gripper_pose,
-            gripper_open=s.gripper_open,
-            gripper_joint_positions=s.gripper_joint_positions,
-            ignore_collisions=s.ignore_collisions,
-            joint_positions=s.joint_positions,
-            joint_velocities=s.joint_velocities,
-        )
+        return Observation.from_state(views, s)
 
     def describe(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> dict:
         rendered = self.meta["rendered"]

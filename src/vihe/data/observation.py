@@ -65,6 +65,19 @@ class Observation:
     joint_positions: np.ndarray | None = None
     joint_velocities: np.ndarray | None = None
 
+    @classmethod
+    def from_state(cls, cameras: dict[str, CameraObservation], state) -> Observation:
+        """The cameras plus the robot state of a recorded frame (a ``LowDimState``)."""
+        return cls(
+            cameras=cameras,
+            gripper_pose=state.gripper_pose,
+            gripper_open=state.gripper_open,
+            gripper_joint_positions=state.gripper_joint_positions,
+            ignore_collisions=state.ignore_collisions,
+            joint_positions=state.joint_positions,
+            joint_velocities=state.joint_velocities,
+        )
+
     def __post_init__(self) -> None:
         self.gripper_pose = np.asarray(self.gripper_pose, dtype=np.float64)
         if self.gripper_pose.shape != (7,):

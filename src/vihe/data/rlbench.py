@@ -280,15 +280,7 @@ class RLBenchEpisode:
             depth = self.depth(name, frame, camera)
             views[name] = CameraObservation(rgb=rgb, depth=depth, camera=camera, mask=mask, name=name)
         state = self.states[frame]
-        return Observation(
-            cameras=views,
-            gripper_pose=state.gripper_pose,
-            gripper_open=state.gripper_open,
-            gripper_joint_positions=state.gripper_joint_positions,
-            ignore_collisions=state.ignore_collisions,
-            joint_positions=state.joint_positions,
-            joint_velocities=state.joint_velocities,
-        )
+        return Observation.from_state(views, state)
 
     def describe(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> dict:
         """Summary for ``vihe inspect --json``."""
