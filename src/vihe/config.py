@@ -162,8 +162,9 @@ def save_json(config, path: str | Path) -> None:
     write_json(path, to_dict(config))
 
 
-def load_json(cls: type[C], path: str | Path) -> C:
-    """Read a config JSON file; errors name the file."""
+def load_json(cls: type[C], path: str | Path, migrate=None) -> C:
+    """Read a config JSON file (``migrate``: a function from the file's dict to the current
+    layout, for saved configs); errors name the file."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")
@@ -172,6 +173,8 @@ def load_json(cls: type[C], path: str | Path) -> C:
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{path}: not valid JSON ({exc})") from exc
     try:
-        return from_dict(cls, data)
+        if not isinstance(data, dict):
+            raise ConfigError("expected a JSON object")
+        return from_dict(cls, migrate(data) if migrate else data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from exc

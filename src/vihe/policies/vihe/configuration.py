@@ -21,7 +21,6 @@ The config is saved as JSON beside the weights and is all that ``from_pretrained
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -403,20 +402,7 @@ def migrate_saved_config(data: dict) -> dict:
 
 def load_saved_config(path: str | Path, overrides: list[str] | None = None) -> VIHEConfig:
     """The config a checkpoint saved (``config.json``), migrated to this version, plus overrides."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: not valid JSON ({exc})") from exc
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a JSON object")
-    try:
-        config = from_dict(VIHEConfig, migrate_saved_config(data))
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
-    return apply_overrides(config, overrides or [])
+    return apply_overrides(load_json(VIHEConfig, path, migrate_saved_config), overrides or [])
 
 
 PRESETS = {"paper": _paper, "cpu-small": _cpu_small, "rvt": _rvt, "rvt-small": _rvt_small}
