@@ -5,6 +5,9 @@
 #                      default bf16 is emulated, ~10x slower, on AVX2-only CPUs)
 #   55cf43f:           the fixes with uniform in-hand rotation offsets and lr 1e-3 by default
 #   d58467d and later: the current defaults (normal offsets, lr 3e-3)
+#   418f16b*:          run from this session's working tree while it changed; its policy, training
+#                      and data code computes what 418f16b's does (only errors, CLI, config
+#                      versioning and structure changed), so the rows compare with 418f16b's
 set -u
 cd "$(dirname "$0")/.."
 P=".venv/bin/python benchmarks/learning_protocol.py"
@@ -32,10 +35,14 @@ $P --variant rvt-small --config rvt-small $J
 $P --variant "current:in_hand_rotation_deg=20,20,45" --set "augmentation.in_hand_rotation_deg=[20,20,45]" $J
 #   before (49acc0b): as above, in a checkout of that commit with this script copied in:
 #   $P --variant before --set training.precision=fp32 $J
+# the warm-up sweep at 400 steps (item 7)
+$P --variant "after:warmup=0" --set training.warmup_steps=0
+# the 200-step sanity settings (tests/training/test_sanity.py), and with the default 45-degree offsets
+$P --variant "sanity:stride0,lr=1e-2,200steps,batch2,rot15" --train 0 --test 0 --steps 200 --set augmentation.scene=false \
+   --set data.frame_stride=0 --set training.lr=1e-2 --set training.batch_size=2 --set "augmentation.in_hand_rotation_deg=[0,0,15]"
+$P --variant "sanity:stride0,lr=1e-2,200steps" --train 0 --test 0 --steps 200 --set augmentation.scene=false \
+   --set data.frame_stride=0 --set training.lr=1e-2
 # not run yet
 $P --variant "current:relative_refinement=false" --set action.relative_refinement=false $J
-
-# The warm-up and batch sweep at 400 steps (item 7)
-$P --variant "after:warmup=0" --set training.warmup_steps=0
 $P --variant "after:warmup=300" --set training.warmup_steps=300
 $P --variant "after:batch=8" --set training.batch_size=8
