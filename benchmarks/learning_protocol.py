@@ -59,6 +59,12 @@ def main() -> None:
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "learning_protocol.json"))
     parser.add_argument("--force", action="store_true", help="rerun a variant already in the results")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument(
+        "--ad-hoc",
+        action="store_true",
+        help="a row outside the file's protocol (e.g. the sanity settings): it records its own "
+        "steps and episodes and leaves the file's protocol alone",
+    )
     args = parser.parse_args()
     if args.threads:
         import torch
@@ -83,16 +89,13 @@ def main() -> None:
         "all_frames: every sample start (frame_stride) of the test episodes",
     }
     old = results.get("protocol", {})
-    if (
-        old
-        and (old.get("steps"), old.get("train"), old.get("test")) != (args.steps, args.train, args.test)
-        and not args.variant.startswith("sanity")
-    ):
-        sys.exit(
-            f"{path}: holds rows of another protocol ({old.get('steps')} steps, train {old.get('train')}, "
-            f"test {old.get('test')}); pass another --json"
-        )
-    if not args.variant.startswith("sanity"):
+    mine = (args.steps, args.train, args.test)
+    if not args.ad_hoc:
+        if old and (old.get("steps"), old.get("train"), old.get("test")) != mine:
+            sys.exit(
+                f"{path}: holds rows of another protocol ({old.get('steps')} steps, train {old.get('train')}, "
+                f"test {old.get('test')}); pass another --json, or --ad-hoc"
+            )
         results["protocol"] = protocol
     config = load_config(args.config, args.set)
     run = Path(args.out) / args.variant
@@ -115,12 +118,14 @@ def main() -> None:
         policy, load_datasets(policy.config, test, None, progress=False), progress=False
     )
     row = {
+        "code": _code_version(),
         "config": args.config,
         "set": args.set,
         "steps": summary.steps,
         "train_minutes": round(minutes, 2),
         "samples_per_second": round(summary.samples_per_second, 2),
         "final_loss": summary.final_loss,
+        **({"train": args.train, "test": args.test} if args.ad_hoc else {}),
         **report,
     }
     kept = results.get("protocol", protocol)

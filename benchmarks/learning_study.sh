@@ -13,7 +13,7 @@ cd "$(dirname "$0")/.."
 P=".venv/bin/python benchmarks/learning_protocol.py"
 # current defaults
 $P --variant "after:lr=3e-3,normal"
-$P --variant "sanity:stride0,lr=1e-2" --train 0 --test 0 --steps 100 --set augmentation.scene=false \
+$P --ad-hoc --variant "sanity:stride0,lr=1e-2" --train 0 --test 0 --steps 100 --set augmentation.scene=false \
    --set data.frame_stride=0 --set training.lr=1e-2
 # one switch back (uniform offsets, as at 55cf43f) and the learning-rate sweep
 $P --variant "after:lr=3e-3" --set training.lr=3e-3 --set augmentation.in_hand_rotation_distribution=uniform
@@ -38,9 +38,9 @@ $P --variant "current:in_hand_rotation_deg=20,20,45" --set "augmentation.in_hand
 # the warm-up sweep at 400 steps (item 7)
 $P --variant "after:warmup=0" --set training.warmup_steps=0
 # the 200-step sanity settings (tests/training/test_sanity.py), and with the default 45-degree offsets
-$P --variant "sanity:stride0,lr=1e-2,200steps,batch2,rot15" --train 0 --test 0 --steps 200 --set augmentation.scene=false \
+$P --ad-hoc --variant "sanity:stride0,lr=1e-2,200steps,batch2,rot15" --train 0 --test 0 --steps 200 --set augmentation.scene=false \
    --set data.frame_stride=0 --set training.lr=1e-2 --set training.batch_size=2 --set "augmentation.in_hand_rotation_deg=[0,0,15]"
-$P --variant "sanity:stride0,lr=1e-2,200steps" --train 0 --test 0 --steps 200 --set augmentation.scene=false \
+$P --ad-hoc --variant "sanity:stride0,lr=1e-2,200steps" --train 0 --test 0 --steps 200 --set augmentation.scene=false \
    --set data.frame_stride=0 --set training.lr=1e-2
 # not run yet
 $P --variant "current:relative_refinement=false" --set action.relative_refinement=false $J

@@ -86,15 +86,13 @@ def _cmd_render(args: argparse.Namespace) -> int:
     title = f"{episode.path.name} frame {args.frame} stage {args.stage}"
     if pose is not None:
         title += f" at {pose_source} ({', '.join(f'{x:.3f}' for x in pose[:3])})"
-    _render_views(points, colors, workspace, rig, args.stage, pose, title, args.out, args.npz, args.device)
-    return 0
-
-
-def _render_views(points, colors, workspace, rig, stage, pose, title, out, npz=None, device="cpu") -> None:
     from vihe.rendering.stage_views import describe, write_stage_views
 
-    for line in describe(write_stage_views(points, colors, workspace, rig, stage, pose, title, out, npz, device)):
-        print(line)
+    written = write_stage_views(
+        points, colors, workspace, rig, args.stage, pose, title, args.out, args.npz, args.device
+    )
+    print("\n".join(describe(written)))
+    return 0
 
 
 # ---------------------------------------------------------------------------------- quickstart
