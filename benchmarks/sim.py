@@ -19,8 +19,7 @@ sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table, write_json
-
-TASKS = ["PickCube-v1", "StackCube-v1", "PushCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
+from vihe.sim.maniskill import TASKS
 
 
 def render_ms(task: str, lowpoly: bool, repeats: int = 5) -> float:
@@ -39,7 +38,7 @@ def render_ms(task: str, lowpoly: bool, repeats: int = 5) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=TASKS)
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS))
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -74,6 +73,8 @@ def main() -> None:
                 "seeds": t["seeds"],
                 "oracle_s_per_episode": round(float(np.mean([r["seconds"] for r in recs])), 3) if recs else None,
                 "planning_ms_per_keypose": round(float(np.mean([r["planning_ms"] for r in recs])), 2) if recs else None,
+                "failure_causes": ", ".join(f"{n} {c}" for c, n in t["failure_causes"].items()) or "-",
+                "failed_seeds": [r["seed"] for r in recs if not r.get("success")],
             }
         )
     stock, low = render_ms(args.tasks[0], False), render_ms(args.tasks[0], True)

@@ -58,7 +58,7 @@ def test_camera_geometry_back_projects_onto_the_cube(pick_cube):
 
 
 @needs_sim
-@pytest.mark.parametrize("task, channel", [("PickCube-v1", 1), ("PushCube-v1", 0)])
+@pytest.mark.parametrize("task, channel", [("PickCube-v1", 1), ("PushCube-v1", 0), ("PullCube-v1", 0)])
 def test_the_goal_is_in_the_point_cloud_at_the_goal(task, channel):
     """Every task's goal marker shows in RGB and depth, so the fused cloud has points of its colour
     at the goal: PickCube's green sphere (which ManiSkill alone hides from the sensor cameras, so
@@ -326,3 +326,98 @@ def test_every_started_episode_counts(monkeypatch):
     first, second = task["records"]
     assert first["expert_success"] and first["success"] and second["expert_success"] and not second["success"]
     assert "executor crashed" in second["error"] and (task["success"], task["episodes"], task["errors"]) == (0.5, 2, 1)
+
+
+def test_failure_causes_name_why_each_episode_failed():
+    from vihe.sim.evaluate import failure_cause, failure_causes
+
+    records = [
+        {"seed": 0, "expert_success": False},  # not counted: the expert did not solve it
+        {"seed": 1, "expert_success": True, "success": True, "failed_moves": []},
+        {"seed": 2, "expert_success": True, "success": False, "failed_moves": ["ik_failed", "plan_failed"]},
+        {"seed": 3, "expert_success": True, "success": False, "failed_moves": []},
+        {"seed": 4, "success": False, "error": "RuntimeError: boom"},
+        {"seed": 5, "success": False, "timed_out": True, "failures": 0},
+    ]
+    assert [failure_cause(r) for r in records] == [None, None, "ik_failed", "not_achieved", "error", "timeout"]
+    assert failure_causes(records) == {"error": 1, "ik_failed": 1, "not_achieved": 1, "timeout": 1}
+
+
+@needs_sim
+def test_policy_counts_replaying_the_expert_scores_one_and_standing_still_times_out():
+    """The policy path counts what it should: a policy that sends the expert's own keyposes of
+    each seed succeeds on every seed, one that never moves times out on every seed."""
+    from vihe.policies.base import Action
+    from vihe.sim import evaluate as ev
+    from vihe.sim.demos import demonstration_keyframes, record_expert
+    from vihe.sim.maniskill import make_env
+
+    task, seeds = "PushCube-v1", (0, 1)
+    env = make_env(task, image_size=32)
+    plans = []
+    for s in seeds:
+        trajectory = record_expert(env, task, s)
+        assert trajectory.success
+        keyframes, labels = demonstration_keyframes(trajectory)
+        plans.append(
+            [
+                Action(
+                    trajectory.tcp_poses[k], bool(trajectory.gripper_open[k] > 0.5), bool(labels[max(k - 1, 0)] < 0.5)
+                )
+                for k in keyframes
+            ]
+        )
+    env.close()
+
+    class Replay:  # the expert's keyposes of the episode's seed, one per call
+        def __init__(self):
+            self.episode, self.step = -1, 0
+
+        def reset(self):
+            self.episode, self.step = self.episode + 1, 0
+
+        def select_action(self, observation, instruction):
+            plan = plans[self.episode]
+            self.step += 1
+            return plan[min(self.step - 1, len(plan) - 1)]
+
+    class StandStill:
+        def reset(self):
+            pass
+
+        def select_action(self, observation, instruction):
+            return Action(observation.gripper_pose, True, True)
+
+    report = ev.evaluate(Replay(), [task], len(seeds), seed=seeds[0], image_size=32, progress=False)
+    t = report["tasks"][task]
+    assert (t["success"], t["episodes"], t["timeouts"], t["errors"]) == (1.0, 2, 0, 0)
+    assert all(r["keyframe_steps"] <= len(p) for r, p in zip(t["records"], plans))
+    report = ev.evaluate(StandStill(), [task], 2, seed=0, image_size=32, progress=False, max_keyframe_steps=2)
+    t = report["tasks"][task]
+    assert (t["success"], t["episodes"], t["timeouts"], t["errors"]) == (0.0, 2, 2, 0)
+    assert t["failure_causes"] == {"timeout": 2}
+
+
+@needs_sim
+def test_lift_peg_upright_keyframes_include_the_planned_stops_and_the_oracle_succeeds():
+    """LiftPegUpright's expert lifts, swings the peg upright and lowers it without the arm coming to
+    rest in between: those keyframes are the ends of its planned moves (command stops). Its loose
+    grasp (closing command -0.6) lets the peg swing in the fingers; the executor grips the same."""
+    from vihe.data.keyframes import discover_keyframes
+    from vihe.sim.demos import MANISKILL_STOPPING_DELTA, demonstration_keyframes, record_expert
+    from vihe.sim.evaluate import evaluate
+    from vihe.sim.maniskill import make_env
+
+    env = make_env("LiftPegUpright-v1", image_size=32)
+    trajectory = record_expert(env, "LiftPegUpright-v1", 2)
+    env.close()
+    keyframes, _ = demonstration_keyframes(trajectory)
+    measured_only = discover_keyframes(trajectory.gripper_open, trajectory.joint_velocities, MANISKILL_STOPPING_DELTA)
+
+    def lift(frames):  # how high the closed gripper's keyframes carry the peg
+        heights = trajectory.tcp_poses[[k for k in frames if trajectory.gripper_open[k] < 0.5], 2]
+        return heights.max() - heights.min()
+
+    assert lift(keyframes) > 0.15 and lift(measured_only) < 0.01  # the arm's rests alone miss the lift
+    report = evaluate("oracle", ["LiftPegUpright-v1"], 1, seed=2, image_size=32, progress=False)
+    assert report["tasks"]["LiftPegUpright-v1"]["success"] == 1.0

@@ -55,3 +55,37 @@ def discover_keyframes(
     if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
         keyframes.pop(-2)
     return keyframes
+
+
+def command_stops(commands: np.ndarray, dt: float, threshold: float = 0.05, min_gap: int = 4) -> list[int]:
+    """Frames where a planned motion ends: local minima of the commanded joint speed below
+    ``threshold`` (rad/s, the fastest joint), at least ``min_gap`` frames apart.
+
+    A motion planner's time-parameterised path slows to (nearly) zero at its end, and the next one
+    starts from there; the measured joints lag behind the command and may never come to rest in
+    between (LiftPegUpright's lift, swing and lower run into one another), so the measured-velocity
+    rule above misses those keyframes. ``commands``: ``(T, J)`` joint targets sent at each frame.
+    """
+    commands = np.asarray(commands, dtype=np.float64)
+    if commands.ndim != 2:
+        raise ShapeError(f"commands: expected (T, J), got {commands.shape}")
+    if len(commands) < 3:
+        return []
+    speed = np.concatenate([[0.0], np.abs(np.diff(commands, axis=0)).max(axis=1) / dt])
+    stops: list[int] = []
+    for i in range(1, len(speed) - 1):
+        moving_before = speed[:i].max() > threshold  # a motion has happened before this frame
+        minimum = speed[i] <= speed[i - 1] and speed[i] <= speed[i + 1] and speed[i] < threshold
+        moving_after = speed[i + 1 :].max(initial=0.0) > threshold
+        if minimum and moving_before and moving_after and (not stops or i - stops[-1] >= min_gap):
+            stops.append(i)
+    return stops
+
+
+def merge_keyframes(keyframes: list[int], extra: list[int], min_gap: int = 4) -> list[int]:
+    """``keyframes`` plus every frame of ``extra`` farther than ``min_gap`` frames from all of them."""
+    merged = list(keyframes)
+    for e in extra:
+        if all(abs(e - k) > min_gap for k in merged):
+            merged.append(e)
+    return sorted(merged)

@@ -13,20 +13,29 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vihe.data.keyframes import discover_keyframes
+from vihe.data.keyframes import command_stops, discover_keyframes, merge_keyframes
 from vihe.errors import ConfigError
+from vihe.geometry.se3 import wxyz_to_xyzw
 from vihe.sim.maniskill import sensors_off, tcp_pose
 
 EXPERTS = {
     "PickCube-v1": "solvePickCube",
     "StackCube-v1": "solveStackCube",
     "PushCube-v1": "solvePushCube",
+    "PullCube-v1": "solvePullCube",
+    "PullCubeTool-v1": "solvePullCubeTool",
+    "LiftPegUpright-v1": "solveLiftPegUpright",
+    "PlaceSphere-v1": "solvePlaceSphere",
+    "StackPyramid-v1": "solveStackPyramid",
     "PegInsertionSide-v1": "solvePegInsertionSide",
     "PlugCharger-v1": "solvePlugCharger",
 }
 
 MANISKILL_STOPPING_DELTA = 0.02
 """Joint-velocity tolerance of a stop for ManiSkill (0.1 adds keyframes mid-insertion, where the arm lags)."""
+
+BLOCKED_M = 0.01
+"""A keyframe whose commanded TCP is this far (metres) from the measured one was blocked by contact."""
 
 
 @dataclass
@@ -43,16 +52,41 @@ class Trajectory:
     tcp_poses: np.ndarray  # (T + 1, 7) xyzw
     gripper_open: np.ndarray  # (T + 1,) the gripper command in force at each frame (1 open, 0 closed)
     states: list = field(default_factory=list, repr=False)  # simulator state dicts, one per frame
+    commands: np.ndarray | None = None  # (T + 1, 7) arm joint targets in force (the reset joints first)
+    command_tcp_poses: np.ndarray | None = None  # (T + 1, 7) where those targets put the TCP (xyzw)
+    control_dt: float = 0.05  # seconds per control step
 
     @property
     def num_frames(self) -> int:
         return len(self.tcp_poses)
 
     def keyframes(self, stopping_delta: float = MANISKILL_STOPPING_DELTA, stopped_buffer: int = 4) -> list[int]:
-        return discover_keyframes(self.gripper_open, self.joint_velocities, stopping_delta, stopped_buffer)
+        """RLBench's stops of the measured arm, plus the ends of the expert's planned motions
+        (:func:`vihe.data.keyframes.command_stops`) where the arm did not come to rest."""
+        found = discover_keyframes(self.gripper_open, self.joint_velocities, stopping_delta, stopped_buffer)
+        if self.commands is None:
+            return found
+        return merge_keyframes(found, command_stops(self.commands, self.control_dt), stopped_buffer)
+
+    def keyposes(self, keyframes: list[int], blocked_m: float = BLOCKED_M) -> np.ndarray:
+        """``(T + 1, 7)`` TCP poses with each keyframe's replaced by its *commanded* pose where
+        contact blocked the arm (commanded and measured more than ``blocked_m`` apart).
+
+        Some experts act through contact: PullCube's and StackPyramid's press the closed fingers
+        onto a cube (the command aims at the cube's centre, the arm stops on its top) and drag it;
+        the measured pose of such a keyframe, replayed, arrives without pressing and drags nothing.
+        The command is what the expert asked for. Free moves (lag of a few mm) keep the measured pose.
+        """
+        poses = self.tcp_poses.copy()
+        if self.command_tcp_poses is None:
+            return poses
+        for k in keyframes:
+            if np.linalg.norm(self.command_tcp_poses[k, :3] - self.tcp_poses[k, :3]) > blocked_m:
+                poses[k] = self.command_tcp_poses[k]
+        return poses
 
 
-def _snapshot(env, frames: dict, gripper: float) -> None:
+def _snapshot(env, frames: dict, gripper: float, command=None) -> None:
     import copy
 
     agent = env.unwrapped.agent
@@ -63,7 +97,32 @@ def _snapshot(env, frames: dict, gripper: float) -> None:
     frames["fingers"].append(qpos[7:9])
     frames["tcp"].append(tcp_pose(env))
     frames["open"].append(gripper)
+    frames["command"].append(qpos[:7] if command is None else np.asarray(command, dtype=np.float64)[:7])
     frames["state"].append(copy.deepcopy(env.unwrapped.get_state_dict()))
+
+
+def command_tcp_poses(env, commands: np.ndarray, fingers: np.ndarray) -> np.ndarray:
+    """``(T, 7)`` world TCP poses (xyzw) of arm joint targets ``(T, 7)``: the robot's kinematics."""
+    import sapien
+
+    agent = env.unwrapped.agent
+    robot = agent.robot  # the robot now: tasks that rebuild their scene on reset make a new one
+    names = [link.get_name() for link in robot.get_links()]
+    tcp = names.index(agent.tcp.get_name())
+    model = robot.create_pinocchio_model()
+    base = robot.pose
+    base = sapien.Pose(_np(base.p)[0], _np(base.q)[0])
+    out = np.zeros((len(commands), 7))
+    for i, (q, f) in enumerate(zip(commands, fingers)):
+        model.compute_forward_kinematics(np.concatenate([q, f]).astype(np.float64))
+        world = base * model.get_link_pose(tcp)
+        out[i] = np.concatenate([world.p, wxyz_to_xyzw(np.asarray(world.q, dtype=np.float64))])
+    out[:, 3:] *= np.where(out[:, 6:7] < 0, -1.0, 1.0)  # w >= 0, as tcp_pose
+    return out
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
 
 
 def record_expert(env, task: str, seed: int) -> Trajectory:
@@ -75,7 +134,7 @@ def record_expert(env, task: str, seed: int) -> Trajectory:
     from vihe.sim.recording import ExpertRecorder
 
     solve = getattr(solutions, EXPERTS[task])
-    frames = {k: [] for k in ("q", "dq", "fingers", "tcp", "open", "state")}
+    frames = {k: [] for k in ("q", "dq", "fingers", "tcp", "open", "command", "state")}
     t0 = time.perf_counter()
     with sensors_off(env):  # no sensor rendering while the expert acts
         # The solutions reset and step the env they are given: a recording wrapper around the
@@ -96,6 +155,9 @@ def record_expert(env, task: str, seed: int) -> Trajectory:
         tcp_poses=np.array(frames["tcp"]),
         gripper_open=np.array(frames["open"]),
         states=frames["state"],
+        commands=np.array(frames["command"]),
+        command_tcp_poses=command_tcp_poses(env, np.array(frames["command"]), np.array(frames["fingers"])),
+        control_dt=float(env.unwrapped.control_timestep),
     )
 
 

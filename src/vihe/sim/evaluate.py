@@ -51,29 +51,33 @@ def _run_oracle_episode(env, executor, task: str, seed: int, frame: str = "objec
     if not trajectory.success:
         return record
     keyframes, labels = demonstration_keyframes(trajectory)
-    held = task_spec(task).held_object if frame == "object" else None
-    expert_objects = []
-    if held:  # where the expert had the object at each keyframe
-        for k in keyframes:
-            env.unwrapped.set_state_dict(trajectory.states[k])
-            expert_objects.append(object_pose(env, held))
+    keyposes = trajectory.keyposes(keyframes)
+    held = task_spec(task).held_objects if frame == "object" else ()
+    expert_objects = []  # where the expert had each carried object at each keyframe
+    for k in keyframes if held else ():
+        env.unwrapped.set_state_dict(trajectory.states[k])
+        expert_objects.append({name: object_pose(env, name) for name in held})
     with sensors_off(env):  # the oracle needs no images
         env.reset(seed=seed)
         executor.reset()
         t0 = time.perf_counter()
         moves, object_keyframes = [], 0
         for i, k in enumerate(keyframes):
-            target, closed = trajectory.tcp_poses[k], trajectory.gripper_open[k] < 0.5
-            if held and closed and executor.gripper == executor.CLOSED and is_grasping(env, held):
-                target = held_object_target(expert_objects[i], executor.tcp(), object_pose(env, held))
+            target, closed = keyposes[k], trajectory.gripper_open[k] < 0.5
+            carried = [n for n in held if executor.closed and is_grasping(env, n)]
+            if closed and carried:
+                name = carried[0]
+                target = held_object_target(expert_objects[i][name], executor.tcp(), object_pose(env, name))
                 object_keyframes += 1
             moves.append(executor.execute(target, not closed, labels[max(k - 1, 0)] < 0.5))
+        success = executor.wait_for_success()  # objects may still be settling after the last keyframe
     record.update(
-        success=executor.success(),
+        success=success,
         keyframes=len(keyframes),
         object_keyframes=object_keyframes,
         seconds=round(time.perf_counter() - t0, 3),
         failures=sum(m.status != "ok" for m in moves),
+        failed_moves=[m.status for m in moves if m.status != "ok"],
         planning_ms=round(float(np.mean([m.planning_ms for m in moves])), 2),
     )
     return record
@@ -200,7 +204,9 @@ def evaluate(
         )
         env = make_env(task, image_size=image_size, **extra)
         spec = task_spec(task)
-        executor = KeyposeExecutor(env, direct_move=spec.direct_move, speed=spec.joint_speed)
+        executor = KeyposeExecutor(
+            env, direct_move=spec.direct_move, speed=spec.joint_speed, closing_command=spec.closing_command
+        )
         recorder = VideoRecorder(env) if video_dir else None
         executor.on_step = recorder  # frames only while the executor moves the arm
         records = []
@@ -227,6 +233,7 @@ def evaluate(
             "failures": int(sum(r.get("failures", 0) for r in records)),
             "timeouts": int(sum(bool(r.get("timed_out")) for r in records)),
             "errors": int(sum("error" in r for r in records)),
+            "failure_causes": failure_causes(records),
             "records": records,
         }
         if policy is None:
@@ -234,6 +241,31 @@ def evaluate(
         report["tasks"][task] = entry
     report["mean"] = float(np.mean([t["success"] for t in report["tasks"].values()])) if report["tasks"] else 0.0
     return report
+
+
+def failure_cause(record: dict) -> str | None:
+    """Why an episode failed (None if it succeeded or its expert did not): ``error`` (it raised),
+    the first failed move's status (``ik_failed``, ``plan_failed``), ``timeout`` (a policy used
+    all its keyframe steps) or ``not_achieved`` (every move went through, the task is not done)."""
+    if record.get("success") or record.get("expert_success") is False:
+        return None
+    if "error" in record:
+        return "error"
+    if record.get("failed_moves"):
+        return record["failed_moves"][0]
+    if record.get("timed_out"):
+        return "timeout"
+    return "not_achieved"
+
+
+def failure_causes(records: list[dict]) -> dict[str, int]:
+    """Counts of :func:`failure_cause` over the failed episodes."""
+    causes: dict[str, int] = {}
+    for r in records:
+        cause = failure_cause(r)
+        if cause is not None:
+            causes[cause] = causes.get(cause, 0) + 1
+    return dict(sorted(causes.items()))
 
 
 def format_table(report: dict) -> str:

@@ -50,6 +50,8 @@ class KeyposeExecutor:
     """Drives ``env`` (pd_joint_pos control, from :func:`vihe.sim.maniskill.make_env`)."""
 
     OPEN, CLOSED = 1.0, -1.0
+    """Gripper commands; a task may close with less than ``CLOSED`` (``closing_command``):
+    LiftPegUpright's expert holds the peg loosely so that it swings upright in the fingers."""
 
     def __init__(
         self,
@@ -64,6 +66,7 @@ class KeyposeExecutor:
         direct_move: str = "cartesian",
         speed: float = 0.9,
         max_lag_m: float = 0.02,
+        closing_command: float = -1.0,
     ) -> None:
         import mplib
 
@@ -88,6 +91,9 @@ class KeyposeExecutor:
         self.corrections, self.tolerance = corrections, tolerance_m
         self.settle_steps, self.gripper_steps = settle_steps, gripper_steps
         self.max_lag_m = max_lag_m
+        if not -1.0 <= closing_command < 1.0:
+            raise ValueError(f"closing_command: expected a gripper command in [-1, 1), got {closing_command}")
+        self.closing_command = float(closing_command)
         self.reset()
         self.last_info: dict = {}
         self.planning_s = 0.0
@@ -97,6 +103,10 @@ class KeyposeExecutor:
         self.direct_move = direct_move
 
     # -- state
+    @property
+    def closed(self) -> bool:
+        return self.gripper != self.OPEN
+
     @property
     def robot(self):
         # Never cached: tasks that rebuild their scene on reset (PegInsertionSide) make a new robot.
@@ -253,7 +263,7 @@ class KeyposeExecutor:
         return steps
 
     def set_gripper(self, open_: bool) -> int:
-        want = self.OPEN if open_ else self.CLOSED
+        want = self.OPEN if open_ else self.closing_command
         if want == self.gripper:
             return 0
         self.gripper = want
@@ -287,6 +297,16 @@ class KeyposeExecutor:
             float(np.linalg.norm(achieved[:3] - pose[:3]) * 1e3),
             float(np.degrees(_angle(achieved[3:], pose[3:]))),
         )
+
+    def wait_for_success(self, max_steps: int = 20) -> bool:
+        """Hold the arm still for up to ``max_steps`` control steps (1 s at ManiSkill's 20 Hz) until
+        the task reports success: a released ball is still rolling in PlaceSphere's bin when the
+        last keyframe ends, and the task wants it at rest."""
+        for _ in range(max_steps):
+            if self.success():
+                return True
+            self._step(self.start_configuration()[:7])
+        return self.success()
 
     def success(self) -> bool:
         info = self.base.evaluate()

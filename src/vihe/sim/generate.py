@@ -55,7 +55,7 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
     observations = {f: render_frame(env, trajectory, f) for f in starts}
     render_s = time.perf_counter() - t1
     frames = {
-        "gripper_pose": trajectory.tcp_poses,
+        "gripper_pose": trajectory.keyposes(keyframes),  # the commanded pose where contact blocked a keyframe
         "gripper_open": trajectory.gripper_open,
         "gripper_joint_positions": trajectory.finger_positions,
         "joint_positions": trajectory.joint_positions,
@@ -72,7 +72,11 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
         keyframes=keyframes,
         observations=observations,
         settings=SCENE_SETTINGS,
-        extra={"collision_rule": "contact moves", "stopping_delta": MANISKILL_STOPPING_DELTA},
+        extra={
+            "collision_rule": "contact moves",
+            "stopping_delta": MANISKILL_STOPPING_DELTA,
+            "keyframe_rule": "arm stops + ends of planned moves",
+        },
     )
     record.update(
         keyframes=keyframes,

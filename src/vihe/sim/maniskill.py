@@ -46,36 +46,66 @@ class TaskSpec:
     ``direct_move``: how a move without collision avoidance goes (``"cartesian"`` straight line,
     or ``"joint"``: PlugCharger's recorded final pose is pushed off-axis by contact, and a
     Cartesian line at it jams); ``joint_speed``: joint velocity/acceleration limit (rad/s, rad/s^2),
-    the one ManiSkill's expert solution of the task uses; ``held_object``: the env attribute of the
-    object the gripper carries (None: nothing is carried), whose pose the oracle replays while held;
-    ``goal``: the env attribute of the task's goal marker, if it has one (shown to the cameras).
+    the one ManiSkill's expert solution of the task uses; ``held_objects``: the env attributes of
+    the objects the gripper may carry (StackPyramid carries two in turn), whose poses the oracle
+    replays while one is held; ``goal``: the env attribute of the task's goal marker, if it has
+    one (shown to the cameras); ``closing_command``: the gripper command the expert closes with
+    (-1 fully; LiftPegUpright's -0.6 holds the peg loosely enough to swing upright).
     """
 
     env_id: str
     instructions: tuple[str, ...]
     direct_move: str = "cartesian"
     joint_speed: float = 0.9
-    held_object: str | None = None
+    held_objects: tuple[str, ...] = ()
     goal: str | None = None
+    closing_command: float = -1.0
 
 
 TASKS = {
     "PickCube-v1": TaskSpec(
-        "PickCube-v1", ("pick up the red cube and move it to the green target",), held_object="cube", goal="goal_site"
+        "PickCube-v1",
+        ("pick up the red cube and move it to the green target",),
+        held_objects=("cube",),
+        goal="goal_site",
     ),
-    "StackCube-v1": TaskSpec("StackCube-v1", ("stack the red cube on top of the green cube",), held_object="cubeA"),
+    "StackCube-v1": TaskSpec("StackCube-v1", ("stack the red cube on top of the green cube",), held_objects=("cubeA",)),
     "PushCube-v1": TaskSpec("PushCube-v1", ("push the cube to the target region",), goal="goal_region"),
+    "PullCube-v1": TaskSpec("PullCube-v1", ("pull the blue cube back onto the target region",), goal="goal_region"),
+    "PullCubeTool-v1": TaskSpec(
+        "PullCubeTool-v1",
+        ("use the red L-shaped tool to pull the blue cube towards the robot",),
+        joint_speed=0.75,
+        held_objects=("l_shape_tool",),
+    ),
+    "LiftPegUpright-v1": TaskSpec(
+        "LiftPegUpright-v1",
+        ("lift the peg and stand it upright on the table",),
+        joint_speed=0.75,
+        closing_command=-0.6,
+    ),
+    # The sphere turns freely in the fingers, so its pose says nothing about where the hand
+    # should be: the oracle replays PlaceSphere's TCP poses as recorded.
+    "PlaceSphere-v1": TaskSpec("PlaceSphere-v1", ("place the blue ball into the bin",), goal="bin"),
+    "StackPyramid-v1": TaskSpec(
+        "StackPyramid-v1",
+        ("stack the cubes into a pyramid: the red cube beside the green one, the blue cube on top of both",),
+        held_objects=("cubeA", "cubeC"),
+    ),
     "PegInsertionSide-v1": TaskSpec(
-        "PegInsertionSide-v1", ("insert the peg into the hole in the box",), joint_speed=0.75, held_object="peg"
+        "PegInsertionSide-v1", ("insert the peg into the hole in the box",), joint_speed=0.75, held_objects=("peg",)
     ),
     "PlugCharger-v1": TaskSpec(
         "PlugCharger-v1",
         ("plug the charger into the receptacle",),
         direct_move="joint",
         joint_speed=0.5,
-        held_object="charger",
+        held_objects=("charger",),
     ),
 }
+"""Every keyframe-style Panda task ManiSkill 3.0.1 has a motion-planning solution for. Its two
+drawing tasks (DrawTriangle, DrawSVG) are left out: their solutions trace a continuous stroke,
+which keyframes between stops cannot describe."""
 
 
 @contextmanager

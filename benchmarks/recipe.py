@@ -1,0 +1,155 @@
+"""The CPU training recipe, end to end and resumable: expert demonstrations of the ManiSkill suite
+-> one multi-task policy -> closed-loop success per task on unseen seeds.
+
+    .venv/bin/python benchmarks/recipe.py [--config cpu-small|rvt-small] [--tasks ...] [--demos 20] \
+        [--steps 4000] [--max-minutes 110] [--episodes 25] [--eval-seed 100000] [--out outputs/recipe] \
+        [--json benchmarks/results/recipe_<config>.json] [--checkpoints 1000 2000 ...]
+
+Every stage resumes where it stopped: demonstrations (``attempts.json`` per task), training
+(``--resume`` of the run folder up to ``--steps``; ``--max-minutes`` guards one sitting), and
+evaluation (each task's result is written as soon as it is done and skipped when rerun). Seeds
+are fixed: demonstrations from seed 0 up, evaluation from ``--eval-seed`` (far from them).
+``--checkpoints`` also evaluates earlier saved steps (the learning curve), each saved as it ends.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
+sys.path.insert(0, str(REPO))
+
+from benchmarks.common import markdown_table, write_json
+from vihe.sim.maniskill import TASKS
+
+
+def train_run(config: str, demos: Path, tasks: list[str], run: Path, steps: int, minutes: float, save_every: int):
+    """Train (or resume) ``run`` up to ``steps``; returns the training summary's figures."""
+    from vihe.training.loop import load_training_config, train
+
+    data = [demos / t for t in tasks]
+    overrides = [f"training.save_every={save_every}"]
+    config_obj, _ = load_training_config(config, data, overrides)
+    resume = (run / "latest").is_file()
+    summary = train(config_obj, data, run, steps, resume=resume, max_minutes=minutes)
+    return {"steps": summary.steps, "minutes": round(summary.seconds / 60, 2), "resumed": resume}
+
+
+def checkpoint_step(run: Path, step: int | None) -> tuple[Path, int]:
+    """The checkpoint folder of ``step`` (None: the latest) and its step."""
+    from vihe.checkpoint import resolve_checkpoint
+
+    if step is None:
+        ckpt = resolve_checkpoint(run)
+        return ckpt, int(ckpt.name.rsplit("_", 1)[-1])
+    ckpt = run / "checkpoints" / f"step_{step:07d}"
+    if not ckpt.is_dir():
+        have = sorted(p.name for p in (run / "checkpoints").iterdir())
+        raise SystemExit(f"{run}: no checkpoint at step {step} (have: {', '.join(have)})")
+    return ckpt, step
+
+
+def ship(ckpt: Path, name: str, provenance: dict) -> Path:
+    """Copy a checkpoint's weights and config into ``src/vihe/pretrained/<name>/`` (what
+    ``--policy pretrained[:name]`` loads), with ``provenance.json``: the command, data and results."""
+    import shutil
+
+    from vihe.io import write_json as write_json_atomic
+
+    target = REPO / "src" / "vihe" / "pretrained" / name
+    target.mkdir(parents=True, exist_ok=True)
+    for f in ("model.safetensors", "config.json"):
+        tmp = target / f".{f}.tmp"
+        shutil.copyfile(ckpt / f, tmp)
+        tmp.replace(target / f)
+    write_json_atomic(target / "provenance.json", provenance)
+    return target
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="cpu-small")
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS))
+    parser.add_argument("--demos", type=int, default=20, help="demonstrations per task")
+    parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--max-minutes", type=float, default=110.0, help="training time of one sitting")
+    parser.add_argument("--save-every", type=int, default=500)
+    parser.add_argument("--episodes", type=int, default=25)
+    parser.add_argument("--eval-seed", type=int, default=100_000)
+    parser.add_argument("--checkpoints", type=int, nargs="*", default=[], help="earlier steps to evaluate too")
+    parser.add_argument("--skip-train", action="store_true", help="evaluate what is saved")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--out", default=str(REPO / "outputs" / "recipe"))
+    parser.add_argument("--json", default=None)
+    parser.add_argument("--ship", default=None, help="copy the final checkpoint to src/vihe/pretrained/NAME")
+    args = parser.parse_args()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    from vihe.sim.evaluate import evaluate
+    from vihe.sim.generate import generate
+
+    out = Path(args.out)
+    path = Path(args.json or REPO / "benchmarks" / "results" / f"recipe_{args.config}.json")
+    results = json.loads(path.read_text()) if path.is_file() else {}
+    protocol = {"config": args.config, "tasks": args.tasks, "demos": args.demos, "steps": args.steps}
+    if results.get("protocol", protocol) != protocol:
+        raise SystemExit(f"{path} holds another recipe ({results['protocol']}); pass another --json")
+    results["protocol"] = protocol
+    results.setdefault("evaluations", {})
+
+    t0 = time.perf_counter()
+    results["demos"] = generate(args.tasks, args.demos, out / "demos", workers=args.workers)
+    print(f"demonstrations ready in {time.perf_counter() - t0:.0f} s", flush=True)
+    run = out / f"run-{args.config}"
+    if not args.skip_train:
+        trained = train_run(args.config, out / "demos", args.tasks, run, args.steps, args.max_minutes, args.save_every)
+        results.setdefault("training", []).append(trained)
+        write_json(path, results)
+    for step in [*args.checkpoints, None]:
+        ckpt, at = checkpoint_step(run, step)
+        key = f"step_{at}"
+        done = results["evaluations"].setdefault(key, {"eval_seed": args.eval_seed, "episodes": args.episodes})
+        if (done["eval_seed"], done["episodes"]) != (args.eval_seed, args.episodes):
+            raise SystemExit(f"{path}: {key} was evaluated on other seeds; pass another --json")
+        for task in args.tasks:
+            if task in done.get("tasks", {}):
+                continue
+            report = evaluate(str(ckpt), [task], args.episodes, seed=args.eval_seed)
+            done.setdefault("tasks", {})[task] = report["tasks"][task]
+            write_json(path, results)  # each task as soon as it is done
+        rows = [
+            {"task": t, "success": f"{r['success']:.2f}", "episodes": r["episodes"], "causes": r.get("failure_causes")}
+            for t, r in done["tasks"].items()
+        ]
+        done["mean"] = sum(r["success"] for r in done["tasks"].values()) / len(done["tasks"])
+        write_json(path, results)
+        print(f"\n{args.config} at step {at}:\n" + markdown_table(rows, list(rows[0])) + f"\nmean {done['mean']:.3f}")
+    print(f"wrote {path}")
+    if args.ship:
+        import subprocess
+
+        git = ["git", "rev-parse", "--short", "HEAD"]
+        commit = subprocess.run(git, cwd=REPO, capture_output=True, text=True, check=False)
+        provenance = {
+            "command": "python benchmarks/recipe.py " + " ".join(sys.argv[1:]),
+            "code": commit.stdout.strip(),
+            "checkpoint_step": at,
+            "protocol": protocol,
+            "demos": {t: {k: v for k, v in d.items() if k != "records"} for t, d in results["demos"].items()},
+            "training": results.get("training", []),
+            "evaluation": {t: {"success": r["success"], "episodes": r["episodes"]} for t, r in done["tasks"].items()},
+            "eval_seed": args.eval_seed,
+        }
+        print(f"shipped {ckpt} -> {ship(ckpt, args.ship, provenance)}")
+
+
+if __name__ == "__main__":
+    main()

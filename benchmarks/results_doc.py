@@ -1,0 +1,215 @@
+"""Write ``docs/RESULTS.md`` (and its plots) from the JSON results under ``benchmarks/results``:
+never typed by hand, so every figure in it traces back to a run.
+
+    .venv/bin/python benchmarks/results_doc.py [--out docs/RESULTS.md]
+
+Sections appear as their results exist; what has not been run is listed as such.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
+sys.path.insert(0, str(REPO))
+
+from benchmarks.common import markdown_table
+
+RESULTS = REPO / "benchmarks" / "results"
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score 95% interval of a binomial proportion (sound at 0 and n, unlike the normal one)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def rate(entry: dict) -> str:
+    n = entry["episodes"]
+    k = round(entry["success"] * n)
+    lo, hi = wilson(k, n)
+    return f"{entry['success']:.2f} [{lo:.2f}, {hi:.2f}] ({k}/{n})"
+
+
+def load(name: str) -> dict | None:
+    path = RESULTS / name
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def suite_section() -> list[str]:
+    sim = load("sim.json")
+    if sim is None:
+        return ["## The ManiSkill suite", "", "Not run yet: `benchmarks/sim.py --episodes 25`.", ""]
+    rows = [
+        {
+            "task": r["task"].removesuffix("-v1"),
+            "expert success (of seeds)": f"{r['expert_success']:.2f} ({r['seeds']})",
+            "oracle success [95% CI]": rate({"success": r["oracle_success"], "episodes": r["oracle_episodes"]}),
+            "oracle failure causes": r.get("failure_causes", "-"),
+            "s / episode": r["oracle_s_per_episode"],
+        }
+        for r in sim["rows"]
+    ]
+    return [
+        "## The ManiSkill suite: expert and oracle",
+        "",
+        (
+            f"`benchmarks/sim.py --episodes {sim['rows'][0]['seeds']}`, seeds {sim['seed']}.. (oracle: the expert's "
+            f"keyframes of the same seed replayed through the executor, held objects as `{sim['oracle_frame']}` poses; "
+            "counted on the seeds the expert solved). 95% intervals are Wilson score intervals."
+        ),
+        "",
+        markdown_table(rows, list(rows[0])),
+        "",
+    ]
+
+
+def policy_section() -> tuple[list[str], dict]:
+    recipes = {}
+    for path in sorted(RESULTS.glob("recipe_*.json")):
+        recipes[path.stem.removeprefix("recipe_")] = json.loads(path.read_text())
+    if not recipes:
+        return ["## Trained policies", "", "Not run yet: `benchmarks/recipe.py`.", ""], recipes
+    lines = ["## Trained policies, closed loop", ""]
+    finals = {}
+    for config, r in recipes.items():
+        evals = r.get("evaluations", {})
+        if not evals:
+            continue
+        step = max(evals, key=lambda k: int(k.split("_")[1]))
+        finals[config] = (step, evals[step])
+        p = r["protocol"]
+        minutes = sum(t["minutes"] for t in r.get("training", []))
+        lines.append(
+            f"- `{config}`: {p['demos']} demonstrations per task, {step.replace('_', ' ')} of {p['steps']}, "
+            f"{minutes:.0f} min of training on this CPU; {evals[step]['episodes']} episodes per task from seed "
+            f"{evals[step]['eval_seed']}."
+        )
+    tasks = sorted({t for _, e in finals.values() for t in e.get("tasks", {})})
+    rows = []
+    for task in tasks:
+        row = {"task": task.removesuffix("-v1")}
+        for config, (_, e) in finals.items():
+            row[config] = rate(e["tasks"][task]) if task in e.get("tasks", {}) else "not run"
+        rows.append(row)
+    mean = {"task": "mean"}
+    for config, (_, e) in finals.items():
+        done = e.get("tasks", {})
+        mean[config] = f"{sum(t['success'] for t in done.values()) / max(1, len(done)):.2f} ({len(done)} tasks)"
+    rows.append(mean)
+    lines += ["", markdown_table(rows, list(rows[0])), ""]
+    return lines, recipes
+
+
+def curve_section(recipes: dict, out_dir: Path) -> list[str]:
+    points = {
+        config: sorted(
+            (int(k.split("_")[1]), e["mean"], len(e.get("tasks", {})))
+            for k, e in r.get("evaluations", {}).items()
+            if "mean" in e
+        )
+        for config, r in recipes.items()
+    }
+    points = {c: p for c, p in points.items() if len(p) >= 2}
+    if not points:
+        return ["## Learning curves", "", "Not enough evaluated checkpoints yet (`recipe.py --checkpoints ...`).", ""]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for config, p in points.items():
+        ax.plot([s for s, *_ in p], [m for _, m, _ in p], marker="o", label=config)
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("mean success")
+    ax.set_ylim(0, 1)
+    ax.legend()
+    fig.tight_layout()
+    png = out_dir / "learning_curve.png"
+    fig.savefig(png, dpi=120)
+    return ["## Learning curves", "", f"![mean closed-loop success against steps]({png.name})", ""]
+
+
+def offline_section() -> list[str]:
+    r = load("learning_protocol_1200.json")
+    if r is None:
+        return []
+    rows = []
+    for name, v in r["variants"].items():
+        a = v.get("all_frames", v)
+        row = {"row": name}
+        for s in (0, 1, 2):
+            st = a.get(f"stage{s}")
+            row[f"stage {s} cm / deg"] = (
+                f"{st['trans_err_cm_median']:.1f} / {st['rot_err_deg_mean']:.1f}" if st else "-"
+            )
+        rows.append(row)
+    return [
+        "## Offline: RLBench open_drawer (1200-step protocol)",
+        "",
+        (
+            "Median translation error (cm) / mean rotation error (deg) per stage on the unseen episodes 4-5 "
+            "(`benchmarks/learning_protocol.py --steps 1200`; episodes 0-3 train)."
+        ),
+        "",
+        markdown_table(rows, list(rows[0])),
+        "",
+    ]
+
+
+def latency_section() -> list[str]:
+    r = load("inference.json")
+    if r is None:
+        return [
+            "## Decision latency",
+            "",
+            "Not run yet: `benchmarks/inference.py --json benchmarks/results/inference.json`.",
+            "",
+        ]
+    rows = r.get("rows", [])
+    return ["## Decision latency", "", markdown_table(rows, list(rows[0])) if rows else "no rows", ""]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default=str(REPO / "docs" / "RESULTS.md"))
+    args = parser.parse_args()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    policy, recipes = policy_section()
+    lines = [
+        "# Results",
+        "",
+        "Generated by `benchmarks/results_doc.py` from `benchmarks/results/*.json`; do not edit by hand.",
+        "",
+        *suite_section(),
+        *policy,
+        *curve_section(recipes, out.parent),
+        *offline_section(),
+        *latency_section(),
+        "## Ablations",
+        "",
+        (
+            "Not run yet (the 4-task subset at an equal smaller budget: stage-0/1 inference, no zoom, fixed in-hand "
+            "rotation, no cross-stage attention, no RoPE, outside-in cameras)."
+        ),
+        "",
+    ]
+    tmp = out.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(lines))
+    tmp.replace(out)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
