@@ -47,6 +47,12 @@ def _code_version() -> str:
     return head + ("+" if dirty else "")
 
 
+def policy_step(run: Path) -> int:
+    from vihe.checkpoint import resolve_checkpoint
+
+    return int(resolve_checkpoint(run).name.rsplit("_", 1)[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variant", required=True, help="row name in the results")
@@ -58,6 +64,12 @@ def main() -> None:
     parser.add_argument("--out", default=str(REPO / "outputs" / "learning_protocol"))
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "learning_protocol.json"))
     parser.add_argument("--force", action="store_true", help="rerun a variant already in the results")
+    parser.add_argument(
+        "--evaluate-run",
+        default=None,
+        help="no training: evaluate this run folder of the same protocol (e.g. with --act-set)",
+    )
+    parser.add_argument("--act-set", action="append", default=[], metavar="KEY=VALUE", help="config change for acting")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument(
         "--ad-hoc",
@@ -97,18 +109,22 @@ def main() -> None:
                 f"test {old.get('test')}); pass another --json, or --ad-hoc"
             )
         results["protocol"] = protocol
-    config = load_config(args.config, args.set)
-    run = Path(args.out) / args.variant
-    if run.exists():
-        import shutil
-
-        shutil.rmtree(run)
-    t0 = time.perf_counter()
-    summary = train(config, [EPISODES / f"episode{i}" for i in args.train], run, args.steps, progress=False)
-    minutes = (time.perf_counter() - t0) / 60
     from vihe.policies.vihe.policy import VIHEPolicy
 
-    policy = VIHEPolicy.from_pretrained(run)
+    code = _code_version()  # at the start: the tree may change while a row trains
+    if args.evaluate_run:  # a trained row, acted with other settings: the training figures are that row's
+        run, summary, minutes = Path(args.evaluate_run), None, None
+    else:
+        config = load_config(args.config, args.set)
+        run = Path(args.out) / args.variant
+        if run.exists():
+            import shutil
+
+            shutil.rmtree(run)
+        t0 = time.perf_counter()
+        summary = train(config, [EPISODES / f"episode{i}" for i in args.train], run, args.steps, progress=False)
+        minutes = (time.perf_counter() - t0) / 60
+    policy = VIHEPolicy.from_pretrained(run, overrides=args.act_set)
     test = [EPISODES / f"episode{i}" for i in args.test]
     report = evaluate_offline(
         policy, load_datasets(policy.config, test, None, keyframes_only=True, progress=False), progress=False
@@ -118,13 +134,14 @@ def main() -> None:
         policy, load_datasets(policy.config, test, None, progress=False), progress=False
     )
     row = {
-        "code": _code_version(),
+        "code": code,
         "config": args.config,
         "set": args.set,
-        "steps": summary.steps,
-        "train_minutes": round(minutes, 2),
-        "samples_per_second": round(summary.samples_per_second, 2),
-        "final_loss": summary.final_loss,
+        "steps": summary.steps if summary else policy_step(run),
+        "train_minutes": round(minutes, 2) if minutes is not None else None,
+        "samples_per_second": round(summary.samples_per_second, 2) if summary else None,
+        "final_loss": summary.final_loss if summary else None,
+        **({"evaluated_run": str(run), "act_set": args.act_set} if args.evaluate_run or args.act_set else {}),
         **({"train": args.train, "test": args.test} if args.ad_hoc else {}),
         **report,
     }
@@ -141,7 +158,7 @@ def main() -> None:
             f"{report[s]['within_1cm_10deg']:.2f}"
             for s in stages
         )
-        + f"  ({minutes:.1f} min)"
+        + (f"  ({minutes:.1f} min)" if minutes is not None else "")
     )
     every = report["all_frames"]
     print(

@@ -40,8 +40,9 @@ def table(path: Path) -> str:
             continue
         every = row.get("all_frames", {})
         n = f" ({every['samples']})" if every else ""
+        minutes = f"{row['train_minutes']:.1f}" if row.get("train_minutes") is not None else "(same weights)"
         lines.append(
-            f"| {name} | {row.get('code', '')} | {row['train_minutes']:.1f} | "
+            f"| {name} | {row.get('code', '')} | {minutes} | "
             + " | ".join(cell(row, f"stage{s}") for s in range(3))
             + " | "
             + " | ".join(cell(every, f"stage{s}") + (n if s == 0 and every else "") for s in range(3))

@@ -83,6 +83,10 @@ def main() -> None:
     parser.add_argument("--eval-seed", type=int, default=100_000)
     parser.add_argument("--checkpoints", type=int, nargs="*", default=[], help="earlier steps to evaluate too")
     parser.add_argument("--skip-train", action="store_true", help="evaluate what is saved")
+    parser.add_argument("--train-only", action="store_true", help="stop after this training sitting")
+    parser.add_argument(
+        "--act-set", action="append", default=[], metavar="KEY=VALUE", help="config change for acting (ablations)"
+    )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--out", default=str(REPO / "outputs" / "recipe"))
@@ -113,16 +117,19 @@ def main() -> None:
         trained = train_run(args.config, out / "demos", args.tasks, run, args.steps, args.max_minutes, args.save_every)
         results.setdefault("training", []).append(trained)
         write_json(path, results)
+    if args.train_only:
+        print(f"trained to step {trained['steps']} of {args.steps}; rerun to resume or evaluate")
+        return
     for step in [*args.checkpoints, None]:
         ckpt, at = checkpoint_step(run, step)
-        key = f"step_{at}"
+        key = f"step_{at}" + "".join(f"+{o}" for o in args.act_set)
         done = results["evaluations"].setdefault(key, {"eval_seed": args.eval_seed, "episodes": args.episodes})
         if (done["eval_seed"], done["episodes"]) != (args.eval_seed, args.episodes):
             raise SystemExit(f"{path}: {key} was evaluated on other seeds; pass another --json")
         for task in args.tasks:
             if task in done.get("tasks", {}):
                 continue
-            report = evaluate(str(ckpt), [task], args.episodes, seed=args.eval_seed)
+            report = evaluate(str(ckpt), [task], args.episodes, seed=args.eval_seed, overrides=args.act_set)
             done.setdefault("tasks", {})[task] = report["tasks"][task]
             write_json(path, results)  # each task as soon as it is done
         rows = [

@@ -85,7 +85,8 @@ def policy_section() -> tuple[list[str], dict]:
         evals = r.get("evaluations", {})
         if not evals:
             continue
-        step = max(evals, key=lambda k: int(k.split("_")[1]))
+        plain = [k for k in evals if "+" not in k] or list(evals)
+        step = max(plain, key=lambda k: int(k.split("_")[1].split("+")[0]))
         finals[config] = (step, evals[step])
         p = r["protocol"]
         minutes = sum(t["minutes"] for t in r.get("training", []))
@@ -115,7 +116,7 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
         config: sorted(
             (int(k.split("_")[1]), e["mean"], len(e.get("tasks", {})))
             for k, e in r.get("evaluations", {}).items()
-            if "mean" in e
+            if "mean" in e and "+" not in k  # "+key=value": an acting override (ablation), not the curve
         )
         for config, r in recipes.items()
     }

@@ -86,19 +86,28 @@ def test_a_checkpoint_config_without_a_version_keeps_the_behaviour_it_was_traine
     old = json.loads(json.dumps(current))
     del old["version"], old["rig"]["in_hand_frame"], old["network"]["learned_positions"]
     del old["augmentation"]["in_hand_rotation_frame"], old["augmentation"]["scene_pivot"]
+    del old["action"]["refinement_rotation_decoding"]
     (tmp_path / "old.json").write_text(json.dumps(old))
     config = load_saved_config(tmp_path / "old.json")
     assert config.version == CONFIG_VERSION
     assert config.rig.in_hand_frame == "gripper" and config.network.learned_positions == "off"
     assert config.augmentation.in_hand_rotation_frame == "world" and config.augmentation.scene_pivot == "workspace"
     assert config.network.detach_heatmap_weights is True  # present in the file: the file wins
+    assert config.action.refinement_rotation_decoding == "argmax"  # as every checkpoint before version 3
+    v2 = json.loads(json.dumps(current))
+    v2["version"] = 2
+    del v2["action"]["refinement_rotation_decoding"]
+    (tmp_path / "v2.json").write_text(json.dumps(v2))
+    migrated = load_saved_config(tmp_path / "v2.json")
+    assert migrated.action.refinement_rotation_decoding == "argmax" and migrated.rig.in_hand_frame == "approach"
     (tmp_path / "now.json").write_text(json.dumps(current))
     assert to_dict(load_saved_config(tmp_path / "now.json", ["rig.in_hand_frame=gripper"]))["rig"]["in_hand_frame"] == (
         "gripper"
     )
     assert to_dict(load_saved_config(tmp_path / "now.json")) == current
     (tmp_path / "new.json").write_text(json.dumps({**current, "version": CONFIG_VERSION + 1}))
-    with pytest.raises(ConfigError, match=r"new\.json: version 3: this vihe reads versions 1\.\.2"):
+    newer = rf"new\.json: version {CONFIG_VERSION + 1}: this vihe reads versions 1\.\.{CONFIG_VERSION}"
+    with pytest.raises(ConfigError, match=newer):
         load_saved_config(tmp_path / "new.json")
     # a hand-written partial config takes today's defaults, whatever its age
     (tmp_path / "partial.json").write_text(json.dumps({"num_stages": 1, "inference_stages": 1}))

@@ -211,3 +211,25 @@ def test_quaternion_orders_for_sapien():
     np.testing.assert_array_equal(se3.wxyz_to_xyzw(wxyz), -q)  # w >= 0
     t = se3.wxyz_to_xyzw(torch.tensor(wxyz))
     assert torch.is_tensor(t) and t.tolist() == (-q).tolist()
+
+
+def test_bins_circular_mean_is_the_expected_angle_of_the_classes():
+    n = se3.bins_per_axis(5.0)
+    centre = lambda b: np.deg2rad(b * 5.0 - 180.0)
+    logits = torch.full((4, 3, n), -30.0)
+    logits[0, :, 40] = 10.0  # one sure class: its centre
+    logits[1, :, 35:38] = torch.tensor([1.0, 3.0, 1.0])  # broad and symmetric about 36: 36's centre
+    logits[2, :, 10:12] = 2.0  # two equal classes: between them
+    logits[3, :, [0, 71]] = 2.0  # across the +-180 wrap: at 180, not at 0
+    mean = se3.bins_circular_mean(logits).double()
+    def expect(angle):
+        return torch.full((3,), angle, dtype=torch.float64)
+
+    torch.testing.assert_close(mean[0], expect(centre(40)), atol=1e-6, rtol=0)
+    torch.testing.assert_close(mean[1], expect(centre(36)), atol=1e-6, rtol=0)
+    torch.testing.assert_close(mean[2], expect((centre(10) + centre(11)) / 2), atol=1e-6, rtol=0)
+    assert torch.allclose(mean[3].abs(), expect(np.deg2rad(177.5)), atol=1e-5)
+    # the broad symmetric case: the argmax is the same class
+    assert torch.allclose(se3.bins_to_euler(logits[1].argmax(-1)).double(), mean[1], atol=1e-6)
+    with pytest.raises(se3.ShapeError, match="expected 72 classes"):
+        se3.bins_circular_mean(torch.zeros(3, 36))

@@ -331,3 +331,29 @@ def test_every_preset_builds_the_model_it_describes(name):
     assert (policy.network.patch_pos is not None) == rvt and config.network.rotary == (not rvt)
     assert config.rig.image_size % config.network.patch_size == 0
     assert set(PRESETS) == {"paper", "cpu-small", "rvt", "rvt-small"}
+
+
+@pytest.mark.parametrize("decoding", ["mean", "argmax"])
+def test_relative_stages_decode_rotation_by_the_chosen_rule(tiny_config, decoding):
+    """A relative stage whose classes spread evenly about "no correction" keeps its reference
+    rotation with the mean; the argmax picks one of the two tied neighbours. Stage 0 always takes
+    the argmax."""
+    from vihe.geometry.se3 import bins_to_euler
+
+    cfg = apply_overrides(tiny_config, [f"action.refinement_rotation_decoding={decoding}"])
+    policy = VIHEPolicy(cfg)
+    B, n = 2, 72
+    rig_pose = _random_poses(B, 5, cfg.workspace)
+    R_ref = policy.reference_rotation(1, rig_pose, B)
+    logits = torch.full((B, 3, n), -20.0)
+    logits[:, :, 36] = 0.0  # identity ...
+    logits[:, 2, [35, 37]] = 1.0  # ... but the yaw mass sits evenly on its two neighbours
+    result = StageResult(1, None, None, None, None, R_ref, None, {"rotation": logits})
+    euler = policy.stage_rotation(result)
+    if decoding == "mean":
+        torch.testing.assert_close(euler, torch.zeros(B, 3), atol=1e-6, rtol=0)
+    else:
+        torch.testing.assert_close(euler, bins_to_euler(logits.argmax(-1)))
+        assert euler[:, 2].abs().min() > 0.08  # one 5-degree bin off
+    stage0 = StageResult(0, None, None, None, None, torch.eye(3).expand(B, 3, 3), None, {"rotation": logits})
+    torch.testing.assert_close(policy.stage_rotation(stage0), bins_to_euler(logits.argmax(-1)))

@@ -257,6 +257,22 @@ def bins_to_euler(bins: Tensor, resolution_deg: float = 5.0) -> Tensor:
     return torch.deg2rad(bins.double() * resolution_deg - 180.0).float()
 
 
+def bins_circular_mean(logits: Tensor, resolution_deg: float = 5.0) -> Tensor:
+    """Expected angle (radians, ``(-pi, pi]``) of each axis's class distribution: the circular mean
+    of the bin centres weighted by ``softmax(logits)``. ``(..., 3, n_bins) -> (..., 3)``.
+
+    Unlike the argmax it moves by less than a bin when the distribution is broad and symmetric
+    about a bin (the answer stays that bin's centre), and between bins when two share the mass.
+    """
+    logits = as_tensor(logits)
+    n_bins = bins_per_axis(resolution_deg)
+    if logits.shape[-1] != n_bins:
+        raise ShapeError(f"rotation logits: expected {n_bins} classes at {resolution_deg} deg, got {logits.shape[-1]}")
+    centres = torch.deg2rad(torch.arange(n_bins, dtype=torch.float64, device=logits.device) * resolution_deg - 180.0)
+    p = logits.double().softmax(-1)
+    return torch.atan2((p * centres.sin()).sum(-1), (p * centres.cos()).sum(-1)).float()
+
+
 def quat_to_bins(q: Tensor, resolution_deg: float = 5.0, snap_deg: float = GIMBAL_SNAP_DEG) -> Tensor:
     """xyzw quaternions to rotation classes (pitch snapped at the lock). ``(..., 4) -> (..., 3)`` int64."""
     return matrix_to_bins(quat_to_matrix(as_tensor(q).double()), resolution_deg, snap_deg)

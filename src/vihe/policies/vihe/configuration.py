@@ -128,12 +128,20 @@ class ActionConfig:
         heatmap_truncate: target values below this fraction of the peak are zeroed.
         relative_refinement: stages >= 1 predict rotation relative to the previous stage's pose
             (False: absolute rotation at every stage, the ablation).
+        refinement_rotation_decoding: how a relative stage's rotation classes become its
+            correction: ``mean``, the circular mean of each axis's class distribution, or
+            ``argmax``, the most likely class (RVT/VIHE; stage 0 always takes the argmax). A head
+            unsure of its rig's offset spreads its mass about "no correction"; the argmax of
+            that spread picks a neighbouring 5-degree bin at random and adds 1-5 degrees per
+            stage, while the mean stays at the previous stage's answer (measured on the
+            1200-step protocol, README).
     """
 
     rotation_resolution_deg: float = 5.0
     heatmap_sigma: float = 1.5
     heatmap_truncate: float = 0.01
     relative_refinement: bool = True
+    refinement_rotation_decoding: Literal["mean", "argmax"] = "mean"
 
     def __post_init__(self) -> None:
         n = 360.0 / self.rotation_resolution_deg
@@ -141,6 +149,11 @@ class ActionConfig:
             raise ConfigError(f"action.rotation_resolution_deg: must divide 360, got {self.rotation_resolution_deg}")
         if self.heatmap_sigma <= 0:
             raise ConfigError(f"action.heatmap_sigma: expected > 0, got {self.heatmap_sigma}")
+        if self.refinement_rotation_decoding not in ("mean", "argmax"):
+            raise ConfigError(
+                "action.refinement_rotation_decoding: expected 'mean' or 'argmax', got "
+                f"{self.refinement_rotation_decoding!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -274,7 +287,7 @@ class VIHEConfig:
         workspace: cube bounds ``[x_min, y_min, z_min, x_max, y_max, z_max]`` (metres).
     """
 
-    version: int = 2
+    version: int = 3
     name: str = "paper"
     num_stages: int = 3
     inference_stages: int = 3
@@ -363,8 +376,9 @@ def _rvt_small() -> VIHEConfig:
     )
 
 
-CONFIG_VERSION = 2
-"""Version 1: checkpoints written before the issue-10 switches existed (no ``version`` key)."""
+CONFIG_VERSION = 3
+"""Version 1: checkpoints written before the issue-10 switches existed (no ``version`` key);
+version 2: before ``action.refinement_rotation_decoding`` (they decoded with the argmax)."""
 
 LEGACY_BEHAVIOUR = {
     1: {
@@ -377,6 +391,7 @@ LEGACY_BEHAVIOUR = {
         "augmentation.in_hand_rotation_frame": "world",
         "augmentation.in_hand_rotation_distribution": "uniform",
     },
+    2: {"action.refinement_rotation_decoding": "argmax"},
 }
 """For each old version, how it behaved where a later key is missing: a checkpoint is read with
 the behaviour it was trained with, not with today's defaults."""

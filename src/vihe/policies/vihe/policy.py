@@ -23,6 +23,7 @@ from vihe.data.samples import proprioception, subsample_indices
 from vihe.errors import ShapeError, VIHEError
 from vihe.geometry.cameras import OrthographicCameras
 from vihe.geometry.se3 import (
+    bins_circular_mean,
     bins_to_euler,
     euler_to_matrix,
     make_transform,
@@ -241,11 +242,20 @@ class VIHEPolicy(nn.Module):
         local = unit * result.half_size
         T = result.T_world_rig
         position = (T[:, :3, :3] @ local[..., None]).squeeze(-1) + T[:, :3, 3]
-        bins = result.logits["rotation"].argmax(-1)
-        R = result.R_reference @ euler_to_matrix(bins_to_euler(bins, self.config.action.rotation_resolution_deg)).to(
-            T.device
-        )
+        R = result.R_reference @ euler_to_matrix(self.stage_rotation(result)).to(T.device)
         return matrix_to_pose(make_transform(R, position))
+
+    def stage_rotation(self, result: StageResult) -> Tensor:
+        """A stage's rotation classes as extrinsic xyz Euler angles ``(B, 3)`` (radians) relative to
+        its ``R_reference``: the argmax at stage 0 (and for absolute stages), the circular mean of
+        the class distribution for relative stages unless ``action.refinement_rotation_decoding``
+        says ``argmax``."""
+        action = self.config.action
+        logits = result.logits["rotation"]
+        relative = result.stage > 0 and action.relative_refinement
+        if relative and action.refinement_rotation_decoding == "mean":
+            return bins_circular_mean(logits.float(), action.rotation_resolution_deg)
+        return bins_to_euler(logits.argmax(-1), action.rotation_resolution_deg)
 
     # --------------------------------------------------------------------------- training
     def encode_language(self, instructions: list[str]) -> Tensor:
