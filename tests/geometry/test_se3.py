@@ -222,6 +222,7 @@ def test_bins_circular_mean_is_the_expected_angle_of_the_classes():
     logits[2, :, 10:12] = 2.0  # two equal classes: between them
     logits[3, :, [0, 71]] = 2.0  # across the +-180 wrap: at 180, not at 0
     mean = se3.bins_circular_mean(logits).double()
+
     def expect(angle):
         return torch.full((3,), angle, dtype=torch.float64)
 
