@@ -42,7 +42,13 @@ $P --ad-hoc --variant "sanity:stride0,lr=1e-2,200steps,batch2,rot15" --train 0 -
    --set data.frame_stride=0 --set training.lr=1e-2 --set training.batch_size=2 --set "augmentation.in_hand_rotation_deg=[0,0,15]"
 $P --ad-hoc --variant "sanity:stride0,lr=1e-2,200steps" --train 0 --test 0 --steps 200 --set augmentation.scene=false \
    --set data.frame_stride=0 --set training.lr=1e-2
-# not run yet
+# item 8, rotation refinement (f1f527f): yaw offsets std 5 deg, and absolute rotation at every stage
+$P --variant "current:in_hand_rotation_deg=0,0,15" --set "augmentation.in_hand_rotation_deg=[0,0,15]" $J
 $P --variant "current:relative_refinement=false" --set action.relative_refinement=false $J
+# the same weights decoded with the circular mean (b75f657; --out of the rows above: /tmp/lp12)
+for v in "current" "current:in_hand_rotation_deg=20,20,45" "current:in_hand_rotation_deg=0,0,15"; do
+  $P --variant "$v+mean-decoding" --evaluate-run "/tmp/lp12/$v" --act-set action.refinement_rotation_decoding=mean $J
+done
+# not run yet
 $P --variant "after:warmup=300" --set training.warmup_steps=300
 $P --variant "after:batch=8" --set training.batch_size=8
