@@ -95,6 +95,16 @@ def policy_section() -> tuple[list[str], dict]:
             f"{minutes:.0f} min of training on this CPU; {evals[step]['episodes']} episodes per task from seed "
             f"{evals[step]['eval_seed']}."
         )
+    if not finals:
+        for config, r in recipes.items():
+            trained = r.get("training", [])
+            done = trained[-1]["steps"] if trained else 0
+            minutes = sum(t["minutes"] for t in trained)
+            lines.append(
+                f"- `{config}`: trained to step {done} of {r['protocol']['steps']} ({minutes:.0f} min so far); "
+                "no checkpoint evaluated yet."
+            )
+        return [*lines, ""], recipes
     tasks = sorted({t for _, e in finals.values() for t in e.get("tasks", {})})
     rows = []
     for task in tasks:
