@@ -16,7 +16,7 @@ import numpy as np
 from vihe.data.keyframes import command_stops, discover_keyframes, merge_keyframes
 from vihe.errors import ConfigError
 from vihe.geometry.se3 import wxyz_to_xyzw
-from vihe.sim.maniskill import sensors_off, tcp_pose
+from vihe.sim.maniskill import _np, sensors_off, tcp_pose
 
 EXPERTS = {
     "PickCube-v1": "solvePickCube",
@@ -121,10 +121,6 @@ def command_tcp_poses(env, commands: np.ndarray, fingers: np.ndarray) -> np.ndar
     return out
 
 
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
-
-
 def record_expert(env, task: str, seed: int) -> Trajectory:
     """Run ManiSkill's expert solution of ``task`` on ``env`` (from :func:`make_env`) for ``seed``."""
     if task not in EXPERTS:
@@ -144,6 +140,7 @@ def record_expert(env, task: str, seed: int) -> Trajectory:
     info = result[-1] if isinstance(result, tuple) and len(result) >= 5 and isinstance(result[-1], dict) else {}
     value = info.get("success", False)  # the expert returns env.step's tuple, or -1 when planning failed
     success = bool(np.asarray(value.cpu() if hasattr(value, "cpu") else value).any())
+    commands = np.array(frames["command"])
     return Trajectory(
         task=task,
         seed=seed,
@@ -155,8 +152,8 @@ def record_expert(env, task: str, seed: int) -> Trajectory:
         tcp_poses=np.array(frames["tcp"]),
         gripper_open=np.array(frames["open"]),
         states=frames["state"],
-        commands=np.array(frames["command"]),
-        command_tcp_poses=command_tcp_poses(env, np.array(frames["command"]), np.array(frames["fingers"])),
+        commands=commands,
+        command_tcp_poses=command_tcp_poses(env, commands, np.array(frames["fingers"])),
         control_dt=float(env.unwrapped.control_timestep),
     )
 
