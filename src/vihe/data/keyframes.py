@@ -72,11 +72,13 @@ def command_stops(commands: np.ndarray, dt: float, threshold: float = 0.05, min_
     if len(commands) < 3:
         return []
     speed = np.concatenate([[0.0], np.abs(np.diff(commands, axis=0)).max(axis=1) / dt])
+    fastest_before = np.maximum.accumulate(speed)  # [i]: the fastest command up to frame i
+    fastest_after = np.maximum.accumulate(speed[::-1])[::-1]  # [i]: from frame i on
     stops: list[int] = []
     for i in range(1, len(speed) - 1):
-        moving_before = speed[:i].max() > threshold  # a motion has happened before this frame
+        moving_before = fastest_before[i - 1] > threshold  # a motion has happened before this frame
         minimum = speed[i] <= speed[i - 1] and speed[i] <= speed[i + 1] and speed[i] < threshold
-        moving_after = speed[i + 1 :].max(initial=0.0) > threshold
+        moving_after = fastest_after[i + 1] > threshold
         if minimum and moving_before and moving_after and (not stops or i - stops[-1] >= min_gap):
             stops.append(i)
     return stops
