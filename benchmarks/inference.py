@@ -2,7 +2,9 @@
 render (rasterise + network input), network (transformer + decoder) and head (action heads +
 candidate-point argmax). CPU, and CUDA when present.
 
-    .venv/bin/python benchmarks/inference.py [--configs cpu-small paper rvt] [--repeats 10] [--json OUT]
+    .venv/bin/python benchmarks/inference.py [--configs cpu-small paper rvt pretrained] [--repeats 10] [--json OUT]
+
+A config named ``pretrained`` or ``pretrained:<name>`` is a shipped policy, with its weights.
 """
 
 from __future__ import annotations
@@ -25,10 +27,18 @@ from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.policy import VIHEPolicy
 
 
-def measure(name, stages, device, repeats):
-    config = apply_overrides(load_config(name), [f"inference_stages={stages}"])
+def build(name: str, stages: int, device) -> VIHEPolicy:
+    """A preset at random weights, or a shipped policy (``pretrained[:<name>]``)."""
+    overrides = [f"inference_stages={stages}"]
+    if name.startswith("pretrained"):
+        return VIHEPolicy.from_pretrained(name, device=device, overrides=overrides).eval()
     torch.manual_seed(0)
-    policy = VIHEPolicy(config).to(device).eval()
+    return VIHEPolicy(apply_overrides(load_config(name), overrides)).to(device).eval()
+
+
+def measure(name, stages, device, repeats):
+    policy = build(name, stages, device)
+    config = policy.config
     batch, source = scene_batch(config, 1, device)
     args = (batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
     with torch.no_grad():
@@ -70,7 +80,7 @@ def main() -> None:
     rows = []
     for dev in devices:
         for name in args.configs:
-            max_stages = load_config(name).num_stages
+            max_stages = build(name, 1, torch.device("cpu")).config.num_stages
             for stages in range(1, max_stages + 1):
                 row = measure(name, stages, torch.device(dev), args.repeats)
                 rows.append(row)

@@ -28,12 +28,21 @@ from benchmarks.common import markdown_table, write_json
 from vihe.sim.maniskill import TASKS
 
 
-def train_run(config: str, demos: Path, tasks: list[str], run: Path, steps: int, minutes: float, save_every: int):
+def train_run(
+    config: str,
+    demos: Path,
+    tasks: list[str],
+    run: Path,
+    steps: int,
+    minutes: float,
+    save_every: int,
+    settings: list[str],
+):
     """Train (or resume) ``run`` up to ``steps``; returns the training summary's figures."""
     from vihe.training.loop import load_training_config, train
 
     data = [demos / t for t in tasks]
-    overrides = [f"training.save_every={save_every}"]
+    overrides = [f"training.save_every={save_every}", *settings]
     config_obj, _ = load_training_config(config, data, overrides)
     resume = (run / "latest").is_file()
     summary = train(config_obj, data, run, steps, resume=resume, max_minutes=minutes)
@@ -71,6 +80,39 @@ def ship(ckpt: Path, name: str, provenance: dict) -> Path:
     return target
 
 
+def _evaluate_one(ckpt: str, task: str, episodes: int, seed: int, max_steps: int, act_set: list[str], threads: int):
+    import torch
+
+    from vihe.sim.evaluate import evaluate
+
+    torch.set_num_threads(threads)
+    report = evaluate(ckpt, [task], episodes, seed=seed, overrides=act_set, max_keyframe_steps=max_steps)
+    return task, report["tasks"][task]
+
+
+def evaluate_tasks(ckpt: str, tasks: list[str], args, workers: int):
+    """Yield ``(task, entry)`` as each task's evaluation finishes; ``workers`` processes, one task
+    each, one torch thread each (two 2-thread processes on 2 cores run slower than one)."""
+    jobs = [(ckpt, t, args.episodes, args.eval_seed, args.max_keyframe_steps, args.act_set) for t in tasks]
+    if workers <= 1 or len(tasks) <= 1:
+        for job in jobs:
+            yield _evaluate_one(*job, threads=args.threads or torch_threads())
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_evaluate_one, *job, threads=1) for job in jobs]
+        for future in as_completed(futures):
+            yield future.result()
+
+
+def torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="cpu-small")
@@ -83,11 +125,18 @@ def main() -> None:
     parser.add_argument("--eval-seed", type=int, default=100_000)
     parser.add_argument("--checkpoints", type=int, nargs="*", default=[], help="earlier steps to evaluate too")
     parser.add_argument("--skip-train", action="store_true", help="evaluate what is saved")
+    parser.add_argument(
+        "--oracle", action="store_true", help="also run the expert and the oracle on the evaluation seeds"
+    )
     parser.add_argument("--train-only", action="store_true", help="stop after this training sitting")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="config change for training (the recipe's)"
+    )
     parser.add_argument(
         "--act-set", action="append", default=[], metavar="KEY=VALUE", help="config change for acting (ablations)"
     )
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--max-keyframe-steps", type=int, default=12, help="keyposes a policy episode may take")
+    parser.add_argument("--workers", type=int, default=2, help="processes for demonstrations and evaluation")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--out", default=str(REPO / "outputs" / "recipe"))
     parser.add_argument("--json", default=None)
@@ -97,13 +146,12 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(args.threads)
-    from vihe.sim.evaluate import evaluate
     from vihe.sim.generate import generate
 
     out = Path(args.out)
     path = Path(args.json or REPO / "benchmarks" / "results" / f"recipe_{args.config}.json")
     results = json.loads(path.read_text()) if path.is_file() else {}
-    protocol = {"config": args.config, "tasks": args.tasks, "demos": args.demos, "steps": args.steps}
+    protocol = {"config": args.config, "set": args.set, "tasks": args.tasks, "demos": args.demos, "steps": args.steps}
     if results.get("protocol", protocol) != protocol:
         raise SystemExit(f"{path} holds another recipe ({results['protocol']}); pass another --json")
     results["protocol"] = protocol
@@ -114,23 +162,29 @@ def main() -> None:
     print(f"demonstrations ready in {time.perf_counter() - t0:.0f} s", flush=True)
     run = out / f"run-{args.config}"
     if not args.skip_train:
-        trained = train_run(args.config, out / "demos", args.tasks, run, args.steps, args.max_minutes, args.save_every)
+        trained = train_run(
+            args.config, out / "demos", args.tasks, run, args.steps, args.max_minutes, args.save_every, args.set
+        )
         results.setdefault("training", []).append(trained)
         write_json(path, results)
     if args.train_only:
         print(f"trained to step {trained['steps']} of {args.steps}; rerun to resume or evaluate")
         return
-    for step in [*args.checkpoints, None]:
-        ckpt, at = checkpoint_step(run, step)
-        key = f"step_{at}" + "".join(f"+{o}" for o in args.act_set)
+    steps = [*args.checkpoints, None] + (["oracle"] if args.oracle else [])
+    for step in steps:
+        if step == "oracle":  # the expert and its keyframes replayed, on the same seeds
+            ckpt, at, key = "oracle", "oracle", "oracle"
+        else:
+            ckpt, at = checkpoint_step(run, step)
+            key = f"step_{at}" + "".join(f"+{o}" for o in args.act_set)
         done = results["evaluations"].setdefault(key, {"eval_seed": args.eval_seed, "episodes": args.episodes})
-        if (done["eval_seed"], done["episodes"]) != (args.eval_seed, args.episodes):
+        done.setdefault("max_keyframe_steps", args.max_keyframe_steps)
+        seeds = (done["eval_seed"], done["episodes"], done["max_keyframe_steps"])
+        if seeds != (args.eval_seed, args.episodes, args.max_keyframe_steps):
             raise SystemExit(f"{path}: {key} was evaluated on other seeds; pass another --json")
-        for task in args.tasks:
-            if task in done.get("tasks", {}):
-                continue
-            report = evaluate(str(ckpt), [task], args.episodes, seed=args.eval_seed, overrides=args.act_set)
-            done.setdefault("tasks", {})[task] = report["tasks"][task]
+        todo = [t for t in args.tasks if t not in done.get("tasks", {})]
+        for task, entry in evaluate_tasks(str(ckpt), todo, args, workers=args.workers):
+            done.setdefault("tasks", {})[task] = entry
             write_json(path, results)  # each task as soon as it is done
         rows = [
             {"task": t, "success": f"{r['success']:.2f}", "episodes": r["episodes"], "causes": r.get("failure_causes")}
@@ -139,10 +193,13 @@ def main() -> None:
         done["mean"] = sum(r["success"] for r in done["tasks"].values()) / len(done["tasks"])
         write_json(path, results)
         print(f"\n{args.config} at step {at}:\n" + markdown_table(rows, list(rows[0])) + f"\nmean {done['mean']:.3f}")
+        if step is None:
+            final = (ckpt, at, done)
     print(f"wrote {path}")
     if args.ship:
         import subprocess
 
+        ckpt, at, done = final
         git = ["git", "rev-parse", "--short", "HEAD"]
         commit = subprocess.run(git, cwd=REPO, capture_output=True, text=True, check=False)
         provenance = {

@@ -115,9 +115,19 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
 
 
 def _quickstart_sim(args: argparse.Namespace) -> int:
-    from vihe.sim.quickstart import run_pipeline
+    from vihe.sim.quickstart import evaluate_shipped, run_pipeline
 
     tasks = args.tasks
+    shipped = None
+    if args.shipped_episodes:
+        shipped = evaluate_shipped(
+            args.out,
+            tasks,
+            args.shipped_episodes,
+            videos=not args.no_video,
+            device=args.device,
+            max_keyframe_steps=args.max_keyframe_steps,
+        )
     result = run_pipeline(
         args.out,
         tasks=tasks,
@@ -130,6 +140,13 @@ def _quickstart_sim(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         max_keyframe_steps=args.max_keyframe_steps,
     )
+    if shipped is not None:
+        rates = ", ".join(f"{t} {r['success']:.2f}" for t, r in shipped["tasks"].items())
+        print(f"shipped policy: {rates} (videos {shipped['videos']})")
+        print(
+            f"freshly trained ({result.train_steps} steps, {result.train_minutes:.1f} min): "
+            + ", ".join(f"{t} {r['success']:.2f}" for t, r in result.report["tasks"].items())
+        )
     print(f"done: run folder {result.run} (checkpoints, TensorBoard events in {result.run / 'tensorboard'})")
     print(f"      success table {result.report_path}")
     print(f"      stage pictures {result.stages_png}")
@@ -233,10 +250,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--train-minutes", type=float, default=20.0, help="training time cap in minutes (default 20)")
     g.add_argument("--eval-episodes", type=positive_int, default=5, help="evaluation episodes per task (default 5)")
     g.add_argument(
+        "--shipped-episodes",
+        type=int,
+        default=3,
+        help="first evaluate the shipped policy on this many unseen seeds per task (default 3; 0 skips it)",
+    )
+    g.add_argument(
         "--max-keyframe-steps",
         type=positive_int,
-        default=25,
-        help="keyposes per evaluation episode at most (default 25)",
+        default=12,
+        help="keyposes per evaluation episode at most (default 12)",
     )
     g.add_argument("--workers", type=positive_int, default=2, help="demonstration worker processes (default 2)")
     g.add_argument("--no-video", action="store_true", help="no evaluation videos")

@@ -159,7 +159,11 @@ def test_inference_stages_switch(tiny_config, episode_dir):
         assert len(pred.stage_poses) == n and len(pred.heatmaps) == n and len(pred.views) == n
         np.testing.assert_allclose(pred.action.pose, pred.stage_poses[-1], atol=1e-6)
         assert pred.views[0].shape == (5, 7, 32, 32) and pred.heatmaps[0].shape == (5, 32, 32)
-        np.testing.assert_allclose(pred.heatmaps[-1].reshape(5, -1).sum(-1), 1.0, atol=1e-4)
+        # each view's heatmap is the softmax over that view's pixels of the raw logits (numpy reference)
+        logits = pred.stages[-1].heatmap[0].detach().double().numpy().reshape(5, -1)
+        expected = np.exp(logits - logits.max(-1, keepdims=True))
+        expected /= expected.sum(-1, keepdims=True)
+        np.testing.assert_allclose(pred.heatmaps[-1].reshape(5, -1), expected, atol=1e-6)
         assert np.isclose(np.linalg.norm(pred.action.quaternion), 1.0)
 
 

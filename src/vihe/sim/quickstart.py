@@ -109,6 +109,44 @@ def run_pipeline(
     return PipelineResult(run, demos, trained.steps, trained.seconds / 60, report, report_path, video_dir, stages_png)
 
 
+def evaluate_shipped(
+    out: str | Path,
+    tasks: list[str],
+    episodes: int,
+    *,
+    eval_seed: int = EVAL_SEED_OFFSET,
+    videos: bool = True,
+    device: str | None = None,
+    max_keyframe_steps: int = 12,
+    log=print,
+) -> dict | None:
+    """Closed-loop success of the shipped VIHE policy (``pretrained``) on ``episodes`` unseen
+    seeds per task, with videos in ``out/shipped_videos``; None when this install ships none."""
+    from vihe.io import write_json
+    from vihe.policies.factory import DEFAULT_PRETRAINED, available_pretrained
+    from vihe.sim.evaluate import evaluate, format_table
+
+    if DEFAULT_PRETRAINED not in available_pretrained():
+        log("[0/4] no shipped policy in this installation; skipping its evaluation")
+        return None
+    out = Path(out)
+    video_dir = out / "shipped_videos" if videos else None
+    log(f"[0/4] the shipped policy (pretrained) on {episodes} unseen seeds per task from {eval_seed}")
+    report = evaluate(
+        "pretrained",
+        tasks,
+        episodes,
+        seed=eval_seed,
+        device=device,
+        video_dir=str(video_dir) if video_dir else None,
+        max_keyframe_steps=max_keyframe_steps,
+    )
+    report["videos"] = str(video_dir) if video_dir else None
+    write_json(out / "shipped_eval.json", report)
+    log(format_table(report))
+    return report
+
+
 def _stage_pictures(run: Path, task_demos: Path, device: str | None, log) -> Path | None:
     """The three stages' views with heatmaps on the first demonstration's first frame."""
     from vihe.data.episodes import find_episodes

@@ -418,10 +418,12 @@ class VIHEPolicy(nn.Module):
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device=None, overrides: list[str] | None = None) -> VIHEPolicy:
-        """Load a policy from a run folder (its latest checkpoint) or a checkpoint folder."""
+        """Load a policy from a run folder (its latest checkpoint), a checkpoint folder, or a
+        shipped one: ``pretrained`` (VIHE) or ``pretrained:<name>`` (e.g. ``pretrained:rvt``)."""
         from vihe.checkpoint import load_weights, resolve_checkpoint
+        from vihe.policies.factory import resolve_policy_path
 
-        directory = resolve_checkpoint(path)
+        directory = resolve_checkpoint(resolve_policy_path(path))
         config = load_saved_config(directory / "config.json", overrides)
         policy = cls(config)
         state = load_weights(directory / "model.safetensors")
