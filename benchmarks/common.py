@@ -101,3 +101,24 @@ def setup_devices(args) -> list[str]:
 
 def median_ms(times: list[float]) -> float:
     return float(np.median(times)) * 1e3
+
+
+class Stopwatch:
+    """A stage-loop hook (``VIHEPolicy.run_stages(on_lap=...)``): adds the wall time since the
+    previous lap to ``timings[part]``, synchronising a CUDA device first."""
+
+    def __init__(self, timings: dict, device) -> None:
+        self.timings, self.device = timings, torch.device(device)
+        self.last = self._now()
+
+    def _now(self) -> float:
+        import time
+
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
+    def __call__(self, part: str) -> None:
+        now = self._now()
+        self.timings[part] = self.timings.get(part, 0.0) + now - self.last
+        self.last = now

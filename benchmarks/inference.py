@@ -21,7 +21,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import add_common_arguments, markdown_table, scene_batch, setup_devices, sync, write_json
+from benchmarks.common import (
+    Stopwatch,
+    add_common_arguments,
+    markdown_table,
+    scene_batch,
+    setup_devices,
+    sync,
+    write_json,
+)
 from vihe.config import apply_overrides
 from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.policy import VIHEPolicy
@@ -48,7 +56,7 @@ def measure(name, stages, device, repeats):
         totals = []
         for _ in range(repeats):
             t: dict = {}
-            policy.act(*args, num_stages=stages, timings=t)
+            policy.act(*args, num_stages=stages, on_lap=Stopwatch(t, device))
             for k, values in split.items():
                 values.append(t[k])
             sync(device)

@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
-from benchmarks.common import EPISODES, markdown_table, sync, write_json
+from benchmarks.common import EPISODES, Stopwatch, markdown_table, sync, write_json
 
 
 def main() -> None:
@@ -63,7 +63,6 @@ def main() -> None:
         augment_batch(batch, config, g)
         batch = {key: v.to(device) if torch.is_tensor(v) else v for key, v in batch.items()}
         t = lap("augmentation + copy", t)
-        timings = phases if timed else None
         with autocast:
             language = policy.encode_language(batch["instruction"])
             results = policy.run_stages(
@@ -75,7 +74,7 @@ def main() -> None:
                 config.num_stages,
                 policy.in_hand_rig_pose(batch["pose"], g),
                 predict=False,
-                timings=timings,
+                on_lap=Stopwatch(phases, device) if timed else None,
             )
             t = time.perf_counter()
             loss = sum(

@@ -99,12 +99,19 @@ def evaluate_tasks(ckpt: str, tasks: list[str], args, workers: int):
             yield _evaluate_one(*job, threads=args.threads or torch_threads())
         return
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_evaluate_one, *job, threads=1) for job in jobs]
-        for future in as_completed(futures):
-            yield future.result()
+    # terminate(), not a clean exit: a worker that ran ManiSkill's expert can hang in its
+    # interpreter's teardown after its last result is in.
+    pool = mp.get_context("spawn").Pool(workers)
+    try:
+        yield from pool.imap_unordered(_evaluate_job, [(*job, 1) for job in jobs])
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def _evaluate_job(job: tuple):
+    return _evaluate_one(*job)
 
 
 def torch_threads() -> int:
@@ -128,6 +135,7 @@ def main() -> None:
     parser.add_argument(
         "--oracle", action="store_true", help="also run the expert and the oracle on the evaluation seeds"
     )
+    parser.add_argument("--oracle-only", action="store_true", help="only the expert and the oracle (no training)")
     parser.add_argument("--train-only", action="store_true", help="stop after this training sitting")
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="config change for training (the recipe's)"
@@ -161,7 +169,7 @@ def main() -> None:
     results["demos"] = generate(args.tasks, args.demos, out / "demos", workers=args.workers)
     print(f"demonstrations ready in {time.perf_counter() - t0:.0f} s", flush=True)
     run = out / f"run-{args.config}"
-    if not args.skip_train:
+    if not (args.skip_train or args.oracle_only):
         trained = train_run(
             args.config, out / "demos", args.tasks, run, args.steps, args.max_minutes, args.save_every, args.set
         )
@@ -171,6 +179,8 @@ def main() -> None:
         print(f"trained to step {trained['steps']} of {args.steps}; rerun to resume or evaluate")
         return
     steps = [*args.checkpoints, None] + (["oracle"] if args.oracle else [])
+    if args.oracle_only:
+        steps = ["oracle"]
     for step in steps:
         if step == "oracle":  # the expert and its keyframes replayed, on the same seeds
             ckpt, at, key = "oracle", "oracle", "oracle"

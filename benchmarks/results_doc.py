@@ -85,7 +85,9 @@ def policy_section() -> tuple[list[str], dict]:
         evals = r.get("evaluations", {})
         if not evals:
             continue
-        plain = [k for k in evals if "+" not in k] or list(evals)
+        plain = [k for k in evals if k.startswith("step_") and "+" not in k]
+        if not plain:
+            continue
         step = max(plain, key=lambda k: int(k.split("_")[1].split("+")[0]))
         finals[config] = (step, evals[step])
         p = r["protocol"]
@@ -106,16 +108,22 @@ def policy_section() -> tuple[list[str], dict]:
             )
         return [*lines, ""], recipes
     tasks = sorted({t for _, e in finals.values() for t in e.get("tasks", {})})
+    # The expert on the same evaluation seeds (``recipe.py --oracle``), from any recipe that ran it.
+    oracle = next((r["evaluations"]["oracle"] for r in recipes.values() if "oracle" in r.get("evaluations", {})), {})
     rows = []
     for task in tasks:
         row = {"task": task.removesuffix("-v1")}
         for config, (_, e) in finals.items():
             row[config] = rate(e["tasks"][task]) if task in e.get("tasks", {}) else "not run"
+        expert = oracle.get("tasks", {}).get(task)
+        row["expert, same seeds"] = f"{expert['expert_success']:.2f} ({expert['seeds']})" if expert else "not run"
         rows.append(row)
     mean = {"task": "mean"}
     for config, (_, e) in finals.items():
         done = e.get("tasks", {})
         mean[config] = f"{sum(t['success'] for t in done.values()) / max(1, len(done)):.2f} ({len(done)} tasks)"
+    experts = [e["expert_success"] for e in oracle.get("tasks", {}).values()]
+    mean["expert, same seeds"] = f"{sum(experts) / len(experts):.2f}" if experts else "not run"
     rows.append(mean)
     lines += ["", markdown_table(rows, list(rows[0])), ""]
     return lines, recipes
@@ -126,7 +134,8 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
         config: sorted(
             (int(k.split("_")[1]), e["mean"], len(e.get("tasks", {})))
             for k, e in r.get("evaluations", {}).items()
-            if "mean" in e and "+" not in k  # "+key=value": an acting override (ablation), not the curve
+            # "+key=value": an acting override (ablation), not the curve; "oracle": the expert
+            if "mean" in e and "+" not in k and k.startswith("step_")
         )
         for config, r in recipes.items()
     }
@@ -178,6 +187,49 @@ def offline_section() -> list[str]:
     ]
 
 
+def ablation_section(recipes: dict) -> list[str]:
+    """Acting ablations of the same weights (``recipe.py --act-set ...``, keys ``step_N+k=v``)
+    beside the unablated evaluation of that step, on the tasks both ran."""
+    lines = ["## Ablations", ""]
+    rows = []
+    for config, r in recipes.items():
+        evals = r.get("evaluations", {})
+        for key, e in evals.items():
+            base_key, _, change = key.partition("+")
+            base = evals.get(base_key, {}).get("tasks", {})
+            tasks = [t for t in e.get("tasks", {}) if t in base]
+            if not change or not tasks:
+                continue
+            row = {
+                "policy": config,
+                "weights": base_key.replace("_", " "),
+                "change (acting only)": change.replace("+", ", "),
+            }
+            for t in tasks:
+                row[t.removesuffix("-v1")] = f"{e['tasks'][t]['success']:.2f} (full {base[t]['success']:.2f})"
+            row["mean"] = (
+                f"{sum(e['tasks'][t]['success'] for t in tasks) / len(tasks):.2f} "
+                f"(full {sum(base[t]['success'] for t in tasks) / len(tasks):.2f})"
+            )
+            rows.append(row)
+    if rows:
+        columns = list(dict.fromkeys(k for row in rows for k in row))
+        lines += [
+            "Same weights, one acting change each, on the same seeds; the unablated rate in brackets.",
+            "",
+            markdown_table([{c: row.get(c, "-") for c in columns} for row in rows], columns),
+            "",
+        ]
+    lines += [
+        (
+            "Retrained ablations (no zoom, fixed in-hand rotation, no cross-stage attention, no RoPE, outside-in "
+            "cameras) on the 4-task subset at an equal smaller budget: not run yet."
+        ),
+        "",
+    ]
+    return lines
+
+
 def latency_section() -> list[str]:
     r = load("inference.json")
     if r is None:
@@ -208,13 +260,7 @@ def main() -> None:
         *curve_section(recipes, out.parent),
         *offline_section(),
         *latency_section(),
-        "## Ablations",
-        "",
-        (
-            "Not run yet (the 4-task subset at an equal smaller budget: stage-0/1 inference, no zoom, fixed in-hand "
-            "rotation, no cross-stage attention, no RoPE, outside-in cameras)."
-        ),
-        "",
+        *ablation_section(recipes),
     ]
     tmp = out.with_suffix(".md.tmp")
     tmp.write_text("\n".join(lines))

@@ -106,7 +106,11 @@ def add_policy_commands(sub) -> None:
 
     p = sub.add_parser("evaluate-offline", help="per-stage keyframe errors of a checkpoint on recorded episodes")
     p.add_argument(
-        "--checkpoint", required=True, help="a run folder, a checkpoint folder, pretrained or pretrained:<name>"
+        "--policy",
+        "--checkpoint",
+        dest="checkpoint",
+        required=True,
+        help="a run folder, a checkpoint folder, pretrained (the shipped VIHE) or pretrained:<name> (e.g. :rvt)",
     )
     p.add_argument("--data", nargs="+", required=True, help="episode, task or dataset folders")
     p.add_argument("--json", help="also write the report as JSON")
@@ -119,9 +123,13 @@ def add_policy_commands(sub) -> None:
 
     p = sub.add_parser("predict", help="draw every stage's views, heatmaps and predicted gripper for one frame")
     p.add_argument(
-        "--checkpoint", required=True, help="a run folder, a checkpoint folder, pretrained or pretrained:<name>"
+        "--policy",
+        "--checkpoint",
+        dest="checkpoint",
+        required=True,
+        help="a run folder, a checkpoint folder, pretrained (the shipped VIHE) or pretrained:<name> (e.g. :rvt)",
     )
-    p.add_argument("episode", help="an RLBench episode folder")
+    p.add_argument("episode", help="an episode folder (RLBench or vihe's native format)")
     p.add_argument("--frame", type=int, required=True)
     p.add_argument("--instruction", help="default: the episode's first instruction")
     p.add_argument("--out", required=True, help="PNG of the stages")

@@ -235,7 +235,7 @@ def test_in_hand_rotation_perturbation_turns_about_the_chosen_axes(tiny_config, 
 
 def test_in_hand_rotation_offsets_are_most_likely_none_by_default(tiny_config):
     """``normal`` (default): std a third of the limit, clipped; ``uniform``: flat over the range."""
-    from vihe.policies.vihe.policy import random_rotation
+    from vihe.data.augment import random_rotation
 
     for distribution, (lo, hi) in (("normal", (0.11, 0.16)), ("uniform", (0.04, 0.07))):
         R = random_rotation(20000, (0.0, 0.0, 45.0), torch.Generator().manual_seed(0), "cpu", distribution)

@@ -35,6 +35,8 @@ def test_quickstart_generates_trains_and_evaluates_in_simulation(tmp_path, capsy
             "2",
             "--max-keyframe-steps",
             "4",
+            "--shipped-episodes",
+            "1",
             "--out",
             str(out),
             "--device",
@@ -44,6 +46,13 @@ def test_quickstart_generates_trains_and_evaluates_in_simulation(tmp_path, capsy
     assert code == 0
     printed = capsys.readouterr().out
     assert "| PickCube-v1 |" in printed and "success table" in printed
+
+    # the shipped policy first, on the first held-out seed, with its video
+    shipped = json.loads((out / "shipped_eval.json").read_text())
+    assert shipped["policy"] == "pretrained" and "shipped policy: PickCube-v1" in printed
+    (record,) = shipped["tasks"]["PickCube-v1"]["records"]
+    assert record["seed"] == 100_000 and "error" not in record and 1 <= record["keyframe_steps"] <= 4
+    assert len(list((out / "shipped_videos" / "PickCube-v1").iterdir())) == 1
 
     demos = sorted((out / "demos" / "PickCube-v1" / "episodes").iterdir())
     assert len(demos) == 2 and all((d / "episode.json").is_file() for d in demos)

@@ -1,4 +1,5 @@
-"""Training-time scene augmentations, batched: PerAct's SE(3) perturbation and RVT's colour noise.
+"""Training-time augmentations, batched: PerAct's SE(3) scene perturbation, RVT's colour noise,
+and VIHE's perturbed in-hand rig placement (:func:`in_hand_rig_placement`).
 
 The SE(3) perturbation draws, per sample, a translation ``t`` (uniform per axis up to
 ``max_translation``) and extrinsic xyz Euler angles (uniform up to ``max_rotation_deg``), and
@@ -79,3 +80,45 @@ def color_noise(colors: Tensor, level: float, generator: torch.Generator | None 
     amplitude = torch.rand(B, 1, 1, generator=generator) * level
     noise = (torch.rand(colors.shape, generator=generator) * 2 - 1) * amplitude
     return (colors + noise.to(colors.device, colors.dtype)).clamp(0.0, 1.0)
+
+
+def random_rotation(
+    n: int, max_deg: tuple[float, float, float], generator, device, distribution: str = "uniform"
+) -> Tensor:
+    """Rotations from extrinsic xyz Euler angles within ``[-max, max]`` per axis: ``uniform``, or
+    ``normal`` with std ``max / 3`` clipped at ``max``. ``-> (n, 3, 3)``."""
+    limits = torch.deg2rad(torch.tensor(max_deg, dtype=torch.float32))
+    if distribution == "normal":
+        euler = (torch.randn(n, 3, generator=generator) * limits / 3).clamp(-limits, limits)
+    else:
+        euler = (torch.rand(n, 3, generator=generator) * 2 - 1) * limits
+    return euler_to_matrix(euler).to(device)
+
+
+def in_hand_rig_placement(
+    gt_pose: Tensor,
+    generator: torch.Generator | None,
+    *,
+    enabled: bool,
+    translation: tuple[float, ...],
+    rotation_deg: tuple[float, float, float],
+    distribution: str = "uniform",
+    frame: str = "gripper",
+):
+    """Where training attaches each in-hand rig: the ground truth ``gt_pose`` ``(B, 7)`` plus a
+    random SE(3) perturbation per stage (``translation[stage - 1]`` metres per axis at most,
+    ``rotation_deg`` as :func:`random_rotation`). ``frame``: ``gripper`` turns about the
+    gripper's own axes (yaw = about the fingers, which the in-hand top view sees as an image
+    rotation), ``world`` about the world axes. Returns ``(stage, previous result) -> (B, 7)``."""
+
+    def place(stage: int, _previous) -> Tensor:
+        if not enabled:
+            return gt_pose
+        B = gt_pose.shape[0]
+        shift = (torch.rand(B, 3, generator=generator) * 2 - 1).to(gt_pose.device) * translation[stage - 1]
+        D = random_rotation(B, rotation_deg, generator, gt_pose.device, distribution)
+        R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
+        R = R_gt @ D if frame == "gripper" else D @ R_gt
+        return matrix_to_pose(make_transform(R, gt_pose[:, :3].float() + shift))
+
+    return place

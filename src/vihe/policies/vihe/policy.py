@@ -1,41 +1,43 @@
-"""The VIHE policy: one stage loop for training and acting, the loss, and the user-facing interface.
+"""The VIHE policy: one stage loop for training and acting, decoding, and the user-facing interface.
 
 ``VIHEPolicy.forward(batch) -> (loss, info)`` trains; ``select_action`` / ``predict`` act. Both
 go through :meth:`VIHEPolicy.run_stages`, which differs between them only in where each in-hand
-rig is placed: at the ground truth plus a random perturbation (training) or at the previous
-stage's prediction (acting).
+rig is placed: at the ground truth plus a random perturbation (training,
+:func:`vihe.data.augment.in_hand_rig_placement`) or at the previous stage's prediction (acting).
+Around it: observation -> inputs and outputs -> action in ``processor_vihe``, the targets and
+losses in ``losses``, the network in ``modeling``, the heads in ``heads``. The file is longer
+than the others because the stage loop and the per-stage geometry it needs read best together.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
 from vihe.config import save_json
+from vihe.data.augment import in_hand_rig_placement
 from vihe.data.observation import Observation
-from vihe.data.pointcloud import fuse_point_cloud
-from vihe.data.samples import proprioception, subsample_indices
-from vihe.errors import ShapeError, VIHEError
+from vihe.errors import VIHEError
 from vihe.geometry.cameras import OrthographicCameras
 from vihe.geometry.se3 import (
     bins_circular_mean,
     bins_to_euler,
     euler_to_matrix,
     make_transform,
-    matrix_to_bins,
     matrix_to_pose,
     pose_to_matrix,
 )
 from vihe.language.encoders import EmbeddingCache, build_encoder
 from vihe.policies.base import Action
 from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
-from vihe.policies.vihe.heads import ActionHead, best_candidate, classification_losses, heatmap_loss, heatmap_targets
+from vihe.policies.vihe.heads import ActionHead, best_candidate
+from vihe.policies.vihe.losses import check_batch, stage_losses, stage_targets
 from vihe.policies.vihe.modeling import StageCache, VIHENetwork, patch_positions, stage_input
+from vihe.policies.vihe.processor_vihe import Prediction, VIHEProcessor
 from vihe.rendering.rasterizer import Render, rasterize
 from vihe.rendering.rigs import VIEW_NAMES, Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
 
@@ -65,56 +67,9 @@ class StageResult:
     pose: Tensor | None = None
 
 
-@dataclass
-class Prediction:
-    """The answer of :meth:`VIHEPolicy.predict` for one observation."""
-
-    action: Action
-    stage_poses: list[np.ndarray]
-    heatmaps: list[np.ndarray]  # per stage (V, H, W) softmax probabilities
-    views: list[np.ndarray]  # per stage (V, 7, H, W) renders
-    stages: list[StageResult] = field(repr=False, default_factory=list)
-
-
 def full_precision(device: torch.device):
     """Switch a surrounding autocast off (geometry, targets and decoding run in float32)."""
     return torch.autocast(device.type, enabled=False)
-
-
-def random_rotation(
-    n: int, max_deg: tuple[float, float, float], generator, device, distribution: str = "uniform"
-) -> Tensor:
-    """Rotations from extrinsic xyz Euler angles within ``[-max, max]`` per axis: ``uniform``, or
-    ``normal`` with std ``max / 3`` clipped at ``max``. ``-> (n, 3, 3)``."""
-    limits = torch.deg2rad(torch.tensor(max_deg, dtype=torch.float32))
-    if distribution == "normal":
-        euler = (torch.randn(n, 3, generator=generator) * limits / 3).clamp(-limits, limits)
-    else:
-        euler = (torch.rand(n, 3, generator=generator) * 2 - 1) * limits
-    return euler_to_matrix(euler).to(device)
-
-
-class _Stopwatch:
-    """Adds wall time between laps to ``timings[name]``; a no-op when ``timings`` is None."""
-
-    def __init__(self, timings: dict | None, device: torch.device) -> None:
-        self.timings, self.device = timings, device
-        self.last = self._now()
-
-    def _now(self) -> float:
-        if self.timings is None:
-            return 0.0
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        import time
-
-        return time.perf_counter()
-
-    def lap(self, name: str) -> None:
-        if self.timings is not None:
-            now = self._now()
-            self.timings[name] = self.timings.get(name, 0.0) + now - self.last
-            self.last = now
 
 
 class VIHEPolicy(nn.Module):
@@ -123,6 +78,7 @@ class VIHEPolicy(nn.Module):
     def __init__(self, config: VIHEConfig, language: EmbeddingCache | None = None) -> None:
         super().__init__()
         self.config = config
+        self.processor = VIHEProcessor(config)
         self.decisions = 0  # keyframe decisions since reset() (the proprioception's time input)
         self.workspace = Workspace(tuple(config.workspace))
         self.network = VIHENetwork(config)
@@ -177,7 +133,7 @@ class VIHEPolicy(nn.Module):
         num_stages: int,
         next_rig_pose: Callable[[int, StageResult], Tensor],
         predict: bool = True,
-        timings: dict[str, float] | None = None,
+        on_lap: Callable[[str], None] | None = None,
     ) -> list[StageResult]:
         """Run stages ``0 .. num_stages - 1``.
 
@@ -187,14 +143,14 @@ class VIHEPolicy(nn.Module):
             next_rig_pose: ``(stage, previous StageResult) -> (B, 7)`` where the rig of ``stage``
                 (>= 1) is attached: the prediction when acting, a perturbed ground truth in training.
             predict: compute each stage's pose (argmax); training can skip it.
-            timings: if given, seconds spent in ``render``, ``network`` and ``head`` are added to
-                it (synchronising the device at each boundary, so only for benchmarks).
+            on_lap: called with ``"render"``, ``"network"`` and ``"head"`` as each part of a stage
+                ends (benchmarks time the parts with it; the loop itself keeps no clock).
         """
         cfg, B = self.config, points.shape[0]
         p = cfg.network.patch_size
         cache, results = StageCache(), []
         center = torch.tensor(self.workspace.center, dtype=torch.float32, device=points.device)
-        clock = _Stopwatch(timings, points.device)
+        lap = on_lap or (lambda _part: None)
         for stage in range(num_stages):
             # Geometry stays in float32 under a bf16 autocast: a bf16 world coordinate is only good
             # to ~4 mm, which would blur the in-hand rigs and the targets of the zoomed stages.
@@ -222,16 +178,16 @@ class VIHEPolicy(nn.Module):
                 mid = ((cameras.near + cameras.far) / 2)[..., None].expand(B, 5, uv.shape[2])
                 fallback = cameras.unproject(uv, mid)
                 positions = patch_positions(render.xyz, render.mask, p, fallback, center, self.workspace.half_size)
-            clock.lap("render")
+            lap("render")
             out = self.network.forward_stage(stage, inputs, positions, proprio, cache, language)
-            clock.lap("network")
+            lap("network")
             logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"])
             with full_precision(points.device):
                 R_ref = self.reference_rotation(stage, rig_pose, B)
                 result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
                 if predict:
                     result.pose = self.stage_pose(result)
-            clock.lap("head")
+            lap("head")
             results.append(result)
         return results
 
@@ -262,52 +218,28 @@ class VIHEPolicy(nn.Module):
         return self.language.get(list(instructions)).to(self.device)
 
     def in_hand_rig_pose(self, gt_pose: Tensor, generator: torch.Generator | None) -> Callable:
-        """Training placement: ground truth plus a random SE(3) perturbation per stage."""
+        """Training placement: ground truth plus a random SE(3) perturbation per stage
+        (:func:`vihe.data.augment.in_hand_rig_placement` with this config's settings)."""
         aug = self.config.augmentation
-
-        def place(stage: int, _previous: StageResult) -> Tensor:
-            if not aug.in_hand:
-                return gt_pose
-            B = gt_pose.shape[0]
-            limit = aug.in_hand_translation[stage - 1]
-            shift = (torch.rand(B, 3, generator=generator) * 2 - 1).to(gt_pose.device) * limit
-            D = random_rotation(
-                B, aug.in_hand_rotation_deg, generator, gt_pose.device, aug.in_hand_rotation_distribution
-            )
-            R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
-            # "gripper": D about the gripper's own axes (yaw = about the fingers, which the in-hand
-            # top view sees as an image rotation); "world": about the world axes.
-            R = R_gt @ D if aug.in_hand_rotation_frame == "gripper" else D @ R_gt
-            return matrix_to_pose(make_transform(R, gt_pose[:, :3].float() + shift))
-
-        return place
+        return in_hand_rig_placement(
+            gt_pose,
+            generator,
+            enabled=aug.in_hand,
+            translation=tuple(aug.in_hand_translation),
+            rotation_deg=tuple(aug.in_hand_rotation_deg),
+            distribution=aug.in_hand_rotation_distribution,
+            frame=aug.in_hand_rotation_frame,
+        )
 
     def stage_targets(self, result: StageResult, gt_pose: Tensor) -> dict[str, Tensor]:
-        """Training targets of one stage: translation heatmaps ``(B, V, H*W)`` (+ which views see
-        the target, ``(B, V)``) and rotation bins ``(B, 3)`` relative to the stage's reference."""
-        with torch.no_grad(), full_precision(gt_pose.device):
-            return self._stage_targets(result, gt_pose.float())
-
-    def _stage_targets(self, result: StageResult, gt_pose: Tensor) -> dict[str, Tensor]:
-        cfg = self.config
-        uv, depth = result.cameras.project(gt_pose[:, None, :3].float())
-        visible = result.cameras.in_view(uv, depth)[..., 0]
-        heatmaps = heatmap_targets(
-            uv[:, :, 0], cfg.rig.image_size, cfg.action.heatmap_sigma, cfg.action.heatmap_truncate
-        )
-        R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
-        relative = result.R_reference.transpose(-1, -2) @ R_gt
-        bins = matrix_to_bins(relative, cfg.action.rotation_resolution_deg).to(gt_pose.device)
-        return {"heatmap": heatmaps, "visible": visible, "rotation": bins}
+        """Training targets of one stage (:func:`vihe.policies.vihe.losses.stage_targets`)."""
+        return stage_targets(self.config, result, gt_pose)
 
     def stage_losses(
         self, result: StageResult, gt_pose: Tensor, gt_open: Tensor, gt_collision: Tensor
     ) -> dict[str, Tensor]:
         """Per-sample losses of one stage, each ``(B,)``."""
-        targets = self.stage_targets(result, gt_pose)
-        losses = classification_losses(result.logits, targets["rotation"], gt_open, gt_collision)
-        losses["translation"] = heatmap_loss(result.heatmap, targets["heatmap"], targets["visible"])
-        return losses
+        return stage_losses(self.config, result, gt_pose, gt_open, gt_collision)
 
     def forward(self, batch: dict, generator: torch.Generator | None = None) -> tuple[Tensor, dict]:
         """Training loss over all stages. ``batch``: points, colors, valid, proprio, instruction,
@@ -343,7 +275,7 @@ class VIHEPolicy(nn.Module):
         proprio: Tensor,
         instructions: list[str] | Tensor,
         num_stages: int | None = None,
-        timings: dict | None = None,
+        on_lap: Callable[[str], None] | None = None,
     ) -> list[StageResult]:
         """Batched inference: each in-hand rig at the previous stage's prediction.
 
@@ -352,7 +284,7 @@ class VIHEPolicy(nn.Module):
         if not 1 <= n <= self.config.num_stages:
             raise VIHEError(f"num_stages: this policy has {self.config.num_stages} trained stage(s); got {n}")
         language = instructions if torch.is_tensor(instructions) else self.encode_language(instructions)
-        return self.run_stages(points, colors, valid, proprio, language, n, lambda s, prev: prev.pose, timings=timings)
+        return self.run_stages(points, colors, valid, proprio, language, n, lambda s, prev: prev.pose, on_lap=on_lap)
 
     def reset(self) -> None:
         """Start a new episode: the decision count (the proprioception's time input) goes to 0."""
@@ -365,37 +297,10 @@ class VIHEPolicy(nn.Module):
         step = self.decisions if step is None else step
         was_training = self.training
         self.eval()
-        cfg = self.config
-        points, colors = fuse_point_cloud(observation, cfg.data.cameras, cfg.workspace)
-        if len(points) == 0:
-            raise VIHEError("the observation has no point inside the workspace; check cameras and workspace bounds")
-        keep = subsample_indices(len(points), cfg.data.max_points, torch.Generator().manual_seed(0))
-        if keep is not None:  # the point density the policy was trained with
-            points, colors = points[keep], colors[keep]
-        device = self.device
-        pts = torch.from_numpy(points)[None].to(device)
-        cols = torch.from_numpy(colors)[None].to(device)
-        proprio = proprioception(
-            torch.tensor([observation.gripper_open]),
-            torch.from_numpy(observation.gripper_joint_positions)[None],
-            torch.tensor([step]),
-            cfg.data.max_keyframe_steps,
-        ).to(device)
-        results = self.act(pts, cols, None, proprio, [instruction])
+        inputs = self.processor.preprocess(observation, instruction, step, self.device)
+        results = self.act(inputs.points, inputs.colors, None, inputs.proprio, inputs.instructions)
         self.train(was_training)
-        last = results[-1]
-        action = Action(
-            pose=last.pose[0].cpu().numpy().astype(np.float64),
-            gripper_open=bool(last.logits["open"][0].argmax() == 1),
-            collision_avoidance=bool(last.logits["collision"][0].argmax() == 1),
-        )
-        return Prediction(
-            action=action,
-            stage_poses=[r.pose[0].cpu().numpy() for r in results],
-            heatmaps=[torch.softmax(r.heatmap[0].flatten(1), -1).view_as(r.heatmap[0]).cpu().numpy() for r in results],
-            views=[r.render.images[0].cpu().numpy() for r in results],
-            stages=results,
-        )
+        return self.processor.postprocess(results)
 
     def select_action(self, observation: Observation, instruction: str, step: int | None = None) -> Action:
         """The next keyframe action; counts one decision of the episode."""
@@ -444,25 +349,3 @@ class VIHEPolicy(nn.Module):
             )
         policy.to(device or "cpu").eval()
         return policy
-
-
-def check_batch(batch: dict) -> None:
-    """Clear errors for malformed training batches (shapes only: no device synchronisation)."""
-    for key in ("points", "colors", "proprio", "pose", "open", "collision"):
-        if key not in batch:
-            raise ShapeError(f"batch: missing {key!r}")
-    pts = batch["points"]
-    if pts.dim() != 3 or pts.shape[-1] != 3:
-        raise ShapeError(f"batch points: expected (B, N, 3), got {tuple(pts.shape)}")
-    B, N = pts.shape[:2]
-    expected = {
-        "colors": (B, N, 3),
-        "valid": (B, N),
-        "pose": (B, 7),
-        "proprio": (B, 4),
-        "open": (B,),
-        "collision": (B,),
-    }
-    for key, shape in expected.items():
-        if key in batch and batch[key] is not None and tuple(batch[key].shape) != shape:
-            raise ShapeError(f"batch {key}: expected {shape}, got {tuple(batch[key].shape)}")

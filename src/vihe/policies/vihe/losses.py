@@ -1,0 +1,63 @@
+"""The training loss of one stage: its targets (a Gaussian heatmap per view around the projected
+ground-truth position, the ground-truth rotation's bins relative to the stage's reference) and the
+cross-entropies of every head against them; and the checks of a training batch's shapes.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from vihe.errors import ShapeError
+from vihe.geometry.se3 import matrix_to_bins, pose_to_matrix
+from vihe.policies.vihe.configuration import VIHEConfig
+from vihe.policies.vihe.heads import classification_losses, heatmap_loss, heatmap_targets
+
+Tensor = torch.Tensor
+
+
+def stage_targets(config: VIHEConfig, result, gt_pose: Tensor) -> dict[str, Tensor]:
+    """Training targets of one stage (a ``StageResult``) for ground truth ``gt_pose`` ``(B, 7)``:
+    translation heatmaps ``(B, V, H*W)``, which views see the target ``(B, V)``, and rotation
+    bins ``(B, 3)`` relative to the stage's reference. Float32 even under autocast."""
+    with torch.no_grad(), torch.autocast(gt_pose.device.type, enabled=False):
+        gt_pose = gt_pose.float()
+        uv, depth = result.cameras.project(gt_pose[:, None, :3])
+        visible = result.cameras.in_view(uv, depth)[..., 0]
+        action = config.action
+        heatmaps = heatmap_targets(uv[:, :, 0], config.rig.image_size, action.heatmap_sigma, action.heatmap_truncate)
+        R_gt = pose_to_matrix(gt_pose)[:, :3, :3]
+        relative = result.R_reference.transpose(-1, -2) @ R_gt
+        bins = matrix_to_bins(relative, action.rotation_resolution_deg).to(gt_pose.device)
+        return {"heatmap": heatmaps, "visible": visible, "rotation": bins}
+
+
+def stage_losses(
+    config: VIHEConfig, result, gt_pose: Tensor, gt_open: Tensor, gt_collision: Tensor
+) -> dict[str, Tensor]:
+    """Per-sample losses of one stage, each ``(B,)``: translation, rotation, open, collision."""
+    targets = stage_targets(config, result, gt_pose)
+    losses = classification_losses(result.logits, targets["rotation"], gt_open, gt_collision)
+    losses["translation"] = heatmap_loss(result.heatmap, targets["heatmap"], targets["visible"])
+    return losses
+
+
+def check_batch(batch: dict) -> None:
+    """Clear errors for malformed training batches (shapes only: no device synchronisation)."""
+    for key in ("points", "colors", "proprio", "pose", "open", "collision"):
+        if key not in batch:
+            raise ShapeError(f"batch: missing {key!r}")
+    pts = batch["points"]
+    if pts.dim() != 3 or pts.shape[-1] != 3:
+        raise ShapeError(f"batch points: expected (B, N, 3), got {tuple(pts.shape)}")
+    B, N = pts.shape[:2]
+    expected = {
+        "colors": (B, N, 3),
+        "valid": (B, N),
+        "pose": (B, 7),
+        "proprio": (B, 4),
+        "open": (B,),
+        "collision": (B,),
+    }
+    for key, shape in expected.items():
+        if key in batch and batch[key] is not None and tuple(batch[key].shape) != shape:
+            raise ShapeError(f"batch {key}: expected {shape}, got {tuple(batch[key].shape)}")
