@@ -143,7 +143,9 @@ def main() -> None:
     parser.add_argument(
         "--act-set", action="append", default=[], metavar="KEY=VALUE", help="config change for acting (ablations)"
     )
-    parser.add_argument("--max-keyframe-steps", type=int, default=12, help="keyposes a policy episode may take")
+    parser.add_argument(
+        "--max-keyframe-steps", type=int, default=15, help="keyposes a policy episode may take (demos: 3-12)"
+    )
     parser.add_argument("--workers", type=int, default=2, help="processes for demonstrations and evaluation")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--out", default=str(REPO / "outputs" / "recipe"))
