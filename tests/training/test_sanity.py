@@ -4,7 +4,9 @@ episode's own keyframe actions, and each in-hand stage must sharpen the one befo
 One training run (200 steps of batch 2 of cpu-small on the keyframe samples of open_drawer
 episode 0, about 2 minutes on 2 CPU cores) serves both tests. Measured on this project's 2-core
 CPU (fp32; median translation / mean rotation over the 3 decisions): with 1 thread stage 0
-3.0 cm / 2.6 deg, stage 1 1.8 / 2.6, stage 2 1.4 / 2.6; with 2 threads (as CI) 2.96 / 2.6, 6.0 / 2.6, 2.56 / 2.6.
+3.0 cm / 2.6 deg, stage 1 1.8 / 2.6, stage 2 1.4 / 2.6; with 2 threads (as CI) 2.96 / 2.6, 6.0 / 2.6, 2.56 / 2.6;
+on a 2-core AMX CPU with 2 threads 1.93 / 2.6, 5.19 / 2.6, 1.68 / 2.6 (in its default bf16, before
+the test pinned fp32: 2.53, 4.67, 4.5 cm, which failed the stage-2 test).
 The code before issue 10 failed the fitting test (5.1 / 8.1 cm and 28 deg at stage 2 at 100
 steps of batch 4 with lr 1e-2; 18 / 31 cm at its own lr 1e-3), and with the default 45-degree
 in-hand offsets the rotation test fails (stage 2 11.1 deg against stage 0's 2.6 at 200 steps).
@@ -32,6 +34,9 @@ OVERRIDES = [
     # learn to read small offsets, not the default 45 deg ones (which cost them 8-9 deg here).
     "augmentation.in_hand_rotation_deg=[0,0,15]",
     "training.seed=0",
+    # fp32 everywhere: "auto" trains in bf16 on CPUs with AMX or AVX512-BF16, and a 200-step fit
+    # on one episode is not the same fit in another precision.
+    "training.precision=fp32",
 ]
 MAX_TRANSLATION_CM = 6.0  # median over the episode's keyframe decisions, stages 0 and 2
 MAX_ROTATION_DEG = 15.0  # mean, stages 0 and 2
