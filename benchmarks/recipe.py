@@ -124,6 +124,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="cpu-small")
     parser.add_argument("--tasks", nargs="+", default=list(TASKS))
+    parser.add_argument("--eval-tasks", nargs="+", help="evaluate only these of --tasks (e.g. the ablation subset)")
     parser.add_argument("--demos", type=int, default=20, help="demonstrations per task")
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--max-minutes", type=float, default=110.0, help="training time of one sitting")
@@ -165,6 +166,8 @@ def main() -> None:
     if results.get("protocol", protocol) != protocol:
         raise SystemExit(f"{path} holds another recipe ({results['protocol']}); pass another --json")
     results["protocol"] = protocol
+    if not set(args.eval_tasks or []) <= set(args.tasks):
+        raise SystemExit(f"--eval-tasks: {sorted(set(args.eval_tasks) - set(args.tasks))} not among --tasks")
     results.setdefault("evaluations", {})
 
     t0 = time.perf_counter()
@@ -194,7 +197,7 @@ def main() -> None:
         seeds = (done["eval_seed"], done["episodes"], done["max_keyframe_steps"])
         if seeds != (args.eval_seed, args.episodes, args.max_keyframe_steps):
             raise SystemExit(f"{path}: {key} was evaluated on other seeds; pass another --json")
-        todo = [t for t in args.tasks if t not in done.get("tasks", {})]
+        todo = [t for t in args.eval_tasks or args.tasks if t not in done.get("tasks", {})]
         for task, entry in evaluate_tasks(str(ckpt), todo, args, workers=args.workers):
             done.setdefault("tasks", {})[task] = entry
             write_json(path, results)  # each task as soon as it is done
