@@ -120,6 +120,18 @@ def torch_threads() -> int:
     return torch.get_num_threads()
 
 
+def reproduce_commands(protocol: dict, args) -> dict:
+    """The two commands that remake a shipped policy: demonstrations + training, then evaluation + shipping."""
+    base = f"python benchmarks/recipe.py --config {protocol['config']}" + "".join(
+        f" --set {o}" for o in protocol["set"]
+    )
+    base += f" --tasks {' '.join(protocol['tasks'])} --demos {protocol['demos']} --steps {protocol['steps']}"
+    return {
+        "demonstrations_and_training": f"{base} --max-minutes {args.max_minutes:g} --train-only",
+        "evaluation_and_shipping": f"{base} --skip-train --episodes {args.episodes} --ship {args.ship}",
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="cpu-small")
@@ -226,6 +238,7 @@ def main() -> None:
             "training": results.get("training", []),
             "evaluation": {t: {"success": r["success"], "episodes": r["episodes"]} for t, r in done["tasks"].items()},
             "eval_seed": args.eval_seed,
+            "reproduce": reproduce_commands(protocol, args),
         }
         print(f"shipped {ckpt} -> {ship(ckpt, args.ship, provenance)}")
 

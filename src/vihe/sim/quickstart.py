@@ -66,7 +66,7 @@ def run_pipeline(
     """Generate (resumable), train ``max_steps`` steps (stopping early after ``train_minutes``),
     evaluate ``eval_episodes`` per task on seeds from ``eval_seed``."""
     from vihe.io import write_json
-    from vihe.sim.evaluate import evaluate, format_table
+    from vihe.sim.evaluate import format_table
     from vihe.sim.generate import generate
     from vihe.sim.maniskill import task_spec
 
@@ -88,15 +88,7 @@ def run_pipeline(
         f"[4/4] closed-loop evaluation: {eval_episodes} episodes per task, seeds "
         f"{eval_seed}..{eval_seed + eval_episodes - 1}"
     )
-    report = evaluate(
-        str(run),
-        tasks,
-        eval_episodes,
-        seed=eval_seed,
-        device=device,
-        video_dir=str(video_dir) if video_dir else None,
-        max_keyframe_steps=max_keyframe_steps,
-    )
+    report = _closed_loop(str(run), tasks, eval_episodes, eval_seed, device, video_dir, max_keyframe_steps)
     report.update(
         train_steps=trained.steps,
         train_minutes=round(trained.seconds / 60, 2),
@@ -124,7 +116,7 @@ def evaluate_shipped(
     seeds per task, with videos in ``out/shipped_videos``; None when this install ships none."""
     from vihe.io import write_json
     from vihe.policies.factory import DEFAULT_PRETRAINED, available_pretrained
-    from vihe.sim.evaluate import evaluate, format_table
+    from vihe.sim.evaluate import format_table
 
     if DEFAULT_PRETRAINED not in available_pretrained():
         log("[0/4] no shipped policy in this installation; skipping its evaluation")
@@ -132,19 +124,26 @@ def evaluate_shipped(
     out = Path(out)
     video_dir = out / "shipped_videos" if videos else None
     log(f"[0/4] the shipped policy (pretrained) on {episodes} unseen seeds per task from {eval_seed}")
-    report = evaluate(
-        "pretrained",
-        tasks,
-        episodes,
-        seed=eval_seed,
-        device=device,
-        video_dir=str(video_dir) if video_dir else None,
-        max_keyframe_steps=max_keyframe_steps,
-    )
+    report = _closed_loop("pretrained", tasks, episodes, eval_seed, device, video_dir, max_keyframe_steps)
     report["videos"] = str(video_dir) if video_dir else None
     write_json(out / "shipped_eval.json", report)
     log(format_table(report))
     return report
+
+
+def _closed_loop(policy, tasks, episodes, seed, device, video_dir, max_keyframe_steps) -> dict:
+    """:func:`vihe.sim.evaluate.evaluate` with the quickstart's video folder (None: no videos)."""
+    from vihe.sim.evaluate import evaluate
+
+    return evaluate(
+        policy,
+        tasks,
+        episodes,
+        seed=seed,
+        device=device,
+        video_dir=str(video_dir) if video_dir else None,
+        max_keyframe_steps=max_keyframe_steps,
+    )
 
 
 def _stage_pictures(run: Path, task_demos: Path, device: str | None, log) -> Path | None:
