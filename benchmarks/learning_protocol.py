@@ -84,7 +84,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
 
     from vihe.evaluation.offline import evaluate_offline
-    from vihe.policies.vihe.configuration import load_config
+    from vihe.training.config import load_train_config
     from vihe.training.loop import load_datasets, train
 
     path = Path(args.json)
@@ -115,7 +115,7 @@ def main() -> None:
     if args.evaluate_run:  # a trained row, acted with other settings: the training figures are that row's
         run, summary, minutes = Path(args.evaluate_run), None, None
     else:
-        config = load_config(args.config, args.set)
+        config = load_train_config(args.config, args.set)
         run = Path(args.out) / args.variant
         if run.exists():
             import shutil

@@ -33,14 +33,14 @@ def main() -> None:
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "profile_step.json"))
     args = parser.parse_args()
 
-    from vihe.policies.vihe.configuration import load_config
     from vihe.policies.vihe.policy import VIHEPolicy
+    from vihe.training.config import load_train_config
     from vihe.training.loop import augment_batch, load_datasets, step_generator
     from vihe.training.optim import autocast_for, build_optimizer, resolve_precision
 
     device = torch.device(args.device)
-    config = load_config(args.config, args.set)
-    tc = config.training
+    run_config = load_train_config(args.config, args.set)
+    config, tc = run_config.policy, run_config.training
     dataset = load_datasets(config, [EPISODES / "episode0"], None, progress=False)
     torch.manual_seed(0)
     policy = VIHEPolicy(config).to(device).train()

@@ -37,6 +37,7 @@ def train_run(
     minutes: float,
     save_every: int,
     settings: list[str],
+    keep_every: int = 0,
 ):
     """Train (or resume) ``run`` up to ``steps``; returns the training summary's figures."""
     from vihe.training.loop import load_training_config, train
@@ -45,7 +46,7 @@ def train_run(
     overrides = [f"training.save_every={save_every}", *settings]
     config_obj, _ = load_training_config(config, data, overrides)
     resume = (run / "latest").is_file()
-    summary = train(config_obj, data, run, steps, resume=resume, max_minutes=minutes)
+    summary = train(config_obj, data, run, steps, resume=resume, max_minutes=minutes, keep_every=keep_every)
     return {"steps": summary.steps, "minutes": round(summary.seconds / 60, 2), "resumed": resume}
 
 
@@ -141,6 +142,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--max-minutes", type=float, default=110.0, help="training time of one sitting")
     parser.add_argument("--save-every", type=int, default=500)
+    parser.add_argument(
+        "--keep-every", type=int, default=0, help="keep the checkpoints at multiples of this (learning curve)"
+    )
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--eval-seed", type=int, default=100_000)
     parser.add_argument("--checkpoints", type=int, nargs="*", default=[], help="earlier steps to evaluate too")
@@ -188,7 +192,15 @@ def main() -> None:
     run = out / f"run-{args.config}"
     if not (args.skip_train or args.oracle_only):
         trained = train_run(
-            args.config, out / "demos", args.tasks, run, args.steps, args.max_minutes, args.save_every, args.set
+            args.config,
+            out / "demos",
+            args.tasks,
+            run,
+            args.steps,
+            args.max_minutes,
+            args.save_every,
+            args.set,
+            keep_every=args.keep_every,
         )
         results.setdefault("training", []).append(trained)
         write_json(path, results)

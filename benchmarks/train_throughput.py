@@ -36,8 +36,8 @@ from benchmarks.common import (
     write_json,
 )
 from benchmarks.memory import PeakTensorMemory
-from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.policy import VIHEPolicy
+from vihe.training.config import load_train_config
 from vihe.training.optim import build_optimizer
 
 CPU_BATCH = {"cpu-small": 4, "rvt-small": 4, "paper": 2, "rvt": 2}
@@ -82,10 +82,11 @@ def one_step(policy, optimizer, batch, precision, device, generator):
 
 
 def measure(name, precision, device, steps, batch_size, peaks):
-    config = load_config(name)
+    run_config = load_train_config(name)
+    config = run_config.policy
     torch.manual_seed(0)
     policy = VIHEPolicy(config).to(device).train()
-    optimizer = build_optimizer(policy.parameters(), config.training)
+    optimizer = build_optimizer(policy.parameters(), run_config.training)
     batch, source = scene_batch(config, batch_size, device)
     g = torch.Generator().manual_seed(0)
     one_step(policy, optimizer, batch, precision, device, g)  # warm-up (allocations, LAMB state)

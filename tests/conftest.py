@@ -53,10 +53,17 @@ TINY = [
 
 
 @pytest.fixture()
-def tiny_config():
-    from vihe.policies.vihe.configuration import load_config
+def tiny_run_config():
+    """A training run's settings: the tiny policy and its optimisation settings."""
+    from vihe.training.config import load_train_config
 
-    return load_config("cpu-small", TINY)
+    return load_train_config("cpu-small", TINY)
+
+
+@pytest.fixture()
+def tiny_config(tiny_run_config):
+    """The tiny policy's config."""
+    return tiny_run_config.policy
 
 
 @pytest.fixture(scope="session")

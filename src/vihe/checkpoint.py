@@ -1,6 +1,7 @@
 """Checkpoints of a run: ``RUN_DIR/checkpoints/step_NNNNNNN/`` holding
 
 * ``model.safetensors`` and ``config.json`` (all :meth:`VIHEPolicy.from_pretrained` needs),
+* ``train_config.json``: the run's policy and optimisation settings (what ``--resume`` checks),
 * ``training_state.pt``: optimizer and scheduler state and the step (tensors and plain types
   only, loaded with ``weights_only=True``).
 
@@ -23,7 +24,20 @@ from vihe.io import atomic_open
 KEEP = 2
 
 
-def save_checkpoint(run_dir: str | Path, policy, optimizer, scheduler, step: int, extra: dict | None = None) -> Path:
+def save_checkpoint(
+    run_dir: str | Path,
+    policy,
+    optimizer,
+    scheduler,
+    step: int,
+    extra: dict | None = None,
+    keep_every: int = 0,
+    run_config=None,
+) -> Path:
+    """Write checkpoint ``step`` (with ``run_config``, a run's
+    :class:`~vihe.training.config.TrainConfig`, as ``train_config.json``); keep the newest
+    :data:`KEEP` and, with ``keep_every`` > 0, every step that is a multiple of it (the milestones
+    a learning curve evaluates later)."""
     run_dir = Path(run_dir)
     root = run_dir / "checkpoints"
     root.mkdir(parents=True, exist_ok=True)
@@ -31,6 +45,10 @@ def save_checkpoint(run_dir: str | Path, policy, optimizer, scheduler, step: int
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=root))
     try:
         policy.save_pretrained(tmp)
+        if run_config is not None:
+            from vihe.config import save_json
+
+            save_json(run_config, tmp / "train_config.json")
         state = {
             "step": step,
             "optimizer": optimizer.state_dict(),
@@ -49,6 +67,8 @@ def save_checkpoint(run_dir: str | Path, policy, optimizer, scheduler, step: int
     with atomic_open(run_dir / "latest", "w") as handle:
         handle.write(name + "\n")
     for old in sorted(p for p in root.glob("step_*") if p.is_dir())[:-KEEP]:
+        if keep_every > 0 and int(old.name.rsplit("_", 1)[-1]) % keep_every == 0:
+            continue
         shutil.rmtree(old, ignore_errors=True)
     return final
 

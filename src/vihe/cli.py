@@ -15,12 +15,14 @@ from vihe.errors import VIHEError
 
 # ------------------------------------------------------------------------------------- inspect
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from vihe.data.episodes import find_episodes
+    from vihe.data.episodes import episode_keyframes, find_episodes
 
     path = Path(args.path)
     episodes = find_episodes(path)
     single = len(episodes) == 1 and episodes[0].path.resolve() == path.resolve()
-    summaries = [episode.describe(args.stopping_delta, args.stopped_buffer) for episode in episodes]
+    summaries = [
+        {**e.describe(), "keyframes": episode_keyframes(e, args.stopping_delta, args.stopped_buffer)} for e in episodes
+    ]
     if args.json:
         print(json.dumps(summaries[0] if single else summaries, indent=2))
         return 0
@@ -74,7 +76,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
             pose[3:] /= np.linalg.norm(pose[3:])
             pose_source = "--pose"
         else:
-            keyframes = episode.find_keyframes(args.stopping_delta, args.stopped_buffer)
+            from vihe.data.episodes import episode_keyframes
+
+            keyframes = episode_keyframes(episode, args.stopping_delta, args.stopped_buffer)
             later = [k for k in keyframes if k > args.frame] or keyframes[-1:]
             pose = episode.states[later[0]].gripper_pose
             pose_source = f"keyframe {later[0]}"

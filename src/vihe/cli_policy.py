@@ -19,9 +19,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         if not (Path(args.out) / "latest").is_file():
             raise VIHEError(f"--resume: {args.out} holds no checkpoint to continue (no 'latest' file)")
-        from vihe.policies.vihe.configuration import load_saved_config
+        from vihe.training.config import load_run_config
 
-        config = load_saved_config(resolve_checkpoint(args.out) / "config.json", args.set)
+        config = load_run_config(resolve_checkpoint(args.out), args.set)
     else:
         from vihe.training.loop import load_training_config
 

@@ -83,8 +83,8 @@ def _train_briefly(episode_path: Path, out: Path, train_steps: int, device: str,
     from vihe.data.episodes import find_episodes, open_episode
     from vihe.evaluation.offline import evaluate_offline, format_report
     from vihe.evaluation.prediction_sheet import prediction_sheet
-    from vihe.policies.vihe.configuration import load_config
     from vihe.policies.vihe.policy import VIHEPolicy
+    from vihe.training.config import load_train_config
     from vihe.training.loop import load_datasets, train
 
     episodes = find_episodes(episode_path.parent)
@@ -94,9 +94,12 @@ def _train_briefly(episode_path: Path, out: Path, train_steps: int, device: str,
         else ([episodes[0].path], [episodes[0].path])
     )
     run = out / time.strftime("run-%Y%m%d-%H%M%S")
-    config = load_config("cpu-small", [f"training.val_every={train_steps}", f"training.save_every={train_steps}"])
+    run_config = load_train_config(
+        "cpu-small", [f"training.val_every={train_steps}", f"training.save_every={train_steps}"]
+    )
+    config = run_config.policy
     log(f"training cpu-small for {train_steps} steps on {len(train_eps)} episodes, validating on {val_eps[0].name} ...")
-    summary = train(config, train_eps, run, train_steps, val_data=val_eps, device=device)
+    summary = train(run_config, train_eps, run, train_steps, val_data=val_eps, device=device)
     log(f"trained {summary.steps} steps in {summary.seconds / 60:.1f} min ({summary.samples_per_second:.1f} samples/s)")
     policy = VIHEPolicy.from_pretrained(run, device=device)
     report = evaluate_offline(

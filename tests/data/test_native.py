@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from vihe.data.episodes import find_episodes, open_episode
+from vihe.data.episodes import FindsKeyframes, episode_keyframes, find_episodes, open_episode
 from vihe.data.native import NativeEpisode, write_episode
 from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS
 from vihe.data.rlbench import RLBenchEpisode
@@ -46,7 +46,12 @@ def test_native_episode_reads_like_its_rlbench_source(episode_dir, tmp_path):
     path, starts = _convert(source, tmp_path / "task" / "episodes" / "episode3")
     native = open_episode(path)
     assert isinstance(native, NativeEpisode) and native.num_frames == source.num_frames
-    assert native.find_keyframes() == source.keyframes and native.instructions == source.instructions
+    assert native.keyframes == source.keyframes and native.instructions == source.instructions
+    # Thresholds apply where a format finds its keyframes (RLBench); a native episode keeps the
+    # ones recorded with it, whatever the thresholds.
+    assert isinstance(source, FindsKeyframes) and not isinstance(native, FindsKeyframes)
+    assert episode_keyframes(source, 0.02) == source.find_keyframes(0.02) != source.keyframes
+    assert episode_keyframes(native, 0.02) == native.keyframes
     frame = starts[1]
     a, b = native.observation(frame), source.observation(frame, cameras=DEFAULT_CAMERAS)
     for name in DEFAULT_CAMERAS:
@@ -140,7 +145,8 @@ def test_episodes_declare_their_scene_settings_and_training_applies_them(episode
     shutil.copytree(path, tmp_path / "a" / "episode1")
     assert declared_settings([episode_dir]) == []  # RLBench episodes declare nothing
     assert NativeEpisode(tmp_path / "a" / "episode0").settings == scene
-    config, declared = load_training_config("cpu-small", [tmp_path / "a"], ['data.cameras=["front"]'])
+    run_config, declared = load_training_config("cpu-small", [tmp_path / "a"], ['data.cameras=["front"]'])
+    config = run_config.policy
     assert list(config.workspace) == scene["workspace"] and list(config.data.cameras) == ["front"]  # --set wins
     assert declared == [f"{k}={json.dumps(v)}" for k, v in scene.items()]
     other = shutil.copytree(path, tmp_path / "b" / "episode0") / "episode.json"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vihe.errors import VIHEError
+from vihe.errors import ConfigError, VIHEError
 from vihe.policies.base import Action, Policy, SavablePolicy
 from vihe.policies.factory import available_pretrained, make_policy, resolve_policy_path
 from vihe.policies.vihe.policy import VIHEPolicy
@@ -50,3 +50,18 @@ def test_select_action_counts_the_episode_decisions(tiny_config, episode_dir):
     assert np.abs(early - late).max() > 1e-6
     policy.reset()
     np.testing.assert_allclose(policy.select_action(obs, "open the top drawer").pose, first.pose)
+
+
+def test_the_oracle_is_a_privileged_policy_the_factory_resolves():
+    from vihe.policies.base import PrivilegedPolicy
+    from vihe.sim.oracle import OraclePolicy
+
+    oracle = make_policy("oracle", oracle_frame="tcp")
+    assert isinstance(oracle, OraclePolicy) and oracle.frame == "tcp"
+    assert isinstance(oracle, Policy) and isinstance(oracle, PrivilegedPolicy) and not oracle.observes
+    with pytest.raises(VIHEError, match="no config to change"):
+        make_policy("oracle", overrides=["inference_stages=1"])
+    with pytest.raises(ConfigError, match="oracle frame: expected one of object, tcp"):
+        make_policy("oracle", oracle_frame="hand")
+    with pytest.raises(RuntimeError, match="begin_episode"):
+        oracle.select_action(None, "push the cube")

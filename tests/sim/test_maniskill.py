@@ -130,7 +130,7 @@ def test_generate_writes_resumable_episodes_the_trainer_reads(tmp_path):
     (episode,) = find_episodes(tmp_path / "PickCube-v1")
     assert episode.path.name == "episode3" and episode.meta["seed"] == 3
     assert episode.settings == SCENE_SETTINGS  # training needs no --set for the scene
-    keyframes = episode.find_keyframes()
+    keyframes = episode.keyframes
     assert keyframes[-1] == episode.num_frames - 1 and len(keyframes) >= 2
     ignore = np.array([s.ignore_collisions for s in episode.states])
     assert set(np.unique(ignore)) <= {0.0, 1.0}
@@ -313,14 +313,16 @@ def test_every_started_episode_counts(monkeypatch):
             raise RuntimeError("executor crashed")
         return original(self, *args, **kwargs)
 
-    original_run = ev._run_oracle_episode
+    from vihe.sim.oracle import OraclePolicy
 
-    def run(env, executor, task, seed, frame="object", record=None):
-        calls["seed"] = seed
-        return original_run(env, executor, task, seed, frame, record)
+    original_begin = OraclePolicy.begin_episode
+
+    def begin(self, context):
+        calls["seed"] = context.seed
+        return original_begin(self, context)
 
     monkeypatch.setattr(ex.KeyposeExecutor, "execute", flaky)
-    monkeypatch.setattr(ev, "_run_oracle_episode", run)
+    monkeypatch.setattr(OraclePolicy, "begin_episode", begin)
     report = ev.evaluate("oracle", ["PushCube-v1"], 2, seed=0, image_size=32, progress=False)
     task = report["tasks"]["PushCube-v1"]
     first, second = task["records"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import subprocess
 import sys
@@ -12,7 +13,6 @@ import torch
 from safetensors.torch import load_file
 
 from vihe.checkpoint import resolve_checkpoint
-from vihe.config import apply_overrides
 from vihe.errors import ConfigError, VIHEError
 from vihe.training.loop import train
 from vihe.training.optim import build_optimizer, warmup_cosine
@@ -22,9 +22,9 @@ def _weights(run):
     return load_file(str(resolve_checkpoint(run) / "model.safetensors"))
 
 
-def test_resume_continues_to_the_same_result(tiny_config, episode_dir, sample_cache, tmp_path):
+def test_resume_continues_to_the_same_result(tiny_run_config, episode_dir, sample_cache, tmp_path):
     # Dropout on: its masks must come from the step's seed too, not from the process's history.
-    cfg = apply_overrides(tiny_config, ["training.save_every=0", "training.val_every=0", "network.dropout=0.1"])
+    cfg = tiny_run_config.override(["training.save_every=0", "training.val_every=0", "network.dropout=0.1"])
     straight = train(cfg, [episode_dir], tmp_path / "straight", 4, cache_dir=sample_cache, progress=False)
     assert straight.steps == 4
     # "Interrupted" after 2 of 4 steps (same schedule length), then resumed.
@@ -38,12 +38,18 @@ def test_resume_continues_to_the_same_result(tiny_config, episode_dir, sample_ca
         torch.testing.assert_close(a[k], b[k], atol=0, rtol=0, msg=k)
     # Checkpoint layout, and the two guards.
     ckpt = resolve_checkpoint(tmp_path / "resumed")
-    assert {p.name for p in ckpt.iterdir()} == {"model.safetensors", "config.json", "training_state.pt"}
+    assert {p.name for p in ckpt.iterdir()} == {
+        "model.safetensors",
+        "config.json",
+        "train_config.json",
+        "training_state.pt",
+    }
+    assert "training" not in json.loads((ckpt / "config.json").read_text())  # the policy's config only
     with pytest.raises(VIHEError, match="already holds a run"):
         train(cfg, [episode_dir], tmp_path / "straight", 4, cache_dir=sample_cache, progress=False)
     with pytest.raises(ConfigError, match="differs from the checkpoint"):
         train(
-            apply_overrides(cfg, ["training.lr=0.5"]),
+            cfg.override(["training.lr=0.5"]),
             [episode_dir],
             tmp_path / "straight",
             6,
@@ -53,10 +59,10 @@ def test_resume_continues_to_the_same_result(tiny_config, episode_dir, sample_ca
         )
 
 
-def test_tensorboard_events_and_validation(tiny_config, episode_dir, sample_cache, tmp_path):
+def test_tensorboard_events_and_validation(tiny_run_config, episode_dir, sample_cache, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    cfg = apply_overrides(tiny_config, ["training.val_every=2", "training.save_every=2", "training.precision=bf16"])
+    cfg = tiny_run_config.override(["training.val_every=2", "training.save_every=2", "training.precision=bf16"])
     summary = train(
         cfg, [episode_dir], tmp_path / "run", 3, val_data=[episode_dir], cache_dir=sample_cache, progress=False
     )
@@ -69,10 +75,10 @@ def test_tensorboard_events_and_validation(tiny_config, episode_dir, sample_cach
     assert (tmp_path / "run" / "train_summary.json").is_file()
 
 
-def test_lamb_comes_from_pytorch_optimizer_and_the_schedule_warms_up_then_decays(tiny_config):
+def test_lamb_comes_from_pytorch_optimizer_and_the_schedule_warms_up_then_decays(tiny_run_config):
     from pytorch_optimizer import Lamb
 
-    opt = build_optimizer(torch.nn.Linear(2, 2).parameters(), tiny_config.training)
+    opt = build_optimizer(torch.nn.Linear(2, 2).parameters(), tiny_run_config.training)
     assert isinstance(opt, Lamb)
     values = [warmup_cosine(s, 100, 10, 0.0) for s in range(100)]
     assert values[0] == pytest.approx(0.1) and values[9] == pytest.approx(1.0)

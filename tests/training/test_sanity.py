@@ -20,8 +20,8 @@ from __future__ import annotations
 import pytest
 
 from vihe.evaluation.offline import evaluate_offline
-from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.policy import VIHEPolicy
+from vihe.training.config import load_train_config
 from vihe.training.loop import load_datasets, train
 
 STEPS = 200
@@ -46,7 +46,7 @@ MAX_ROTATION_DEG = 15.0  # mean, stages 0 and 2
 def fitted(episodes_dir, sample_cache, tmp_path_factory):
     episode = episodes_dir / "episode0"
     run = tmp_path_factory.mktemp("sanity") / "run"
-    train(load_config("cpu-small", OVERRIDES), [episode], run, STEPS, cache_dir=sample_cache, progress=False)
+    train(load_train_config("cpu-small", OVERRIDES), [episode], run, STEPS, cache_dir=sample_cache, progress=False)
     policy = VIHEPolicy.from_pretrained(run)
     dataset = load_datasets(policy.config, [episode], sample_cache, keyframes_only=True, progress=False)
     report = evaluate_offline(policy, dataset, progress=False)

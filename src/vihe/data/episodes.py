@@ -39,12 +39,28 @@ class Episode(Protocol):
     @property
     def cameras(self) -> tuple[str, ...]: ...
     @property
-    def keyframes(self) -> list[int]: ...
-    def find_keyframes(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]: ...
+    def keyframes(self) -> list[int]: ...  # recorded, or found with the default thresholds
     def has_images(self, frame: int) -> bool: ...
     def rgb(self, name: str, frame: int) -> np.ndarray: ...
     def observation(self, frame: int, cameras: tuple[str, ...] | None = None): ...
-    def describe(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> dict: ...
+    def describe(self) -> dict: ...  # summary for ``vihe inspect --json``
+
+
+@runtime_checkable
+class FindsKeyframes(Protocol):
+    """A format that records no keyframes and finds them from the gripper and the joint
+    velocities, with thresholds (RLBench, as PerAct does). vihe's native episodes store the ones
+    found when they were recorded (which include the expert's planned stops) and take none."""
+
+    def find_keyframes(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]: ...
+
+
+def episode_keyframes(episode: Episode, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]:
+    """The keyframes of ``episode``: found with these thresholds where the format finds them
+    (:class:`FindsKeyframes`), else the recorded ones."""
+    if isinstance(episode, FindsKeyframes):
+        return episode.find_keyframes(stopping_delta, stopped_buffer)
+    return episode.keyframes
 
 
 def open_episode(path: str | Path) -> Episode:

@@ -15,8 +15,8 @@ One episode folder::
 The schema, versioned, is documented in ``docs/EPISODE_FORMAT.md``.
 
 Low-dimensional data covers every control step (for keyframe discovery); images only the frames
-training and evaluation need. Keyframes found when the episode was recorded are stored and
-returned by :meth:`NativeEpisode.find_keyframes`.
+training and evaluation need. Keyframes found when the episode was recorded are stored
+(:attr:`NativeEpisode.keyframes`); no thresholds apply when reading.
 """
 
 from __future__ import annotations
@@ -125,10 +125,6 @@ class NativeEpisode:
     def has_images(self, frame: int) -> bool:
         return str(frame) in self.meta["camera_params"]
 
-    def find_keyframes(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]:
-        """The keyframes stored at recording time (the thresholds of the recorder apply)."""
-        return self.keyframes
-
     def _check(self, camera: str, frame: int) -> None:
         if camera not in self.cameras:
             raise EpisodeFormatError(
@@ -190,7 +186,8 @@ class NativeEpisode:
         s = self.states[frame]
         return Observation.from_state(views, s)
 
-    def describe(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> dict:
+    def describe(self) -> dict:
+        """Summary for ``vihe inspect --json``."""
         rendered = self.meta["rendered"]
         return {
             "path": str(self.path),

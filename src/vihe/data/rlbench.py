@@ -282,12 +282,12 @@ class RLBenchEpisode:
         state = self.states[frame]
         return Observation.from_state(views, state)
 
-    def describe(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> dict:
-        """Summary for ``vihe inspect --json``."""
+    def describe(self) -> dict:
+        """Summary for ``vihe inspect --json`` (keyframes found with the default thresholds)."""
         return {
             "path": str(self.path),
             "frames": self.num_frames,
-            "keyframes": self.find_keyframes(stopping_delta, stopped_buffer),
+            "keyframes": self.keyframes,
             "instructions": self.instructions,
             "variation": self.variation,
             "cameras": {name: self.camera(name, 0).to_dict() for name in self.cameras},

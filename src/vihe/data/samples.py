@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vihe.data.episodes import find_episodes
+from vihe.data.episodes import episode_keyframes, find_episodes
 from vihe.data.pointcloud import fuse_point_cloud
 from vihe.errors import ConfigError, EpisodeFormatError
 
@@ -219,7 +219,7 @@ def cache_episodes(
     for episode in tqdm(episodes, desc="caching samples", unit="episode", disable=not progress, leave=False):
         folder = root / _cache_key(episode, settings)
         if not (folder / "samples.json").is_file():
-            keyframes = episode.find_keyframes(stopping_delta, stopped_buffer)
+            keyframes = episode_keyframes(episode, stopping_delta, stopped_buffer)
             specs = episode_samples(keyframes, episode.num_frames, frame_stride, keyframes_only)
             # Simulated episodes store images only at some frames: keyframe starts always, the
             # stride frames of the stride they were generated with.

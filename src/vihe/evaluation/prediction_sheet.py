@@ -46,6 +46,7 @@ def prediction_sheet(policy, episode, frame: int, instruction: str | None = None
     import torch
     from PIL import Image, ImageDraw
 
+    from vihe.data.episodes import episode_keyframes
     from vihe.errors import VIHEError
     from vihe.rendering.contact_sheet import contact_sheet
 
@@ -53,7 +54,7 @@ def prediction_sheet(policy, episode, frame: int, instruction: str | None = None
         raise VIHEError(f"--frame {frame}: {episode.path} has frames 0..{episode.num_frames - 1}")
     cfg = policy.config
     observation = episode.observation(frame, cameras=tuple(cfg.data.cameras))
-    keyframes = episode.find_keyframes(cfg.data.stopping_delta, cfg.data.stopped_buffer)
+    keyframes = episode_keyframes(episode, cfg.data.stopping_delta, cfg.data.stopped_buffer)
     step = sum(1 for k in keyframes if k <= frame)
     instruction = instruction or episode.instructions[0]
     prediction = policy.predict(observation, instruction, step=step)

@@ -3,7 +3,9 @@ later a policy server's client), and the types it speaks: an :class:`Action` per
 
 A runner calls ``reset()`` at the start of an episode, then ``select_action(observation,
 instruction)`` once per keyframe decision; ``predict`` returns the same action with the
-policy's own detail (VIHE: each stage's pose, views and heatmaps).
+policy's own detail (VIHE: each stage's pose, views and heatmaps). A
+:class:`PrivilegedPolicy` (the oracle) also reads the simulator: the runner hands it the
+episode's :class:`EpisodeContext` first.
 """
 
 from __future__ import annotations
@@ -47,6 +49,34 @@ class Policy(Protocol):
     def predict(self, observation: Observation, instruction: str, step: int | None = None) -> Any:
         """The next action with the policy's own detail (``.action`` is the :class:`Action`);
         ``step``: decisions made so far in this episode (default: the policy's own count)."""
+
+
+@dataclass
+class EpisodeContext:
+    """What a privileged policy may read when an episode starts: the simulator itself."""
+
+    env: Any
+    executor: Any
+    task: str
+    seed: int
+
+
+@runtime_checkable
+class PrivilegedPolicy(Policy, Protocol):
+    """A policy that reads the simulator's state, not only observations (the oracle).
+
+    ``begin_episode`` comes before ``reset`` and returns fields for the episode's record; an
+    ``expert_success`` of False there means the seed cannot be scored and does not count. With
+    ``observes`` False the runner renders nothing and passes ``observation=None``.
+    ``select_action`` may return ``None``: nothing more to do (the runner lets the scene settle
+    and scores it). ``episode_info()`` adds fields to the record when the episode ends.
+    """
+
+    observes: bool
+
+    def begin_episode(self, context: EpisodeContext) -> dict: ...
+
+    def episode_info(self) -> dict: ...
 
 
 @runtime_checkable

@@ -1,7 +1,8 @@
 """One place that turns a name into a policy: ``make_policy("runs/x")``.
 
 Accepted names: a run folder (its latest checkpoint), a checkpoint folder, ``pretrained`` (the
-shipped VIHE policy) and ``pretrained:<name>`` (another shipped one, e.g. ``pretrained:rvt``).
+shipped VIHE policy), ``pretrained:<name>`` (another shipped one, e.g. ``pretrained:rvt``) and
+``oracle`` (the simulator's expert keyframes replayed: :class:`vihe.sim.oracle.OraclePolicy`).
 Shipped policies live in ``vihe/pretrained/<name>/`` (``model.safetensors`` + ``config.json``).
 """
 
@@ -10,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from vihe.errors import VIHEError
-from vihe.policies.base import SavablePolicy
+from vihe.policies.base import Policy
 
 PRETRAINED_DIR = Path(__file__).resolve().parents[1] / "pretrained"
 DEFAULT_PRETRAINED = "vihe"
@@ -38,9 +39,17 @@ def resolve_policy_path(name_or_path: str | Path, root: Path = PRETRAINED_DIR) -
     return Path(name_or_path)
 
 
-def make_policy(name_or_path: str | Path, device=None, overrides: list[str] | None = None) -> SavablePolicy:
+def make_policy(
+    name_or_path: str | Path, device=None, overrides: list[str] | None = None, oracle_frame: str = "object"
+) -> Policy:
     """Load the policy ``name_or_path`` names onto ``device`` (``overrides``: config changes for
-    acting, e.g. ``inference_stages=1``)."""
+    acting, e.g. ``inference_stages=1``; ``oracle_frame``: how the oracle aims held objects)."""
+    if str(name_or_path) == "oracle":
+        if overrides:
+            raise VIHEError(f"oracle: it has no config to change (--set {' '.join(overrides)})")
+        from vihe.sim.oracle import OraclePolicy
+
+        return OraclePolicy(oracle_frame)
     from vihe.policies.vihe.policy import VIHEPolicy
 
     # Every saved policy today is a VIHEPolicy (the RVT baseline is its one-stage configuration).

@@ -28,8 +28,9 @@ from vihe.data.samples import SampleDataset, cache_episodes, check_targets_in_bo
 from vihe.errors import ConfigError, VIHEError
 from vihe.evaluation.offline import evaluate_offline
 from vihe.io import write_json
-from vihe.policies.vihe.configuration import VIHEConfig, load_config, load_saved_config
+from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
 from vihe.policies.vihe.policy import VIHEPolicy
+from vihe.training.config import TrainConfig, load_train_config, saved_training_settings
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler, resolve_precision
 
 logger = logging.getLogger(__name__)
@@ -69,12 +70,12 @@ def step_generator(seed: int, step: int, rank: int | None = None) -> torch.Gener
     return torch.Generator().manual_seed(value % (2**63))
 
 
-def load_training_config(name_or_path: str, data, overrides: list[str] | None = None) -> tuple[VIHEConfig, list[str]]:
+def load_training_config(name_or_path: str, data, overrides: list[str] | None = None) -> tuple[TrainConfig, list[str]]:
     """A preset or JSON config with the settings the ``data`` folders declare (a simulator's
     workspace and cameras, :func:`vihe.data.episodes.declared_settings`) applied first, then
-    ``overrides`` (which win). Returns the config and the declared settings."""
+    ``overrides`` (which win). Returns the run's config and the declared settings."""
     declared = declared_settings(data)
-    return load_config(name_or_path, declared + list(overrides or [])), declared
+    return load_train_config(name_or_path, declared + list(overrides or [])), declared
 
 
 def load_datasets(config: VIHEConfig, data, cache_dir, keyframes_only=False, progress=True) -> SampleDataset:
@@ -137,8 +138,26 @@ class TrainSummary:
     validation: dict = field(default_factory=dict)
 
 
+def update_policy(model, policy, batch: dict, optimizer, scheduler, autocast, grad_clip: float, generator, step: int):
+    """One optimisation step on ``batch`` (already on the device): forward under ``autocast``,
+    backward, clip, step. ``model`` is ``policy`` or its DDP wrapper. Returns (loss, metrics,
+    gradient norm or None)."""
+    with autocast:
+        loss, metrics = model(batch, generator=generator)
+    if not torch.isfinite(loss):
+        raise VIHEError(
+            f"step {step}: the loss is {float(loss)}; lower training.lr or use --set training.precision=fp32"
+        )
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), grad_clip) if grad_clip > 0 else None
+    optimizer.step()
+    scheduler.step()
+    return loss.detach(), metrics, grad_norm
+
+
 def train(
-    config: VIHEConfig,
+    run_config: TrainConfig,
     data: list[str | Path],
     out: str | Path,
     steps: int,
@@ -149,12 +168,14 @@ def train(
     device: str | None = None,
     max_minutes: float | None = None,
     progress: bool = True,
+    keep_every: int = 0,
 ) -> TrainSummary:
-    """Train ``config`` on the episodes under ``data`` for ``steps`` steps into run folder ``out``."""
+    """Train ``run_config`` on the episodes under ``data`` for ``steps`` steps into run folder ``out``;
+    ``keep_every`` > 0 also keeps every checkpoint at a multiple of it (the newest two are always kept)."""
     info = init_distributed()
     out = Path(out)
     dev = pick_device(device, info)
-    tc = config.training
+    config, tc = run_config.policy, run_config.training
     if steps < 1:
         raise ConfigError(f"--steps: expected >= 1, got {steps}")
     start_step, state = 0, None
@@ -162,8 +183,11 @@ def train(
         if not (out / "latest").is_file():
             raise VIHEError(f"--resume: {out} holds no checkpoint to continue (no {out / 'latest'})")
         ckpt = resolve_checkpoint(out)
-        saved = to_dict(load_saved_config(ckpt / "config.json"))
-        diff = _config_diff(to_dict(config), saved)
+        saved = {
+            "policy": to_dict(load_saved_config(ckpt / "config.json")),
+            "training": to_dict(saved_training_settings(ckpt)),
+        }
+        diff = _config_diff({"policy": to_dict(config), "training": to_dict(tc)}, saved)
         if diff:
             raise ConfigError(f"--resume: the config differs from the checkpoint's ({'; '.join(diff[:5])})")
         state = load_training_state(ckpt)
@@ -231,19 +255,11 @@ def train(
         batch = train_set.batch(indices[mine.start : mine.stop], sample_seeds=seeds)
         augment_batch(batch, config, g_local)
         batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in batch.items()}
-        with autocast:
-            loss, metrics = model(batch, generator=g_local)
-        if not torch.isfinite(loss):
-            raise VIHEError(
-                f"step {step}: the loss is {float(loss)}; lower training.lr or use --set training.precision=fp32"
-            )
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip) if tc.grad_clip > 0 else None
-        optimizer.step()
-        scheduler.step()
+        loss, metrics, grad_norm = update_policy(
+            model, policy, batch, optimizer, scheduler, autocast, tc.grad_clip, g_local, step
+        )
         done = step + 1
-        last_loss = float(loss.detach())
+        last_loss = float(loss)
         if writer is not None:
             if step % max(1, tc.log_every) == 0 or done == steps:
                 for k, v in metrics.items():
@@ -266,7 +282,16 @@ def train(
                         writer.add_scalar(f"val/{stage}/{k}", v, done)
             model.train()
         if info.main and ((tc.save_every and done % tc.save_every == 0) or final):
-            save_checkpoint(out, policy, optimizer, scheduler, done, {"loss": last_loss})
+            save_checkpoint(
+                out,
+                policy,
+                optimizer,
+                scheduler,
+                done,
+                {"loss": last_loss},
+                keep_every=keep_every,
+                run_config=run_config,
+            )
         if out_of_time:
             break
     bar.close()

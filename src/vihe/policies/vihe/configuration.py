@@ -237,46 +237,9 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
-class TrainingConfig:
-    """Optimisation.
-
-    Attributes:
-        batch_size: samples per step per process (DDP multiplies by the world size).
-        lr: peak learning rate after warm-up; cosine decay to ``lr * final_lr_fraction``.
-        optimizer: ``lamb`` (pytorch-optimizer) or ``adamw``.
-        precision: ``bf16`` autocast, ``fp32``, or ``auto``: bf16 where the device multiplies bf16
-            natively (CUDA with bf16, CPUs with AMX or AVX512-BF16), else fp32. On an AVX2-only CPU
-            a bf16 matmul is emulated and ~400x slower than fp32 (``benchmarks/train_throughput.py``).
-        val_every, save_every, log_every: steps between validation, checkpoints and log lines.
-    """
-
-    batch_size: int = 3
-    lr: float = 1e-4
-    weight_decay: float = 1e-6
-    warmup_steps: int = 2000
-    final_lr_fraction: float = 0.0
-    optimizer: Literal["lamb", "adamw"] = "lamb"
-    grad_clip: float = 1.0
-    precision: Literal["auto", "bf16", "fp32"] = "auto"
-    seed: int = 0
-    log_every: int = 10
-    val_every: int = 500
-    save_every: int = 500
-    num_workers: int = 0
-
-    def __post_init__(self) -> None:
-        if self.batch_size < 1:
-            raise ConfigError(f"training.batch_size: expected >= 1, got {self.batch_size}")
-        if self.lr <= 0:
-            raise ConfigError(f"training.lr: expected > 0, got {self.lr}")
-        for name in ("warmup_steps", "val_every", "save_every", "log_every", "num_workers"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"training.{name}: expected >= 0, got {getattr(self, name)}")
-
-
-@dataclass(frozen=True)
 class VIHEConfig:
-    """Everything that defines a VIHE policy and how it is trained.
+    """Everything that defines a VIHE policy and its inputs (how it is optimised is a
+    :class:`vihe.training.config.TrainingConfig`, saved apart in the run).
 
     Attributes:
         version: the layout of a saved config (:data:`CONFIG_VERSION`); older checkpoints are
@@ -287,7 +250,7 @@ class VIHEConfig:
         workspace: cube bounds ``[x_min, y_min, z_min, x_max, y_max, z_max]`` (metres).
     """
 
-    version: int = 3
+    version: int = 4
     name: str = "paper"
     num_stages: int = 3
     inference_stages: int = 3
@@ -298,7 +261,6 @@ class VIHEConfig:
     action: ActionConfig = field(default_factory=ActionConfig)
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
     data: DataConfig = field(default_factory=DataConfig)
-    training: TrainingConfig = field(default_factory=TrainingConfig)
 
     def __post_init__(self) -> None:
         if self.version != CONFIG_VERSION:
@@ -347,9 +309,6 @@ def _cpu_small() -> VIHEConfig:
             head_hidden=128,
         ),
         language=LanguageConfig(max_tokens=16),
-        # lr: measured on the fixed protocol (benchmarks/learning_protocol.py, README "Learning"):
-        # LAMB at 1e-3 leaves the translation heatmaps near uniform for hundreds of steps.
-        training=TrainingConfig(batch_size=4, lr=3e-3, warmup_steps=100, val_every=200, save_every=200),
     )
 
 
@@ -376,9 +335,10 @@ def _rvt_small() -> VIHEConfig:
     )
 
 
-CONFIG_VERSION = 3
+CONFIG_VERSION = 4
 """Version 1: checkpoints written before the issue-10 switches existed (no ``version`` key);
-version 2: before ``action.refinement_rotation_decoding`` (they decoded with the argmax)."""
+version 2: before ``action.refinement_rotation_decoding`` (they decoded with the argmax);
+version 3: the optimisation settings (``training``) were saved inside the policy's config."""
 
 LEGACY_BEHAVIOUR = {
     1: {
@@ -392,6 +352,7 @@ LEGACY_BEHAVIOUR = {
         "augmentation.in_hand_rotation_distribution": "uniform",
     },
     2: {"action.refinement_rotation_decoding": "argmax"},
+    3: {},
 }
 """For each old version, how it behaved where a later key is missing: a checkpoint is read with
 the behaviour it was trained with, not with today's defaults."""
@@ -411,6 +372,9 @@ def migrate_saved_config(data: dict) -> dict:
             section, key = dotted.split(".")
             if isinstance(data.get(section, {}), dict):
                 data.setdefault(section, {}).setdefault(key, value)
+    # Up to version 3 the optimisation settings sat in here; they are a run's, not the policy's
+    # (vihe.training.config.saved_training_settings reads them for --resume of such a run).
+    data.pop("training", None)
     data["version"] = CONFIG_VERSION
     return data
 
@@ -442,7 +406,6 @@ __all__ = [
     "DataConfig",
     "LanguageConfig",
     "NetworkConfig",
-    "TrainingConfig",
     "VIHEConfig",
     "from_dict",
     "load_config",
