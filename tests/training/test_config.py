@@ -19,6 +19,11 @@ from vihe.training.config import (
 
 
 def test_overrides_go_to_the_training_settings_or_to_the_policy():
+    from vihe.policies.vihe.configuration import PRESETS
+
+    assert set(TRAINING_PRESETS) == set(PRESETS)  # every policy preset names how it trains
+    for name in PRESETS:
+        assert load_train_config(name).policy == load_config(name)
     config = load_train_config("cpu-small", ["training.lr=5e-4", "network.dim=64", "training.batch_size=8"])
     assert (config.training.lr, config.training.batch_size) == (5e-4, 8)
     assert config.policy.network.dim == 64

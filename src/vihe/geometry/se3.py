@@ -9,6 +9,9 @@ Conventions:
   angles ``(a, b, c)``, with the pitch ``b`` in ``[-pi/2, pi/2]``; this is the convention of
   PerAct and RVT, whose rotation classes we reproduce;
 * a pose is ``(..., 7)``: ``[x, y, z, qx, qy, qz, qw]``; a transform matrix is ``(..., 4, 4)``.
+
+The one rotation stack of vihe (the executor and the simulator adapters use it too), hence one
+file over 300 lines: about forty small functions that share these conventions.
 """
 
 from __future__ import annotations
@@ -176,16 +179,13 @@ def xyzw_to_wxyz(q):
     return q[..., [3, 0, 1, 2]]
 
 
-def canonical_quaternion(q):
-    """``q`` or ``-q`` (the same rotation), whichever has ``w >= 0``; xyzw, arrays or tensors, ``(..., 4)``."""
-    flip = q[..., 3:4] < 0
-    return torch.where(flip, -q, q) if torch.is_tensor(q) else np.where(flip, -q, q)
-
-
 def wxyz_to_xyzw(q, sign_normalise: bool = True):
     """Reorder quaternions ``wxyz -> xyzw`` (ours), with ``w >= 0`` unless ``sign_normalise`` is off."""
     out = q[..., [1, 2, 3, 0]]
-    return canonical_quaternion(out) if sign_normalise else out
+    if not sign_normalise:
+        return out
+    flip = out[..., 3:4] < 0
+    return torch.where(flip, -out, out) if torch.is_tensor(out) else np.where(flip, -out, out)
 
 
 # ------------------------------------------------------------------------------------- Euler XYZ

@@ -29,7 +29,7 @@ def held_object_target(expert_object: np.ndarray, tcp: np.ndarray, held: np.ndar
     """
     import torch
 
-    from vihe.geometry.se3 import canonical_quaternion, compose_poses, invert_pose
+    from vihe.geometry.se3 import compose_poses, invert_pose, quat_normalize
 
     t = {
         k: torch.as_tensor(np.asarray(v, dtype=np.float64))
@@ -37,7 +37,7 @@ def held_object_target(expert_object: np.ndarray, tcp: np.ndarray, held: np.ndar
     }
     in_hand = compose_poses(invert_pose(t["tcp"]), t["held"])
     target = compose_poses(t["expert"], invert_pose(in_hand))
-    return torch.cat([target[:3], canonical_quaternion(target[3:])]).numpy()
+    return torch.cat([target[:3], quat_normalize(target[3:])]).numpy()
 
 
 class OraclePolicy:

@@ -1,4 +1,4 @@
-"""Typed configuration of a VIHE policy and its training: ``cpu-small``, ``paper``, ``rvt``.
+"""Typed configuration of a VIHE policy (what defines the model and its inputs): ``cpu-small``, ``paper``, ``rvt``.
 
 Every ablation of the paper's Table 2 is one switch here:
 
@@ -15,7 +15,9 @@ inference from stage 0 / 1         ``inference_stages=1`` / ``2``
 RVT baseline (one global stage)    ``num_stages=1`` (the ``rvt`` preset)
 =================================  =============================================
 
-The config is saved as JSON beside the weights and is all that ``from_pretrained`` needs.
+The config is saved as JSON beside the weights and is all that ``from_pretrained`` needs. The
+file is over 300 lines because every section documents each of its keys where it is declared
+(the reference a user reads for ``--set``); presets and the versions' migration follow them.
 """
 
 from __future__ import annotations
