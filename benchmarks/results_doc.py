@@ -125,8 +125,39 @@ def policy_section() -> tuple[list[str], dict]:
     experts = [e["expert_success"] for e in oracle.get("tasks", {}).values()]
     mean["expert, same seeds"] = f"{sum(experts) / len(experts):.2f}" if experts else "not run"
     rows.append(mean)
-    lines += ["", markdown_table(rows, list(rows[0])), ""]
+    lines += ["", markdown_table(rows, list(rows[0])), "", *comparison_lines(finals)]
     return lines, recipes
+
+
+INSERTION_TASKS = ("PegInsertionSide-v1", "PlugCharger-v1")
+
+
+def comparison_lines(finals: dict) -> list[str]:
+    """VIHE against the RVT baseline on the tasks both ran: the issue's targets are a lead of
+    10 points on the mean and 15 on the insertion tasks."""
+    if "cpu-small" not in finals or "rvt-small" not in finals:
+        return []
+    (_, vihe), (_, rvt) = finals["cpu-small"], finals["rvt-small"]
+    common = sorted(set(vihe.get("tasks", {})) & set(rvt.get("tasks", {})))
+    if not common:
+        return []
+
+    def mean(e, tasks):
+        return sum(e["tasks"][t]["success"] for t in tasks) / len(tasks)
+
+    lead = 100 * (mean(vihe, common) - mean(rvt, common))
+    lines = [
+        (
+            f"VIHE (`cpu-small`) minus the RVT baseline (`rvt-small`), same demonstrations, recipe and seeds: "
+            f"**{lead:+.0f} points** on the mean of {len(common)} tasks (target: +10)"
+        )
+    ]
+    insertion = [t for t in INSERTION_TASKS if t in common]
+    if insertion:
+        lead_i = 100 * (mean(vihe, insertion) - mean(rvt, insertion))
+        lines[-1] += f", **{lead_i:+.0f} points** on the insertion tasks (target: +15)"
+    lines[-1] += "."
+    return [*lines, ""]
 
 
 def curve_section(recipes: dict, out_dir: Path) -> list[str]:

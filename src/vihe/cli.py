@@ -286,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     from vihe.cli_sim import add_sim_commands
 
     add_sim_commands(sub)
+    from vihe.cli_serve import add_serve_command
+
+    add_serve_command(sub)
     return parser
 
 

@@ -24,6 +24,27 @@ def add_set(parser, help: str = "override a config key, e.g. training.lr=3e-4 (r
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=help)
 
 
+def add_token_file(parser, help: str) -> None:
+    parser.add_argument("--token-file", help=help)
+
+
+def read_token(path: str | None) -> str | None:
+    """The token in file ``path`` (surrounding whitespace dropped); None without a path."""
+    from pathlib import Path
+
+    from vihe.errors import VIHEError
+
+    if path is None:
+        return None
+    file = Path(path)
+    if not file.is_file():
+        raise VIHEError(f"--token-file {path}: no such file")
+    token = file.read_text().strip()
+    if not token or any(c.isspace() for c in token):
+        raise VIHEError(f"--token-file {path}: expected one token with no spaces, got {len(token)} characters")
+    return token
+
+
 def add_device(parser, default: str | None = None) -> None:
     where = default or "cuda when available, else cpu"
     parser.add_argument("--device", default=default, help=f"torch device, e.g. cpu or cuda (default: {where})")

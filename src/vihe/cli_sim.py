@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from vihe.cli_args import add_device, add_set, add_tasks
+from vihe.cli_args import add_device, add_set, add_tasks, add_token_file, read_token
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
@@ -45,6 +45,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         max_keyframe_steps=args.max_keyframe_steps,
         overrides=args.set,
         oracle_frame=args.oracle_frame,
+        token=read_token(args.token_file),
     )
     print(format_table(report))
     if args.json:
@@ -72,7 +73,8 @@ def add_sim_commands(sub) -> None:
     e.add_argument(
         "--policy",
         required=True,
-        help="'oracle' (expert keyframes through the executor), a run or checkpoint folder, pretrained[:<name>]",
+        help="'oracle' (expert keyframes through the executor), a run or checkpoint folder, pretrained[:<name>], "
+        "or ws://HOST:PORT (a vihe serve policy server)",
     )
     add_tasks(e)
     e.add_argument("--episodes", type=int, default=25)
@@ -91,4 +93,5 @@ def add_sim_commands(sub) -> None:
         "expert had it, 'tcp' replays the expert's TCP poses verbatim",
     )
     add_set(e, help="policy config override for acting, e.g. inference_stages=1 (repeatable)")
+    add_token_file(e, "with --policy ws://...: a file holding the server's token")
     e.set_defaults(func=_cmd_eval)

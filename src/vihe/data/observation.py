@@ -55,6 +55,8 @@ class Observation:
         gripper_joint_positions: ``(2,)`` finger joint positions (metres).
         ignore_collisions: the collision flag recorded with this frame (RLBench's convention).
         joint_positions, joint_velocities: ``(J,)`` arm joints, when known.
+        points, colors: a world-frame cloud fused elsewhere (``(N, 3)`` float32 metres, ``(N, 3)``
+            uint8), used instead of ``cameras`` when given (a policy server's point requests).
     """
 
     cameras: dict[str, CameraObservation]
@@ -64,6 +66,8 @@ class Observation:
     ignore_collisions: float = 0.0
     joint_positions: np.ndarray | None = None
     joint_velocities: np.ndarray | None = None
+    points: np.ndarray | None = None
+    colors: np.ndarray | None = None
 
     @classmethod
     def from_state(cls, cameras: dict[str, CameraObservation], state) -> Observation:
@@ -85,3 +89,9 @@ class Observation:
         self.gripper_joint_positions = np.asarray(self.gripper_joint_positions, dtype=np.float64)
         if self.gripper_joint_positions.shape != (2,):
             raise ShapeError(f"gripper_joint_positions: expected (2,), got {self.gripper_joint_positions.shape}")
+        if (self.points is None) != (self.colors is None):
+            raise ShapeError("points and colors: give both or neither")
+        if self.points is not None and (
+            self.points.ndim != 2 or self.points.shape[1:] != (3,) or self.colors.shape != self.points.shape
+        ):
+            raise ShapeError(f"points, colors: expected (N, 3) each, got {self.points.shape} and {self.colors.shape}")

@@ -2,7 +2,8 @@
 
 Accepted names: a run folder (its latest checkpoint), a checkpoint folder, ``pretrained`` (the
 shipped VIHE policy), ``pretrained:<name>`` (another shipped one, e.g. ``pretrained:rvt``) and
-``oracle`` (the simulator's expert keyframes replayed: :class:`vihe.sim.oracle.OraclePolicy`).
+``oracle`` (the simulator's expert keyframes replayed: :class:`vihe.sim.oracle.OraclePolicy`) and
+``ws://host:port`` (a policy server's client: :class:`vihe.serving.PolicyClient`).
 Shipped policies live in ``vihe/pretrained/<name>/`` (``model.safetensors`` + ``config.json``).
 """
 
@@ -40,10 +41,21 @@ def resolve_policy_path(name_or_path: str | Path, root: Path = PRETRAINED_DIR) -
 
 
 def make_policy(
-    name_or_path: str | Path, device=None, overrides: list[str] | None = None, oracle_frame: str = "object"
+    name_or_path: str | Path,
+    device=None,
+    overrides: list[str] | None = None,
+    oracle_frame: str = "object",
+    token: str | None = None,
 ) -> Policy:
     """Load the policy ``name_or_path`` names onto ``device`` (``overrides``: config changes for
-    acting, e.g. ``inference_stages=1``; ``oracle_frame``: how the oracle aims held objects)."""
+    acting, e.g. ``inference_stages=1``; ``oracle_frame``: how the oracle aims held objects;
+    ``token``: a policy server's)."""
+    if str(name_or_path).startswith(("ws://", "wss://")):
+        if overrides:
+            raise VIHEError(f"{name_or_path}: a served policy's config is the server's (--set {' '.join(overrides)})")
+        from vihe.serving.client import PolicyClient
+
+        return PolicyClient(str(name_or_path), token=token)
     if str(name_or_path) == "oracle":
         if overrides:
             raise VIHEError(f"oracle: it has no config to change (--set {' '.join(overrides)})")

@@ -20,10 +20,12 @@ def evaluate(
     max_keyframe_steps: int = MAX_KEYFRAME_STEPS,
     overrides: list[str] | None = None,
     oracle_frame: str = "object",
+    token: str | None = None,
 ) -> dict:
     """``policy``: a name :func:`~vihe.policies.factory.make_policy` resolves (``oracle``, a run or
     checkpoint folder, ``pretrained[:name]``) or a policy object. ``overrides``: config changes for
-    acting (e.g. ``inference_stages=1``); ``oracle_frame``: one of :data:`ORACLE_FRAMES`. Returns
+    acting (e.g. ``inference_stages=1``); ``oracle_frame``: one of :data:`ORACLE_FRAMES`; ``token``:
+    a policy server's (``policy="ws://..."``). Returns
     :meth:`ManiSkillRunner.run`'s report, with the settings it ran under."""
     runner = ManiSkillRunner(tasks, episodes, seed, image_size, max_keyframe_steps, video_dir, progress)
     name = None
@@ -31,7 +33,7 @@ def evaluate(
         from vihe.policies.factory import make_policy
 
         name = policy
-        policy = make_policy(policy, device=device, overrides=overrides, oracle_frame=oracle_frame)
+        policy = make_policy(policy, device=device, overrides=overrides, oracle_frame=oracle_frame, token=token)
     report = runner.run(policy, name=name)
     report["overrides"] = list(overrides or [])
     if name == "oracle":

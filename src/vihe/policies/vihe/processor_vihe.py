@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from vihe.data.observation import Observation
-from vihe.data.pointcloud import fuse_point_cloud
+from vihe.data.pointcloud import crop_to_bounds, fuse_point_cloud
 from vihe.data.samples import proprioception, subsample_indices
 from vihe.errors import VIHEError
 from vihe.policies.base import Action
@@ -60,7 +60,12 @@ class VIHEProcessor:
     def preprocess(self, observation: Observation, instruction: str, step: int, device) -> ModelInputs:
         """``step``: keyframe decisions made so far in the episode (the proprioception's time)."""
         cfg = self.config
-        points, colors = fuse_point_cloud(observation, cfg.data.cameras, cfg.workspace)
+        if observation.points is not None:  # fused by the caller (a server's point request)
+            keep = crop_to_bounds(observation.points, cfg.workspace)
+            points = observation.points[keep].astype(np.float32)
+            colors = observation.colors[keep].astype(np.float32) / 255.0
+        else:
+            points, colors = fuse_point_cloud(observation, cfg.data.cameras, cfg.workspace)
         if len(points) == 0:
             raise VIHEError("the observation has no point inside the workspace; check cameras and workspace bounds")
         keep = subsample_indices(len(points), cfg.data.max_points, torch.Generator().manual_seed(0))

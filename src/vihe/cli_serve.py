@@ -1,0 +1,61 @@
+"""``vihe serve``: a policy behind the ``vihe/1`` WebSocket protocol (``vihe.serving``)."""
+
+from __future__ import annotations
+
+import argparse
+
+from vihe.cli_args import add_device, add_token_file, read_token
+from vihe.errors import VIHEError
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from vihe.policies.factory import make_policy
+    from vihe.serving.server import PolicyServer, SafetyLimits
+
+    token = read_token(args.token_file)
+    safety = SafetyLimits(args.on_outside, args.max_translation)
+    policy = make_policy(args.policy, device=args.device)
+    server = PolicyServer(policy, str(args.policy), args.host, args.port, token, args.max_message_mb, safety)
+    ready = asyncio.Event()
+
+    async def run() -> None:
+        task = asyncio.create_task(server.serve(ready))
+        waiter = asyncio.create_task(ready.wait())
+        await asyncio.wait([task, waiter], return_when=asyncio.FIRST_COMPLETED)
+        if task.done():  # it stopped before binding: the port is taken, the address is wrong
+            waiter.cancel()
+            try:
+                task.result()
+            except OSError as exc:
+                reason = exc.strerror or exc
+                raise VIHEError(f"--host {args.host} --port {args.port}: cannot listen ({reason})") from exc
+        auth = "token required" if token else "no token (loopback only)"
+        where = f"{args.host}:{server.port}"
+        print(f"serving {args.policy} on ws://{where} ({auth}); health: http://{where}/healthz", flush=True)
+        await task
+
+    try:
+        asyncio.run(run())
+    except KeyboardInterrupt:
+        print(f"stopped after {server.served} requests")
+    return 0
+
+
+def add_serve_command(sub) -> None:
+    p = sub.add_parser("serve", help="serve a policy over WebSocket (msgpack, protocol vihe/1) to a robot")
+    p.add_argument("--policy", required=True, help="pretrained[:<name>], a run folder or a checkpoint folder")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (beyond the loopback a token is required)")
+    p.add_argument("--port", type=int, default=8000, help="port (0: any free one)")
+    add_token_file(p, "a file holding the token clients must present (Authorization: Bearer <token>)")
+    p.add_argument("--max-message-mb", type=float, default=64.0, help="larger frames close with code 1009")
+    p.add_argument(
+        "--on-outside",
+        choices=("clamp", "refuse"),
+        default="clamp",
+        help="an action outside the workspace: clamp it onto the workspace (default) or refuse the request",
+    )
+    p.add_argument("--max-translation", type=float, help="metres an action may move from the current gripper pose")
+    add_device(p)
+    p.set_defaults(func=_cmd_serve)
