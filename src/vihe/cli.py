@@ -286,9 +286,10 @@ def build_parser() -> argparse.ArgumentParser:
     from vihe.cli_sim import add_sim_commands
 
     add_sim_commands(sub)
-    from vihe.cli_serve import add_serve_command
+    from vihe.cli_serve import add_import_command, add_serve_command
 
     add_serve_command(sub)
+    add_import_command(sub)
     return parser
 
 

@@ -22,9 +22,6 @@ training and evaluation need. Keyframes found when the episode was recorded are 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from functools import cached_property
 from pathlib import Path
 
@@ -215,53 +212,37 @@ def write_episode(
     settings: dict | None = None,
     extra: dict | None = None,
 ) -> Path:
-    """Write a native episode atomically (a temporary folder renamed into place).
+    """Write a native episode atomically from whole arrays (:class:`vihe.data.recording.EpisodeWriter`
+    records one frame at a time; this calls it).
 
     ``frames``: per-frame lists ``gripper_pose, gripper_open, gripper_joint_positions,
     joint_positions, joint_velocities, ignore_collisions``; ``observations``: frame -> the
     rendered :class:`Observation`; ``settings``: config settings the scene implies (workspace,
     cameras: see :func:`vihe.data.episodes.declared_settings`).
     """
-    path = Path(path)
+    from vihe.data.recording import EpisodeWriter
+
     n = len(frames["gripper_pose"])
     for key in ("gripper_open", "gripper_joint_positions", "joint_positions", "joint_velocities", "ignore_collisions"):
         if len(frames[key]) != n:
             raise EpisodeFormatError(f"write_episode: frames[{key!r}] has {len(frames[key])} entries, expected {n}")
     if not observations:
         raise EpisodeFormatError("write_episode: no rendered observation")
-    cameras = sorted({c for o in observations.values() for c in o.cameras})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
-        params: dict = {}
-        for frame, obs in sorted(observations.items()):
-            params[str(frame)] = {}
-            for name, view in obs.cameras.items():
-                (tmp / f"{name}_rgb").mkdir(exist_ok=True)
-                (tmp / f"{name}_depth").mkdir(exist_ok=True)
-                Image.fromarray(view.rgb).save(tmp / f"{name}_rgb" / f"{frame}.png")
-                np.save(tmp / f"{name}_depth" / f"{frame}.npy", view.depth.astype(np.float32))
-                params[str(frame)][name] = view.camera.to_dict()
-        meta = {
-            "format": FORMAT,
-            "version": VERSION,
-            "task": task,
-            "seed": seed,
-            "instructions": list(instructions),
-            "variation": variation,
-            "cameras": cameras,
-            "keyframes": [int(k) for k in keyframes],
-            "rendered": sorted(int(k) for k in observations),
-            "frames": {k: np.asarray(v).tolist() for k, v in frames.items()},
-            "camera_params": params,
-            "settings": dict(settings or {}),
-            **(extra or {}),
-        }
-        (tmp / EPISODE_FILE).write_text(json.dumps(meta))
-        if path.exists():
-            shutil.rmtree(path)
-        os.rename(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    if not keyframes:
+        raise EpisodeFormatError("write_episode: no keyframe")
+    marked = set(keyframes)
+    with EpisodeWriter(
+        path, task=task, instructions=instructions, seed=seed, variation=variation, settings=settings, extra=extra
+    ) as writer:
+        for t in range(n):
+            writer.add_frame(
+                frames["gripper_pose"][t],
+                frames["gripper_open"][t],
+                observations[t].cameras if t in observations else None,
+                gripper_joint_positions=frames["gripper_joint_positions"][t],
+                joint_positions=frames["joint_positions"][t],
+                joint_velocities=frames["joint_velocities"][t],
+                ignore_collisions=frames["ignore_collisions"][t],
+                keyframe=t in marked,
+            )
     return path
