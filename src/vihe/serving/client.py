@@ -8,6 +8,7 @@ focal lengths, x right, y down, z forward); RLBench's negative-focal-length came
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,16 +88,23 @@ class PolicyClient:
 
         self.url, self.timeout, self.decisions, self._next_id = url, timeout, 0, 0
         headers = {"Authorization": f"Bearer {token}"} if token else None
-        try:
-            self._ws = connect(
-                url, additional_headers=headers, max_size=None, compression=None, open_timeout=timeout, legacy=True
-            )
-        except InvalidStatus as exc:
-            status = exc.response.status_code
-            hint = " (wrong or missing token: --token-file)" if status == 401 else ""
-            raise ServerError(f"{url}: the server refused the connection with HTTP {status}{hint}") from exc
-        except OSError as exc:
-            raise ServerError(f"{url}: cannot connect ({exc})") from exc
+        deadline = time.monotonic() + timeout
+        while True:  # a server that is still loading its model refuses connections for a while
+            try:
+                self._ws = connect(
+                    url, additional_headers=headers, max_size=None, compression=None, open_timeout=timeout, legacy=True
+                )
+                break
+            except InvalidStatus as exc:
+                status = exc.response.status_code
+                hint = " (wrong or missing token: --token-file)" if status == 401 else ""
+                raise ServerError(f"{url}: the server refused the connection with HTTP {status}{hint}") from exc
+            except ConnectionRefusedError as exc:
+                if time.monotonic() > deadline:
+                    raise ServerError(f"{url}: no server answered within {timeout:g} s ({exc})") from exc
+                time.sleep(0.5)
+            except OSError as exc:
+                raise ServerError(f"{url}: cannot connect ({exc})") from exc
         self.metadata = unpackb(self._ws.recv(timeout=timeout))
         if self.metadata.get("type") != "metadata":
             raise ServerError(f"{url}: expected a metadata message first, got {self.metadata!r:.200}")
