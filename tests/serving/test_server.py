@@ -201,10 +201,6 @@ def test_concurrent_clients_and_faulty_ones_do_not_disturb_each_other(server, ob
     raw.recv(4096)
     raw.sendall(b"\x82\xfe\x10\x00" + b"\0\0\0\0" + b"partial")
     raw.close()
-    # A client that sends and never reads its replies.
-    silent = connect(server.url, additional_headers={"Authorization": f"Bearer {TOKEN}"}, max_size=None, legacy=True)
-    for _ in range(3):
-        silent.send(packb(_request(observation)))
     answers, errors = [], []
 
     def run_client():
@@ -214,12 +210,15 @@ def test_concurrent_clients_and_faulty_ones_do_not_disturb_each_other(server, ob
         except Exception as exc:  # noqa: BLE001 - collected and asserted below
             errors.append(exc)
 
-    threads = [threading.Thread(target=run_client) for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(120)
-    silent.close()
+    # A client that sends and never reads its replies, while four others are served at once.
+    with connect(server.url, additional_headers={"Authorization": f"Bearer {TOKEN}"}, max_size=None) as silent:
+        for _ in range(3):
+            silent.send(packb(_request(observation)))
+        threads = [threading.Thread(target=run_client) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
     assert not errors and len(answers) == 8
     for position in answers:
         np.testing.assert_allclose(position, local.action.position, atol=1e-5)

@@ -73,6 +73,18 @@ class RemotePrediction:
     timing: dict
 
 
+def _connect(url: str, **options):
+    """A held connection (not a ``with`` block): websockets >= 17 asks for ``legacy=True`` to
+    return one without a deprecation warning; older versions return one anyway."""
+    import inspect
+
+    from websockets.sync.client import connect
+
+    if "legacy" in inspect.signature(connect).parameters:
+        options["legacy"] = True
+    return connect(url, **options)
+
+
 class PolicyClient:
     """A connection to a policy server.
 
@@ -84,16 +96,14 @@ class PolicyClient:
 
     def __init__(self, url: str, token: str | None = None, timeout: float = 60.0) -> None:
         from websockets.exceptions import InvalidStatus
-        from websockets.sync.client import connect
 
         self.url, self.timeout, self.decisions, self._next_id = url, timeout, 0, 0
         headers = {"Authorization": f"Bearer {token}"} if token else None
         deadline = time.monotonic() + timeout
         while True:  # a server that is still loading its model refuses connections for a while
             try:
-                self._ws = connect(
-                    url, additional_headers=headers, max_size=None, compression=None, open_timeout=timeout, legacy=True
-                )
+                options = {"additional_headers": headers, "max_size": None, "compression": None}
+                self._ws = _connect(url, open_timeout=timeout, **options)
                 break
             except InvalidStatus as exc:
                 status = exc.response.status_code
