@@ -246,3 +246,14 @@ def test_healthz_is_refused_nowhere_and_unknown_paths_need_the_token(server):
     with pytest.raises(urllib.error.HTTPError) as refused:
         urllib.request.urlopen(f"http://127.0.0.1:{server.server.port}/other", timeout=10)
     assert refused.value.code == 401
+
+
+def test_a_restarted_server_loses_nothing_and_the_client_reconnects(policy, observation, local):
+    first = ServerThread(PolicyServer(policy, "pretrained", port=0, token=TOKEN))
+    port = first.server.port
+    client = PolicyClient(first.url, token=TOKEN)
+    np.testing.assert_allclose(client.infer(*observation, 0).position, local.action.position, atol=1e-5)
+    first.stop()  # killed between two decisions
+    with ServerThread(PolicyServer(policy, "pretrained", port=port, token=TOKEN)):
+        np.testing.assert_allclose(client.infer(*observation, 0).position, local.action.position, atol=1e-5)
+    client.close()

@@ -95,35 +95,51 @@ class PolicyClient:
     """
 
     def __init__(self, url: str, token: str | None = None, timeout: float = 60.0) -> None:
+        self.url, self.timeout, self.decisions, self._next_id = url, timeout, 0, 0
+        self._headers = {"Authorization": f"Bearer {token}"} if token else None
+        self._connect()
+        self.name = f"server:{self.metadata.get('policy')}"
+
+    def _connect(self) -> None:
+        """Open the connection and read the metadata; waits up to ``timeout`` for a server that is
+        still starting (connection refused)."""
         from websockets.exceptions import InvalidStatus
 
-        self.url, self.timeout, self.decisions, self._next_id = url, timeout, 0, 0
-        headers = {"Authorization": f"Bearer {token}"} if token else None
-        deadline = time.monotonic() + timeout
-        while True:  # a server that is still loading its model refuses connections for a while
+        deadline = time.monotonic() + self.timeout
+        while True:
             try:
-                options = {"additional_headers": headers, "max_size": None, "compression": None}
-                self._ws = _connect(url, open_timeout=timeout, **options)
+                options = {"additional_headers": self._headers, "max_size": None, "compression": None}
+                self._ws = _connect(self.url, open_timeout=self.timeout, **options)
                 break
             except InvalidStatus as exc:
                 status = exc.response.status_code
                 hint = " (wrong or missing token: --token-file)" if status == 401 else ""
-                raise ServerError(f"{url}: the server refused the connection with HTTP {status}{hint}") from exc
+                raise ServerError(f"{self.url}: the server refused the connection with HTTP {status}{hint}") from exc
             except ConnectionRefusedError as exc:
                 if time.monotonic() > deadline:
-                    raise ServerError(f"{url}: no server answered within {timeout:g} s ({exc})") from exc
+                    raise ServerError(f"{self.url}: no server answered within {self.timeout:g} s ({exc})") from exc
                 time.sleep(0.5)
             except OSError as exc:
-                raise ServerError(f"{url}: cannot connect ({exc})") from exc
-        self.metadata = unpackb(self._ws.recv(timeout=timeout))
+                raise ServerError(f"{self.url}: cannot connect ({exc})") from exc
+        self.metadata = unpackb(self._ws.recv(timeout=self.timeout))
         if self.metadata.get("type") != "metadata":
-            raise ServerError(f"{url}: expected a metadata message first, got {self.metadata!r:.200}")
-        self.name = f"server:{self.metadata.get('policy')}"
+            raise ServerError(f"{self.url}: expected a metadata message first, got {self.metadata!r:.200}")
 
     def request(self, message: dict) -> dict:
-        """Send one message, return its decoded reply (an ``error`` reply raises :class:`ServerError`)."""
-        self._ws.send(packb(message))
-        reply = unpackb(self._ws.recv(timeout=self.timeout))
+        """Send one message, return its decoded reply (an ``error`` reply raises :class:`ServerError`).
+
+        A connection lost on the way (a server restarted) is opened again and the message sent
+        once more: the server keeps no state, so the answer is the same."""
+        from websockets.exceptions import ConnectionClosed
+
+        frame = packb(message)
+        try:
+            self._ws.send(frame)
+            reply = unpackb(self._ws.recv(timeout=self.timeout))
+        except (ConnectionClosed, ConnectionResetError, BrokenPipeError):
+            self._connect()
+            self._ws.send(frame)
+            reply = unpackb(self._ws.recv(timeout=self.timeout))
         if reply.get("type") == "error":
             raise ServerError(f"{self.url}: {reply.get('error')}")
         return reply
