@@ -167,6 +167,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--out", default=str(REPO / "outputs" / "recipe"))
     parser.add_argument("--json", default=None)
+    parser.add_argument("--run-name", default=None, help="run folder under --out (default run-<config>)")
     parser.add_argument("--ship", default=None, help="copy the final checkpoint to src/vihe/pretrained/NAME")
     args = parser.parse_args()
     if args.threads:
@@ -189,7 +190,7 @@ def main() -> None:
     t0 = time.perf_counter()
     results["demos"] = generate(args.tasks, args.demos, out / "demos", workers=args.workers)
     print(f"demonstrations ready in {time.perf_counter() - t0:.0f} s", flush=True)
-    run = out / f"run-{args.config}"
+    run = out / (args.run_name or f"run-{args.config}")
     if not (args.skip_train or args.oracle_only):
         trained = train_run(
             args.config,

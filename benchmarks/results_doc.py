@@ -251,13 +251,43 @@ def ablation_section(recipes: dict) -> list[str]:
             markdown_table([{c: row.get(c, "-") for c in columns} for row in rows], columns),
             "",
         ]
-    lines += [
-        (
-            "Retrained ablations (no zoom, fixed in-hand rotation, no cross-stage attention, no RoPE, outside-in "
-            "cameras) on the 4-task subset at an equal smaller budget: not run yet."
-        ),
-        "",
-    ]
+    return lines + retrained_ablation_lines()
+
+
+def retrained_ablation_lines() -> list[str]:
+    """``benchmarks/ablations.py`` rows: each switch retrained on the 4-task subset at one budget."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from ablations import ROWS, TASKS
+
+    rows, missing = [], []
+    for name, switches in ROWS.items():
+        r = load(f"ablation_{name}.json")
+        evals = (r or {}).get("evaluations", {})
+        finals = [(int(k.split("_")[1]), e) for k, e in evals.items() if k.startswith("step_") and "+" not in k]
+        if not finals:
+            missing.append(name)
+            continue
+        step, e = max(finals, key=lambda x: x[0])
+        row = {"row": name, "switches": " ".join(switches) or "(full model)"}
+        for t in TASKS:
+            row[t.removesuffix("-v1")] = rate(e["tasks"][t]) if t in e.get("tasks", {}) else "not run"
+        done = e.get("tasks", {})
+        row["mean"] = f"{sum(x['success'] for x in done.values()) / max(1, len(done)):.2f}"
+        row["steps / min"] = f"{step} / {sum(t['minutes'] for t in r.get('training', [])):.0f}"
+        rows.append(row)
+    lines = ["### Retrained ablations (4-task subset, equal budget)", ""]
+    if rows:
+        lines += [
+            (
+                "`benchmarks/ablations.py`: each row the recipe's settings with one switch, trained on 20 "
+                "demonstrations of each task for the same minutes, evaluated on the recipe's seeds."
+            ),
+            "",
+            markdown_table(rows, list(rows[0])),
+            "",
+        ]
+    if missing:
+        lines += [f"Not run yet: {', '.join(missing)} (`benchmarks/ablations.py --only ...`).", ""]
     return lines
 
 
