@@ -170,8 +170,7 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
         )
         for config, r in recipes.items()
     }
-    points = {c: p for c, p in points.items() if len(p) >= 2}
-    if not points:
+    if not any(len(p) >= 2 for p in points.values()):
         return ["## Learning curves", "", "Not enough evaluated checkpoints yet (`recipe.py --checkpoints ...`).", ""]
     import matplotlib
 
@@ -179,6 +178,7 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
+    points = {c: p for c, p in points.items() if p}  # a single point (only the final step) still shows
     for config, p in points.items():
         ax.plot([s for s, *_ in p], [m for _, m, _ in p], marker="o", label=config)
     ax.set_xlabel("training steps")
