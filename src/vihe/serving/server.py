@@ -137,6 +137,14 @@ class PolicyServer:
 
     # ------------------------------------------------------------------ one connection
     async def _handler(self, websocket) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            await self._serve_connection(websocket)
+        except ConnectionClosed:  # the client went away (mid-frame, or before its reply): nothing to do
+            pass
+
+    async def _serve_connection(self, websocket) -> None:
         await websocket.send(self.metadata)
         loop = asyncio.get_running_loop()
         async for frame in websocket:
