@@ -256,8 +256,7 @@ def ablation_section(recipes: dict) -> list[str]:
 
 def retrained_ablation_lines() -> list[str]:
     """``benchmarks/ablations.py`` rows: each switch retrained on the 4-task subset at one budget."""
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    from ablations import ROWS, TASKS
+    from benchmarks.ablations import ROWS, TASKS
 
     rows, missing = [], []
     for name, switches in ROWS.items():

@@ -19,19 +19,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     safety = SafetyLimits(args.on_outside, args.max_translation)
     policy = make_policy(args.policy, device=args.device)
     server = PolicyServer(policy, str(args.policy), args.host, args.port, token, args.max_message_mb, safety)
-    ready = asyncio.Event()
 
     async def run() -> None:
-        task = asyncio.create_task(server.serve(ready))
-        waiter = asyncio.create_task(ready.wait())
-        await asyncio.wait([task, waiter], return_when=asyncio.FIRST_COMPLETED)
-        if task.done():  # it stopped before binding: the port is taken, the address is wrong
-            waiter.cancel()
-            try:
-                task.result()
-            except OSError as exc:
-                reason = exc.strerror or exc
-                raise VIHEError(f"--host {args.host} --port {args.port}: cannot listen ({reason})") from exc
+        try:
+            task = await server.start()
+        except OSError as exc:  # the port is taken, the address is wrong
+            reason = exc.strerror or exc
+            raise VIHEError(f"--host {args.host} --port {args.port}: cannot listen ({reason})") from exc
         auth = "token required" if token else "no token (loopback only)"
         where = f"{args.host}:{server.port}"
         print(f"serving {args.policy} on ws://{where} ({auth}); health: http://{where}/healthz", flush=True)

@@ -184,6 +184,18 @@ class PolicyServer:
             await (stop.wait() if stop is not None else asyncio.get_running_loop().create_future())
         self._executor.shutdown(wait=False, cancel_futures=True)
 
+    async def start(self, stop: asyncio.Event | None = None) -> asyncio.Task:
+        """Bind, then serve in a task (returned) until ``stop`` is set; a bind failure (the port
+        taken, a wrong address) raises its ``OSError`` here instead of ending the task unseen."""
+        ready = asyncio.Event()
+        task = asyncio.create_task(self.serve(ready, stop))
+        waiter = asyncio.create_task(ready.wait())
+        await asyncio.wait([task, waiter], return_when=asyncio.FIRST_COMPLETED)
+        if task.done():
+            waiter.cancel()
+            task.result()
+        return task
+
 
 class ServerThread:
     """A :class:`PolicyServer` running in a background thread (tests, notebooks): ``.url``,
@@ -206,13 +218,8 @@ class ServerThread:
         asyncio.set_event_loop(self._loop)
 
         async def main() -> None:
-            self._stop, ready = asyncio.Event(), asyncio.Event()
-            task = asyncio.create_task(self.server.serve(ready, self._stop))
-            waiter = asyncio.create_task(ready.wait())
-            await asyncio.wait([task, waiter], return_when=asyncio.FIRST_COMPLETED)
-            if task.done():  # it ended before binding: raise why, in the starting thread
-                waiter.cancel()
-                task.result()
+            self._stop = asyncio.Event()
+            task = await self.server.start(self._stop)  # a bind failure is raised in the starting thread
             self._started.set()
             await task
 

@@ -77,7 +77,7 @@ class OraclePolicy:
             if held:  # where the expert had each carried object at this keyframe
                 context.env.unwrapped.set_state_dict(trajectory.states[k])
                 objects = {name: object_pose(context.env, name) for name in held}
-            gripper_open = not trajectory.gripper_open[k] < 0.5
+            gripper_open = bool(trajectory.gripper_open[k] >= 0.5)
             self._plan.append((keyposes[k], gripper_open, bool(labels[max(k - 1, 0)] < 0.5), objects))
         return {"expert_success": True, "keyframes": len(keyframes)}
 

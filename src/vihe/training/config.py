@@ -119,8 +119,7 @@ def load_train_config(name_or_path: str | Path, overrides: list[str] | None = No
     elif Path(name).is_file():
         config = _from_file(Path(name))
     else:
-        load_config(name)  # raises the policy loader's error, which lists the presets
-        raise AssertionError("unreachable")  # pragma: no cover
+        raise ConfigError(f"config {name!r}: not a preset ({', '.join(PRESETS)}) and no such JSON file")
     return config.override(list(overrides or []))
 
 
