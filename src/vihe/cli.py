@@ -290,6 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_serve_command(sub)
     add_import_command(sub)
+    from vihe.cli_view import add_view_command
+
+    add_view_command(sub)
     return parser
 
 

@@ -60,10 +60,15 @@ def episode_samples(
         starts.update(range(0, keyframes[-1], frame_stride))
     specs = []
     for frame in sorted(starts):
-        step = sum(1 for k in keyframes if k <= frame)
-        nxt = next(k for k in keyframes if k > frame)
+        step, nxt = decision_step(keyframes, frame)
         specs.append(SampleSpec(frame, nxt, step))
     return specs
+
+
+def decision_step(keyframes: list[int], frame: int) -> tuple[int, int | None]:
+    """A decision at ``frame``: the keyframe decisions made before it (the policy's time input)
+    and the keyframe it is to reach (the next one; None after the last)."""
+    return sum(1 for k in keyframes if k <= frame), next((k for k in keyframes if k > frame), None)
 
 
 def default_cache_dir() -> Path:

@@ -47,6 +47,7 @@ def prediction_sheet(policy, episode, frame: int, instruction: str | None = None
     from PIL import Image, ImageDraw
 
     from vihe.data.episodes import episode_keyframes
+    from vihe.data.samples import decision_step
     from vihe.errors import VIHEError
     from vihe.rendering.contact_sheet import contact_sheet
 
@@ -55,10 +56,9 @@ def prediction_sheet(policy, episode, frame: int, instruction: str | None = None
     cfg = policy.config
     observation = episode.observation(frame, cameras=tuple(cfg.data.cameras))
     keyframes = episode_keyframes(episode, cfg.data.stopping_delta, cfg.data.stopped_buffer)
-    step = sum(1 for k in keyframes if k <= frame)
+    step, next_keyframe = decision_step(keyframes, frame)
     instruction = instruction or episode.instructions[0]
     prediction = policy.predict(observation, instruction, step=step)
-    next_keyframe = next((k for k in keyframes if k > frame), None)
     target = None if next_keyframe is None else episode.states[next_keyframe].gripper_pose
 
     def to_px(uv, v, scale):
