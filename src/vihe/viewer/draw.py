@@ -130,7 +130,7 @@ def draw_stage(scene, stage: StageView) -> str:
             f"{root}/cameras/{name}",
             fov=np.pi / 3,
             aspect=1.0,
-            scale=0.3 * float(stage.half_extent[v]),
+            scale=0.15 * float(stage.half_extent[v]),
             thickness=0.0015,
             color=color,
             wxyz=matrix_to_wxyz(T[:3, :3]),
