@@ -98,7 +98,7 @@ def test_errors_are_clear_and_exit_2(episode_dir, tmp_path, capsys):
     assert main(["inspect", str(tmp_path / "missing")]) == 2
     assert "no such file" in capsys.readouterr().err
     assert main(["render", str(episode_dir), "--frame", "500", "--out", str(tmp_path / "x.png")]) == 2
-    assert "frames 0..124" in capsys.readouterr().err
+    assert "--frame 500: " in (err := capsys.readouterr().err) and "frames 0..124" in err
     assert (
         main(["render", str(episode_dir), "--frame", "0", "--cameras", "nose", "--out", str(tmp_path / "x.png")]) == 2
     )
@@ -122,7 +122,8 @@ def test_inspect_keyframe_thresholds(episode_dir, capsys):
 def test_render_rejects_bad_pose(episode_dir, tmp_path, capsys):
     args = ["render", str(episode_dir), "--frame", "0", "--stage", "1", "--out", str(tmp_path / "v.png")]
     assert main(args + ["--pose", "0", "0", "1", "0", "0", "0", "0"]) == 2
-    assert "non-zero quaternion" in capsys.readouterr().err
+    assert "--pose 0.0 0.0 1.0 0.0 0.0 0.0 0.0: expected" in (err := capsys.readouterr().err)
+    assert "non-zero quaternion" in err
     assert (
         main(
             [
@@ -151,11 +152,13 @@ def test_quickstart_renders_trains_evaluates_and_predicts(rlbench_data, tmp_path
     monkeypatch.setenv("VIHE_RLBENCH_DATA", str(rlbench_data))
     monkeypatch.setenv("VIHE_CACHE_DIR", str(tmp_path / "cache"))
     from tests.conftest import TINY
-    from vihe.policies.vihe import configuration
+    from vihe.training import config
 
-    real = configuration.load_config
+    # The quickstart imports load_train_config when it runs, so it trains the tiny network. (This
+    # patched the policy presets' loader before, which the training settings never saw.)
+    real = config.load_train_config
     monkeypatch.setattr(
-        configuration, "load_config", lambda name, overrides=None: real(name, TINY + list(overrides or []))
+        config, "load_train_config", lambda name, overrides=None: real(name, TINY + list(overrides or []))
     )
     assert (
         main(
@@ -238,3 +241,20 @@ def test_render_applies_the_settings_an_episode_declares(episode_dir, tmp_path, 
     printed = capsys.readouterr().out
     assert "settings the episode declares" not in printed
     assert 0 < points_declared < int(printed.split(" points)")[0].rsplit(", ", 1)[1])  # one camera < all of them
+
+
+def test_library_errors_name_parameters_and_the_command_line_names_its_flags(capsys):
+    from vihe.config import apply_overrides
+    from vihe.errors import ConfigError
+    from vihe.serving.server import SafetyLimits
+    from vihe.training.config import load_train_config
+
+    with pytest.raises(ConfigError) as raised:
+        SafetyLimits(max_translation=0.0)
+    assert str(raised.value).startswith("max_translation: expected metres > 0") and "--" not in str(raised.value)
+    with pytest.raises(ConfigError) as raised:
+        apply_overrides(load_train_config("cpu-small").policy, ["rig.zoom"])
+    assert str(raised.value) == "overrides 'rig.zoom': expected key=value"
+
+    assert main(["train", "--data", ".", "--out", "x", "--steps", "3", "--set", "rig.zoom"]) == 2
+    assert "vihe train: error: --set 'rig.zoom': expected key=value" in capsys.readouterr().err

@@ -7,8 +7,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from vihe.cli_args import add_device, add_tasks, positive_int
 from vihe.errors import VIHEError
 
@@ -43,19 +41,9 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 # -------------------------------------------------------------------------------------- render
 def _cmd_render(args: argparse.Namespace) -> int:
     from vihe.data.episodes import open_episode
-    from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
-    from vihe.rendering.rigs import RigConfig, Workspace
+    from vihe.rendering.rigs import RigConfig
+    from vihe.rendering.stage_views import describe, render_episode_frame
 
-    episode = open_episode(args.episode)
-    if not 0 <= args.frame < episode.num_frames:
-        raise VIHEError(f"--frame {args.frame}: {episode.path} has frames 0..{episode.num_frames - 1}")
-    declared = episode.settings  # a simulator's demonstration declares its workspace and cameras
-    bounds = args.bounds or declared.get("workspace") or list(DEFAULT_BOUNDS)
-    cameras = args.cameras or declared.get("data.cameras") or list(DEFAULT_CAMERAS)
-    used = [k for k, flag in (("workspace", args.bounds), ("data.cameras", args.cameras)) if k in declared and not flag]
-    if used:
-        print(f"settings the episode declares (--bounds / --cameras win): {', '.join(used)}")
-    workspace = Workspace(tuple(bounds))
     rig = RigConfig(
         image_size=args.image_size,
         zoom=args.zoom,
@@ -64,38 +52,20 @@ def _cmd_render(args: argparse.Namespace) -> int:
         in_hand_frame=args.in_hand_frame,
         splat_radius=args.splat_radius,
     )
-    pose = None
-    if args.stage > 0:
-        if args.pose is not None:
-            pose = np.asarray(args.pose, dtype=np.float64)
-            if not np.isfinite(pose).all() or np.linalg.norm(pose[3:]) < 1e-6:
-                raise VIHEError(
-                    f"--pose {' '.join(map(str, args.pose))}: expected finite X Y Z and a non-zero "
-                    "quaternion QX QY QZ QW"
-                )
-            pose[3:] /= np.linalg.norm(pose[3:])
-            pose_source = "--pose"
-        else:
-            from vihe.data.episodes import episode_keyframes
-
-            keyframes = episode_keyframes(episode, args.stopping_delta, args.stopped_buffer)
-            later = [k for k in keyframes if k > args.frame] or keyframes[-1:]
-            pose = episode.states[later[0]].gripper_pose
-            pose_source = f"keyframe {later[0]}"
-    elif args.pose is not None:
-        raise VIHEError("--pose is only used by the in-hand stages (--stage 1 or 2)")
-
-    observation = episode.observation(args.frame, tuple(cameras))
-    points, colors = fuse_point_cloud(observation, cameras, workspace.bounds)
-    title = f"{episode.path.name} frame {args.frame} stage {args.stage}"
-    if pose is not None:
-        title += f" at {pose_source} ({', '.join(f'{x:.3f}' for x in pose[:3])})"
-    from vihe.rendering.stage_views import describe, write_stage_views
-
-    written = write_stage_views(
-        points, colors, workspace, rig, args.stage, pose, title, args.out, args.npz, args.device
+    written, notes = render_episode_frame(
+        open_episode(args.episode),
+        args.frame,
+        args.stage,
+        rig,
+        args.out,
+        npz=args.npz,
+        pose=args.pose,
+        bounds=args.bounds,
+        cameras=args.cameras,
+        keyframe_thresholds=(args.stopping_delta, args.stopped_buffer),
+        device=args.device,
     )
-    print("\n".join(describe(written)))
+    print("\n".join(notes + describe(written)))
     return 0
 
 
@@ -296,6 +266,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Library parameters whose flag is not simply --<param with dashes>.
+FLAG_OF_PARAM = {"overrides": "--set"}
+
+
+def flag_message(exc: VIHEError, args: argparse.Namespace) -> str:
+    """The error as the command line says it: a message that starts with a library parameter
+    this command sets from a flag starts with that flag instead."""
+    message, param = str(exc), getattr(exc, "param", None)
+    dest = "set" if param == "overrides" else param
+    if param and hasattr(args, dest) and message.startswith(param):
+        return FLAG_OF_PARAM.get(param, "--" + param.replace("_", "-")) + message[len(param) :]
+    return message
+
+
 def main(argv: list[str] | None = None) -> int:
     import logging
 
@@ -306,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except VIHEError as exc:
-        print(f"vihe {args.command}: error: {exc}", file=sys.stderr)
+        print(f"vihe {args.command}: error: {flag_message(exc, args)}", file=sys.stderr)
         return 2
 
 

@@ -138,7 +138,7 @@ def apply_overrides(config: C, overrides: list[str]) -> C:
     data = to_dict(config)
     for item in overrides:
         if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected key=value")
+            raise ConfigError(f"overrides {item!r}: expected key=value", param="overrides")
         path, text = item.split("=", 1)
         keys = path.strip().split(".")
         node, cls, where = data, type(config), ""

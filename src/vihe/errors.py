@@ -4,7 +4,16 @@ from __future__ import annotations
 
 
 class VIHEError(Exception):
-    """Base class of every error this package raises on purpose."""
+    """Base class of every error this package raises on purpose.
+
+    ``param``: the library parameter the message starts with (``steps: expected >= 1``); the
+    command line names its own flag for it instead (``--steps: ...``), so library messages never
+    speak of flags a Python caller does not have.
+    """
+
+    def __init__(self, message: str = "", param: str | None = None) -> None:
+        super().__init__(message)
+        self.param = param
 
 
 class EpisodeFormatError(VIHEError):

@@ -239,7 +239,9 @@ def test_serve_command_errors_are_clear(tmp_path, capsys):
     finally:
         taken.close()
     assert main(["serve", "--policy", "pretrained", "--host", "0.0.0.0"]) == 2
-    assert "needs a token" in capsys.readouterr().err
+    assert "--host 0.0.0.0: serving beyond this machine needs a token" in capsys.readouterr().err
+    assert main(["serve", "--policy", "pretrained", "--max-translation", "-1"]) == 2
+    assert "--max-translation: expected metres > 0, got -1.0" in capsys.readouterr().err
 
 
 def test_healthz_is_refused_nowhere_and_unknown_paths_need_the_token(server):

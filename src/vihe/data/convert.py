@@ -35,7 +35,7 @@ def import_rlbench(
     from tqdm import tqdm
 
     if frame_stride < 1:
-        raise EpisodeFormatError(f"--frame-stride: expected >= 1, got {frame_stride}")
+        raise EpisodeFormatError(f"frame_stride: expected >= 1, got {frame_stride}", param="frame_stride")
     src, dst = Path(src), Path(dst)
     episodes = [e for e in find_episodes(src) if isinstance(e, RLBenchEpisode)]
     if not episodes:

@@ -111,8 +111,8 @@ def declared_settings(paths) -> list[str]:
                 if key in settings and settings[key][0] != value:
                     raise ConfigError(
                         f"{key}: the episodes disagree ({settings[key][1]} declares {json.dumps(settings[key][0])}, "
-                        f"{episode.path} declares {json.dumps(value)}); train on them separately or pass "
-                        f"--set {key}=..."
+                        f"{episode.path} declares {json.dumps(value)}); train on them separately or set {key} "
+                        "explicitly"
                     )
                 settings.setdefault(key, (value, episode.path))
     return [f"{key}={json.dumps(value)}" for key, (value, _) in settings.items()]

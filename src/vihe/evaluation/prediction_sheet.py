@@ -52,7 +52,7 @@ def prediction_sheet(policy, episode, frame: int, instruction: str | None = None
     from vihe.rendering.contact_sheet import contact_sheet
 
     if not 0 <= frame < episode.num_frames:
-        raise VIHEError(f"--frame {frame}: {episode.path} has frames 0..{episode.num_frames - 1}")
+        raise VIHEError(f"frame {frame}: {episode.path} has frames 0..{episode.num_frames - 1}", param="frame")
     cfg = policy.config
     observation = episode.observation(frame, cameras=tuple(cfg.data.cameras))
     keyframes = episode_keyframes(episode, cfg.data.stopping_delta, cfg.data.stopped_buffer)

@@ -83,6 +83,66 @@ def write_stage_views(
     )
 
 
+def render_episode_frame(
+    episode,
+    frame: int,
+    stage: int,
+    rig: RigConfig,
+    out: str | Path,
+    npz: str | Path | None = None,
+    pose=None,
+    bounds=None,
+    cameras=None,
+    keyframe_thresholds: tuple[float, int] = (0.1, 4),
+    device: str = "cpu",
+) -> tuple[StageViews, list[str]]:
+    """What ``vihe render`` does: stage ``stage``'s views of ``frame`` of ``episode``, written as
+    :func:`write_stage_views` does. The workspace and cameras are ``bounds`` / ``cameras`` when
+    given, else the ones the episode declares (a simulator recording), else RLBench's. The in-hand
+    stages' rig sits at ``pose`` (xyz + xyzw) or, by default, at the next keyframe's gripper pose
+    (keyframes found with ``keyframe_thresholds`` where the format finds them).
+    ``-> (what was written, notes for the user)``."""
+    from vihe.data.episodes import episode_keyframes
+    from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
+    from vihe.errors import VIHEError
+
+    if not 0 <= frame < episode.num_frames:
+        raise VIHEError(f"frame {frame}: {episode.path} has frames 0..{episode.num_frames - 1}", param="frame")
+    declared = episode.settings
+    notes = []
+    used = [k for k, given in (("workspace", bounds), ("data.cameras", cameras)) if k in declared and not given]
+    if used:
+        notes.append(f"settings the episode declares (given bounds / cameras win): {', '.join(used)}")
+    bounds = bounds or declared.get("workspace") or list(DEFAULT_BOUNDS)
+    cameras = cameras or declared.get("data.cameras") or list(DEFAULT_CAMERAS)
+    if stage > 0:
+        if pose is not None:
+            pose = np.asarray(pose, dtype=np.float64)
+            if pose.shape != (7,) or not np.isfinite(pose).all() or np.linalg.norm(pose[3:]) < 1e-6:
+                raise VIHEError(
+                    f"pose {' '.join(map(str, pose.ravel()))}: expected finite X Y Z and a non-zero quaternion "
+                    "QX QY QZ QW",
+                    param="pose",
+                )
+            pose[3:] /= np.linalg.norm(pose[3:])
+            pose_source = "the given pose"
+        else:
+            keyframes = episode_keyframes(episode, *keyframe_thresholds)
+            later = [k for k in keyframes if k > frame] or keyframes[-1:]
+            pose = episode.states[later[0]].gripper_pose
+            pose_source = f"keyframe {later[0]}"
+    elif pose is not None:
+        raise VIHEError("pose: only used by the in-hand stages (1 or 2), which are placed at a pose", param="pose")
+    workspace = Workspace(tuple(bounds))
+    observation = episode.observation(frame, tuple(cameras))
+    points, colors = fuse_point_cloud(observation, cameras, workspace.bounds)
+    title = f"{episode.path.name} frame {frame} stage {stage}"
+    if pose is not None:
+        title += f" at {pose_source} ({', '.join(f'{x:.3f}' for x in pose[:3])})"
+    written = write_stage_views(points, colors, workspace, rig, stage, pose, title, out, npz, device)
+    return written, notes
+
+
 def describe(result: StageViews) -> list[str]:
     """The lines a command prints about what it wrote."""
     lines = [

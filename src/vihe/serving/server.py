@@ -40,9 +40,11 @@ class SafetyLimits:
 
     def __post_init__(self) -> None:
         if self.on_outside not in ("clamp", "refuse"):
-            raise ConfigError(f"--on-outside: expected clamp or refuse, got {self.on_outside!r}")
+            raise ConfigError(f"on_outside: expected clamp or refuse, got {self.on_outside!r}", param="on_outside")
         if self.max_translation is not None and not self.max_translation > 0:
-            raise ConfigError(f"--max-translation: expected metres > 0, got {self.max_translation}")
+            raise ConfigError(
+                f"max_translation: expected metres > 0, got {self.max_translation}", param="max_translation"
+            )
 
 
 def bearer_token(headers) -> str | None:
@@ -74,9 +76,9 @@ class PolicyServer:
         limits: Limits | None = None,
     ) -> None:
         if host not in LOOPBACK and not token:
-            raise ConfigError(f"--host {host}: serving beyond this machine needs a token (--token-file)")
+            raise ConfigError(f"host {host}: serving beyond this machine needs a token", param="host")
         if max_message_mb <= 0:
-            raise ConfigError(f"--max-message-mb: expected > 0, got {max_message_mb}")
+            raise ConfigError(f"max_message_mb: expected > 0, got {max_message_mb}", param="max_message_mb")
         self.policy, self.name, self.host, self.port, self.token = policy, name, host, port, token
         self.max_size = int(max_message_mb * 2**20)
         self.safety, self.limits = safety or SafetyLimits(), limits or Limits()

@@ -177,11 +177,11 @@ def train(
     dev = pick_device(device, info)
     config, tc = run_config.policy, run_config.training
     if steps < 1:
-        raise ConfigError(f"--steps: expected >= 1, got {steps}")
+        raise ConfigError(f"steps: expected >= 1, got {steps}", param="steps")
     start_step, state = 0, None
     if resume:
         if not (out / "latest").is_file():
-            raise VIHEError(f"--resume: {out} holds no checkpoint to continue (no {out / 'latest'})")
+            raise VIHEError(f"resume: {out} holds no checkpoint to continue (no {out / 'latest'})", param="resume")
         ckpt = resolve_checkpoint(out)
         saved = {
             "policy": to_dict(load_saved_config(ckpt / "config.json")),
@@ -189,7 +189,9 @@ def train(
         }
         diff = _config_diff({"policy": to_dict(config), "training": to_dict(tc)}, saved)
         if diff:
-            raise ConfigError(f"--resume: the config differs from the checkpoint's ({'; '.join(diff[:5])})")
+            raise ConfigError(
+                f"resume: the config differs from the checkpoint's ({'; '.join(diff[:5])})", param="resume"
+            )
         state = load_training_state(ckpt)
         start_step = int(state["step"])
     elif (out / "latest").exists():
