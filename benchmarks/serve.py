@@ -119,6 +119,17 @@ def run_round(url: str, token: str, observation, instruction: str, clients: int,
     }
 
 
+def start_server(policy: str, port: int, token_file: Path) -> subprocess.Popen:
+    """``vihe serve`` of ``policy`` on ``port`` in a process of its own, once it listens."""
+    command = [sys.executable, "-m", "vihe.cli", "serve", "--policy", policy, "--port", str(port)]
+    server = subprocess.Popen([*command, "--token-file", str(token_file)], stdout=subprocess.PIPE, text=True)
+    line = server.stdout.readline()
+    if "serving" not in line:
+        server.kill()
+        raise SystemExit(f"the server did not start: {line!r}")
+    return server
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16])
@@ -146,12 +157,8 @@ def main() -> None:
     token_file = REPO / "outputs" / "serve-benchmark.token"
     token_file.parent.mkdir(parents=True, exist_ok=True)
     token_file.write_text(token)
-    command = [sys.executable, "-m", "vihe.cli", "serve", "--policy", args.policy, "--port", str(port)]
-    server = subprocess.Popen([*command, "--token-file", str(token_file)], stdout=subprocess.PIPE, text=True)
+    server = start_server(args.policy, port, token_file)
     try:
-        line = server.stdout.readline()
-        if "serving" not in line:
-            raise SystemExit(f"the server did not start: {line!r}")
         url = f"ws://127.0.0.1:{port}"
         warm = run_round(url, token, observation, instruction, 1, 5)  # first inferences allocate
         rows, problems = [], []

@@ -250,14 +250,27 @@ def test_lowpoly_robot_keeps_the_physics_and_swaps_visuals(tmp_path, monkeypatch
     from vihe.sim.assets import lowpoly_panda_urdf
 
     monkeypatch.setenv("VIHE_CACHE_DIR", str(tmp_path))
-    source = getattr(PandaWristCam, "vihe_planning_urdf", PandaWristCam.urdf_path)
+    source = PandaWristCam.urdf_path
     low = lowpoly_panda_urdf(source)
+    assert lowpoly_panda_urdf(source) == low  # the same folder each time (and in every process)
     assert low.is_file() and low.with_suffix(".srdf").is_file()
     tree = ET.parse(low).getroot()
     meshes = [m.get("filename") for m in tree.iter("mesh")]
     assert meshes and all((low.parent / m).is_file() for m in meshes)
     assert not any(m.endswith(".glb") or "d415" in m for m in meshes)
     assert len(list(tree.iter("joint"))) == len(list(ET.parse(Path(source)).getroot().iter("joint")))
+
+    # only the env that asks for it draws the low-poly arm: ManiSkill's agent class is untouched
+    from vihe.sim.maniskill import make_env
+
+    env = make_env("PickCube-v1", image_size=16)
+    try:
+        agent = env.unwrapped.agent
+        assert Path(agent.urdf_path).name.endswith("_lowpoly.urdf") and agent.planning_urdf_path == source
+        assert agent.uid == "panda_wristcam" and env.unwrapped.robot_uids == "panda_wristcam"
+    finally:
+        env.close()
+    assert PandaWristCam.urdf_path == source and not hasattr(PandaWristCam, "planning_urdf_path")
 
 
 @needs_sim

@@ -8,11 +8,25 @@ physics is unchanged and what the cameras see is the same arm, coarser.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import shutil
 import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
+
+
+@functools.lru_cache(maxsize=1)
+def lowpoly_panda_wristcam():
+    """ManiSkill's ``PandaWristCam`` agent drawn with the low-poly description: a subclass, not
+    registered, so only the envs that ask for it (``vihe.sim.maniskill.make_env``) use it.
+    ``planning_urdf_path`` keeps the stock file for the motion planner."""
+    from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
+
+    stock = str(PandaWristCam.urdf_path)
+    attributes = {"urdf_path": str(lowpoly_panda_urdf(stock)), "planning_urdf_path": stock}
+    return type("LowPolyPandaWristCam", (PandaWristCam,), attributes)
 
 
 def _cache_dir() -> Path:
@@ -26,7 +40,9 @@ def lowpoly_panda_urdf(source: str | Path | None = None) -> Path:
 
         source = PandaWristCam.urdf_path
     source = Path(source)
-    folder = _cache_dir() / f"{source.stem}_lowpoly_{abs(hash(str(source.resolve()))) % 10**8}"
+    # A digest of the source path: str hashes change from process to process.
+    digest = hashlib.sha1(str(source.resolve()).encode()).hexdigest()[:10]
+    folder = _cache_dir() / f"{source.stem}_lowpoly_{digest}"
     target = folder / f"{source.stem}_lowpoly.urdf"
     if target.is_file() and target.with_suffix(".srdf").is_file():
         return target

@@ -73,7 +73,7 @@ class KeyposeExecutor:
         self.env, self.base = env, env.unwrapped
         agent = self.base.agent
         robot = agent.robot
-        urdf = str(getattr(agent, "vihe_planning_urdf", agent.urdf_path))  # the stock file, not the low-poly one
+        urdf = str(getattr(agent, "planning_urdf_path", agent.urdf_path))  # the stock file, not the low-poly one
         self.planner = mplib.Planner(
             urdf=urdf,
             srdf=urdf.replace(".urdf", ".srdf"),

@@ -149,22 +149,14 @@ def make_env(
     markers visible to every camera (ManiSkill hides PickCube's from the sensors).
 
     ``lowpoly_robot`` draws the arm with its collision meshes (:mod:`vihe.sim.assets`), about 10x
-    faster to render in software; it sets the ``panda_wristcam`` agent's URDF for this process.
+    faster to render in software, in this env only (ManiSkill's classes are left as they are).
     """
     _import_maniskill()
     from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 
-    # The tasks branch on the robot uid "panda_wristcam" (initial poses, supported robots), so a
-    # differently named registered agent would not load; the low-poly description therefore
-    # replaces that agent's URDF for this process (the stock file stays known for planning).
-    if not hasattr(PandaWristCam, "vihe_planning_urdf"):
-        PandaWristCam.vihe_planning_urdf = str(PandaWristCam.urdf_path)  # the stock file (planning)
-    if lowpoly_robot:
-        from vihe.sim.assets import lowpoly_panda_urdf
+    from vihe.sim.assets import lowpoly_panda_wristcam
 
-        PandaWristCam.urdf_path = str(lowpoly_panda_urdf(PandaWristCam.vihe_planning_urdf))
-    else:
-        PandaWristCam.urdf_path = PandaWristCam.vihe_planning_urdf
+    agent_cls = lowpoly_panda_wristcam() if lowpoly_robot else PandaWristCam
     from mani_skill.sensors.camera import CameraConfig
     from mani_skill.utils import sapien_utils
     from mani_skill.utils.registration import REGISTERED_ENVS
@@ -186,9 +178,17 @@ def make_env(
         # rule reads poses.
         self._hidden_objects = []
 
-    cls = type(
-        f"VIHE{base.__name__}", (base,), {"_default_sensor_configs": property(sensors), "_load_scene": load_scene}
-    )
+    def load_agent(self, options, *args, **kwargs):
+        # The tasks compare robot_uids with "panda_wristcam" (initial poses, supported robots), so
+        # the name stays; while the agent is built it is our class, which ManiSkill's loader takes.
+        uids, self.robot_uids = self.robot_uids, agent_cls
+        try:
+            base._load_agent(self, options, *args, **kwargs)
+        finally:
+            self.robot_uids = uids
+
+    hooks = {"_default_sensor_configs": property(sensors), "_load_scene": load_scene, "_load_agent": load_agent}
+    cls = type(f"VIHE{base.__name__}", (base,), hooks)
     return cls(
         obs_mode="rgbd",
         control_mode=control_mode,
