@@ -55,3 +55,14 @@ def add_tasks(parser, default: str | None = None, help: str = "comma-separated M
         parser.add_argument("--tasks", type=task_list, required=True, help=f"{help}, e.g. PickCube-v1,StackCube-v1")
     else:
         parser.add_argument("--tasks", type=task_list, default=task_list(default), help=f"{help} (default {default})")
+
+
+def add_checkpoint(parser) -> None:
+    """``--policy`` (alias ``--checkpoint``): a saved VIHE policy, into ``args.checkpoint``."""
+    parser.add_argument(
+        "--policy",
+        "--checkpoint",
+        dest="checkpoint",
+        required=True,
+        help="a run folder, a checkpoint folder, pretrained (the shipped VIHE) or pretrained:<name> (e.g. :rvt)",
+    )

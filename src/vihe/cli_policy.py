@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from vihe.cli_args import add_device, add_set
+from vihe.cli_args import add_checkpoint, add_device, add_set
 from vihe.errors import VIHEError
 
 
@@ -105,13 +105,7 @@ def add_policy_commands(sub) -> None:
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate-offline", help="per-stage keyframe errors of a checkpoint on recorded episodes")
-    p.add_argument(
-        "--policy",
-        "--checkpoint",
-        dest="checkpoint",
-        required=True,
-        help="a run folder, a checkpoint folder, pretrained (the shipped VIHE) or pretrained:<name> (e.g. :rvt)",
-    )
+    add_checkpoint(p)
     p.add_argument("--data", nargs="+", required=True, help="episode, task or dataset folders")
     p.add_argument("--json", help="also write the report as JSON")
     p.add_argument("--stages", type=int, choices=(1, 2, 3), help="run this many stages (default: all trained)")
@@ -122,13 +116,7 @@ def add_policy_commands(sub) -> None:
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("predict", help="draw every stage's views, heatmaps and predicted gripper for one frame")
-    p.add_argument(
-        "--policy",
-        "--checkpoint",
-        dest="checkpoint",
-        required=True,
-        help="a run folder, a checkpoint folder, pretrained (the shipped VIHE) or pretrained:<name> (e.g. :rvt)",
-    )
+    add_checkpoint(p)
     p.add_argument("episode", help="an episode folder (RLBench or vihe's native format)")
     p.add_argument("--frame", type=int, required=True)
     p.add_argument("--instruction", help="default: the episode's first instruction")

@@ -16,7 +16,8 @@ actions and the instructions, so epochs never decode a PNG again. One folder per
 
 ``key`` hashes the episode's path and pickle (size, mtime) with every preprocessing setting. The
 folder is written under a temporary name and renamed into place, so a crash mid-write leaves no
-half cache; a concurrent writer of the same key simply loses the rename race.
+half cache; a concurrent writer of the same key simply loses the rename race. Samples, cache
+and batching stay in one file (a little over 300 lines): the cache layout is what the batches read.
 """
 
 from __future__ import annotations

@@ -15,6 +15,8 @@
 * then the gripper opens or closes.
 
 Failures (no IK, no plan) are returned as a status, never raised, so an evaluation counts them.
+The file is a little over 300 lines: the moves share the executor's state (last command, sag
+offset, planner), and split apart they would pass it around.
 """
 
 from __future__ import annotations

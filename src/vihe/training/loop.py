@@ -6,6 +6,8 @@ checkpoint at step ``k`` continues exactly as the uninterrupted run would. Under
 batch of ``world_size x batch_size`` indices is drawn once and each rank takes its slice; a
 sample's point subset and instruction are seeded by its position in the global batch, so without
 the (per-rank) augmentations N ranks of batch b compute exactly what one process of batch N*b does.
+``update_policy`` is the one optimisation step; ``train`` around it owns resume, logging and
+checkpoints (slightly over 300 lines, kept together because the resume rules span all three).
 """
 
 from __future__ import annotations
