@@ -96,6 +96,13 @@ def test_the_scene_holds_the_episode_and_every_stage(episode_dir, checkpoint):
     last = builder.frame(keyframes[-1])
     assert last.target_pose is None and all(s.error_cm is None for s in last.stages)
 
+    # without a policy the episode decides: RLBench declares nothing, so RLBench's cameras and bounds
+    from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS
+
+    bare = SceneBuilder(episode)
+    assert bare.view.cameras == DEFAULT_CAMERAS and bare.view.bounds == DEFAULT_BOUNDS
+    assert bare.frame(0).stages == [] and bare.view.keyframes == episode.keyframes
+
 
 def test_the_live_viewer_page_shows_the_cloud_markers_and_stages(episode_dir, checkpoint, tmp_path):
     _browser_or_skip()
@@ -136,6 +143,14 @@ def test_the_html_file_opens_from_disk_with_no_network(episode_dir, checkpoint, 
     assert report.errors == [] and report.blocked == [], (report.errors, report.blocked)
     assert report.drawn["points"] > 1000
     _assert_drawn(tmp_path / "html.png")
+
+    # without a checkpoint: the episode alone, every keyframe on the timeline
+    bare = tmp_path / "bare.html"
+    assert main(["view", str(episode_dir), "--html", str(bare)]) == 0
+    report = capture(bare.as_uri(), tmp_path / "bare.png", wait_for=("/frame/cloud", "/keyframes"), offline=True)
+    assert report.errors == [] and report.blocked == [] and report.drawn["points"] > 1000
+    assert not any(n.startswith("/frame/stage") for n in report.nodes)
+    _assert_drawn(tmp_path / "bare.png")
 
 
 @pytest.mark.skipif(importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)")
