@@ -181,12 +181,12 @@ def test_safety_limits_clamp_refuse_and_bound_the_step(policy):
     position, clamped = clamp.safe_position(np.array([0.1, 0.0, 0.2]), current)
     assert not clamped and position.tolist() == [0.1, 0.0, 0.2]
     refuse = PolicyServer(policy, "x", safety=SafetyLimits("refuse"))
-    with pytest.raises(ValueError, match=r"lies outside the workspace .*--on-outside refuse"):
+    with pytest.raises(ValueError, match=r"lies outside the workspace .*on_outside=refuse"):
         refuse.safe_position(np.array([2.0, 0.0, 0.2]), current)
     short = PolicyServer(policy, "x", safety=SafetyLimits(max_translation=0.05))
     position, clamped = short.safe_position(np.array([0.3, 0.0, 0.2]), current)
     assert clamped and np.linalg.norm(position - current) == pytest.approx(0.05)
-    with pytest.raises(ConfigError, match="--on-outside"):
+    with pytest.raises(ConfigError, match="^on_outside: expected clamp or refuse"):
         SafetyLimits("ignore")
 
 

@@ -129,7 +129,7 @@ class PolicyServer:
         if clamped and self.safety.on_outside == "refuse":
             raise ProtocolError(
                 f"the predicted position {np.round(position, 4).tolist()} lies outside the workspace "
-                f"{bounds.tolist()} (--on-outside refuse)"
+                f"{bounds.tolist()} (this server refuses such actions: on_outside=refuse)"
             )
         step = inside - current
         limit = self.safety.max_translation
