@@ -266,17 +266,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# Library parameters whose flag is not simply --<param with dashes>.
-FLAG_OF_PARAM = {"overrides": "--set"}
+# Library parameters set from a flag of another name (the flag is --<dest with dashes>).
+DEST_OF_PARAM = {"overrides": "set"}
 
 
 def flag_message(exc: VIHEError, args: argparse.Namespace) -> str:
     """The error as the command line says it: a message that starts with a library parameter
     this command sets from a flag starts with that flag instead."""
     message, param = str(exc), getattr(exc, "param", None)
-    dest = "set" if param == "overrides" else param
+    dest = DEST_OF_PARAM.get(param, param)
     if param and hasattr(args, dest) and message.startswith(param):
-        return FLAG_OF_PARAM.get(param, "--" + param.replace("_", "-")) + message[len(param) :]
+        return "--" + dest.replace("_", "-") + message[len(param) :]
     return message
 
 

@@ -22,7 +22,7 @@ def _frames(text: str) -> str | list[int]:
 def _cmd_view(args: argparse.Namespace) -> int:
     from vihe.data.episodes import open_episode
     from vihe.viewer.app import LiveViewer, check_port_free, write_html
-    from vihe.viewer.scene import SceneBuilder
+    from vihe.viewer.scene import NOT_STAGED, SceneBuilder
 
     if args.html is None:  # a taken port is reported before minutes of loading
         check_port_free(args.host, args.port)
@@ -30,23 +30,16 @@ def _cmd_view(args: argparse.Namespace) -> int:
     policy = None
     if args.checkpoint:
         if str(args.checkpoint).startswith(("ws://", "wss://")) or args.checkpoint == "oracle":
-            raise VIHEError(
-                f"--checkpoint {args.checkpoint}: the viewer shows a VIHE policy's stages; name a run, a "
-                "checkpoint folder or a shipped policy (pretrained, pretrained:rvt)"
-            )
+            # refused by name: making these would connect to a server or start a simulator
+            raise VIHEError(f"--checkpoint {args.checkpoint}: {NOT_STAGED}")
         from vihe.policies.factory import make_policy
 
         policy = make_policy(args.checkpoint, device=args.device or "cpu", overrides=args.set or None)
     elif args.set:
         raise VIHEError("--set changes the checkpoint's config; it needs --checkpoint")
-    frames = args.frames
-    if args.frame is not None:
-        frames = [args.frame] if args.html else frames
-    builder = SceneBuilder(episode, policy, args.checkpoint, frames, max_points=args.max_points)
-    if args.frame is not None and args.frame not in builder.view.frames:
-        builder = SceneBuilder(
-            episode, policy, args.checkpoint, sorted({*builder.view.frames, args.frame}), max_points=args.max_points
-        )
+    # With --html a --frame is the one frame written; live, it is where the slider starts.
+    frames, also = ([args.frame], None) if args.html and args.frame is not None else (args.frames, args.frame)
+    builder = SceneBuilder(episode, policy, args.checkpoint, frames, max_points=args.max_points, also=also)
     if args.html:
         out = write_html(builder, args.html, args.seconds_per_frame)
         print(

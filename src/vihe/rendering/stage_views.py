@@ -104,6 +104,7 @@ def render_episode_frame(
     ``-> (what was written, notes for the user)``."""
     from vihe.data.episodes import episode_keyframes
     from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
+    from vihe.data.samples import decision_step
     from vihe.errors import VIHEError
 
     if not 0 <= frame < episode.num_frames:
@@ -128,9 +129,10 @@ def render_episode_frame(
             pose_source = "the given pose"
         else:
             keyframes = episode_keyframes(episode, *keyframe_thresholds)
-            later = [k for k in keyframes if k > frame] or keyframes[-1:]
-            pose = episode.states[later[0]].gripper_pose
-            pose_source = f"keyframe {later[0]}"
+            _, target = decision_step(keyframes, frame)
+            target = keyframes[-1] if target is None else target  # after the last: the last one
+            pose = episode.states[target].gripper_pose
+            pose_source = f"keyframe {target}"
     elif pose is not None:
         raise VIHEError("pose: only used by the in-hand stages (1 or 2), which are placed at a pose", param="pose")
     workspace = Workspace(tuple(bounds))

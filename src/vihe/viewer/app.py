@@ -83,9 +83,8 @@ class LiveViewer:
         self.slider.disabled = len(frames) == 1
         self.views = gui.add_checkbox("rendered views (gallery)", initial_value=True)
         self.cloud = gui.add_checkbox("point cloud", initial_value=True)
-        self.slider.on_update(lambda _: self.show(frames[int(self.slider.value)]))
-        self.views.on_update(lambda _: self.show(frames[int(self.slider.value)]))
-        self.cloud.on_update(lambda _: self.show(frames[int(self.slider.value)]))
+        for control in (self.slider, self.views, self.cloud):
+            control.on_update(lambda _: self.show(frames[int(self.slider.value)]))
         self.show(frames[start])
 
     @property

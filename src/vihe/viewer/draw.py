@@ -10,7 +10,9 @@ forward), as vihe's cameras do, so a frustum's image is the view as rendered.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
+from vihe.geometry.se3 import matrix_to_quat, xyzw_to_wxyz
 from vihe.viewer.scene import EpisodeView, FrameView, StageView
 
 STAGE_COLORS = ((255, 140, 0), (220, 0, 220), (0, 190, 255))  # stage 0, 1, 2
@@ -22,18 +24,9 @@ WORKSPACE_COLOR = (90, 90, 90)
 CLOUD_POINT_SIZE = 0.004  # metres: about the RLBench cloud's spacing at 128 px
 
 
-def xyzw_to_wxyz(q) -> np.ndarray:
-    q = np.asarray(q, np.float64)
-    return np.array([q[3], q[0], q[1], q[2]])
-
-
 def matrix_to_wxyz(R: np.ndarray) -> np.ndarray:
-    """A rotation matrix's unit quaternion (w, x, y, z), w >= 0."""
-    import torch
-
-    from vihe.geometry.se3 import matrix_to_quat
-
-    return xyzw_to_wxyz(matrix_to_quat(torch.as_tensor(R, dtype=torch.float64)).numpy())
+    """A rotation matrix's unit quaternion in viser's order (w, x, y, z)."""
+    return np.asarray(xyzw_to_wxyz(matrix_to_quat(torch.as_tensor(R, dtype=torch.float64)).numpy()))
 
 
 def cube_edges(T_world: np.ndarray, half: float | np.ndarray) -> np.ndarray:
@@ -61,7 +54,7 @@ def gripper_lines(finger: float = 0.05, width: float = 0.04) -> np.ndarray:
 
 def add_gripper(scene, name: str, pose: np.ndarray, color, axes: bool = True, thickness: float = 0.004) -> None:
     """A gripper marker at ``pose`` (xyz + xyzw) with its frame's red/green/blue axes."""
-    wxyz, position = xyzw_to_wxyz(pose[3:]), np.asarray(pose[:3], np.float64)
+    wxyz, position = xyzw_to_wxyz(np.asarray(pose[3:], np.float64)), np.asarray(pose[:3], np.float64)
     scene.add_frame(name, wxyz=wxyz, position=position, show_axes=axes, axes_length=0.07, axes_radius=0.005)
     lines = gripper_lines()
     scene.add_line_segments(

@@ -7,7 +7,7 @@ is testable without a browser and the same for the live viewer and the ``--html`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +22,7 @@ from vihe.geometry.se3 import quat_angle
 
 # Candidates drawn per stage: the best-scoring ones (a full 36^3 grid would hide the scene).
 MAX_CANDIDATES = 400
+NOT_STAGED = "the viewer shows a VIHE policy's stages; name a run, a checkpoint folder or a shipped policy"
 CANDIDATE_FRACTION = 0.3  # of the best score: weaker ones (where only some views agree) are left out
 
 
@@ -114,9 +115,14 @@ class SceneBuilder:
         policy_name: str | None = None,
         frames: str | list[int] = "keyframes",
         max_points: int = 60_000,
+        also: int | None = None,
     ) -> None:
+        """``frames``: ``"keyframes"`` (frame 0 and every keyframe), ``"all"`` or a list; ``also``:
+        one more frame to offer (where a viewer starts)."""
         self.episode, self.policy, self.max_points = episode, policy, max_points
         declared = episode.settings
+        if policy is not None and not hasattr(policy, "run_stages"):
+            raise VIHEError(f"{policy_name or type(policy).__name__}: {NOT_STAGED}")
         if policy is not None:
             cfg = policy.config
             cameras, bounds = tuple(cfg.data.cameras), tuple(cfg.workspace)
@@ -143,29 +149,25 @@ class SceneBuilder:
             keyframe_poses=np.asarray([episode.states[k].gripper_pose for k in self.keyframes], np.float64).reshape(
                 -1, 7
             ),
-            frames=self._frames(frames),
+            frames=self._frames(frames, also),
             policy_name=policy_name,
         )
         self._cache: dict[int, FrameView] = {}
 
-    def _frames(self, frames: str | list[int]) -> list[int]:
+    def _frames(self, frames: str | list[int], also: int | None) -> list[int]:
         n = self.episode.num_frames
-        if frames == "all":
-            wanted = list(range(n))
-        elif frames == "keyframes":
-            wanted = sorted({0, *self.keyframes})
-        else:
-            wanted = sorted(set(frames))
-            bad = [f for f in wanted if not 0 <= f < n]
-            if bad:
-                raise VIHEError(f"frame {bad[0]}: {self.episode.path} has frames 0..{n - 1}")
-            no_images = [f for f in wanted if not self.episode.has_images(f)]
-            if no_images:
-                raise VIHEError(f"frame {no_images[0]}: {self.episode.path} stores no images for it")
-        with_images = [f for f in wanted if self.episode.has_images(f)]
-        if not with_images:
+        named = {"all": range(n), "keyframes": {0, *self.keyframes}}.get(frames) if isinstance(frames, str) else ()
+        asked = ([] if isinstance(frames, str) else list(frames)) + ([] if also is None else [also])
+        bad = [f for f in asked if not 0 <= f < n]
+        if bad:
+            raise VIHEError(f"frame {bad[0]}: {self.episode.path} has frames 0..{n - 1}")
+        no_images = [f for f in asked if not self.episode.has_images(f)]
+        if no_images:
+            raise VIHEError(f"frame {no_images[0]}: {self.episode.path} stores no images for it")
+        offered = sorted(f for f in {*named, *asked} if self.episode.has_images(f))
+        if not offered:
             raise VIHEError(f"{self.episode.path}: none of the frames asked for has images")
-        return with_images
+        return offered
 
     def frame(self, frame: int) -> FrameView:
         """The content of ``frame`` (computed once, then cached)."""
@@ -192,19 +194,25 @@ class SceneBuilder:
         if self.policy is not None:
             if len(points) == 0:
                 raise VIHEError(f"frame {frame} of {episode.path}: no point inside the policy's workspace")
-            prediction = self.policy.predict(observation, self.view.instruction, step=step)
-            view.stages = [self._stage(result, view.target_pose) for result in prediction.stages]
+            # The cloud just fused, handed over as a point request: the processor then crops and
+            # subsamples exactly what it would have fused itself, without fusing it again.
+            fused = replace(observation, points=points, colors=(np.clip(colors, 0, 1) * 255).round().astype(np.uint8))
+            prediction = self.policy.predict(fused, self.view.instruction, step=step)
+            view.stages = [
+                self._stage(result, heat, views, view.target_pose)
+                for result, heat, views in zip(prediction.stages, prediction.heatmaps, prediction.views)
+            ]
         return view
 
-    def _stage(self, result, target_pose: np.ndarray | None) -> StageView:
+    def _stage(self, result, heat: np.ndarray, images: np.ndarray, target_pose: np.ndarray | None) -> StageView:
+        """``heat``: the stage's ``(V, S, S)`` heatmap probabilities, ``images`` its ``(V, 7, S, S)``
+        renders (the :class:`Prediction`'s)."""
         from vihe.policies.vihe.heads import candidate_grid, candidate_scores
 
         policy = self.policy
         placement = policy.placement(result.stage)
         cams = result.cameras
-        images = result.render.images[0].float().cpu().numpy()  # (V, 7, S, S)
         mask = result.render.mask[0].cpu().numpy()
-        heat = torch.softmax(result.heatmap[0].float().flatten(1), -1).view_as(result.heatmap[0]).cpu().numpy()
         views = []
         for v in range(images.shape[0]):
             rgb = (np.clip(images[v, 0:3].transpose(1, 2, 0), 0, 1) * 255).astype(np.uint8)
