@@ -29,6 +29,7 @@ sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table, write_json
+from vihe.ports import free_port
 
 FIXTURE = REPO / "tests" / "fixtures" / "pretrained" / "observation"
 
@@ -38,12 +39,6 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def faults(url: str, port: int, token: str, message: dict) -> list[str]:

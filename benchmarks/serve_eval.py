@@ -29,7 +29,8 @@ sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table, write_json
-from benchmarks.serve import free_port, start_server
+from benchmarks.serve import start_server
+from vihe.ports import free_port
 
 RECORD_KEYS = ("seed", "success", "keyframe_steps", "failures", "timed_out")
 

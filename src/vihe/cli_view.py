@@ -21,7 +21,8 @@ def _frames(text: str) -> str | list[int]:
 
 def _cmd_view(args: argparse.Namespace) -> int:
     from vihe.data.episodes import open_episode
-    from vihe.viewer.app import LiveViewer, check_port_free, write_html
+    from vihe.ports import check_port_free
+    from vihe.viewer.app import LiveViewer, write_html
     from vihe.viewer.scene import NOT_STAGED, SceneBuilder
 
     if args.html is None:  # a taken port is reported before minutes of loading

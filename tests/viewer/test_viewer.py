@@ -108,7 +108,8 @@ def test_the_live_viewer_page_shows_the_cloud_markers_and_stages(episode_dir, ch
     _browser_or_skip()
     from vihe.data.episodes import open_episode
     from vihe.policies.factory import make_policy
-    from vihe.viewer.app import LiveViewer, free_port
+    from vihe.ports import free_port
+    from vihe.viewer.app import LiveViewer
     from vihe.viewer.browser import capture
     from vihe.viewer.scene import SceneBuilder
 

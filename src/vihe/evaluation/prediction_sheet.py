@@ -8,10 +8,18 @@ from pathlib import Path
 
 import numpy as np
 
+PEAK_CONTRAST = 10.0
+"""A view's heatmap is drawn at full strength only where its probability reaches this many times
+the uniform ``1 / (H * W)``: scaling by each view's own maximum would paint a flat (uncertain)
+heatmap as red as a confident one."""
+
 
 def overlay_heatmap(rgb: np.ndarray, heat: np.ndarray) -> np.ndarray:
-    """Blend a heatmap (H, W) onto an RGB tile (H, W, 3) uint8 in red."""
-    h = heat / max(float(heat.max()), 1e-12)
+    """Blend a view's heatmap probabilities ``heat`` (H, W), summing to 1, onto its RGB tile
+    (H, W, 3) uint8 in red: full red at the peak when the peak is at least :data:`PEAK_CONTRAST`
+    times uniform, proportionally fainter when the view is less certain."""
+    floor = PEAK_CONTRAST / heat.size
+    h = heat / max(float(heat.max()), floor)
     out = rgb.astype(np.float32) * (1 - 0.6 * h[..., None])
     out[..., 0] += 255 * 0.6 * h
     return np.clip(out, 0, 255).astype(np.uint8)

@@ -11,7 +11,6 @@ records offline, but its viewer is a separate native/wasm application, not one f
 from __future__ import annotations
 
 import logging
-import socket
 import time
 from pathlib import Path
 
@@ -19,28 +18,11 @@ import numpy as np
 
 from vihe.errors import VIHEError
 from vihe.io import atomic_open
+from vihe.ports import check_port_free, free_port
 from vihe.viewer.draw import VIEW_DIRECTION, draw_episode, draw_frame
 from vihe.viewer.scene import SceneBuilder
 
 log = logging.getLogger(__name__)
-
-
-def check_port_free(host: str, port: int) -> None:
-    """Raise a clear error when ``host:port`` cannot be bound (viser itself would move to another
-    port without saying so on the page the user typed)."""
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as probe:
-        try:
-            probe.bind((host, port))
-        except OSError as exc:
-            raise VIHEError(
-                f"port {port} on {host} is in use or not available ({exc.strerror}); pick another"
-            ) from None
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as probe:
-        probe.bind((host, 0))
-        return probe.getsockname()[1]
 
 
 def _start_server(host: str, port: int):

@@ -1,0 +1,136 @@
+"""Learning rate, warm-up and batch size of ``cpu-small``, chosen from a measured sweep.
+
+Every row trains ``cpu-small`` on the fixed offline protocol (``learning_protocol.py``: RLBench
+open_drawer episodes 0-3, evaluated on the unseen episodes 4-5) with the same number of
+*samples* (4800: the 1200-step protocol at batch 4), so a larger batch takes proportionally fewer
+steps and costs about the same CPU time. Warm-up is given in samples too, so it covers the same
+part of training whatever the batch. Rows run ``--jobs`` at a time with one torch thread each and
+merge into one JSON; a row already there is skipped, so the sweep resumes.
+
+    .venv/bin/python benchmarks/lr_sweep.py [--jobs 2] [--only NAME ...]
+    .venv/bin/python benchmarks/lr_sweep.py --table      # the README's table
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results" / "lr_sweep.json"
+SAMPLES = 4800
+
+# name: (batch, lr, warm-up samples, seed). The default is cpu-small's preset before the sweep
+# (batch 4, lr 3e-3, 100 warm-up steps); the paper's rule is lr = 1e-4 x batch (LAMB's linear
+# scaling): 4e-4 at batch 4, far below what a budget of a thousand steps needs (README).
+GRID: dict[str, tuple[int, float, int, int]] = {
+    "b4-lr3e-3-w400": (4, 3e-3, 400, 0),
+    "b4-lr3e-3-w400-seed1": (4, 3e-3, 400, 1),
+    "b4-lr1.5e-3-w400": (4, 1.5e-3, 400, 0),
+    "b4-lr6e-3-w400": (4, 6e-3, 400, 0),
+    "b4-lr3e-3-w1200": (4, 3e-3, 1200, 0),
+    "b8-lr3e-3-w400": (8, 3e-3, 400, 0),
+    "b8-lr6e-3-w400": (8, 6e-3, 400, 0),
+    "b2-lr1.5e-3-w400": (2, 1.5e-3, 400, 0),
+}
+
+
+def command(name: str, threads: int) -> list[str]:
+    batch, lr, warmup, seed = GRID[name]
+    return [
+        sys.executable,
+        str(REPO / "benchmarks" / "learning_protocol.py"),
+        "--ad-hoc",
+        "--variant",
+        name,
+        "--steps",
+        str(SAMPLES // batch),
+        "--json",
+        str(RESULTS),
+        "--out",
+        str(REPO / "outputs" / "lr_sweep"),
+        "--threads",
+        str(threads),
+        "--set",
+        f"training.batch_size={batch}",
+        "--set",
+        f"training.lr={lr}",
+        "--set",
+        f"training.warmup_steps={warmup // batch}",
+        "--set",
+        f"training.seed={seed}",
+    ]
+
+
+def run(names: list[str], jobs: int) -> None:
+    done = set(json.loads(RESULTS.read_text())["variants"]) if RESULTS.is_file() else set()
+    todo = [n for n in names if n not in done]
+    running: list[tuple[str, subprocess.Popen, object]] = []
+    log_dir = REPO / "outputs" / "lr_sweep"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    threads = max(1, 2 // jobs) if jobs <= 2 else 1
+    while todo or running:
+        while todo and len(running) < jobs:
+            name = todo.pop(0)
+            log = open(log_dir / f"{name}.log", "w")  # noqa: SIM115 (closed when the row ends)
+            print(f"start {name}", flush=True)
+            running.append((name, subprocess.Popen(command(name, threads), stdout=log, stderr=log), log))
+        time.sleep(5)
+        for item in list(running):
+            name, proc, log = item
+            if proc.poll() is not None:
+                log.close()
+                running.remove(item)
+                print(f"{name}: exit {proc.returncode} (log {log_dir / (name + '.log')})", flush=True)
+
+
+def _cell(report: dict, stage: int) -> str:
+    s = report[f"stage{stage}"]
+    return f"{s['trans_err_cm_median']:.1f} / {s['rot_err_deg_mean']:.1f}"
+
+
+def table() -> str:
+    """Per row: median translation (cm) / mean rotation (deg) per stage over every sample start of
+    the unseen episodes, stage 2's share within 1 cm and 10 deg, its open accuracy, and stage 2 on
+    the keyframe decisions alone."""
+    data = json.loads(RESULTS.read_text())["variants"]
+    lines = [
+        (
+            "| batch, lr, warm-up samples, seed | steps | train min | stage 0 | stage 1 | stage 2 "
+            "| within 1 cm & 10° | open acc | keyframes: stage 2 |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, (batch, lr, warmup, seed) in GRID.items():
+        if name not in data:
+            continue
+        row, every = data[name], data[name]["all_frames"]
+        lines.append(
+            f"| {batch}, {lr:g}, {warmup}, {seed} | {row['steps']} | {row['train_minutes']:.1f} | "
+            + " | ".join(_cell(every, s) for s in range(3))
+            + f" | {every['stage2']['within_1cm_10deg']:.2f} | {every['stage2']['open_acc']:.2f} | "
+            + _cell(row, 2)
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--jobs", type=int, default=2, help="rows trained at once (one torch thread each)")
+    parser.add_argument("--only", nargs="+", choices=sorted(GRID), help="these rows only")
+    parser.add_argument("--table", action="store_true", help="print the results table and stop")
+    args = parser.parse_args()
+    if args.table:
+        print(table())
+        return
+    run(args.only or list(GRID), args.jobs)
+    print(table())
+
+
+if __name__ == "__main__":
+    main()
