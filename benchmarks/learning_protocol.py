@@ -53,6 +53,23 @@ def policy_step(run: Path) -> int:
     return int(resolve_checkpoint(run).name.rsplit("_", 1)[-1])
 
 
+def evaluate_protocol(policy, test: list[int] | tuple[int, ...] = tuple(TEST)) -> dict:
+    """The protocol's evaluation of ``policy``: per-stage errors on the keyframe decisions of the
+    test episodes, and under ``all_frames`` on every sample start of them (as in training: more
+    decisions, so less noise than the keyframes alone)."""
+    from vihe.evaluation.offline import evaluate_offline
+    from vihe.training.loop import load_datasets
+
+    episodes = [EPISODES / f"episode{i}" for i in test]
+    report = evaluate_offline(
+        policy, load_datasets(policy.config, episodes, None, keyframes_only=True, progress=False), progress=False
+    )
+    report["all_frames"] = evaluate_offline(
+        policy, load_datasets(policy.config, episodes, None, progress=False), progress=False
+    )
+    return report
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variant", required=True, help="row name in the results")
@@ -72,6 +89,9 @@ def main() -> None:
     parser.add_argument("--act-set", action="append", default=[], metavar="KEY=VALUE", help="config change for acting")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument(
+        "--keep-every", type=int, default=0, help="keep the checkpoints at multiples of this (offline_curve.py)"
+    )
+    parser.add_argument(
         "--ad-hoc",
         action="store_true",
         help="a row outside the file's protocol (e.g. the sanity settings): it records its own "
@@ -83,9 +103,8 @@ def main() -> None:
 
         torch.set_num_threads(args.threads)
 
-    from vihe.evaluation.offline import evaluate_offline
     from vihe.training.config import load_train_config
-    from vihe.training.loop import load_datasets, train
+    from vihe.training.loop import train
 
     path = Path(args.json)
     results = json.loads(path.read_text()) if path.is_file() else {"protocol": {}, "variants": {}}
@@ -122,17 +141,16 @@ def main() -> None:
 
             shutil.rmtree(run)
         t0 = time.perf_counter()
-        summary = train(config, [EPISODES / f"episode{i}" for i in args.train], run, args.steps, progress=False)
+        summary = train(
+            config,
+            [EPISODES / f"episode{i}" for i in args.train],
+            run,
+            args.steps,
+            progress=False,
+            keep_every=args.keep_every,
+        )
         minutes = (time.perf_counter() - t0) / 60
-    policy = VIHEPolicy.from_pretrained(run, overrides=args.act_set)
-    test = [EPISODES / f"episode{i}" for i in args.test]
-    report = evaluate_offline(
-        policy, load_datasets(policy.config, test, None, keyframes_only=True, progress=False), progress=False
-    )
-    # every sample start, as in training: more decisions, so less noise than the keyframes alone
-    report["all_frames"] = evaluate_offline(
-        policy, load_datasets(policy.config, test, None, progress=False), progress=False
-    )
+    report = evaluate_protocol(VIHEPolicy.from_pretrained(run, overrides=args.act_set), args.test)
     row = {
         "code": code,
         "config": args.config,

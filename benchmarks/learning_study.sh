@@ -49,6 +49,11 @@ $P --variant "current:relative_refinement=false" --set action.relative_refinemen
 for v in "current" "current:in_hand_rotation_deg=20,20,45" "current:in_hand_rotation_deg=0,0,15"; do
   $P --variant "$v+mean-decoding" --evaluate-run "/tmp/lp12/$v" --act-set action.refinement_rotation_decoding=mean $J
 done
-# not run yet
-$P --variant "after:warmup=300" --set training.warmup_steps=300
-$P --variant "after:batch=8" --set training.batch_size=8
+# item 7, learning rate / warm-up / batch at equal samples (5609b98, two rows at a time, 1 thread each;
+# benchmarks/results/lr_sweep.json), and the default row's offline curve from its checkpoints
+# (kept every 200 steps; this session's rows ran before --keep-every existed and had their
+# checkpoints copied aside to outputs/lr_sweep/curve/ while they trained)
+.venv/bin/python benchmarks/lr_sweep.py --jobs 2
+for r in b4-lr3e-3-w400 b4-lr3e-3-w400-seed1; do
+  .venv/bin/python benchmarks/offline_curve.py --row $r --run outputs/lr_sweep/$r
+done

@@ -24,7 +24,8 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "lr_sweep.json"
 SAMPLES = 4800
 
-# name: (batch, lr, warm-up samples, seed). The default is cpu-small's preset before the sweep
+# name: (batch, lr, warm-up samples, seed); seed 1 repeats a row, because one seed's spread is as
+# large as the differences the sweep looks for. The default is cpu-small's preset before the sweep
 # (batch 4, lr 3e-3, 100 warm-up steps); the paper's rule is lr = 1e-4 x batch (LAMB's linear
 # scaling): 4e-4 at batch 4, far below what a budget of a thousand steps needs (README).
 GRID: dict[str, tuple[int, float, int, int]] = {
@@ -35,7 +36,10 @@ GRID: dict[str, tuple[int, float, int, int]] = {
     "b4-lr3e-3-w1200": (4, 3e-3, 1200, 0),
     "b8-lr3e-3-w400": (8, 3e-3, 400, 0),
     "b8-lr6e-3-w400": (8, 6e-3, 400, 0),
-    "b2-lr1.5e-3-w400": (2, 1.5e-3, 400, 0),
+    "b4-lr1.5e-3-w400-seed1": (4, 1.5e-3, 400, 1),
+    "b4-lr6e-3-w400-seed1": (4, 6e-3, 400, 1),
+    "b8-lr3e-3-w400-seed1": (8, 3e-3, 400, 1),
+    "b8-lr6e-3-w400-seed1": (8, 6e-3, 400, 1),
 }
 
 
@@ -55,6 +59,8 @@ def command(name: str, threads: int) -> list[str]:
         str(REPO / "outputs" / "lr_sweep"),
         "--threads",
         str(threads),
+        "--keep-every",
+        "200",  # for benchmarks/offline_curve.py
         "--set",
         f"training.batch_size={batch}",
         "--set",

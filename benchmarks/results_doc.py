@@ -218,6 +218,93 @@ def offline_section() -> list[str]:
     ]
 
 
+def lr_sweep_section() -> list[str]:
+    """``cpu-small``'s optimisation settings, from ``benchmarks/lr_sweep.py``."""
+    if load("lr_sweep.json") is None:
+        return []
+    from benchmarks.lr_sweep import SAMPLES, table
+
+    return [
+        "## Offline: learning rate, warm-up and batch size (`benchmarks/lr_sweep.py`)",
+        "",
+        (
+            f"`cpu-small` on open_drawer episodes 0-3, {SAMPLES} samples per row (steps = samples / batch), "
+            "evaluated on every sample start of the unseen episodes 4-5: median translation (cm) / mean "
+            "rotation (deg) per stage; stage 2's share within 1 cm and 10 deg and its open accuracy; stage 2 "
+            "on the keyframe decisions alone."
+        ),
+        "",
+        table(),
+        "",
+    ]
+
+
+def offline_curve_section(out_dir: Path) -> list[str]:
+    """Offline error against training steps (``benchmarks/offline_curve.py``), one line per stage."""
+    r = load("offline_curve.json")
+    if r is None or not r.get("rows"):
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_t, ax_r) = plt.subplots(1, 2, figsize=(8, 3.2))
+    lines = []
+    for (name, row), style in zip(r["rows"].items(), ("-", "--", ":", "-.")):
+        points = sorted((int(k), v) for k, v in row["points"].items())
+        steps = [k for k, _ in points]
+        for s, colour in zip(range(3), ("tab:blue", "tab:orange", "tab:green")):
+            key = f"stage{s}"
+            ax_t.plot(
+                steps,
+                [v["all_frames"][key]["trans_err_cm_median"] for _, v in points],
+                style,
+                color=colour,
+                marker="o",
+                ms=3,
+                label=f"stage {s}" if style == "-" else None,
+            )
+            ax_r.plot(
+                steps,
+                [v["all_frames"][key]["rot_err_deg_mean"] for _, v in points],
+                style,
+                color=colour,
+                marker="o",
+                ms=3,
+            )
+        last = points[-1][1]
+        lines.append(
+            f"- `{name}` ({', '.join(row['set'])}; line style {style!r}): at step {points[-1][0]} "
+            f"({last['minutes']:.0f} min) stage 0 / 1 / 2 "
+            + ", ".join(f"{last['all_frames'][f'stage{s}']['trans_err_cm_median']:.1f}" for s in range(3))
+            + " cm, "
+            + ", ".join(f"{last['all_frames'][f'stage{s}']['rot_err_deg_mean']:.1f}" for s in range(3))
+            + "°."
+        )
+    ax_t.set_xlabel("training steps")
+    ax_t.set_ylabel("median translation error (cm)")
+    ax_r.set_xlabel("training steps")
+    ax_r.set_ylabel("mean rotation error (deg)")
+    ax_t.legend()
+    fig.tight_layout()
+    png = out_dir / "offline_curve.png"
+    fig.savefig(png, dpi=120)
+    return [
+        "## Offline learning curve: RLBench open_drawer",
+        "",
+        (
+            "`cpu-small` on episodes 0-3, every 200 steps evaluated on every sample start of the unseen "
+            "episodes 4-5 (`benchmarks/offline_curve.py`); minutes are pro rata of the row's training time."
+        ),
+        "",
+        f"![offline error against steps]({png.name})",
+        "",
+        *lines,
+        "",
+    ]
+
+
 def ablation_section(recipes: dict) -> list[str]:
     """Acting ablations of the same weights (``recipe.py --act-set ...``, keys ``step_N+k=v``)
     beside the unablated evaluation of that step, on the tasks both ran."""
@@ -319,6 +406,8 @@ def main() -> None:
         *policy,
         *curve_section(recipes, out.parent),
         *offline_section(),
+        *lr_sweep_section(),
+        *offline_curve_section(out.parent),
         *latency_section(),
         *ablation_section(recipes),
     ]
