@@ -256,23 +256,10 @@ def offline_curve_section(out_dir: Path) -> list[str]:
         steps = [k for k, _ in points]
         for s, colour in zip(range(3), ("tab:blue", "tab:orange", "tab:green")):
             key = f"stage{s}"
-            ax_t.plot(
-                steps,
-                [v["all_frames"][key]["trans_err_cm_median"] for _, v in points],
-                style,
-                color=colour,
-                marker="o",
-                ms=3,
-                label=f"stage {s}" if style == "-" else None,
-            )
-            ax_r.plot(
-                steps,
-                [v["all_frames"][key]["rot_err_deg_mean"] for _, v in points],
-                style,
-                color=colour,
-                marker="o",
-                ms=3,
-            )
+            for ax, metric in ((ax_t, "trans_err_cm_median"), (ax_r, "rot_err_deg_mean")):
+                label = f"stage {s}" if style == "-" and ax is ax_t else None
+                values = [v["all_frames"][key][metric] for _, v in points]
+                ax.plot(steps, values, style, color=colour, marker="o", ms=3, label=label)
         last = points[-1][1]
         lines.append(
             f"- `{name}` ({', '.join(row['set'])}; line style {style!r}): at step {points[-1][0]} "
