@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -78,7 +79,7 @@ def run(names: list[str], jobs: int) -> None:
     running: list[tuple[str, subprocess.Popen, object]] = []
     log_dir = REPO / "outputs" / "lr_sweep"
     log_dir.mkdir(parents=True, exist_ok=True)
-    threads = max(1, 2 // jobs) if jobs <= 2 else 1
+    threads = max(1, (os.cpu_count() or 1) // jobs)  # the rows share the cores
     while todo or running:
         while todo and len(running) < jobs:
             name = todo.pop(0)
