@@ -53,20 +53,27 @@ def policy_step(run: Path) -> int:
     return int(resolve_checkpoint(run).name.rsplit("_", 1)[-1])
 
 
-def evaluate_protocol(policy, test: list[int] | tuple[int, ...] = tuple(TEST)) -> dict:
-    """The protocol's evaluation of ``policy``: per-stage errors on the keyframe decisions of the
-    test episodes, and under ``all_frames`` on every sample start of them (as in training: more
-    decisions, so less noise than the keyframes alone)."""
-    from vihe.evaluation.offline import evaluate_offline
+def protocol_datasets(config, test: list[int] | tuple[int, ...] = tuple(TEST)) -> tuple:
+    """``(keyframe decisions, every sample start)`` of the test episodes, as ``config`` samples them."""
     from vihe.training.loop import load_datasets
 
     episodes = [EPISODES / f"episode{i}" for i in test]
-    report = evaluate_offline(
-        policy, load_datasets(policy.config, episodes, None, keyframes_only=True, progress=False), progress=False
+    return (
+        load_datasets(config, episodes, None, keyframes_only=True, progress=False),
+        load_datasets(config, episodes, None, progress=False),
     )
-    report["all_frames"] = evaluate_offline(
-        policy, load_datasets(policy.config, episodes, None, progress=False), progress=False
-    )
+
+
+def evaluate_protocol(policy, datasets: tuple | None = None) -> dict:
+    """The protocol's evaluation of ``policy``: per-stage errors on the keyframe decisions of the
+    test episodes, and under ``all_frames`` on every sample start of them (as in training: more
+    decisions, so less noise than the keyframes alone). ``datasets``: :func:`protocol_datasets`
+    (built here from the policy's config when not given; pass them to evaluate many checkpoints)."""
+    from vihe.evaluation.offline import evaluate_offline
+
+    keyframes, every = datasets or protocol_datasets(policy.config)
+    report = evaluate_offline(policy, keyframes, progress=False)
+    report["all_frames"] = evaluate_offline(policy, every, progress=False)
     return report
 
 
@@ -150,7 +157,8 @@ def main() -> None:
             keep_every=args.keep_every,
         )
         minutes = (time.perf_counter() - t0) / 60
-    report = evaluate_protocol(VIHEPolicy.from_pretrained(run, overrides=args.act_set), args.test)
+    policy = VIHEPolicy.from_pretrained(run, overrides=args.act_set)
+    report = evaluate_protocol(policy, protocol_datasets(policy.config, args.test))
     row = {
         "code": code,
         "config": args.config,

@@ -23,7 +23,7 @@ sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import write_json
-from benchmarks.learning_protocol import evaluate_protocol
+from benchmarks.learning_protocol import evaluate_protocol, protocol_datasets
 
 
 def main() -> None:
@@ -45,11 +45,14 @@ def main() -> None:
     steps = sorted(Path(args.run, "checkpoints").glob("step_*"))
     if not steps:
         sys.exit(f"{args.run}: no checkpoints/step_* folders")
+    datasets = None
     for folder in steps:
         step = int(folder.name.rsplit("_", 1)[-1])
         if str(step) in entry["points"]:
             continue
-        report = evaluate_protocol(VIHEPolicy.from_pretrained(folder))
+        policy = VIHEPolicy.from_pretrained(folder)
+        datasets = datasets or protocol_datasets(policy.config)  # one row's checkpoints share a config
+        report = evaluate_protocol(policy, datasets)
         entry["points"][str(step)] = {
             "minutes": round(row["train_minutes"] * step / row["steps"], 2),
             "keyframes": {k: v for k, v in report.items() if k.startswith("stage")},

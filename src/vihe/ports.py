@@ -1,4 +1,4 @@
-"""TCP ports for the servers vihe starts (the policy server, the viewer)."""
+"""TCP ports: the viewer's check before it binds, and a free port for tests and benchmarks."""
 
 from __future__ import annotations
 
