@@ -12,6 +12,7 @@ from vihe.policies.vihe.heads import (
     classification_losses,
     heatmap_loss,
     heatmap_targets,
+    location_weights,
 )
 from vihe.rendering.rigs import cube_rig
 
@@ -80,3 +81,23 @@ def test_classification_losses_shapes_and_values():
     out = classification_losses(logits, torch.zeros(2, 3, dtype=torch.long), torch.tensor([0, 1]), torch.tensor([1, 1]))
     torch.testing.assert_close(out["rotation"], torch.full((2,), 3 * torch.log(torch.tensor(72.0)).item()))
     torch.testing.assert_close(out["open"], torch.full((2,), torch.log(torch.tensor(2.0)).item()))
+
+
+def test_location_weights_peak_at_the_projection_and_vanish_where_unseen():
+    """The pooling weights of a point: a normalised Gaussian at its pixel in every view that sees
+    it (inside-out: the views looking towards it), all zero in the others."""
+    S = 16
+    T = torch.eye(4)[None].repeat(2, 1, 1)
+    cams = cube_rig(T, 0.2, S, "inside_out")
+    point = torch.tensor([[0.052, -0.031, 0.083], [-0.071, 0.022, -0.013]])  # off pixel borders
+    weights = location_weights(cams, point, sigma=1.5, truncate=0.01)
+    assert weights.shape == (2, 5, S * S)
+    uv, depth = cams.project(point[:, None])
+    seen = cams.in_view(uv, depth)[..., 0]
+    assert seen.any(-1).all() and (~seen).any()
+    sums = weights.sum(-1)
+    torch.testing.assert_close(sums[seen], torch.ones(int(seen.sum())))
+    assert (sums[~seen] == 0).all()
+    peak = weights.argmax(-1)
+    pixel = torch.round(uv[:, :, 0]).long()
+    assert ((peak % S == pixel[..., 0]) & (peak // S == pixel[..., 1]))[seen].all()

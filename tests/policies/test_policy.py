@@ -122,6 +122,7 @@ def _fake_batch(cfg, B=2, seed=0):
         (["num_stages=1", "inference_stages=1"], 1),
         (["num_stages=2", "inference_stages=2"], 2),
         (["network.rig_pose_input=true"], 3),
+        (["action.rotation_feature_weights=location"], 3),
     ],
 )
 def test_forward_gives_a_loss_per_stage_and_gradients_everywhere(tiny_config, overrides, stages):
@@ -158,6 +159,27 @@ def test_training_places_in_hand_rigs_near_the_ground_truth_and_acting_at_the_pr
     )
     for prev, cur in itertools.pairwise(results):
         torch.testing.assert_close(cur.T_world_rig[:, :3, 3], prev.pose[:, :3])
+
+
+def test_location_weights_pool_at_the_ground_truth_in_training_and_at_the_prediction_when_acting(tiny_config):
+    """``rotation_feature_weights=location``: acting pools each stage's features at the position
+    that stage decodes, so running the training path with that position as the target gives the
+    acting logits exactly; a different target changes them, and the heatmap default ignores it."""
+    cfg = apply_overrides(tiny_config, ["action.rotation_feature_weights=location"])
+    torch.manual_seed(0)
+    policy = VIHEPolicy(cfg).eval()
+    b = _fake_batch(cfg, B=2, seed=4)
+    args = (b["points"], b["colors"], b["valid"], b["proprio"], b["language"], 1, lambda s, prev: prev.pose)
+    acted = policy.run_stages(*args)[0]
+    decoded = acted.pose[:, :3]
+    as_target = policy.run_stages(*args, target_position=decoded)[0]
+    torch.testing.assert_close(as_target.logits["rotation"], acted.logits["rotation"])
+    elsewhere = policy.run_stages(*args, target_position=b["pose"][:, :3])[0]
+    assert (elsewhere.logits["rotation"] - acted.logits["rotation"]).abs().max() > 1e-4
+    plain = VIHEPolicy(tiny_config).eval()
+    plain.load_state_dict(policy.state_dict())
+    a = plain.run_stages(*args)[0].logits["rotation"]
+    torch.testing.assert_close(plain.run_stages(*args, target_position=decoded)[0].logits["rotation"], a)
 
 
 def test_inference_stages_switch(tiny_config, episode_dir):

@@ -152,6 +152,12 @@ class ActionConfig:
         translation_decoding: ``argmax``, the best candidate of the grid (RVT, VIHE; as fine as a
             pixel), or ``local_mean``, then the expected sub-pixel position of each view's
             heatmap around it, averaged over the views (:func:`~vihe.policies.vihe.heads.refine_candidate`).
+        rotation_feature_weights: where the rotation, open and collision heads pool each view's
+            decoder features: ``heatmap``, weighted by the predicted translation heatmap (RVT,
+            VIHE), or ``location``, by the translation target's Gaussian around one point: the
+            ground-truth position in training, the stage's decoded position when acting (RVT-2).
+            Early in training the predicted heatmap is nearly uniform, so ``heatmap`` pools the
+            whole view and the rotation head sees no local geometry.
     """
 
     rotation_resolution_deg: float = 5.0
@@ -161,6 +167,7 @@ class ActionConfig:
     refinement_rotation_decoding: Literal["mean", "argmax"] = "mean"
     refinement_rotation_span_deg: tuple[float, ...] = (360.0, 360.0)
     translation_decoding: Literal["argmax", "local_mean"] = "argmax"
+    rotation_feature_weights: Literal["heatmap", "location"] = "heatmap"
 
     def __post_init__(self) -> None:
         n = 360.0 / self.rotation_resolution_deg
@@ -174,6 +181,11 @@ class ActionConfig:
         if self.translation_decoding not in ("argmax", "local_mean"):
             raise ConfigError(
                 f"action.translation_decoding: expected 'argmax' or 'local_mean', got {self.translation_decoding!r}"
+            )
+        if self.rotation_feature_weights not in ("heatmap", "location"):
+            raise ConfigError(
+                "action.rotation_feature_weights: expected 'heatmap' or 'location', got "
+                f"{self.rotation_feature_weights!r}"
             )
         if self.refinement_rotation_decoding not in ("mean", "argmax"):
             raise ConfigError(

@@ -133,6 +133,16 @@ def heatmap_targets(uv: Tensor, size: int, sigma: float, truncate: float) -> Ten
     return g / g.sum(-1, keepdim=True).clamp(min=1e-12)
 
 
+def location_weights(cameras, position: Tensor, sigma: float, truncate: float) -> Tensor:
+    """Per-view pooling weights around one 3D point per scene: the translation target's truncated
+    Gaussian at its projection, zero in the views that do not see it (RVT-2 pools the rotation
+    features at a location: the ground truth in training, the prediction when acting).
+    ``position (B, 3)`` world ``-> (B, V, H*W)``."""
+    uv, depth = cameras.project(position[:, None].float())
+    seen = cameras.in_view(uv, depth)[..., 0]  # (B, V)
+    return heatmap_targets(uv[:, :, 0], cameras.image_size, sigma, truncate) * seen[..., None].float()
+
+
 def heatmap_loss(heatmap: Tensor, target: Tensor, visible: Tensor) -> Tensor:
     """Cross-entropy per view against soft targets, mean over visible views. ``-> (B,)``."""
     logp = torch.log_softmax(heatmap.float().flatten(2), -1)
@@ -147,7 +157,8 @@ class ActionHead(nn.Module):
     Inputs are the decoder features weighted by each view's translation heatmap (softmax) and
     max-pooled, per view, plus the max-pooled transformer tokens. With ``detach_weights`` (RVT,
     VIHE) the heatmap is only a weighting here: the rotation and gripper losses do not pull the
-    translation logits towards wherever their features happen to be useful.
+    translation logits towards wherever their features happen to be useful. Explicit ``weights``
+    (:func:`location_weights`, ``action.rotation_feature_weights=location``) replace the heatmap's.
     """
 
     def __init__(
@@ -164,11 +175,15 @@ class ActionHead(nn.Module):
             nn.Linear(hidden, 3 * n_bins + 4),
         )
 
-    def forward(self, heatmap: Tensor, features: Tensor, pooled: Tensor) -> dict[str, Tensor]:
-        """``heatmap (B, V, H, W), features (B, V, F, H, W), pooled (B, dim)``."""
-        if self.detach_weights:
-            heatmap = heatmap.detach()
-        weights = torch.softmax(heatmap.float().flatten(2), -1).to(features.dtype)  # (B, V, HW)
+    def forward(
+        self, heatmap: Tensor, features: Tensor, pooled: Tensor, weights: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """``heatmap (B, V, H, W), features (B, V, F, H, W), pooled (B, dim)``; ``weights (B, V, H*W)``
+        (each view's rows sum to 1, or 0 where the view does not see the location) or None."""
+        if weights is None:
+            heatmap = heatmap.detach() if self.detach_weights else heatmap
+            weights = torch.softmax(heatmap.float().flatten(2), -1)  # (B, V, HW)
+        weights = weights.to(features.dtype)
         # Pixels x channels: a plain view of the decoder's channels-last output, so neither the
         # weighting nor the max copies the (B, V, F, HW) features; ``max`` (one index per
         # channel) rather than ``amax`` (a full-size tie mask) keeps the backward small.

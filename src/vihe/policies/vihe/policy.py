@@ -34,7 +34,13 @@ from vihe.geometry.se3 import (
 from vihe.language.encoders import EmbeddingCache, build_encoder
 from vihe.policies.base import Action
 from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
-from vihe.policies.vihe.heads import ActionHead, best_candidate_index, candidate_grid, refine_candidate
+from vihe.policies.vihe.heads import (
+    ActionHead,
+    best_candidate_index,
+    candidate_grid,
+    location_weights,
+    refine_candidate,
+)
 from vihe.policies.vihe.losses import check_batch, stage_losses, stage_targets
 from vihe.policies.vihe.modeling import StageCache, VIHENetwork, patch_positions, rig_pose_features, stage_input
 from vihe.policies.vihe.processor_vihe import Prediction, VIHEProcessor
@@ -134,6 +140,7 @@ class VIHEPolicy(nn.Module):
         next_rig_pose: Callable[[int, StageResult], Tensor],
         predict: bool = True,
         on_lap: Callable[[str], None] | None = None,
+        target_position: Tensor | None = None,
     ) -> list[StageResult]:
         """Run stages ``0 .. num_stages - 1``.
 
@@ -143,6 +150,9 @@ class VIHEPolicy(nn.Module):
             next_rig_pose: ``(stage, previous StageResult) -> (B, 7)`` where the rig of ``stage``
                 (>= 1) is attached: the prediction when acting, a perturbed ground truth in training.
             predict: compute each stage's pose (argmax); training can skip it.
+            target_position: ``(B, 3)`` the ground-truth position (training), where the heads pool
+                their features under ``action.rotation_feature_weights=location``; acting pools
+                them at each stage's decoded position instead.
             on_lap: called with ``"render"``, ``"network"`` and ``"head"`` as each part of a stage
                 ends (benchmarks time the parts with it; the loop itself keeps no clock).
         """
@@ -187,7 +197,15 @@ class VIHEPolicy(nn.Module):
             rig = rig_pose_features(T_world_rig, center, self.workspace.half_size) if stage > 0 else None
             out = self.network.forward_stage(stage, inputs, positions, proprio, cache, language, rig)
             lap("network")
-            logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"])
+            weights = None
+            if cfg.action.rotation_feature_weights == "location":
+                with torch.no_grad(), full_precision(points.device):
+                    where = target_position
+                    if where is None:
+                        where = self.decode_position(stage, out["heatmap"].float(), T_world_rig, half)
+                    action = cfg.action
+                    weights = location_weights(cameras, where, action.heatmap_sigma, action.heatmap_truncate)
+            logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"], weights)
             with full_precision(points.device):
                 R_ref = self.reference_rotation(stage, rig_pose, B)
                 result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
@@ -198,17 +216,22 @@ class VIHEPolicy(nn.Module):
         return results
 
     @torch.no_grad()
+    def decode_position(self, stage: int, heatmap: Tensor, T_world_rig: Tensor, half_size: float) -> Tensor:
+        """A stage's translation heatmaps ``(B, V, S, S)`` as world positions ``(B, 3)``."""
+        placement, r = self.placement(stage), self.candidate_resolution()
+        idx = best_candidate_index(heatmap, placement, r)
+        if self.config.action.translation_decoding == "local_mean":
+            unit = refine_candidate(heatmap, placement, r, idx)
+        else:
+            unit = candidate_grid(r, heatmap.device)[idx]
+        local = unit * half_size
+        return (T_world_rig[:, :3, :3] @ local[..., None]).squeeze(-1) + T_world_rig[:, :3, 3]
+
+    @torch.no_grad()
     def stage_pose(self, result: StageResult) -> Tensor:
         """Decode a stage's heads into world poses ``(B, 7)``."""
-        placement, r = self.placement(result.stage), self.candidate_resolution()
-        idx = best_candidate_index(result.heatmap, placement, r)
-        if self.config.action.translation_decoding == "local_mean":
-            unit = refine_candidate(result.heatmap, placement, r, idx)
-        else:
-            unit = candidate_grid(r, result.heatmap.device)[idx]
-        local = unit * result.half_size
         T = result.T_world_rig
-        position = (T[:, :3, :3] @ local[..., None]).squeeze(-1) + T[:, :3, 3]
+        position = self.decode_position(result.stage, result.heatmap, T, result.half_size)
         R = result.R_reference @ euler_to_matrix(self.stage_rotation(result)).to(T.device)
         return matrix_to_pose(make_transform(R, position))
 
@@ -267,6 +290,7 @@ class VIHEPolicy(nn.Module):
             self.config.num_stages,
             self.in_hand_rig_pose(batch["pose"], generator),
             predict=False,
+            target_position=batch["pose"][:, :3],
         )
         total, info = 0.0, {}
         for result in results:
