@@ -258,3 +258,25 @@ def test_span_bins_cover_a_narrow_range_finely_and_the_full_circle_as_before():
     expected = torch.full((3,), (centre(10) + centre(11)) / 2, dtype=torch.float64)
     torch.testing.assert_close(mean[1], expected, atol=1e-6, rtol=0)
     torch.testing.assert_close(se3.span_bins_mean(logits, 360.0), se3.bins_circular_mean(logits))
+
+
+@pytest.mark.parametrize("span", [360.0, 90.0])
+def test_soft_rotation_targets_peak_at_the_class_and_wrap_round_the_circle(span):
+    """Soft targets sum to 1 per axis, peak at :func:`span_bins`' class, fall off with the class
+    centres' distance, wrap across +-180 degrees on the full circle, and become one-hot as the
+    std shrinks."""
+    g = torch.Generator().manual_seed(0)
+    angles = torch.deg2rad((torch.rand(50, 3, generator=g, dtype=torch.float64) * 2 - 1) * (span / 2 - 3))
+    soft = se3.span_bins_soft(angles, 72, span, 5.0)
+    assert soft.shape == (50, 3, 72)
+    torch.testing.assert_close(soft.sum(-1), torch.ones(50, 3))
+    torch.testing.assert_close(soft.argmax(-1), se3.span_bins(angles, 72, span))
+    width = span / 72  # near class centres, a std far under the class width is one-hot
+    near = se3.span_bins_to_euler(se3.span_bins(angles, 72, span), 72, span).double()
+    near = near + torch.deg2rad((torch.rand(50, 3, generator=g, dtype=torch.float64) * 2 - 1) * width / 4)
+    sharp = se3.span_bins_soft(near, 72, span, width / 20)
+    torch.testing.assert_close(sharp.argmax(-1), se3.span_bins(near, 72, span))
+    assert sharp.max(-1).values.min() > 0.999
+    if span == 360.0:
+        edge = se3.span_bins_soft(torch.tensor([[np.deg2rad(179.0), 0.0, 0.0]]), 72, span, 5.0)[0, 0]
+        assert edge[0] > 0.1 and edge[-1] > 0.1, "the classes either side of +-180 share the mass"

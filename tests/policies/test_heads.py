@@ -101,3 +101,26 @@ def test_location_weights_peak_at_the_projection_and_vanish_where_unseen():
     peak = weights.argmax(-1)
     pixel = torch.round(uv[:, :, 0]).long()
     assert ((peak % S == pixel[..., 0]) & (peak // S == pixel[..., 1]))[seen].all()
+
+
+def test_soft_rotation_loss_is_the_cross_entropy_against_the_soft_targets():
+    """One-hot soft targets give the plain class CE; a spread target costs a near miss less than a
+    far one."""
+    from vihe.geometry.se3 import span_bins_soft
+
+    g = torch.Generator().manual_seed(1)
+    logits = {"rotation": torch.randn(4, 3, 72, generator=g), "open": torch.zeros(4, 2), "collision": torch.zeros(4, 2)}
+    bins = torch.randint(0, 72, (4, 3), generator=g)
+    onehot = torch.nn.functional.one_hot(bins, 72).float()
+    plain = classification_losses(logits, bins, torch.zeros(4), torch.zeros(4))
+    soft = classification_losses(logits, bins, torch.zeros(4), torch.zeros(4), onehot)
+    torch.testing.assert_close(soft["rotation"], plain["rotation"])
+    target = span_bins_soft(torch.zeros(1, 3, dtype=torch.float64), 72, 360.0, 5.0)  # classes about bin 36
+    near = {"rotation": torch.nn.functional.one_hot(torch.full((1, 3), 37), 72).float() * 10}
+    far = {"rotation": torch.nn.functional.one_hot(torch.full((1, 3), 50), 72).float() * 10}
+    for d in (near, far):
+        d.update(open=torch.zeros(1, 2), collision=torch.zeros(1, 2))
+    zero = torch.zeros(1, dtype=torch.long)
+    lo = classification_losses(near, zero.expand(1, 3), zero, zero, target)["rotation"]
+    hi = classification_losses(far, zero.expand(1, 3), zero, zero, target)["rotation"]
+    assert lo < hi

@@ -123,6 +123,7 @@ def _fake_batch(cfg, B=2, seed=0):
         (["num_stages=2", "inference_stages=2"], 2),
         (["network.rig_pose_input=true"], 3),
         (["action.rotation_feature_weights=location"], 3),
+        (["action.rotation_label_sigma_deg=5"], 3),
     ],
 )
 def test_forward_gives_a_loss_per_stage_and_gradients_everywhere(tiny_config, overrides, stages):

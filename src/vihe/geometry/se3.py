@@ -307,6 +307,20 @@ def span_bins_mean(logits: Tensor, span_deg: float) -> Tensor:
     return (logits.double().softmax(-1) * centres).sum(-1).float()
 
 
+def span_bins_soft(euler: Tensor, n_bins: int, span_deg: float, sigma_deg: float) -> Tensor:
+    """Soft rotation targets: per axis, a Gaussian of std ``sigma_deg`` over the angular distance
+    from the angle to each class centre of :func:`span_bins` (wrapped for the full circle),
+    normalised to sum to 1. A near miss then costs less than a far one, as the translation
+    heatmap's Gaussian targets do for pixels. ``(..., 3)`` radians ``-> (..., 3, n_bins)`` float32."""
+    euler = as_tensor(euler).double()
+    centres = span_bins_to_euler(torch.arange(n_bins, device=euler.device), n_bins, span_deg).double()
+    diff = euler[..., None] - centres
+    if span_deg >= 360.0:
+        diff = torch.remainder(diff + math.pi, 2 * math.pi) - math.pi
+    logw = -0.5 * (torch.rad2deg(diff) / sigma_deg) ** 2
+    return torch.softmax(logw, -1).float()
+
+
 def quat_to_bins(q: Tensor, resolution_deg: float = 5.0, snap_deg: float = GIMBAL_SNAP_DEG) -> Tensor:
     """xyzw quaternions to rotation classes (pitch snapped at the lock). ``(..., 4) -> (..., 3)`` int64."""
     return matrix_to_bins(quat_to_matrix(as_tensor(q).double()), resolution_deg, snap_deg)

@@ -158,6 +158,11 @@ class ActionConfig:
             ground-truth position in training, the stage's decoded position when acting (RVT-2).
             Early in training the predicted heatmap is nearly uniform, so ``heatmap`` pools the
             whole view and the rotation head sees no local geometry.
+        rotation_label_sigma_deg: 0 (RVT, VIHE) trains the rotation classes on one-hot targets,
+            where every wrong class costs the same; > 0 on a Gaussian of this std (degrees) over
+            the class centres' distance to the true angle
+            (:func:`~vihe.geometry.se3.span_bins_soft`), so a neighbouring class costs less than a
+            far one. Decoding is unchanged.
     """
 
     rotation_resolution_deg: float = 5.0
@@ -168,6 +173,7 @@ class ActionConfig:
     refinement_rotation_span_deg: tuple[float, ...] = (360.0, 360.0)
     translation_decoding: Literal["argmax", "local_mean"] = "argmax"
     rotation_feature_weights: Literal["heatmap", "location"] = "heatmap"
+    rotation_label_sigma_deg: float = 0.0
 
     def __post_init__(self) -> None:
         n = 360.0 / self.rotation_resolution_deg
@@ -181,6 +187,10 @@ class ActionConfig:
         if self.translation_decoding not in ("argmax", "local_mean"):
             raise ConfigError(
                 f"action.translation_decoding: expected 'argmax' or 'local_mean', got {self.translation_decoding!r}"
+            )
+        if not self.rotation_label_sigma_deg >= 0:
+            raise ConfigError(
+                f"action.rotation_label_sigma_deg: expected >= 0 (0: one-hot), got {self.rotation_label_sigma_deg}"
             )
         if self.rotation_feature_weights not in ("heatmap", "location"):
             raise ConfigError(

@@ -201,13 +201,19 @@ class ActionHead(nn.Module):
 
 
 def classification_losses(
-    logits: dict[str, Tensor], rot_bins: Tensor, open_: Tensor, collision: Tensor
+    logits: dict[str, Tensor], rot_bins: Tensor, open_: Tensor, collision: Tensor, rot_soft: Tensor | None = None
 ) -> dict[str, Tensor]:
-    """Per-sample CE: rotation summed over the 3 axes, gripper open, collision. Each ``(B,)``."""
+    """Per-sample CE: rotation summed over the 3 axes (against the classes ``rot_bins (B, 3)``, or
+    the soft targets ``rot_soft (B, 3, n_bins)`` when given), gripper open, collision. Each ``(B,)``."""
     nb = logits["rotation"].shape[-1]
-    rot = (
-        F.cross_entropy(logits["rotation"].reshape(-1, nb), rot_bins.reshape(-1), reduction="none").view(-1, 3).sum(-1)
-    )
+    if rot_soft is not None:
+        rot = -(rot_soft * torch.log_softmax(logits["rotation"].float(), -1)).sum((-1, -2))
+    else:
+        rot = (
+            F.cross_entropy(logits["rotation"].reshape(-1, nb), rot_bins.reshape(-1), reduction="none")
+            .view(-1, 3)
+            .sum(-1)
+        )
     return {
         "rotation": rot,
         "open": F.cross_entropy(logits["open"], open_.long(), reduction="none"),

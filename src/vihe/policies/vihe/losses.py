@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 
 from vihe.errors import ShapeError
-from vihe.geometry.se3 import GIMBAL_SNAP_DEG, matrix_to_euler, pose_to_matrix, span_bins
+from vihe.geometry.se3 import GIMBAL_SNAP_DEG, matrix_to_euler, pose_to_matrix, span_bins, span_bins_soft
 from vihe.policies.vihe.configuration import VIHEConfig
 from vihe.policies.vihe.heads import classification_losses, heatmap_loss, heatmap_targets
 
@@ -18,7 +18,8 @@ Tensor = torch.Tensor
 def stage_targets(config: VIHEConfig, result, gt_pose: Tensor) -> dict[str, Tensor]:
     """Training targets of one stage (a ``StageResult``) for ground truth ``gt_pose`` ``(B, 7)``:
     translation heatmaps ``(B, V, H*W)``, which views see the target ``(B, V)``, and rotation
-    bins ``(B, 3)`` relative to the stage's reference. Float32 even under autocast."""
+    bins ``(B, 3)`` relative to the stage's reference, with their soft version ``(B, 3, n_bins)``
+    under ``rotation_soft`` when ``action.rotation_label_sigma_deg > 0``. Float32 even under autocast."""
     with torch.no_grad(), torch.autocast(gt_pose.device.type, enabled=False):
         gt_pose = gt_pose.float()
         uv, depth = result.cameras.project(gt_pose[:, None, :3])
@@ -29,8 +30,16 @@ def stage_targets(config: VIHEConfig, result, gt_pose: Tensor) -> dict[str, Tens
         relative = result.R_reference.transpose(-1, -2) @ R_gt
         n_bins = round(360.0 / action.rotation_resolution_deg)
         euler = matrix_to_euler(relative.double(), GIMBAL_SNAP_DEG)
-        bins = span_bins(euler, n_bins, config.rotation_span_deg(result.stage)).to(gt_pose.device)
-        return {"heatmap": heatmaps, "visible": visible, "rotation": bins}
+        span = config.rotation_span_deg(result.stage)
+        targets = {
+            "heatmap": heatmaps,
+            "visible": visible,
+            "rotation": span_bins(euler, n_bins, span).to(gt_pose.device),
+        }
+        if action.rotation_label_sigma_deg > 0:
+            soft = span_bins_soft(euler, n_bins, span, action.rotation_label_sigma_deg)
+            targets["rotation_soft"] = soft.to(gt_pose.device)
+        return targets
 
 
 def stage_losses(
@@ -38,7 +47,9 @@ def stage_losses(
 ) -> dict[str, Tensor]:
     """Per-sample losses of one stage, each ``(B,)``: translation, rotation, open, collision."""
     targets = stage_targets(config, result, gt_pose)
-    losses = classification_losses(result.logits, targets["rotation"], gt_open, gt_collision)
+    losses = classification_losses(
+        result.logits, targets["rotation"], gt_open, gt_collision, targets.get("rotation_soft")
+    )
     losses["translation"] = heatmap_loss(result.heatmap, targets["heatmap"], targets["visible"])
     return losses
 
