@@ -35,6 +35,11 @@ ROWS = {
     "outside_in_cameras": ["rig.in_hand_placement=outside_in"],
 }
 """Row name -> the switches it flips (``vihe.policies.vihe.configuration``'s ablation table)."""
+CANDIDATES = {
+    "location_features": ["action.rotation_feature_weights=location"],
+}
+"""Changes beyond the paper, each on the same protocol, against the ``full`` row (``--only NAME``;
+not run by default)."""
 
 
 def row_done(path: Path, episodes: int) -> bool:
@@ -47,7 +52,9 @@ def row_done(path: Path, episodes: int) -> bool:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--only", nargs="+", choices=list(ROWS), help="these rows (default: all, in order)")
+    parser.add_argument(
+        "--only", nargs="+", choices=[*ROWS, *CANDIDATES], help="these rows (default: every ablation, in order)"
+    )
     parser.add_argument("--minutes", type=float, default=45.0, help="training budget of every row")
     parser.add_argument("--steps", type=int, default=2400, help="the schedule's length (what --minutes reaches)")
     parser.add_argument("--episodes", type=int, default=25)
@@ -55,15 +62,16 @@ def main() -> None:
     parser.add_argument("--list", action="store_true", help="print the rows and their state, run nothing")
     args = parser.parse_args()
     results = REPO / "benchmarks" / "results"
+    switch_table = {**ROWS, **CANDIDATES}
     for name in args.only or list(ROWS):
         path = results / f"ablation_{name}.json"
         done = row_done(path, args.episodes)
         if args.list or done:
-            print(f"{name:28s} {' '.join(ROWS[name]) or '(the full model)':45s} {'done' if done else 'to run'}")
+            print(f"{name:28s} {' '.join(switch_table[name]) or '(the full model)':45s} {'done' if done else 'to run'}")
             continue
         trained = json.loads(path.read_text()).get("training", []) if path.is_file() else []
         left = args.minutes - sum(t["minutes"] for t in trained)  # the budget spans every sitting
-        switches = [x for s in ROWS[name] for x in ("--set", s)]
+        switches = [x for s in switch_table[name] for x in ("--set", s)]
         command = [
             sys.executable,
             str(REPO / "benchmarks" / "recipe.py"),

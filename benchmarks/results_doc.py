@@ -328,12 +328,13 @@ def ablation_section(recipes: dict) -> list[str]:
     return lines + retrained_ablation_lines()
 
 
-def retrained_ablation_lines() -> list[str]:
-    """``benchmarks/ablations.py`` rows: each switch retrained on the 4-task subset at one budget."""
-    from benchmarks.ablations import ROWS, TASKS
+def _retrained_rows(table: dict) -> tuple[list[dict], list[str], dict]:
+    """Per ``benchmarks/ablations.py`` row of ``table`` (name -> switches): its table row, or its
+    name among the missing; and its final evaluation by name."""
+    from benchmarks.ablations import TASKS
 
     rows, missing, finals_by_row = [], [], {}
-    for name, switches in ROWS.items():
+    for name, switches in table.items():
         r = load(f"ablation_{name}.json")
         evals = (r or {}).get("evaluations", {})
         finals = [(int(k.split("_")[1]), e) for k, e in evals.items() if k.startswith("step_") and "+" not in k]
@@ -349,6 +350,15 @@ def retrained_ablation_lines() -> list[str]:
         row["mean"] = f"{sum(x['success'] for x in done.values()) / max(1, len(done)):.2f}"
         row["steps / min"] = f"{step} / {sum(t['minutes'] for t in r.get('training', [])):.0f}"
         rows.append(row)
+    return rows, missing, finals_by_row
+
+
+def retrained_ablation_lines() -> list[str]:
+    """``benchmarks/ablations.py`` rows: each switch retrained on the 4-task subset at one budget;
+    then its candidate rows (changes beyond the paper) that have run."""
+    from benchmarks.ablations import CANDIDATES, ROWS
+
+    rows, missing, finals_by_row = _retrained_rows(ROWS)
     lines = ["### Retrained ablations (4-task subset, equal budget)", ""]
     if rows:
         lines += [
@@ -363,6 +373,17 @@ def retrained_ablation_lines() -> list[str]:
         lines += [ablation_ordering(finals_by_row), ""]
     if missing:
         lines += [f"Not run yet: {', '.join(missing)} (`benchmarks/ablations.py --only ...`).", ""]
+    extra, _, _ = _retrained_rows({"full": ROWS["full"], **CANDIDATES})
+    if len(extra) > 1:
+        lines += [
+            (
+                "Changes beyond the paper on the same protocol (`benchmarks/ablations.py --only NAME`), "
+                "against the full row:"
+            ),
+            "",
+            markdown_table(extra, list(extra[0])),
+            "",
+        ]
     return lines
 
 

@@ -127,3 +127,13 @@ def test_refinement_rotation_spans_are_checked():
         load_config("cpu-small", ["action.refinement_rotation_span_deg=[400,90]"])
     with pytest.raises(ConfigError, match="refinement_rotation_span_deg: expected one value per in-hand stage"):
         load_config("cpu-small", ["action.refinement_rotation_span_deg=[90]"])
+
+
+def test_rotation_head_switches_are_checked():
+    from vihe.policies.vihe.configuration import load_config
+
+    assert load_config("cpu-small", ["action.rotation_label_sigma_deg=5"]).action.rotation_label_sigma_deg == 5.0
+    with pytest.raises(ConfigError, match="rotation_label_sigma_deg: expected >= 0"):
+        load_config("cpu-small", ["action.rotation_label_sigma_deg=-1"])
+    with pytest.raises(ConfigError, match="rotation_feature_weights: expected one of 'heatmap', 'location', got 'gt'"):
+        load_config("cpu-small", ["action.rotation_feature_weights=gt"])

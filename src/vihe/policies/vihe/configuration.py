@@ -192,11 +192,6 @@ class ActionConfig:
             raise ConfigError(
                 f"action.rotation_label_sigma_deg: expected >= 0 (0: one-hot), got {self.rotation_label_sigma_deg}"
             )
-        if self.rotation_feature_weights not in ("heatmap", "location"):
-            raise ConfigError(
-                "action.rotation_feature_weights: expected 'heatmap' or 'location', got "
-                f"{self.rotation_feature_weights!r}"
-            )
         if self.refinement_rotation_decoding not in ("mean", "argmax"):
             raise ConfigError(
                 "action.refinement_rotation_decoding: expected 'mean' or 'argmax', got "
