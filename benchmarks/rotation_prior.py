@@ -1,0 +1,72 @@
+"""How much of the offline protocol's rotation target a scene-blind answer already meets.
+
+On the fixed offline protocol (``learning_protocol.py``: RLBench open_drawer episodes 0-3 train,
+4-5 test, every sample start as the protocol's ``all_frames``), the rotation error of answers
+that never look at the test scene: the training target nearest to each test target (the best any
+memoriser could do), the training target nearest in *position* (a policy that finds the place and
+recalls that keyframe's rotation), and a training target drawn at random (the mean over all).
+A policy whose rotation error is above these is not yet reading what it could simply recall;
+one below the second reads orientation from the scene.
+
+    .venv/bin/python benchmarks/rotation_prior.py [--json benchmarks/results/rotation_prior.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
+sys.path.insert(0, str(REPO))
+
+from benchmarks.common import EPISODES, write_json
+from benchmarks.learning_protocol import TEST, TRAIN
+
+
+def targets(config, episodes: list[int]):
+    """``(poses (N, 7) float64)`` of every sample start of ``episodes``, as ``config`` samples them."""
+    from vihe.training.loop import load_datasets
+
+    dataset = load_datasets(config, [EPISODES / f"episode{i}" for i in episodes], None, progress=False)
+    return dataset.batch(range(len(dataset)), random_instruction=False)["pose"].double()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "rotation_prior.json"))
+    args = parser.parse_args()
+
+    import torch
+
+    from vihe.geometry.se3 import quat_angle
+    from vihe.training.config import load_train_config
+
+    config = load_train_config("cpu-small", []).policy
+    test, train = targets(config, TEST), targets(config, TRAIN)
+    pairs = torch.rad2deg(
+        quat_angle(test[:, None, 3:].expand(-1, len(train), 4), train[None, :, 3:].expand(len(test), -1, 4))
+    )  # (test, train) degrees
+    by_position = pairs.gather(1, torch.cdist(test[:, :3], train[:, :3]).argmin(1, keepdim=True))[:, 0]
+    result = {
+        "protocol": {"train": TRAIN, "test": TEST, "samples": "every sample start (all_frames)"},
+        "test_samples": len(test),
+        "train_samples": len(train),
+        "nearest_training_rotation_deg": {"mean": float(pairs.min(1).values.mean())},
+        "rotation_of_nearest_training_position_deg": {
+            "mean": float(by_position.mean()),
+            "median": float(by_position.median()),
+        },
+        "random_training_rotation_deg": {"mean": float(pairs.mean())},
+    }
+    print(
+        f"nearest training rotation {result['nearest_training_rotation_deg']['mean']:.1f} deg; "
+        f"rotation at the nearest training position {by_position.mean():.1f} (median {by_position.median():.1f}); "
+        f"a random training rotation {pairs.mean():.1f}"
+    )
+    write_json(args.json, result)
+
+
+if __name__ == "__main__":
+    main()
