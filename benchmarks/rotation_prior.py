@@ -9,6 +9,12 @@ A policy whose rotation error is above these is not yet reading what it could si
 one below the second reads orientation from the scene.
 
     .venv/bin/python benchmarks/rotation_prior.py [--json benchmarks/results/rotation_prior.json]
+    .venv/bin/python benchmarks/rotation_prior.py --data outputs/recipe/demos/PlugCharger-v1 ...
+
+With ``--data`` (demonstration folders, e.g. the recipe's), per folder and keyframe by keyframe:
+the rotation error of answering with the same keyframe of another demonstration (a memoriser
+that knows which keyframe it is at but not the scene): the mean over the other demonstrations
+and the best of them. A policy above the mean has not learned to read the scene's orientation.
 """
 
 from __future__ import annotations
@@ -33,10 +39,40 @@ def targets(config, episodes: list[int]):
     return dataset.batch(range(len(dataset)), random_instruction=False)["pose"].double()
 
 
+def same_keyframe_prior(folder: str, config) -> dict:
+    """Rotation error (deg) of each keyframe against the same keyframe of the other episodes."""
+    import torch
+
+    from vihe.geometry.se3 import quat_angle
+    from vihe.training.loop import load_datasets
+
+    dataset = load_datasets(config, [folder], None, keyframes_only=True, progress=False)
+    poses = dataset.batch(range(len(dataset)), random_instruction=False)["pose"].double()
+    episode = torch.tensor([e for e, _ in dataset.index])
+    step = torch.tensor([i for _, i in dataset.index])
+    means, bests = [], []
+    for n in range(len(poses)):
+        others = ((step == step[n]) & (episode != episode[n])).nonzero()[:, 0]
+        if len(others) == 0:
+            continue
+        angle = torch.rad2deg(quat_angle(poses[n, 3:].expand(len(others), 4), poses[others, 3:]))
+        means.append(angle.mean())
+        bests.append(angle.min())
+    means, bests = torch.stack(means), torch.stack(bests)
+    return {
+        "keyframes": len(means),
+        "episodes": int(episode.max()) + 1,
+        "another_episode_same_keyframe_deg": {"mean": float(means.mean()), "median": float(means.median())},
+        "best_other_episode_same_keyframe_deg": {"mean": float(bests.mean())},
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "rotation_prior.json"))
+    parser.add_argument("--json", default=None, help="default: benchmarks/results/rotation_prior[_demos].json")
+    parser.add_argument("--data", nargs="+", help="demonstration folders instead of the offline protocol")
     args = parser.parse_args()
+    results = REPO / "benchmarks" / "results"
 
     import torch
 
@@ -44,6 +80,17 @@ def main() -> None:
     from vihe.training.config import load_train_config
 
     config = load_train_config("cpu-small", []).policy
+    if args.data:
+        from vihe.training.loop import load_training_config
+
+        result = {}
+        for folder in args.data:  # each folder with the workspace and cameras it declares
+            declared = load_training_config("cpu-small", [folder])[0].policy
+            result[Path(folder).name] = same_keyframe_prior(folder, declared)
+        for name, entry in result.items():
+            print(name, entry)
+        write_json(args.json or results / "rotation_prior_demos.json", result)
+        return
     test, train = targets(config, TEST), targets(config, TRAIN)
     pairs = torch.rad2deg(
         quat_angle(test[:, None, 3:].expand(-1, len(train), 4), train[None, :, 3:].expand(len(test), -1, 4))
@@ -65,7 +112,7 @@ def main() -> None:
         f"rotation at the nearest training position {by_position.mean():.1f} (median {by_position.median():.1f}); "
         f"a random training rotation {pairs.mean():.1f}"
     )
-    write_json(args.json, result)
+    write_json(args.json or results / "rotation_prior.json", result)
 
 
 if __name__ == "__main__":
