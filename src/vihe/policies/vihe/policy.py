@@ -197,12 +197,12 @@ class VIHEPolicy(nn.Module):
             rig = rig_pose_features(T_world_rig, center, self.workspace.half_size) if stage > 0 else None
             out = self.network.forward_stage(stage, inputs, positions, proprio, cache, language, rig)
             lap("network")
-            weights = None
+            weights, decoded = None, None
             if cfg.action.rotation_feature_weights == "location":
                 with torch.no_grad(), full_precision(points.device):
                     where = target_position
                     if where is None:
-                        where = self.decode_position(stage, out["heatmap"].float(), T_world_rig, half)
+                        where = decoded = self.decode_position(stage, out["heatmap"].float(), T_world_rig, half)
                     action = cfg.action
                     weights = location_weights(cameras, where, action.heatmap_sigma, action.heatmap_truncate)
             logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"], weights)
@@ -210,7 +210,7 @@ class VIHEPolicy(nn.Module):
                 R_ref = self.reference_rotation(stage, rig_pose, B)
                 result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
                 if predict:
-                    result.pose = self.stage_pose(result)
+                    result.pose = self.stage_pose(result, decoded)
             lap("head")
             results.append(result)
         return results
@@ -228,10 +228,12 @@ class VIHEPolicy(nn.Module):
         return (T_world_rig[:, :3, :3] @ local[..., None]).squeeze(-1) + T_world_rig[:, :3, 3]
 
     @torch.no_grad()
-    def stage_pose(self, result: StageResult) -> Tensor:
-        """Decode a stage's heads into world poses ``(B, 7)``."""
+    def stage_pose(self, result: StageResult, position: Tensor | None = None) -> Tensor:
+        """Decode a stage's heads into world poses ``(B, 7)`` (``position (B, 3)``: its already
+        decoded translation, else decoded here)."""
         T = result.T_world_rig
-        position = self.decode_position(result.stage, result.heatmap, T, result.half_size)
+        if position is None:
+            position = self.decode_position(result.stage, result.heatmap, T, result.half_size)
         R = result.R_reference @ euler_to_matrix(self.stage_rotation(result)).to(T.device)
         return matrix_to_pose(make_transform(R, position))
 
