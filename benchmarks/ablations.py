@@ -37,6 +37,7 @@ ROWS = {
 """Row name -> the switches it flips (``vihe.policies.vihe.configuration``'s ablation table)."""
 CANDIDATES = {
     "location_features": ["action.rotation_feature_weights=location"],
+    "world_xyz": ["network.xyz_frame=world"],
 }
 """Changes beyond the paper, each on the same protocol, against the ``full`` row (``--only NAME``;
 not run by default)."""

@@ -4,6 +4,7 @@ refinement stages (``action.refinement_rotation_span_deg``), the rig's pose as a
 predicted heatmap (``action.rotation_feature_weights=location``), soft rotation targets
 (``action.rotation_label_sigma_deg``), a narrower scene yaw augmentation
 (``augmentation.scene_rotation_deg``; ``rotation_prior.py`` says what a scene-blind answer meets),
+world-frame xyz channels in the in-hand views (``network.xyz_frame=world``, the authors' rendering),
 on the fixed offline protocol (``learning_protocol.py``: RLBench open_drawer episodes 0-3 train, the
 unseen episodes 4-5 evaluate; 1200 steps of ``cpu-small`` at its preset settings, the
 ``lr_sweep.py`` rows ``b4-lr3e-3-w400@9496dc1`` and ``-seed1`` being the same protocol with the
@@ -41,6 +42,8 @@ GRID: dict[str, tuple[tuple[str, ...], int]] = {
     "soft5-seed1": (("action.rotation_label_sigma_deg=5",), 1),
     "yaw15-seed0": (("augmentation.scene_rotation_deg=[0,0,15]",), 0),
     "yaw15-seed1": (("augmentation.scene_rotation_deg=[0,0,15]",), 1),
+    "world_xyz-seed0": (("network.xyz_frame=world",), 0),
+    "world_xyz-seed1": (("network.xyz_frame=world",), 1),
 }
 REFERENCE_ROWS = {0: "b4-lr3e-3-w400@9496dc1", 1: "b4-lr3e-3-w400-seed1@9496dc1"}
 """The full-circle rows of the same protocol, per seed (``lr_sweep.json``)."""

@@ -137,3 +137,6 @@ def test_rotation_head_switches_are_checked():
         load_config("cpu-small", ["action.rotation_label_sigma_deg=-1"])
     with pytest.raises(ConfigError, match="rotation_feature_weights: expected one of 'heatmap', 'location', got 'gt'"):
         load_config("cpu-small", ["action.rotation_feature_weights=gt"])
+    assert load_config("cpu-small", ["network.xyz_frame=world"]).network.xyz_frame == "world"
+    with pytest.raises(ConfigError, match="xyz_frame: expected one of 'rig', 'world', got 'camera'"):
+        load_config("cpu-small", ["network.xyz_frame=camera"])

@@ -124,6 +124,7 @@ def _fake_batch(cfg, B=2, seed=0):
         (["network.rig_pose_input=true"], 3),
         (["action.rotation_feature_weights=location"], 3),
         (["action.rotation_label_sigma_deg=5"], 3),
+        (["network.xyz_frame=world"], 3),
     ],
 )
 def test_forward_gives_a_loss_per_stage_and_gradients_everywhere(tiny_config, overrides, stages):
@@ -181,6 +182,36 @@ def test_location_weights_pool_at_the_ground_truth_in_training_and_at_the_predic
     plain.load_state_dict(policy.state_dict())
     a = plain.run_stages(*args)[0].logits["rotation"]
     torch.testing.assert_close(plain.run_stages(*args, target_position=decoded)[0].logits["rotation"], a)
+
+
+@pytest.mark.parametrize("frame", ["rig", "world"])
+def test_xyz_channels_are_in_the_frame_the_switch_names(tiny_config, frame):
+    """``network.xyz_frame``: every drawn pixel's xyz channels are its point in the rig frame over
+    the stage's half size (``rig``) or in workspace units at every stage (``world``); stage 0 is
+    the same either way."""
+    from vihe.geometry.se3 import transform_points
+
+    cfg = apply_overrides(tiny_config, [f"network.xyz_frame={frame}"])
+    policy = VIHEPolicy(cfg).eval()
+    b = _fake_batch(cfg, B=2, seed=4)
+    seen, forward = [], policy.network.forward_stage
+    policy.network.forward_stage = lambda stage, inputs, *rest: seen.append(inputs) or forward(stage, inputs, *rest)
+    args = (b["points"], b["colors"], b["valid"], b["proprio"], b["language"], 3, lambda s, prev: prev.pose)
+    with torch.no_grad():
+        results = policy.run_stages(*args)
+    center, ws_half = torch.tensor(policy.workspace.center), policy.workspace.half_size
+    for result, inputs in zip(results, seen):
+        m = result.render.mask[:, :, None]
+        world = result.render.xyz  # (B, V, 3, H, W)
+        if frame == "world" or result.stage == 0:
+            expected = (world - center[:, None, None]) / ws_half
+        else:
+            T = torch.linalg.inv(result.T_world_rig)
+            flat = world.permute(0, 1, 3, 4, 2).flatten(1, 3)  # (B, V*H*W, 3)
+            expected = transform_points(T, flat).unflatten(1, world.permute(0, 1, 3, 4, 2).shape[1:4])
+            expected = expected.permute(0, 1, 4, 2, 3) / result.half_size
+        assert m.any()
+        torch.testing.assert_close(inputs[:, :, 4:7] * m, expected * m, atol=1e-5, rtol=0)
 
 
 def test_inference_stages_switch(tiny_config, episode_dir):

@@ -407,10 +407,12 @@ def test_policy_counts_replaying_the_expert_scores_one_and_standing_still_times_
     t = report["tasks"][task]
     assert (t["success"], t["episodes"], t["timeouts"], t["errors"]) == (1.0, 2, 0, 0)
     assert all(r["keyframe_steps"] <= len(p) for r, p in zip(t["records"], plans))
+    assert all(r["task_metrics"]["success"] == 1.0 for r in t["records"])  # the task's own final evaluation
     report = ev.evaluate(StandStill(), [task], 2, seed=0, image_size=32, progress=False, max_keyframe_steps=2)
     t = report["tasks"][task]
     assert (t["success"], t["episodes"], t["timeouts"], t["errors"]) == (0.0, 2, 2, 0)
     assert t["failure_causes"] == {"timeout": 2}
+    assert all(r["task_metrics"]["success"] == 0.0 for r in t["records"])
 
 
 @needs_sim

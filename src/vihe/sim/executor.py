@@ -314,3 +314,17 @@ class KeyposeExecutor:
         info = self.base.evaluate()
         value = info.get("success", False)
         return bool(value.any()) if hasattr(value, "any") else bool(value)
+
+    def task_metrics(self) -> dict[str, float | list[float]]:
+        """The task's own evaluation of the scene now (``env.evaluate()``: e.g. PlugCharger's
+        ``obj_to_goal_dist`` in m and ``obj_to_goal_angle`` in rad), JSON-ready: booleans and
+        numbers as floats, vectors of up to 3 values as lists; larger entries are left out. It says
+        how near a failed episode came, which the success flag alone does not."""
+        metrics: dict[str, float | list[float]] = {}
+        for key, value in self.base.evaluate().items():
+            array = np.asarray(value.cpu() if hasattr(value, "cpu") else value, dtype=np.float64).reshape(-1)
+            if array.size == 1:
+                metrics[key] = round(float(array[0]), 5)
+            elif array.size <= 3:
+                metrics[key] = [round(float(v), 5) for v in array]
+        return metrics

@@ -174,6 +174,7 @@ class ManiSkillRunner:
             timed_out=not (success or ended),
             seconds=round(time.perf_counter() - t0, 3),
             planning_ms=round(float(np.mean([m.planning_ms for m in moves])), 2) if moves else 0.0,
+            task_metrics=executor.task_metrics(),
         )
         if privileged:
             record.update(policy.episode_info())

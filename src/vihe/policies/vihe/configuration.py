@@ -61,6 +61,12 @@ class NetworkConfig:
             pose (its rotation matrix and centre in workspace units). Their views carry only
             rig-frame geometry, so without it a relative head must recognise its rig's own turn
             from appearance alone; with it the turn is an input.
+        xyz_frame: the frame of the views' xyz channels at the in-hand stages: ``rig`` (the point
+            in the rig's frame over the stage's half size: gripper-relative geometry) or
+            ``world`` (the point in workspace units at every stage, as the authors' code renders
+            the world-frame cloud as the in-hand views' features: each pixel then shows where it
+            lies in the world, so a view's turn against the world is in its input). Stage 0 is
+            the same either way.
     """
 
     stem_channels: int = 64
@@ -82,6 +88,7 @@ class NetworkConfig:
     detach_heatmap_weights: bool = True
     learned_positions: Literal["auto", "on", "off"] = "auto"
     rig_pose_input: bool = False
+    xyz_frame: Literal["rig", "world"] = "rig"
 
     @property
     def uses_learned_positions(self) -> bool:

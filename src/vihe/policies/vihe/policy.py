@@ -180,11 +180,14 @@ class VIHEPolicy(nn.Module):
                     splat_radius=cfg.rig.splat_radius,
                     cull=stage > 0,  # the cloud is cropped to the workspace: stage 0 sees all of it
                 )
+                T_xyz, xyz_half = T_world_rig, half  # the frame and scale of the xyz channels
+                if cfg.network.xyz_frame == "world":
+                    T_xyz, xyz_half = self.rig_frame(0, None, B)[0], self.workspace.half_size
                 inputs = stage_input(
                     render.images,
                     render.mask,
-                    torch.linalg.inv(T_world_rig),
-                    torch.full((B,), half, device=points.device),
+                    torch.linalg.inv(T_xyz),
+                    torch.full((B,), xyz_half, device=points.device),
                     cameras.far,
                 )
                 S = cfg.rig.image_size
