@@ -93,7 +93,8 @@ def policy_section() -> tuple[list[str], dict]:
         p = r["protocol"]
         minutes = sum(t["minutes"] for t in r.get("training", []))
         lines.append(
-            f"- `{config}`: {p['demos']} demonstrations per task, {step.replace('_', ' ')} of {p['steps']}, "
+            f"- `{config}`{' (' + ', '.join(f'`{c}`' for c in p['set']) + ')' if p.get('set') else ''}: "
+            f"{p['demos']} demonstrations per task, {step.replace('_', ' ')} of {p['steps']}, "
             f"{minutes:.0f} min of training on this CPU; {evals[step]['episodes']} episodes per task from seed "
             f"{evals[step]['eval_seed']}."
         )
