@@ -178,18 +178,23 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from vihe.training.config import load_train_config
+
     fig, ax = plt.subplots(figsize=(5, 3.2))
     points = {c: p for c, p in points.items() if p}  # a single point (only the final step) still shows
     for config, p in points.items():
-        ax.plot([s for s, *_ in p], [m for _, m, _ in p], marker="o", label=config)
-    ax.set_xlabel("training steps")
+        # Samples, not steps: the recipes differ in batch size (``training.batch_size`` in their --set).
+        protocol = recipes[config]["protocol"]
+        batch = load_train_config(protocol["config"], protocol.get("set", [])).training.batch_size
+        ax.plot([s * batch / 1000 for s, *_ in p], [m for _, m, _ in p], marker="o", label=config)
+    ax.set_xlabel("training samples (thousands)")
     ax.set_ylabel("mean success")
     ax.set_ylim(0, 1)
     ax.legend()
     fig.tight_layout()
     png = out_dir / "learning_curve.png"
     fig.savefig(png, dpi=120)
-    return ["## Learning curves", "", f"![mean closed-loop success against steps]({png.name})", ""]
+    return ["## Learning curves", "", f"![mean closed-loop success against training samples]({png.name})", ""]
 
 
 def offline_section() -> list[str]:
