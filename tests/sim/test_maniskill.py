@@ -408,11 +408,18 @@ def test_policy_counts_replaying_the_expert_scores_one_and_standing_still_times_
     assert (t["success"], t["episodes"], t["timeouts"], t["errors"]) == (1.0, 2, 0, 0)
     assert all(r["keyframe_steps"] <= len(p) for r, p in zip(t["records"], plans))
     assert all(r["task_metrics"]["success"] == 1.0 for r in t["records"])  # the task's own final evaluation
+    for r, plan in zip(t["records"], plans):  # every decision in the trace: what was asked, how it went
+        trace = r["keyposes"]
+        assert len(trace) == r["keyframe_steps"]
+        asked = [(np.round(a.pose, 4).tolist(), a.gripper_open) for a in plan[: len(trace)]]
+        assert all(np.allclose(k["pose"], p, atol=1e-4) and k["open"] == o for k, (p, o) in zip(trace, asked))
+        assert [k["task_metrics"]["success"] for k in trace] == [0.0] * (len(trace) - 1) + [1.0]
     report = ev.evaluate(StandStill(), [task], 2, seed=0, image_size=32, progress=False, max_keyframe_steps=2)
     t = report["tasks"][task]
     assert (t["success"], t["episodes"], t["timeouts"], t["errors"]) == (0.0, 2, 2, 0)
     assert t["failure_causes"] == {"timeout": 2}
     assert all(r["task_metrics"]["success"] == 0.0 for r in t["records"])
+    assert all(len(r["keyposes"]) == 2 and all(k["status"] == "ok" for k in r["keyposes"]) for r in t["records"])
 
 
 @needs_sim

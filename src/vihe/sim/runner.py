@@ -152,6 +152,7 @@ class ManiSkillRunner:
         instruction = task_spec(task).instructions[0]
         t0 = time.perf_counter()
         moves, success, ended = [], False, False
+        record["keyposes"] = trace = []  # one entry per decision, filled as it goes (a crash keeps them)
         for _ in range(self.max_keyframe_steps):
             obs = None
             if observes:
@@ -163,6 +164,7 @@ class ManiSkillRunner:
                 break
             with sensors_off(env):  # no rendering while the arm moves
                 moves.append(executor.execute(action.pose, action.gripper_open, action.collision_avoidance))
+            trace.append(keypose_entry(action, moves[-1], executor.task_metrics()))
             if executor.success():
                 success = True
                 break
@@ -179,6 +181,22 @@ class ManiSkillRunner:
         if privileged:
             record.update(policy.episode_info())
         return record
+
+
+def keypose_entry(action, move, metrics: dict) -> dict:
+    """One decision of an episode, JSON-ready: what the policy asked for (pose xyz + xyzw, open,
+    collision avoidance), how the move went (status, where the arm ended against the target) and
+    the task's own evaluation of the scene after it (``env.evaluate()``), so that a failed episode
+    shows at which keypose it went wrong, not only that it did."""
+    return {
+        "pose": [round(float(v), 4) for v in action.pose],
+        "open": bool(action.gripper_open),
+        "collision_avoidance": bool(action.collision_avoidance),
+        "status": move.status,
+        "position_error_mm": round(float(move.position_error_mm), 2),
+        "rotation_error_deg": round(float(move.rotation_error_deg), 2),
+        "task_metrics": metrics,
+    }
 
 
 def task_entry(records: list[dict]) -> dict:
