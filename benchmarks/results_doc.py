@@ -197,6 +197,36 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
     return ["## Learning curves", "", f"![mean closed-loop success against training samples]({png.name})", ""]
 
 
+def traces_section(recipes: dict) -> list[str]:
+    """How each recipe's final evaluation failed, from its per-decision traces (evaluations made
+    before the traces existed are skipped)."""
+    from benchmarks.episode_traces import SAME_DEG, SAME_MM, evaluation_of, has_traces, task_summary
+
+    lines = []
+    for config, r in recipes.items():
+        if not any(k.startswith("step_") and "+" not in k for k in r.get("evaluations", {})):
+            continue
+        key, evaluation = evaluation_of(r)
+        if not has_traces(evaluation):
+            continue
+        rows = [task_summary(task, entry) for task, entry in sorted(evaluation["tasks"].items())]
+        lines += [f"`{config}` at {key.replace('_', ' ')}:", "", markdown_table(rows, list(rows[0])), ""]
+    if not lines:
+        return []
+    return [
+        "## How the policies fail (per-decision traces)",
+        "",
+        (
+            "`benchmarks/episode_traces.py` over the records' `keyposes`: per task, its failed episodes; "
+            f"*stuck*: the last three decisions ask for the same keypose (within {SAME_MM:.0f} mm and "
+            f"{SAME_DEG:.0f} deg, same gripper state), from the decision given; the task's own measures "
+            "(`env.evaluate()` after every move) as flags ever true and distances or angles at the end (best)."
+        ),
+        "",
+        *lines,
+    ]
+
+
 def offline_section() -> list[str]:
     r = load("learning_protocol_1200.json")
     if r is None:
@@ -537,6 +567,7 @@ def main() -> None:
         *suite_section(),
         *policy,
         *curve_section(recipes, out.parent),
+        *traces_section(recipes),
         *offline_section(),
         *lr_sweep_section(),
         *offline_curve_section(out.parent),
