@@ -7,7 +7,8 @@ the checkpoint with ``--evaluation``; default: the latest step). Per task, over 
 episodes: how many ended with the policy asking for the same keypose again and again (the last
 three decisions within 1 cm and 5 degrees, same gripper state: stuck, the scene no longer changes
 its answer), how many had a move fail (IK or planning), the first decision after which the
-policy repeats itself, which of the task's own flags (``is_grasped``, ``is_obj_placed``, ...)
+policy repeats itself, how far the decision after the first grasp turns the gripper (over every
+episode), which of the task's own flags (``is_grasped``, ``is_obj_placed``, ...)
 were ever true, and the task's distances and angles at the end and at their best.
 """
 
@@ -28,13 +29,29 @@ from benchmarks.common import markdown_table, write_json
 SAME_MM, SAME_DEG = 10.0, 5.0
 
 
+def turn_deg(a: dict, b: dict) -> float:
+    """The rotation between two decisions' orientations (xyzw quaternions), degrees."""
+    qa, qb = np.asarray(a["pose"][3:]), np.asarray(b["pose"][3:])
+    dot = min(1.0, abs(float(np.dot(qa / np.linalg.norm(qa), qb / np.linalg.norm(qb)))))
+    return float(np.degrees(2 * np.arccos(dot)))
+
+
 def same_keypose(a: dict, b: dict) -> bool:
     """Two decisions ask for the same thing: positions within 1 cm, orientations within 5 deg, same gripper."""
     pa, pb = np.asarray(a["pose"]), np.asarray(b["pose"])
     if a["open"] != b["open"] or np.linalg.norm(pa[:3] - pb[:3]) * 1e3 > SAME_MM:
         return False
-    dot = min(1.0, abs(float(np.dot(pa[3:] / np.linalg.norm(pa[3:]), pb[3:] / np.linalg.norm(pb[3:])))))
-    return np.degrees(2 * np.arccos(dot)) <= SAME_DEG
+    return turn_deg(a, b) <= SAME_DEG
+
+
+def turn_after_grasp(trace: list[dict]) -> float | None:
+    """How far the decision after the first closing one turns the gripper, degrees (None without
+    one): the experts of PickCube, StackCube and LiftPegUpright lift what they grasped without
+    turning it (under 1 degree), so a turn here is the policy re-reading the rotation, not keeping it."""
+    closing = next((i for i, k in enumerate(trace) if not k["open"]), None)
+    if closing is None or closing + 1 >= len(trace):
+        return None
+    return turn_deg(trace[closing], trace[closing + 1])
 
 
 def repeats_from(trace: list[dict]) -> int | None:
@@ -69,6 +86,7 @@ def task_summary(task: str, entry: dict) -> dict:
         elif "dist" in key or "angle" in key:  # to the goal: at the end and at the episode's best
             end, best = np.median([s[-1] for s in series]), np.median([min(s) for s in series])
             measures.append(f"{key} {end:.3g} (best {best:.3g})")
+    turns = [t for r in records if (t := turn_after_grasp(r.get("keyposes") or [])) is not None]
     return {
         "task": task.removesuffix("-v1"),
         "episodes": len(records),
@@ -77,8 +95,48 @@ def task_summary(task: str, entry: dict) -> dict:
         "stuck": len(stuck),
         "stuck from (median)": float(np.median(stuck)) if stuck else "-",
         "a move failed": sum(any(k["status"] != "ok" for k in r["keyposes"]) for r in failed),
+        "turn after grasp, deg (median, all episodes)": round(float(np.median(turns)), 1) if turns else "-",
         "task's measures, failed episodes (median)": "; ".join(measures) or "-",
     }
+
+
+def traces_path(result: Path, key: str, task: str) -> Path:
+    """Where a recipe result keeps one evaluation's traces of one task: beside the JSON, gzipped
+    (a ten-task evaluation's traces are ~2 MB of JSON, ~10x less compressed)."""
+    return result.parent / "traces" / result.stem / f"{key}__{task}.json.gz"
+
+
+def split_traces(result: Path, key: str, task: str, entry: dict) -> dict:
+    """Move the records' ``keyposes`` of ``entry`` into their gzipped file (atomically); returns
+    the entry without them, for the result JSON."""
+    import gzip
+
+    from vihe.io import atomic_open
+
+    traces = {str(r["seed"]): r["keyposes"] for r in entry["records"] if "keyposes" in r}
+    if not traces:
+        return entry
+    with atomic_open(traces_path(result, key, task), "wb") as handle:
+        handle.write(gzip.compress(json.dumps(traces, separators=(",", ":")).encode(), mtime=0))
+    records = [{k: v for k, v in r.items() if k != "keyposes"} for r in entry["records"]]
+    return {**entry, "records": records}
+
+
+def attach_traces(result: Path, key: str, evaluation: dict) -> dict:
+    """``evaluation`` with each record's ``keyposes`` read back from its traces file, where one exists."""
+    import gzip
+
+    tasks = {}
+    for task, entry in evaluation.get("tasks", {}).items():
+        path = traces_path(result, key, task)
+        if path.is_file():
+            traces = json.loads(gzip.decompress(path.read_bytes()))
+            records = [
+                {**r, "keyposes": traces[str(r["seed"])]} if str(r["seed"]) in traces else r for r in entry["records"]
+            ]
+            entry = {**entry, "records": records}
+        tasks[task] = entry
+    return {**evaluation, "tasks": tasks}
 
 
 def evaluation_of(report: dict, key: str | None = None) -> tuple[str | None, dict]:
@@ -97,10 +155,26 @@ def has_traces(evaluation: dict) -> bool:
     return any(r.get("keyposes") for t in evaluation.get("tasks", {}).values() for r in t.get("records", []))
 
 
+def demo_turns(root: Path, task: str) -> list[float]:
+    """The same turn after the first grasp in the expert demonstrations of ``task`` under
+    ``root`` (``benchmarks/recipe.py``'s demos: native episodes with their keyframes)."""
+    turns = []
+    for path in sorted((root / task / "episodes").glob("*/episode.json")):
+        episode = json.loads(path.read_text())
+        frames = episode["frames"]
+        trace = [
+            {"pose": frames["gripper_pose"][k], "open": frames["gripper_open"][k] > 0.5} for k in episode["keyframes"]
+        ]
+        if (t := turn_after_grasp(trace)) is not None:
+            turns.append(t)
+    return turns
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("result", type=Path)
     parser.add_argument("--evaluation", help="recipe results: the evaluation key (default: the latest step)")
+    parser.add_argument("--demos", type=Path, help="also the turn after the grasp in these demonstrations")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     if not args.result.is_file():
@@ -110,10 +184,16 @@ def main() -> None:
     except json.JSONDecodeError as exc:
         raise SystemExit(f"{args.result}: not JSON ({exc})") from None
     key, evaluation = evaluation_of(report, args.evaluation)
+    if key is not None:  # a recipe's result: its traces live beside it
+        evaluation = attach_traces(args.result, key, evaluation)
     if not has_traces(evaluation):
         raise SystemExit(f"{args.result}: its records have no per-decision traces (evaluated before they existed)")
     tasks = evaluation["tasks"]
     rows = [task_summary(task, entry) for task, entry in tasks.items()]
+    if args.demos:
+        for row, task in zip(rows, tasks, strict=True):
+            turns = demo_turns(args.demos, task)
+            row["experts' turn after grasp, deg (median)"] = round(float(np.median(turns)), 1) if turns else "-"
     print(markdown_table(rows, list(rows[0])))
     if args.json:
         write_json(args.json, {"source": str(args.result), "evaluation": key, "tasks": rows})

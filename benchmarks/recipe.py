@@ -25,6 +25,7 @@ sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table, write_json
+from benchmarks.episode_traces import split_traces
 from vihe.sim.maniskill import TASKS
 
 
@@ -224,7 +225,7 @@ def main() -> None:
             raise SystemExit(f"{path}: {key} was evaluated on other seeds; pass another --json")
         todo = [t for t in args.eval_tasks or args.tasks if t not in done.get("tasks", {})]
         for task, entry in evaluate_tasks(str(ckpt), todo, args, workers=args.workers):
-            done.setdefault("tasks", {})[task] = entry
+            done.setdefault("tasks", {})[task] = split_traces(path, key, task, entry)  # traces beside, gzipped
             write_json(path, results)  # each task as soon as it is done
         rows = [
             {"task": t, "success": f"{r['success']:.2f}", "episodes": r["episodes"], "causes": r.get("failure_causes")}

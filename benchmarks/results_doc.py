@@ -200,16 +200,21 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
 def traces_section(recipes: dict) -> list[str]:
     """How each recipe's final evaluation failed, from its per-decision traces (evaluations made
     before the traces existed are skipped)."""
-    from benchmarks.episode_traces import SAME_DEG, SAME_MM, evaluation_of, has_traces, task_summary
+    from benchmarks.episode_traces import SAME_DEG, SAME_MM, attach_traces, evaluation_of, has_traces, task_summary
 
     lines = []
     for config, r in recipes.items():
         if not any(k.startswith("step_") and "+" not in k for k in r.get("evaluations", {})):
             continue
         key, evaluation = evaluation_of(r)
+        evaluation = attach_traces(RESULTS / f"recipe_{config}.json", key, evaluation)
         if not has_traces(evaluation):
             continue
-        rows = [task_summary(task, entry) for task, entry in sorted(evaluation["tasks"].items())]
+        stored = load(f"episode_traces_{config}.json")  # written with --demos: the experts' turn beside the policy's
+        if stored and stored.get("evaluation") == key:
+            rows = sorted(stored["tasks"], key=lambda row: row["task"])
+        else:
+            rows = [task_summary(task, entry) for task, entry in sorted(evaluation["tasks"].items())]
         lines += [f"`{config}` at {key.replace('_', ' ')}:", "", markdown_table(rows, list(rows[0])), ""]
     if not lines:
         return []
@@ -220,7 +225,9 @@ def traces_section(recipes: dict) -> list[str]:
             "`benchmarks/episode_traces.py` over the records' `keyposes`: per task, its failed episodes; "
             f"*stuck*: the last three decisions ask for the same keypose (within {SAME_MM:.0f} mm and "
             f"{SAME_DEG:.0f} deg, same gripper state), from the decision given; the task's own measures "
-            "(`env.evaluate()` after every move) as flags ever true and distances or angles at the end (best)."
+            "(`env.evaluate()` after every move) as flags ever true and distances or angles at the end (best); "
+            "*turn after grasp*: how far the decision after the first closing one turns the gripper "
+            "(`--demos`: the same in the expert demonstrations the policy was trained on)."
         ),
         "",
         *lines,
