@@ -1,9 +1,10 @@
 """How closed-loop episodes fail, from the per-decision traces (``keyposes``) of an evaluation.
 
-    .venv/bin/python benchmarks/episode_traces.py RESULT.json [--evaluation step_5800] [--json OUT]
+    .venv/bin/python benchmarks/episode_traces.py RESULT.json [--evaluation step_5800] [--demos DIR] [--json OUT]
 
 ``RESULT.json`` is a ``vihe sim eval --json`` report or a ``benchmarks/recipe.py`` result (pick
-the checkpoint with ``--evaluation``; default: the latest step). Per task, over its failed
+the checkpoint with ``--evaluation``; default: the latest step; the recipe keeps the traces
+gzipped beside its JSON, ``traces/<json stem>/<step>__<task>.json.gz``). Per task, over its failed
 episodes: how many ended with the policy asking for the same keypose again and again (the last
 three decisions within 1 cm and 5 degrees, same gripper state: stuck, the scene no longer changes
 its answer), how many had a move fail (IK or planning), the first decision after which the
