@@ -216,6 +216,18 @@ def traces_section(recipes: dict) -> list[str]:
         else:
             rows = [task_summary(task, entry) for task, entry in sorted(evaluation["tasks"].items())]
         lines += [f"`{config}` at {key.replace('_', ' ')}:", "", markdown_table(rows, list(rows[0])), ""]
+    for path in sorted(RESULTS.glob("grasp_turn_*.json")):  # `vihe sim eval --json` of a shipped policy
+        report = json.loads(path.read_text())
+        rows = [task_summary(task, entry) for task, entry in sorted(report["tasks"].items())]
+        lines += [
+            (
+                f"`{report['policy']}` (`vihe sim eval`, seeds {report['seed']}.., at most "
+                f"{report['max_keyframe_steps']} keyposes; `{path.name}`):"
+            ),
+            "",
+            markdown_table(rows, list(rows[0])),
+            "",
+        ]
     if not lines:
         return []
     return [
