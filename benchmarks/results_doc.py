@@ -207,13 +207,13 @@ def traces_section(recipes: dict) -> list[str]:
         if not any(k.startswith("step_") and "+" not in k for k in r.get("evaluations", {})):
             continue
         key, evaluation = evaluation_of(r)
-        evaluation = attach_traces(RESULTS / f"recipe_{config}.json", key, evaluation)
-        if not has_traces(evaluation):
-            continue
         stored = load(f"episode_traces_{config}.json")  # written with --demos: the experts' turn beside the policy's
         if stored and stored.get("evaluation") == key:
             rows = sorted(stored["tasks"], key=lambda row: row["task"])
         else:
+            evaluation = attach_traces(RESULTS / f"recipe_{config}.json", key, evaluation)
+            if not has_traces(evaluation):
+                continue
             rows = [task_summary(task, entry) for task, entry in sorted(evaluation["tasks"].items())]
         lines += [f"`{config}` at {key.replace('_', ' ')}:", "", markdown_table(rows, list(rows[0])), ""]
     for path in sorted(RESULTS.glob("grasp_turn_*.json")):  # `vihe sim eval --json` of a shipped policy
