@@ -7,8 +7,10 @@ per stage, one JSON.
         --variant argmax action.translation_decoding=argmax \
         --variant local_mean action.translation_decoding=local_mean
 
-Each ``--data`` folder is evaluated on its own (a task per row). Results:
-``benchmarks/results/decoding_offline.json``.
+Each ``--data`` folder is evaluated on its own (a task per row). ``--seeds-from N`` keeps only the
+episodes generated from seeds N and up (``seed`` in their ``episode.json``): with demonstrations
+generated beyond a policy's own (``recipe.py --demos 40`` against a 20-demo policy), the
+keyframes it was not trained on. Results: ``benchmarks/results/decoding_offline.json``.
 """
 
 from __future__ import annotations
@@ -24,6 +26,19 @@ sys.path.insert(0, str(REPO))
 from benchmarks.common import markdown_table, write_json
 
 
+def episodes_of(data: str, seeds_from: int | None) -> list:
+    """``[data]``, or its vihe episodes generated from seeds >= ``seeds_from``."""
+    import json
+
+    if seeds_from is None:
+        return [data]
+    marked = sorted(Path(data).rglob("episode.json"))
+    chosen = [str(m.parent) for m in marked if json.loads(m.read_text()).get("seed", -1) >= seeds_from]
+    if not chosen:
+        raise SystemExit(f"{data}: no vihe episode of seed >= {seeds_from} ({len(marked)} episodes)")
+    return chosen
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", default="pretrained")
@@ -36,6 +51,7 @@ def main() -> None:
         metavar=("NAME", "KEY=VALUE"),
         help="a name and its sets",
     )
+    parser.add_argument("--seeds-from", type=int, help="only the episodes of seeds >= this (vihe episodes)")
     parser.add_argument("--cache", default=str(REPO / "outputs" / "cache"))
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "decoding_offline.json"))
     args = parser.parse_args()
@@ -48,7 +64,7 @@ def main() -> None:
     for name, *sets in args.variant:
         policy = make_policy(args.policy, device="cpu", overrides=sets)
         for data in args.data:
-            dataset = load_datasets(policy.config, [data], args.cache, keyframes_only=True)
+            dataset = load_datasets(policy.config, episodes_of(data, args.seeds_from), args.cache, keyframes_only=True)
             report = evaluate_offline(policy, dataset, batch_size=8)
             results["rows"].setdefault(name, {"set": sets, "data": {}})["data"][data] = report
             s = report["stage2" if "stage2" in report else "stage0"]
@@ -67,6 +83,7 @@ def main() -> None:
                     "within 1 cm & 10°": f"{s['within_1cm_10deg']:.2f}",
                 }
             )
+    results["seeds_from"] = args.seeds_from
     write_json(args.json, results)
     print(markdown_table(table, list(table[0])))
 
