@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table, write_json
@@ -32,9 +33,12 @@ SAME_MM, SAME_DEG = 10.0, 5.0
 
 def turn_deg(a: dict, b: dict) -> float:
     """The rotation between two decisions' orientations (xyzw quaternions), degrees."""
-    qa, qb = np.asarray(a["pose"][3:]), np.asarray(b["pose"][3:])
-    dot = min(1.0, abs(float(np.dot(qa / np.linalg.norm(qa), qb / np.linalg.norm(qb)))))
-    return float(np.degrees(2 * np.arccos(dot)))
+    import torch
+
+    from vihe.geometry.se3 import quat_angle, quat_normalize
+
+    qa, qb = (quat_normalize(torch.tensor(k["pose"][3:], dtype=torch.float64)) for k in (a, b))
+    return float(np.degrees(quat_angle(qa, qb)))
 
 
 def same_keypose(a: dict, b: dict) -> bool:
