@@ -63,6 +63,7 @@ def scene_batch(config, batch_size: int, device, seed: int = 0) -> tuple[dict, s
             "open": torch.zeros(batch_size, dtype=torch.long),
             "collision": torch.ones(batch_size, dtype=torch.long),
             "proprio": proprioception(torch.ones(batch_size), torch.zeros(batch_size, 2), torch.zeros(batch_size), 25),
+            "gripper_pose": torch.tensor([[0.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0]]).expand(batch_size, 7).clone(),
         }
         source = "synthetic tabletop"
         print("no RLBench episodes found: using the synthetic tabletop scene", file=sys.stderr)

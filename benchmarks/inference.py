@@ -51,17 +51,17 @@ def measure(name, stages, device, repeats):
     args = (batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
     with torch.no_grad():
         for _ in range(2):
-            policy.act(*args, num_stages=stages)
+            policy.act(*args, num_stages=stages, gripper_pose=batch["gripper_pose"])
         split = {"render": [], "network": [], "head": []}
         totals = []
         for _ in range(repeats):
             t: dict = {}
-            policy.act(*args, num_stages=stages, on_lap=Stopwatch(t, device))
+            policy.act(*args, num_stages=stages, on_lap=Stopwatch(t, device), gripper_pose=batch["gripper_pose"])
             for k, values in split.items():
                 values.append(t[k])
             sync(device)
             t0 = time.perf_counter()
-            policy.act(*args, num_stages=stages)
+            policy.act(*args, num_stages=stages, gripper_pose=batch["gripper_pose"])
             sync(device)
             totals.append(time.perf_counter() - t0)
     med = {k: float(np.median(v)) * 1e3 for k, v in split.items()}

@@ -69,7 +69,7 @@ def main() -> None:
                 batch["points"],
                 batch["colors"],
                 batch["valid"],
-                batch["proprio"],
+                policy.proprio_input(batch["proprio"], batch["gripper_pose"]),
                 language,
                 config.num_stages,
                 policy.in_hand_rig_pose(batch["pose"], g),

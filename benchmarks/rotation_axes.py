@@ -44,7 +44,7 @@ def main() -> None:
             _, every = protocol_datasets(policy.config, [episode])
             batch = every.batch(range(len(every)), random_instruction=False)
             inputs = [batch[k] for k in ("points", "colors", "valid", "proprio", "instruction")]
-            stages = policy.act(*inputs)
+            stages = policy.act(*inputs, gripper_pose=batch["gripper_pose"])
             truth = euler_deg(batch["pose"])
             for stage in stages:
                 error = (euler_deg(stage.pose) - truth + 180) % 360 - 180

@@ -56,6 +56,7 @@ def test_cache_holds_the_fused_clouds_and_rlbench_actions(episode_dir, tmp_path)
         assert s["open"] == key.gripper_open
         # RVT's rule: the collision flag recorded one frame before the keyframe.
         assert s["collision"] == 1.0 - episode.states[s["keyframe"] - 1].ignore_collisions
+        np.testing.assert_allclose(s["gripper_pose"], episode.states[s["frame"]].gripper_pose)  # where it starts
     assert isinstance(cached.points, np.memmap)
     # A second call reuses the folder instead of decoding again.
     stamp = (cached.path / "points.npy").stat().st_mtime_ns
@@ -94,6 +95,8 @@ def test_dataset_batches_are_padded_with_a_valid_mask(episode_dir, tmp_path):
     assert batch["points"].shape == (2, 5000, 3) and batch["valid"].all()
     assert batch["pose"].shape == (2, 7) and batch["proprio"].shape == (2, 4)
     assert batch["proprio"][0, 3] == 1.0  # episode time starts at 1
+    expected = [episodes[0].samples[i]["gripper_pose"] for i in (0, 3)]
+    torch.testing.assert_close(batch["gripper_pose"], torch.tensor(expected, dtype=torch.float32))
     full = SampleDataset(episodes, max_points=0).batch([0, 3])
     n0, n3 = len(episodes[0].cloud(0)[0]), len(episodes[0].cloud(3)[0])
     assert full["points"].shape[1] == max(n0, n3)
@@ -155,6 +158,43 @@ def test_scene_augmentation_pivots_about_the_action_and_turns_its_orientation():
     valid = crop_to_bounds(new_pts, torch.ones(B, 200, dtype=torch.bool), bounds)
     inside = ((new_pts >= lo) & (new_pts <= hi)).all(-1)
     assert torch.equal(valid, inside) and not valid.all()
+
+
+def test_the_training_augmentation_moves_the_gripper_with_its_scene():
+    """``augment_batch``: the start frame's gripper pose takes the scene's transform, so where the
+    gripper stands against the target (and the cloud) is unchanged; without it, it stays put."""
+    from vihe.config import apply_overrides
+    from vihe.geometry.se3 import pose_to_matrix
+    from vihe.policies.vihe.configuration import load_config
+    from vihe.training.loop import augment_batch
+
+    g = torch.Generator().manual_seed(3)
+    config = load_config("cpu-small")
+    lo, hi = torch.tensor(config.workspace[:3]), torch.tensor(config.workspace[3:])
+    B = 16
+
+    def poses():
+        q = torch.nn.functional.normalize(torch.randn(B, 4, generator=g), dim=-1)
+        return torch.cat((lo + (hi - lo) * (0.3 + 0.4 * torch.rand(B, 3, generator=g)), q), -1)
+
+    batch = {"points": lo + (hi - lo) * torch.rand(B, 50, 3, generator=g), "pose": poses(), "gripper_pose": poses()}
+    before = {k: v.clone() for k, v in batch.items()}
+    augment_batch(batch, config, torch.Generator().manual_seed(0))
+    assert not torch.allclose(batch["gripper_pose"], before["gripper_pose"])
+
+    def relative(b):
+        return torch.linalg.inv(pose_to_matrix(b["gripper_pose"].double())) @ pose_to_matrix(b["pose"].double())
+
+    torch.testing.assert_close(relative(batch), relative(before), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        (batch["points"] - batch["gripper_pose"][:, None, :3]).norm(dim=-1),
+        (before["points"] - before["gripper_pose"][:, None, :3]).norm(dim=-1),
+        atol=1e-5,
+        rtol=0,
+    )
+    off = {k: v.clone() for k, v in before.items()}
+    augment_batch(off, apply_overrides(config, ["augmentation.scene=false"]), torch.Generator().manual_seed(0))
+    assert torch.equal(off["gripper_pose"], before["gripper_pose"])
 
 
 def test_color_noise_is_bounded_and_per_sample():

@@ -23,7 +23,7 @@ class _KnownOffsetPolicy(torch.nn.Module):
         self.device = torch.device("cpu")
         self._calls = 0
 
-    def act(self, points, colors, valid, proprio, instructions, num_stages=None):
+    def act(self, points, colors, valid, proprio, instructions, num_stages=None, gripper_pose=None):
         B = points.shape[0]
         batch = self.dataset.batch(range(self._calls, self._calls + B), random_instruction=False)
         self._calls += B

@@ -11,7 +11,7 @@ import torch
 
 from vihe.config import apply_overrides
 from vihe.errors import VIHEError
-from vihe.geometry.se3 import euler_to_quat, quat_angle
+from vihe.geometry.se3 import euler_to_quat, quat_angle, quat_to_matrix
 from vihe.policies.vihe.policy import StageResult, VIHEPolicy
 from vihe.rendering.rigs import stage_rig
 
@@ -109,6 +109,7 @@ def _fake_batch(cfg, B=2, seed=0):
         "valid": torch.ones(B, 3000, dtype=torch.bool),
         "proprio": torch.rand(B, 4, generator=g),
         "pose": _random_poses(B, seed, cfg.workspace),
+        "gripper_pose": _random_poses(B, seed + 1, cfg.workspace),
         "open": torch.tensor([0, 1])[:B],
         "collision": torch.tensor([1, 0])[:B],
         "language": torch.randn(B, cfg.language.max_tokens, cfg.language.embedding_dim, generator=g),
@@ -125,6 +126,7 @@ def _fake_batch(cfg, B=2, seed=0):
         (["action.rotation_feature_weights=location"], 3),
         (["action.rotation_label_sigma_deg=5"], 3),
         (["network.xyz_frame=world"], 3),
+        (["network.gripper_pose_input=true"], 3),
     ],
 )
 def test_forward_gives_a_loss_per_stage_and_gradients_everywhere(tiny_config, overrides, stages):
@@ -136,6 +138,33 @@ def test_forward_gives_a_loss_per_stage_and_gradients_everywhere(tiny_config, ov
     loss.backward()
     missing = [n for n, p in policy.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
     assert not missing, missing
+
+
+def test_the_gripper_pose_input_changes_the_decision_only_when_switched_on(tiny_config):
+    """With ``network.gripper_pose_input`` the same scene under two gripper poses gives different
+    logits at every stage; without it the pose is ignored; a policy that needs it names it."""
+    b = _fake_batch(tiny_config)
+    elsewhere = _random_poses(2, 7, tiny_config.workspace)
+    for on in (False, True):
+        torch.manual_seed(0)
+        policy = VIHEPolicy(apply_overrides(tiny_config, [f"network.gripper_pose_input={str(on).lower()}"])).eval()
+        args = (b["points"], b["colors"], b["valid"], b["proprio"], b["language"])
+        first, second = policy.act(*args, gripper_pose=b["gripper_pose"]), policy.act(*args, gripper_pose=elsewhere)
+        for r1, r2 in zip(first, second):
+            same = torch.allclose(r1.logits["rotation"], r2.logits["rotation"])
+            assert same is not on, f"stage {r1.stage}: gripper_pose_input={on}"
+        if on:
+            with pytest.raises(VIHEError, match="gripper_pose"):
+                policy.act(*args)
+            with pytest.raises(VIHEError, match=r"gripper_pose: expected \(2, 7\)"):
+                policy.act(*args, gripper_pose=elsewhere[:1])
+            # the input is the pose as rotation matrix and position in workspace units
+            features = policy.proprio_input(b["proprio"], elsewhere)
+            torch.testing.assert_close(features[:, :4], b["proprio"])
+            R = quat_to_matrix(elsewhere[:, 3:])
+            torch.testing.assert_close(features[:, 4:13], R.flatten(1), atol=1e-6, rtol=0)
+            center = torch.tensor(policy.workspace.center)
+            torch.testing.assert_close(features[:, 13:], (elsewhere[:, :3] - center) / policy.workspace.half_size)
 
 
 def test_training_places_in_hand_rigs_near_the_ground_truth_and_acting_at_the_prediction(tiny_config):

@@ -40,6 +40,8 @@ def test_preprocess_crops_subsamples_and_encodes_proprioception(observation):
     torch.testing.assert_close(first.proprio[0].double(), torch.tensor(expected, dtype=torch.float64))
     last = processor.preprocess(observation, "x", step=config.data.max_keyframe_steps - 1, device="cpu")
     assert float(last.proprio[0, 3]) == pytest.approx(-1.0)
+    # the current gripper pose, for policies that read it (network.gripper_pose_input)
+    torch.testing.assert_close(first.gripper_pose[0].double(), torch.from_numpy(observation.gripper_pose).double())
     # the subsample is fixed: the same observation gives the same inputs
     again = processor.preprocess(observation, "pick up the red cube", step=0, device="cpu")
     torch.testing.assert_close(again.points, first.points)

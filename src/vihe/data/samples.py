@@ -11,7 +11,8 @@ actions and the instructions, so epochs never decode a PNG again. One folder per
     <cache>/<key>/points.npy   (P, 3) float32, all start frames concatenated (memory-mapped)
                   colors.npy   (P, 3) uint8
                   offsets.npy  (S + 1,) int64: sample i owns rows offsets[i]:offsets[i+1]
-                  samples.json per sample: frame, keyframe, step, pose, open, collision, proprio
+                  samples.json per sample: frame, keyframe, step, pose, open, collision, proprio,
+                  the start frame's gripper pose
                   (+ instructions, the episode path, and what the key was made from)
 
 ``key`` hashes the episode's path and pickle (size, mtime) with every preprocessing setting. The
@@ -37,7 +38,7 @@ from vihe.data.episodes import episode_keyframes, find_episodes
 from vihe.data.pointcloud import fuse_point_cloud
 from vihe.errors import ConfigError, EpisodeFormatError
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: samples keep the start frame's gripper pose
 Tensor = torch.Tensor
 
 
@@ -156,6 +157,7 @@ def _write_episode(episode, specs: list[SampleSpec], cameras, bounds, target: Pa
                 "collision": 1.0 - float(before.ignore_collisions),
                 "gripper_open": float(start.gripper_open),
                 "finger_joints": start.gripper_joint_positions.tolist(),
+                "gripper_pose": start.gripper_pose.tolist(),
             }
         )
     offsets = np.cumsum([0] + [len(c) for c in clouds]).astype(np.int64)
@@ -255,7 +257,8 @@ class SampleDataset:
 
     ``batch(indices, generator) -> dict`` with ``points (B, N, 3)``, ``colors (B, N, 3)``,
     ``valid (B, N)``, ``pose (B, 7)``, ``open (B,)``, ``collision (B,)``, ``proprio (B, 4)``,
-    ``instruction`` (list of B strings), ``episode``/``frame`` (lists).
+    ``gripper_pose (B, 7)`` (the start frame's), ``instruction`` (list of B strings),
+    ``episode``/``frame`` (lists).
     """
 
     def __init__(self, episodes: list[EpisodeSamples], max_points: int = 0, max_keyframe_steps: int = 25) -> None:
@@ -318,6 +321,7 @@ class SampleDataset:
                 torch.tensor([x["step"] for x in s]),
                 self.max_keyframe_steps,
             ),
+            "gripper_pose": torch.tensor([x["gripper_pose"] for x in s], dtype=torch.float32),
             "instruction": [r[1] for r in rows],
             "episode": [r[2] for r in rows],
             "frame": [x["frame"] for x in s],

@@ -36,6 +36,7 @@ def evaluate_offline(
             batch["proprio"].to(device),
             batch["instruction"],
             num_stages=n_stages,
+            gripper_pose=batch["gripper_pose"].to(device),
         )
         gt = batch["pose"].to(device)
         for r in results:

@@ -29,6 +29,7 @@ from vihe.data.episodes import declared_settings
 from vihe.data.samples import SampleDataset, cache_episodes, check_targets_in_bounds
 from vihe.errors import ConfigError, VIHEError
 from vihe.evaluation.offline import evaluate_offline
+from vihe.geometry.se3 import matrix_to_pose, pose_to_matrix
 from vihe.io import write_json
 from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
 from vihe.policies.vihe.policy import VIHEPolicy
@@ -103,7 +104,7 @@ def augment_batch(batch: dict, config: VIHEConfig, generator: torch.Generator) -
     """The scene augmentations of one training batch, in place (CPU tensors)."""
     aug = config.augmentation
     if aug.scene:
-        batch["points"], batch["pose"], _ = scene_se3_augmentation(
+        batch["points"], batch["pose"], T = scene_se3_augmentation(
             batch["points"],
             batch["pose"],
             config.workspace,
@@ -112,6 +113,8 @@ def augment_batch(batch: dict, config: VIHEConfig, generator: torch.Generator) -
             generator,
             pivot=aug.scene_pivot,
         )
+        if "gripper_pose" in batch:  # the gripper moves with the scene it stands in
+            batch["gripper_pose"] = matrix_to_pose(T @ pose_to_matrix(batch["gripper_pose"].float()))
         if aug.scene_recrop:
             batch["valid"] = crop_to_bounds(batch["points"], batch.get("valid"), config.workspace)
     if aug.color_noise > 0:

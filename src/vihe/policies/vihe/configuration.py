@@ -67,6 +67,10 @@ class NetworkConfig:
             the world-frame cloud as the in-hand views' features: each pixel then shows where it
             lies in the world, so a view's turn against the world is in its input). Stage 0 is
             the same either way.
+        gripper_pose_input: the proprioception also carries the current gripper pose (rotation
+            matrix and position in workspace units, moved with the scene augmentation), as 3D
+            Diffuser Actor's does: "lift without turning" is then the identity of an input, not
+            a rotation read off the gripper's points. RVT and the paper's VIHE go without it.
     """
 
     stem_channels: int = 64
@@ -89,6 +93,7 @@ class NetworkConfig:
     learned_positions: Literal["auto", "on", "off"] = "auto"
     rig_pose_input: bool = False
     xyz_frame: Literal["rig", "world"] = "rig"
+    gripper_pose_input: bool = False
 
     @property
     def uses_learned_positions(self) -> bool:
@@ -400,7 +405,9 @@ def _rvt_small() -> VIHEConfig:
 CONFIG_VERSION = 4
 """Version 1: checkpoints written before the issue-10 switches existed (no ``version`` key);
 version 2: before ``action.refinement_rotation_decoding`` (they decoded with the argmax);
-version 3: the optimisation settings (``training``) were saved inside the policy's config."""
+version 3: the optimisation settings (``training``) were saved inside the policy's config.
+Keys added since with a default that is the old behaviour (``network.gripper_pose_input``)
+need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

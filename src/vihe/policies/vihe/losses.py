@@ -68,6 +68,7 @@ def check_batch(batch: dict) -> None:
         "valid": (B, N),
         "pose": (B, 7),
         "proprio": (B, 4),
+        "gripper_pose": (B, 7),
         "open": (B,),
         "collision": (B,),
     }

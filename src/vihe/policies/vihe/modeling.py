@@ -36,6 +36,14 @@ INPUT_CHANNELS = 10
 PROPRIO_DIM = 4
 """Proprioception: gripper open, two finger joint positions, episode time in [-1, 1] (RVT)."""
 
+GRIPPER_POSE_DIM = 12
+"""With ``network.gripper_pose_input``: the gripper's rotation matrix and position (:func:`rig_pose_features`)."""
+
+
+def proprio_dim(config: VIHEConfig) -> int:
+    """Width of the proprioception the network reads (:meth:`VIHEPolicy.proprio_input`)."""
+    return PROPRIO_DIM + (GRIPPER_POSE_DIM if config.network.gripper_pose_input else 0)
+
 
 # ------------------------------------------------------------------------------ rotary encoding
 class Rotary3D(nn.Module):
@@ -149,19 +157,19 @@ class AttentionBlock(nn.Module):
 class PatchEmbedding(nn.Module):
     """Per-pixel stem, patchify convolution, proprioception concatenated to every patch token."""
 
-    def __init__(self, stem: int, patch: int, proprio_channels: int, dim: int) -> None:
+    def __init__(self, stem: int, patch: int, proprio_channels: int, dim: int, proprio_dim: int = PROPRIO_DIM) -> None:
         super().__init__()
         self.stem = nn.Sequential(
             nn.Conv2d(INPUT_CHANNELS, stem, 1), nn.GELU(), nn.Conv2d(stem, stem, 3, padding=1), nn.GELU()
         )
         self.patchify = nn.Conv2d(stem, stem, patch, stride=patch)
         self.proprio = nn.Sequential(
-            nn.Linear(PROPRIO_DIM, proprio_channels), nn.GELU(), nn.Linear(proprio_channels, proprio_channels)
+            nn.Linear(proprio_dim, proprio_channels), nn.GELU(), nn.Linear(proprio_channels, proprio_channels)
         )
         self.fuse = nn.Linear(stem + proprio_channels, dim)
 
     def forward(self, images: Tensor, proprio: Tensor) -> tuple[Tensor, Tensor]:
-        """``images (B, V, C, H, W), proprio (B, 4) -> tokens (B, V, T, dim), stem (B*V, stem, H, W)``."""
+        """``images (B, V, C, H, W), proprio (B, P) -> tokens (B, V, T, dim), stem (B*V, stem, H, W)``."""
         B, V = images.shape[:2]
         # Channels-last: oneDNN's convolutions (and their backward) at these widths are ~1.5x
         # faster on the CPU than from NCHW (``benchmarks/results/train_throughput_amx.json``).
@@ -213,7 +221,9 @@ class VIHENetwork(nn.Module):
         net, V = config.network, 5
         self.config = config
         self.cross_stage = net.cross_stage_attention
-        self.patch_embed = PatchEmbedding(net.stem_channels, net.patch_size, net.proprio_channels, net.dim)
+        self.patch_embed = PatchEmbedding(
+            net.stem_channels, net.patch_size, net.proprio_channels, net.dim, proprio_dim(config)
+        )
         self.lang_proj = nn.Linear(config.language.embedding_dim, net.dim)
         self.lang_pos = nn.Parameter(torch.randn(config.language.max_tokens, net.dim) * 0.02)
         self.view_embed = nn.Parameter(torch.randn(config.num_stages, V, net.dim) * 0.02)
@@ -257,7 +267,7 @@ class VIHENetwork(nn.Module):
         Args:
             images: ``(B, V, 10, H, W)`` network input of the stage (see :func:`stage_input`).
             patch_positions: ``(B, V, T, 3)`` patch locations in workspace units (for RoPE).
-            proprio: ``(B, 4)``.
+            proprio: ``(B, P)`` (:func:`proprio_dim`).
             language: ``(B, L, D_lang)`` instruction tokens; required where
                 :meth:`stage_has_language` (ignored elsewhere).
             rig_pose: ``(B, 12)`` the in-hand rig's rotation (flattened) and centre in workspace

@@ -123,6 +123,22 @@ class VIHEPolicy(nn.Module):
             ws, stage, rig.zoom
         )
 
+    def proprio_input(self, proprio: Tensor, gripper_pose: Tensor | None) -> Tensor:
+        """The proprioception the network reads: ``proprio (B, 4)`` plus, with
+        ``network.gripper_pose_input``, the current ``gripper_pose (B, 7)`` as rotation matrix and
+        position in workspace units. ``-> (B, 4)`` or ``(B, 16)``."""
+        if not self.config.network.gripper_pose_input:
+            return proprio
+        if gripper_pose is None:
+            raise VIHEError(
+                "this policy reads the current gripper pose (network.gripper_pose_input): give gripper_pose"
+            )
+        if tuple(gripper_pose.shape) != (proprio.shape[0], 7):
+            raise VIHEError(f"gripper_pose: expected ({proprio.shape[0]}, 7), got {tuple(gripper_pose.shape)}")
+        center = torch.tensor(self.workspace.center, dtype=torch.float32, device=proprio.device)
+        pose = rig_pose_features(pose_to_matrix(gripper_pose.float()), center, self.workspace.half_size)
+        return torch.cat((proprio, pose.to(proprio.dtype)), -1)
+
     def reference_rotation(self, stage: int, rig_pose: Tensor | None, batch: int) -> Tensor:
         if stage == 0 or not self.config.action.relative_refinement:
             return torch.eye(3, device=self.device).expand(batch, 3, 3)
@@ -146,7 +162,7 @@ class VIHEPolicy(nn.Module):
 
         Args:
             points, colors: ``(B, N, 3)`` world-frame clouds; valid ``(B, N)`` or None.
-            proprio: ``(B, 4)``; language: ``(B, L, D)`` instruction tokens.
+            proprio: ``(B, P)`` (:meth:`proprio_input`); language: ``(B, L, D)`` instruction tokens.
             next_rig_pose: ``(stage, previous StageResult) -> (B, 7)`` where the rig of ``stage``
                 (>= 1) is attached: the prediction when acting, a perturbed ground truth in training.
             predict: compute each stage's pose (argmax); training can skip it.
@@ -283,14 +299,15 @@ class VIHEPolicy(nn.Module):
 
     def forward(self, batch: dict, generator: torch.Generator | None = None) -> tuple[Tensor, dict]:
         """Training loss over all stages. ``batch``: points, colors, valid, proprio, instruction,
-        pose ``(B, 7)``, open ``(B,)``, collision ``(B,)`` (already scene-augmented)."""
+        pose ``(B, 7)``, open ``(B,)``, collision ``(B,)``, gripper_pose ``(B, 7)`` (the start
+        frame's, read with ``network.gripper_pose_input``), all already scene-augmented."""
         check_batch(batch)
         language = batch["language"] if "language" in batch else self.encode_language(batch["instruction"])
         results = self.run_stages(
             batch["points"],
             batch["colors"],
             batch.get("valid"),
-            batch["proprio"],
+            self.proprio_input(batch["proprio"], batch.get("gripper_pose")),
             language,
             self.config.num_stages,
             self.in_hand_rig_pose(batch["pose"], generator),
@@ -317,14 +334,17 @@ class VIHEPolicy(nn.Module):
         instructions: list[str] | Tensor,
         num_stages: int | None = None,
         on_lap: Callable[[str], None] | None = None,
+        gripper_pose: Tensor | None = None,
     ) -> list[StageResult]:
         """Batched inference: each in-hand rig at the previous stage's prediction.
 
-        ``instructions``: B strings, or their ``(B, L, D)`` embeddings."""
+        ``proprio (B, 4)``; ``instructions``: B strings, or their ``(B, L, D)`` embeddings;
+        ``gripper_pose (B, 7)``: the current gripper pose (needed with ``network.gripper_pose_input``)."""
         n = num_stages or self.config.inference_stages
         if not 1 <= n <= self.config.num_stages:
             raise VIHEError(f"num_stages: this policy has {self.config.num_stages} trained stage(s); got {n}")
         language = instructions if torch.is_tensor(instructions) else self.encode_language(instructions)
+        proprio = self.proprio_input(proprio, gripper_pose)
         return self.run_stages(points, colors, valid, proprio, language, n, lambda s, prev: prev.pose, on_lap=on_lap)
 
     def reset(self) -> None:
@@ -339,7 +359,9 @@ class VIHEPolicy(nn.Module):
         was_training = self.training
         self.eval()
         inputs = self.processor.preprocess(observation, instruction, step, self.device)
-        results = self.act(inputs.points, inputs.colors, None, inputs.proprio, inputs.instructions)
+        results = self.act(
+            inputs.points, inputs.colors, None, inputs.proprio, inputs.instructions, gripper_pose=inputs.gripper_pose
+        )
         self.train(was_training)
         return self.processor.postprocess(results)
 

@@ -32,12 +32,15 @@ class ModelInputs:
         points, colors: ``(1, N, 3)`` world-frame cloud, colours in [0, 1].
         proprio: ``(1, 4)`` gripper open, finger joints, time (see ``vihe.data.samples.proprioception``).
         instructions: the one instruction, as a list.
+        gripper_pose: ``(1, 7)`` the current gripper pose, world frame (read by policies with
+            ``network.gripper_pose_input``).
     """
 
     points: Tensor
     colors: Tensor
     proprio: Tensor
     instructions: list[str]
+    gripper_pose: Tensor | None = None
 
 
 @dataclass
@@ -82,6 +85,7 @@ class VIHEProcessor:
             colors=torch.from_numpy(colors)[None].to(device),
             proprio=proprio.to(device),
             instructions=[instruction],
+            gripper_pose=torch.as_tensor(np.asarray(observation.gripper_pose, np.float32))[None].to(device),
         )
 
     @staticmethod
