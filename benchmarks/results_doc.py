@@ -19,6 +19,7 @@ sys.path.insert(0, str(REPO / "src"))
 sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table
+from benchmarks.episode_traces import evaluation_of
 
 RESULTS = REPO / "benchmarks" / "results"
 
@@ -85,10 +86,9 @@ def policy_section() -> tuple[list[str], dict]:
         evals = r.get("evaluations", {})
         if not evals:
             continue
-        plain = [k for k in evals if k.startswith("step_") and "+" not in k]
-        if not plain:
+        if not any(k.startswith("step_") and "+" not in k for k in evals):
             continue
-        step = max(plain, key=lambda k: int(k.split("_")[1].split("+")[0]))
+        step, _ = evaluation_of(r)  # the latest plain step
         finals[config] = (step, evals[step])
         p = r["protocol"]
         minutes = sum(t["minutes"] for t in r.get("training", []))
@@ -134,31 +134,37 @@ INSERTION_TASKS = ("PegInsertionSide-v1", "PlugCharger-v1")
 
 
 def comparison_lines(finals: dict) -> list[str]:
-    """VIHE against the RVT baseline on the tasks both ran: the issue's targets are a lead of
-    10 points on the mean and 15 on the insertion tasks."""
-    if "cpu-small" not in finals or "rvt-small" not in finals:
-        return []
-    (_, vihe), (_, rvt) = finals["cpu-small"], finals["rvt-small"]
-    common = sorted(set(vihe.get("tasks", {})) & set(rvt.get("tasks", {})))
-    if not common:
-        return []
+    """VIHE against the RVT baseline on the tasks both ran, for every pair of recipes that differ
+    only in the preset (``cpu-small<suffix>`` and ``rvt-small<suffix>``: the same demonstrations,
+    settings and seeds). The issue's targets are a lead of 10 points on the mean and 15 on the
+    insertion tasks."""
+    lines = []
+    for config in sorted(finals):
+        if not config.startswith("cpu-small"):
+            continue
+        suffix = config.removeprefix("cpu-small")
+        baseline = f"rvt-small{suffix}"
+        if baseline not in finals:
+            continue
+        (_, vihe), (_, rvt) = finals[config], finals[baseline]
+        common = sorted(set(vihe.get("tasks", {})) & set(rvt.get("tasks", {})))
+        if not common:
+            continue
 
-    def mean(e, tasks):
-        return sum(e["tasks"][t]["success"] for t in tasks) / len(tasks)
+        def mean(e, tasks):
+            return sum(e["tasks"][t]["success"] for t in tasks) / len(tasks)
 
-    lead = 100 * (mean(vihe, common) - mean(rvt, common))
-    lines = [
-        (
-            f"VIHE (`cpu-small`) minus the RVT baseline (`rvt-small`), same demonstrations, recipe and seeds: "
+        lead = 100 * (mean(vihe, common) - mean(rvt, common))
+        line = (
+            f"VIHE (`{config}`) minus the RVT baseline (`{baseline}`), same demonstrations, recipe and seeds: "
             f"**{lead:+.0f} points** on the mean of {len(common)} tasks (target: +10)"
         )
-    ]
-    insertion = [t for t in INSERTION_TASKS if t in common]
-    if insertion:
-        lead_i = 100 * (mean(vihe, insertion) - mean(rvt, insertion))
-        lines[-1] += f", **{lead_i:+.0f} points** on the insertion tasks (target: +15)"
-    lines[-1] += "."
-    return [*lines, ""]
+        insertion = [t for t in INSERTION_TASKS if t in common]
+        if insertion:
+            lead_i = 100 * (mean(vihe, insertion) - mean(rvt, insertion))
+            line += f", **{lead_i:+.0f} points** on the insertion tasks (target: +15)"
+        lines += [line + ".", ""]
+    return lines
 
 
 def curve_section(recipes: dict, out_dir: Path) -> list[str]:
@@ -200,7 +206,7 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
 def traces_section(recipes: dict) -> list[str]:
     """How each recipe's final evaluation failed, from its per-decision traces (evaluations made
     before the traces existed are skipped)."""
-    from benchmarks.episode_traces import SAME_DEG, SAME_MM, attach_traces, evaluation_of, has_traces, task_summary
+    from benchmarks.episode_traces import SAME_DEG, SAME_MM, attach_traces, has_traces, task_summary
 
     lines = []
     for config, r in recipes.items():
