@@ -149,6 +149,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--eval-seed", type=int, default=100_000)
     parser.add_argument("--checkpoints", type=int, nargs="*", default=[], help="earlier steps to evaluate too")
+    parser.add_argument(
+        "--skip-latest",
+        action="store_true",
+        help="evaluate only --checkpoints, not the latest save (a run that --max-minutes stopped mid-schedule)",
+    )
     parser.add_argument("--skip-train", action="store_true", help="evaluate what is saved")
     parser.add_argument(
         "--oracle", action="store_true", help="also run the expert and the oracle on the evaluation seeds"
@@ -209,9 +214,10 @@ def main() -> None:
     if args.train_only:
         print(f"trained to step {trained['steps']} of {args.steps}; rerun to resume or evaluate")
         return
-    steps = [*args.checkpoints, None] + (["oracle"] if args.oracle else [])
+    steps = [*args.checkpoints] + ([] if args.skip_latest else [None]) + (["oracle"] if args.oracle else [])
     if args.oracle_only:
         steps = ["oracle"]
+    final = None
     for step in steps:
         if step == "oracle":  # the expert and its keyframes replayed, on the same seeds
             ckpt, at, key = "oracle", "oracle", "oracle"
@@ -239,6 +245,9 @@ def main() -> None:
     print(f"wrote {path}")
     if args.ship:
         import subprocess
+
+        if final is None:
+            raise SystemExit("--ship: ships the latest checkpoint, which --skip-latest did not evaluate")
 
         ckpt, at, done = final
         git = ["git", "rev-parse", "--short", "HEAD"]
