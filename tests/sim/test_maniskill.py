@@ -221,6 +221,9 @@ def test_executor_kinematics_time_profile_and_load_offset(pick_cube):
     env.reset(seed=1)
     executor = KeyposeExecutor(env, speed=0.5)
     assert np.abs(executor.forward_kinematics(executor.qpos()[:7]) - executor.tcp()).max() < 1e-4
+    # A plan to where the command already is comes back empty: no move, not a crash (an episode
+    # of a held cube's sag once raised IndexError here).
+    assert executor.move_rrt(executor.tcp()) == ("ok", 0)
     # A time-parameterised path starts and ends at rest: its first and last steps are the smallest.
     path = np.linspace(executor.qpos()[:7], executor.qpos()[:7] + 0.3, 20)
     timed = executor.time_parameterise(path)

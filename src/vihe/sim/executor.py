@@ -241,6 +241,8 @@ class KeyposeExecutor:
         return positions[1:] if len(positions) > 1 else path[1:]
 
     def _follow(self, positions: np.ndarray) -> int:
+        if len(positions) == 0:  # the planner's path from a command already at the aim: no move
+            return 0
         for q in positions:
             self._step(q)
         for _ in range(self.settle_steps):
