@@ -126,18 +126,19 @@ def policy_section() -> tuple[list[str], dict]:
     experts = [e["expert_success"] for e in oracle.get("tasks", {}).values()]
     mean["expert, same seeds"] = f"{sum(experts) / len(experts):.2f}" if experts else "not run"
     rows.append(mean)
-    lines += ["", markdown_table(rows, list(rows[0])), "", *comparison_lines(finals)]
+    lines += ["", markdown_table(rows, list(rows[0])), "", *comparison_lines(finals, recipes)]
     return lines, recipes
 
 
 INSERTION_TASKS = ("PegInsertionSide-v1", "PlugCharger-v1")
 
 
-def comparison_lines(finals: dict) -> list[str]:
+def comparison_lines(finals: dict, recipes: dict | None = None) -> list[str]:
     """VIHE against the RVT baseline on the tasks both ran, for every pair of recipes that differ
     only in the preset (``cpu-small<suffix>`` and ``rvt-small<suffix>``: the same demonstrations,
-    settings and seeds). The issue's targets are a lead of 10 points on the mean and 15 on the
-    insertion tasks."""
+    settings and seeds), at their latest step and under every acting change both were evaluated
+    with (``recipe.py --act-set``, the same key). The issue's targets are a lead of 10 points on the
+    mean and 15 on the insertion tasks."""
     lines = []
     for config in sorted(finals):
         if not config.startswith("cpu-small"):
@@ -146,25 +147,41 @@ def comparison_lines(finals: dict) -> list[str]:
         baseline = f"rvt-small{suffix}"
         if baseline not in finals:
             continue
-        (_, vihe), (_, rvt) = finals[config], finals[baseline]
-        common = sorted(set(vihe.get("tasks", {})) & set(rvt.get("tasks", {})))
-        if not common:
-            continue
-
-        def mean(e, tasks):
-            return sum(e["tasks"][t]["success"] for t in tasks) / len(tasks)
-
-        lead = 100 * (mean(vihe, common) - mean(rvt, common))
-        line = (
-            f"VIHE (`{config}`) minus the RVT baseline (`{baseline}`), same demonstrations, recipe and seeds: "
-            f"**{lead:+.0f} points** on the mean of {len(common)} tasks (target: +10)"
-        )
-        insertion = [t for t in INSERTION_TASKS if t in common]
-        if insertion:
-            lead_i = 100 * (mean(vihe, insertion) - mean(rvt, insertion))
-            line += f", **{lead_i:+.0f} points** on the insertion tasks (target: +15)"
-        lines += [line + ".", ""]
+        (step, vihe), (_, rvt) = finals[config], finals[baseline]
+        pairs = [("", vihe, rvt)]
+        if recipes:
+            ours, theirs = recipes[config].get("evaluations", {}), recipes[baseline].get("evaluations", {})
+            pairs += [
+                (key.partition("+")[2], ours[key], theirs[key])
+                for key in ours
+                if key.startswith(step + "+") and key in theirs
+            ]
+        for change, v, r in pairs:
+            line = _lead_line(config, baseline, v, r, change)
+            if line:
+                lines += [line, ""]
     return lines
+
+
+def _lead_line(config: str, baseline: str, vihe: dict, rvt: dict, change: str) -> str | None:
+    common = sorted(set(vihe.get("tasks", {})) & set(rvt.get("tasks", {})))
+    if not common:
+        return None
+
+    def mean(e, tasks):
+        return sum(e["tasks"][t]["success"] for t in tasks) / len(tasks)
+
+    lead = 100 * (mean(vihe, common) - mean(rvt, common))
+    both = f", both acting with `{change.replace('+', ', ')}`" if change else ""
+    line = (
+        f"VIHE (`{config}`) minus the RVT baseline (`{baseline}`), same demonstrations, recipe and seeds{both}: "
+        f"**{lead:+.0f} points** on the mean of {len(common)} tasks (target: +10)"
+    )
+    insertion = [t for t in INSERTION_TASKS if t in common]
+    if insertion:
+        lead_i = 100 * (mean(vihe, insertion) - mean(rvt, insertion))
+        line += f", **{lead_i:+.0f} points** on the insertion tasks (target: +15)"
+    return line + "."
 
 
 def curve_section(recipes: dict, out_dir: Path) -> list[str]:
@@ -379,7 +396,7 @@ def ablation_section(recipes: dict) -> list[str]:
             )
             rows.append(row)
     if rows:
-        columns = list(dict.fromkeys(k for row in rows for k in row))
+        columns = [k for k in dict.fromkeys(k for row in rows for k in row) if k != "mean"] + ["mean"]
         lines += [
             "Same weights, one acting change each, on the same seeds; the unablated rate in brackets.",
             "",
