@@ -10,7 +10,9 @@ per stage, one JSON.
 Each ``--data`` folder is evaluated on its own (a task per row). ``--seeds-from N`` keeps only the
 episodes generated from seeds N and up (``seed`` in their ``episode.json``): with demonstrations
 generated beyond a policy's own (``recipe.py --demos 40`` against a 20-demo policy), the
-keyframes it was not trained on. Results: ``benchmarks/results/decoding_offline.json``.
+keyframes it was not trained on. A variant with ``action.test_time_yaws_deg`` adds the ``ensemble``
+row (the consensus the policy acts on; the rotation and within columns are of the answer acted on).
+Results: ``benchmarks/results/decoding_offline.json``.
 """
 
 from __future__ import annotations
@@ -67,25 +69,28 @@ def main() -> None:
             dataset = load_datasets(policy.config, episodes_of(data, args.seeds_from), args.cache, keyframes_only=True)
             report = evaluate_offline(policy, dataset, batch_size=8)
             results["rows"].setdefault(name, {"set": sets, "data": {}})["data"][data] = report
-            s = report["stage2" if "stage2" in report else "stage0"]
+            answer = "ensemble" if "ensemble" in report else ("stage2" if "stage2" in report else "stage0")
+            s = report[answer]
             table.append(
                 {
                     "variant": name,
                     "data": Path(data).name,
                     "keyframes": report["samples"],
                     **{
-                        f"stage {k[-1]} cm median / mean": (
+                        f"{k} cm median / mean": (
                             f"{report[k]['trans_err_cm_median']:.2f} / {report[k]['trans_err_cm_mean']:.2f}"
                         )
-                        for k in ("stage0", "stage1", "stage2")
+                        for k in ("stage0", "stage1", "stage2", "ensemble")
                         if k in report
                     },
+                    "acted on: deg median / mean": f"{s['rot_err_deg_median']:.1f} / {s['rot_err_deg_mean']:.1f}",
                     "within 1 cm & 10°": f"{s['within_1cm_10deg']:.2f}",
                 }
             )
     results["seeds_from"] = args.seeds_from
     write_json(args.json, results)
-    print(markdown_table(table, list(table[0])))
+    columns = list(dict.fromkeys(key for row in table for key in row))
+    print(markdown_table([{key: row.get(key, "") for key in columns} for row in table], columns))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,8 @@ class _KnownOffsetPolicy(torch.nn.Module):
     def __init__(self, dataset):
         super().__init__()
         self.dataset = dataset
-        self.config = type("C", (), {"num_stages": 2})()
+        action = type("A", (), {"test_time_yaws_deg": ()})()
+        self.config = type("C", (), {"num_stages": 2, "action": action})()
         self.device = torch.device("cpu")
         self._calls = 0
 

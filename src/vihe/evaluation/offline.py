@@ -3,7 +3,9 @@
 Every keyframe sample (frame 0 and every keyframe but the last, to the next keyframe) is run
 through the acting path (each in-hand rig at the previous stage's prediction). Per stage ``s``:
 translation error (cm, mean and median), rotation error (degrees, geodesic), gripper-open and
-collision accuracy, and the fraction of samples within 1 cm and 10 degrees.
+collision accuracy, and the fraction of samples within 1 cm and 10 degrees. With
+``action.test_time_yaws_deg`` the report also has ``ensemble``: the same figures for the consensus
+of the last stage's answer and the turned scenes' answers, which is what the policy acts on.
 """
 
 from __future__ import annotations
@@ -26,30 +28,37 @@ def evaluate_offline(
     n_stages = num_stages or policy.config.num_stages
     device = policy.device
     errs = {s: {"t": [], "r": [], "open": [], "coll": []} for s in range(n_stages)}
+    ensemble = bool(policy.config.action.test_time_yaws_deg)
+    if ensemble:
+        errs["ensemble"] = {"t": [], "r": [], "open": [], "coll": []}
     order = range(0, len(dataset), batch_size)
     for start in tqdm(order, desc="offline eval", unit="batch", disable=not progress, leave=False):
         batch = dataset.batch(range(start, min(len(dataset), start + batch_size)), random_instruction=False)
-        results = policy.act(
+        inputs = (
             batch["points"].to(device),
             batch["colors"].to(device),
             batch["valid"].to(device),
             batch["proprio"].to(device),
             batch["instruction"],
-            num_stages=n_stages,
-            gripper_pose=batch["gripper_pose"].to(device),
         )
+        gripper = batch["gripper_pose"].to(device)
+        results = policy.act(*inputs, num_stages=n_stages, gripper_pose=gripper)
         gt = batch["pose"].to(device)
-        for r in results:
-            e = errs[r.stage]
-            e["t"].append(((r.pose[:, :3] - gt[:, :3]).norm(dim=-1) * 100).cpu())
-            e["r"].append(torch.rad2deg(quat_angle(r.pose[:, 3:].double(), gt[:, 3:].double())).float().cpu())
-            e["open"].append((r.logits["open"].argmax(-1).cpu() == batch["open"]).float())
-            e["coll"].append((r.logits["collision"].argmax(-1).cpu() == batch["collision"]).float())
+        answers = [(r.stage, r.pose, r.logits["open"].argmax(-1), r.logits["collision"].argmax(-1)) for r in results]
+        if ensemble:
+            pose, open_p, collision_p, _ = policy.turned_consensus(*inputs, gripper, results[-1])
+            answers.append(("ensemble", pose.to(device), (open_p > 0.5).long(), (collision_p > 0.5).long()))
+        for key, pose, open_, collision in answers:
+            e = errs[key]
+            e["t"].append(((pose[:, :3] - gt[:, :3]).norm(dim=-1) * 100).cpu())
+            e["r"].append(torch.rad2deg(quat_angle(pose[:, 3:].double(), gt[:, 3:].double())).float().cpu())
+            e["open"].append((open_.cpu() == batch["open"]).float())
+            e["coll"].append((collision.cpu() == batch["collision"]).float())
     policy.train(was_training)
     report = {"samples": len(dataset)}
     for s, e in errs.items():
         t, r = torch.cat(e["t"]).numpy(), torch.cat(e["r"]).numpy()
-        report[f"stage{s}"] = {
+        report[s if s == "ensemble" else f"stage{s}"] = {
             "trans_err_cm_mean": float(np.mean(t)),
             "trans_err_cm_median": float(np.median(t)),
             "rot_err_deg_mean": float(np.mean(r)),
@@ -72,7 +81,7 @@ def format_report(report: dict) -> str:
         "within_1cm_10deg",
     ]
     lines = ["| stage | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
-    for name in sorted(k for k in report if k.startswith("stage")):
+    for name in sorted(k for k in report if k.startswith("stage")) + [k for k in report if k == "ensemble"]:
         lines.append(f"| {name} | " + " | ".join(f"{report[name][k]:.3f}" for k in keys) + " |")
     lines.append(f"\n{report['samples']} keyframe samples")
     return "\n".join(lines)

@@ -175,6 +175,12 @@ class ActionConfig:
             the class centres' distance to the true angle
             (:func:`~vihe.geometry.se3.span_bins_soft`), so a neighbouring class costs less than a
             far one. Decoding is unchanged.
+        test_time_yaws_deg: acting only. Empty (default): one decision per observation. Else the
+            policy also decides on copies of the scene turned about the vertical axis through its
+            first answer by each of these yaws (degrees; training's scene augmentation turns scenes
+            by up to ``augmentation.scene_rotation_deg``), turns those answers back and acts on
+            the consensus of all of them (:mod:`vihe.policies.vihe.ensemble`): a decision costs
+            one more batched pass over ``len(test_time_yaws_deg)`` scenes.
     """
 
     rotation_resolution_deg: float = 5.0
@@ -186,8 +192,15 @@ class ActionConfig:
     translation_decoding: Literal["argmax", "local_mean"] = "argmax"
     rotation_feature_weights: Literal["heatmap", "location"] = "heatmap"
     rotation_label_sigma_deg: float = 0.0
+    test_time_yaws_deg: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        from vihe.policies.vihe.ensemble import check_yaws
+
+        try:
+            check_yaws(self.test_time_yaws_deg)
+        except ValueError as error:
+            raise ConfigError(f"action.test_time_yaws_deg: {error}") from None
         n = 360.0 / self.rotation_resolution_deg
         if self.rotation_resolution_deg <= 0 or abs(n - round(n)) > 1e-9:
             raise ConfigError(f"action.rotation_resolution_deg: must divide 360, got {self.rotation_resolution_deg}")

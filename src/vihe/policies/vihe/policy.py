@@ -15,11 +15,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
 from vihe.config import save_json
-from vihe.data.augment import in_hand_rig_placement
+from vihe.data.augment import crop_to_bounds, in_hand_rig_placement
 from vihe.data.observation import Observation
 from vihe.errors import VIHEError
 from vihe.geometry.cameras import OrthographicCameras
@@ -34,6 +35,7 @@ from vihe.geometry.se3 import (
 from vihe.language.encoders import EmbeddingCache, build_encoder
 from vihe.policies.base import Action
 from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
+from vihe.policies.vihe.ensemble import consensus, turn_points, turn_poses, yaw_transforms
 from vihe.policies.vihe.heads import (
     ActionHead,
     best_candidate_index,
@@ -362,8 +364,75 @@ class VIHEPolicy(nn.Module):
         results = self.act(
             inputs.points, inputs.colors, None, inputs.proprio, inputs.instructions, gripper_pose=inputs.gripper_pose
         )
+        prediction = self.processor.postprocess(results)
+        if self.config.action.test_time_yaws_deg:
+            i = inputs
+            pose, open_p, collision_p, detail = self.turned_consensus(
+                i.points, i.colors, None, i.proprio, i.instructions, i.gripper_pose, results[-1]
+            )
+            prediction.action = Action(
+                pose=pose[0].cpu().numpy().astype(np.float64),
+                gripper_open=bool(open_p[0] > 0.5),
+                collision_avoidance=bool(collision_p[0] > 0.5),
+            )
+            prediction.ensemble = {key: value[0] for key, value in detail.items()}
         self.train(was_training)
-        return self.processor.postprocess(results)
+        return prediction
+
+    @torch.no_grad()
+    def turned_consensus(
+        self,
+        points: Tensor,
+        colors: Tensor,
+        valid: Tensor | None,
+        proprio: Tensor,
+        instructions: list[str] | Tensor,
+        gripper_pose: Tensor | None,
+        answer: StageResult,
+    ) -> tuple[Tensor, Tensor, Tensor, dict]:
+        """Decide again on each scene turned about the vertical axis through ``answer``'s
+        position by each of ``action.test_time_yaws_deg`` and take the consensus of ``answer``
+        and the turned decisions turned back (:mod:`.ensemble`). Inputs as :meth:`act` (``B``
+        scenes), ``answer`` the last stage of their unturned decision.
+
+        Returns ``pose (B, 7)``, open and collision probabilities ``(B,)``, and per scene the
+        detail: ``yaws_deg``, every answer's world pose ``(K + 1, 7)``, which were averaged.
+        """
+        yaws = self.config.action.test_time_yaws_deg
+        B, K = points.shape[0], len(yaws)
+        T = torch.stack([yaw_transforms(p, yaws) for p in answer.pose[:, :3]])  # (B, K, 4, 4)
+        flat = T.flatten(0, 1)
+        repeat = lambda x: x.repeat_interleave(K, 0)
+        turned_points = turn_points(repeat(points), flat)
+        keep = crop_to_bounds(turned_points, None if valid is None else repeat(valid), tuple(self.config.workspace))
+        language = instructions if torch.is_tensor(instructions) else self.encode_language(list(instructions))
+        turned_gripper = None if gripper_pose is None else turn_poses(repeat(gripper_pose), flat)
+        last = self.act(
+            turned_points,
+            repeat(colors),
+            keep,
+            repeat(proprio),
+            repeat(language),
+            num_stages=answer.stage + 1,
+            gripper_pose=turned_gripper,
+        )[-1]
+        back = turn_poses(last.pose, torch.linalg.inv(flat)).view(B, K, 7)
+        poses = torch.cat((answer.pose[:, None].float(), back), 1)  # (B, K + 1, 7)
+        probs = {
+            k: torch.cat((answer.logits[k][:, None], last.logits[k].view(B, K, -1)), 1).float().softmax(-1)[..., 1]
+            for k in ("open", "collision")
+        }
+        out_pose, out_open, out_collision = [], [], []
+        detail = {"yaws_deg": [], "poses": [], "averaged": []}
+        for b in range(B):
+            pose, open_p, collision_p, used = consensus(poses[b], probs["open"][b], probs["collision"][b])
+            out_pose.append(pose)
+            out_open.append(open_p)
+            out_collision.append(collision_p)
+            detail["yaws_deg"].append([0.0, *yaws])
+            detail["poses"].append(poses[b].cpu().numpy())
+            detail["averaged"].append(used.cpu().numpy())
+        return torch.stack(out_pose), torch.tensor(out_open), torch.tensor(out_collision), detail
 
     def select_action(self, observation: Observation, instruction: str, step: int | None = None) -> Action:
         """The next keyframe action; counts one decision of the episode."""

@@ -52,6 +52,8 @@ class Prediction:
     heatmaps: list[np.ndarray]  # per stage (V, H, W) softmax probabilities
     views: list[np.ndarray]  # per stage (V, 7, H, W) renders
     stages: list = field(repr=False, default_factory=list)  # the StageResults themselves
+    # With ``action.test_time_yaws_deg``: the yaws, every answer's world pose and which were averaged.
+    ensemble: dict | None = None
 
 
 class VIHEProcessor:
