@@ -5,6 +5,9 @@ candidate-point argmax). CPU, and CUDA when present.
     .venv/bin/python benchmarks/inference.py [--configs cpu-small paper rvt pretrained] [--repeats 10] [--json OUT]
 
 A config named ``pretrained`` or ``pretrained:<name>`` is a shipped policy, with its weights.
+At every config's full depth ``ensemble_ms`` is the decision with the test-time ensemble
+(``action.test_time_yaws_deg``, ``--ensemble-yaws``: the decision plus the turned copies' batched
+pass and the consensus).
 """
 
 from __future__ import annotations
@@ -35,16 +38,31 @@ from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.policy import VIHEPolicy
 
 
-def build(name: str, stages: int, device) -> VIHEPolicy:
+def build(name: str, stages: int, device, extra: tuple[str, ...] = ()) -> VIHEPolicy:
     """A preset at random weights, or a shipped policy (``pretrained[:<name>]``)."""
-    overrides = [f"inference_stages={stages}"]
+    overrides = [f"inference_stages={stages}", *extra]
     if name.startswith("pretrained"):
         return VIHEPolicy.from_pretrained(name, device=device, overrides=overrides).eval()
     torch.manual_seed(0)
     return VIHEPolicy(apply_overrides(load_config(name), overrides)).to(device).eval()
 
 
-def measure(name, stages, device, repeats):
+def ensemble_ms(name, args, gripper, stages, device, yaws, repeats) -> float:
+    """Median ms of one decision plus its ensemble over ``yaws`` (batch 1)."""
+    policy = build(name, stages, device, (f"action.test_time_yaws_deg={list(yaws)}",))
+    times = []
+    for k in range(repeats + 2):
+        sync(device)
+        t0 = time.perf_counter()
+        last = policy.act(*args, num_stages=stages, gripper_pose=gripper)[-1]
+        policy.turned_consensus(*args, gripper, last)
+        sync(device)
+        if k >= 2:  # warm-up
+            times.append(time.perf_counter() - t0)
+    return round(float(np.median(times)) * 1e3, 2)
+
+
+def measure(name, stages, device, repeats, yaws=()):
     policy = build(name, stages, device)
     config = policy.config
     batch, source = scene_batch(config, 1, device)
@@ -64,6 +82,8 @@ def measure(name, stages, device, repeats):
             policy.act(*args, num_stages=stages, gripper_pose=batch["gripper_pose"])
             sync(device)
             totals.append(time.perf_counter() - t0)
+        full = stages == config.num_stages and yaws
+        ensemble = ensemble_ms(name, args, batch["gripper_pose"], stages, device, yaws, repeats) if full else None
     med = {k: float(np.median(v)) * 1e3 for k, v in split.items()}
     return {
         "device": device.type,
@@ -75,6 +95,8 @@ def measure(name, stages, device, repeats):
         "render_ms": round(med["render"], 2),
         "network_ms": round(med["network"], 2),
         "head_ms": round(med["head"], 2),
+        "ensemble_ms": ensemble,
+        "ensemble_yaws_deg": list(yaws) if ensemble is not None else None,
         "data": source,
     }
 
@@ -83,6 +105,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_arguments(parser, ["cpu-small", "paper", "rvt"], "inference")
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument(
+        "--ensemble-yaws", type=float, nargs="*", default=[-20.0, -10.0, 10.0, 20.0], help="none: no ensemble rows"
+    )
     args = parser.parse_args()
     devices = setup_devices(args)
     rows = []
@@ -90,17 +115,19 @@ def main() -> None:
         for name in args.configs:
             max_stages = build(name, 1, torch.device("cpu")).config.num_stages
             for stages in range(1, max_stages + 1):
-                row = measure(name, stages, torch.device(dev), args.repeats)
+                row = measure(name, stages, torch.device(dev), args.repeats, tuple(args.ensemble_yaws))
                 rows.append(row)
                 print(
                     f"{dev:>4} {name:<10} {stages} stage(s): {row['total_ms']:8.1f} ms (render {row['render_ms']:.1f}, "
-                    f"network {row['network_ms']:.1f}, head {row['head_ms']:.1f})",
+                    f"network {row['network_ms']:.1f}, head {row['head_ms']:.1f})"
+                    + (f"; with the ensemble {row['ensemble_ms']:.1f} ms" if row["ensemble_ms"] is not None else ""),
                     flush=True,
                 )
     print()
     print(
         markdown_table(
-            rows, ["device", "config", "stages", "image_px", "total_ms", "render_ms", "network_ms", "head_ms"]
+            rows,
+            ["device", "config", "stages", "image_px", "total_ms", "render_ms", "network_ms", "head_ms", "ensemble_ms"],
         )
     )
     write_json(args.json, {"threads": torch.get_num_threads(), "torch": torch.__version__, "batch": 1, "rows": rows})
