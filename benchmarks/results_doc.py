@@ -591,7 +591,25 @@ def latency_section() -> list[str]:
             "",
         ]
     rows = r.get("rows", [])
-    return ["## Decision latency", "", markdown_table(rows, list(rows[0])) if rows else "no rows", ""]
+    lines = ["## Decision latency", "", markdown_table(rows, list(rows[0])) if rows else "no rows", ""]
+    ensemble = load("inference_ensemble.json")
+    if ensemble and ensemble.get("rows"):
+        keys = ["device", "config", "stages", "image_px", "total_ms", "render_ms", "network_ms", "head_ms"]
+        rows = [
+            {**{k: row[k] for k in keys}, "with the ensemble, ms": row.get("ensemble_ms") or "-"}
+            for row in ensemble["rows"]
+        ]
+        yaws = ensemble["rows"][-1].get("ensemble_yaws_deg")
+        lines += [
+            (
+                "The 40-demonstration pair, and a decision with the test-time ensemble "
+                f"(`action.test_time_yaws_deg={yaws}`) at full depth (`benchmarks/results/inference_ensemble.json`):"
+            ),
+            "",
+            markdown_table(rows, list(rows[0])),
+            "",
+        ]
+    return lines
 
 
 def main() -> None:
