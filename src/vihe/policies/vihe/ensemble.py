@@ -22,7 +22,15 @@ import math
 
 import torch
 
-from vihe.geometry.se3 import make_transform, matrix_to_pose, pose_to_matrix, quat_normalize
+from vihe.geometry.se3 import (
+    euler_to_matrix,
+    make_transform,
+    matrix_to_pose,
+    pose_to_matrix,
+    quat_angle,
+    quat_normalize,
+    transform_points,
+)
 
 Tensor = torch.Tensor
 
@@ -37,16 +45,14 @@ def yaw_transforms(pivot: Tensor, yaws_deg: list[float] | tuple[float, ...]) -> 
     """Turns about the vertical axis through ``pivot (3,)``: ``x -> Rz(yaw) (x - pivot) + pivot``.
     ``-> (K, 4, 4)`` float32 on the pivot's device."""
     yaw = torch.deg2rad(torch.tensor(list(yaws_deg), dtype=torch.float32, device=pivot.device))
-    c, s = torch.cos(yaw), torch.sin(yaw)
-    R = torch.zeros(len(yaws_deg), 3, 3, device=pivot.device)
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    R = euler_to_matrix(torch.stack((torch.zeros_like(yaw), torch.zeros_like(yaw), yaw), -1))
     pivot = pivot.float()
     return make_transform(R, pivot - (R @ pivot[:, None]).squeeze(-1))
 
 
 def turn_points(points: Tensor, T: Tensor) -> Tensor:
     """``points (1, N, 3)`` or ``(K, N, 3)`` moved by each of ``T (K, 4, 4)`` ``-> (K, N, 3)``."""
-    return points.float() @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+    return transform_points(T, points.float())
 
 
 def turn_poses(poses: Tensor, T: Tensor) -> Tensor:
@@ -67,8 +73,7 @@ def consensus(poses: Tensor, open_prob: Tensor, collision_prob: Tensor) -> tuple
     p = poses[:, :3].double()
     q = quat_normalize(poses[:, 3:].double())
     metres = torch.cdist(p, p)
-    dots = (q @ q.T).abs().clamp(max=1.0)
-    degrees = torch.rad2deg(2 * torch.acos(dots))
+    degrees = torch.rad2deg(quat_angle(q[:, None], q[None]))
     scaled = metres / INLIER_METRES + degrees / INLIER_DEG
     medoid = int(scaled.sum(1).argmin())
     inliers = (metres[medoid] <= INLIER_METRES) & (degrees[medoid] <= INLIER_DEG)
