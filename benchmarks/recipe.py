@@ -65,19 +65,23 @@ def checkpoint_step(run: Path, step: int | None) -> tuple[Path, int]:
     return ckpt, step
 
 
-def ship(ckpt: Path, name: str, provenance: dict) -> Path:
+def ship(ckpt: Path, name: str, provenance: dict, act_set: list[str] | None = None, root: Path | None = None) -> Path:
     """Copy a checkpoint's weights and config into ``src/vihe/pretrained/<name>/`` (what
-    ``--policy pretrained[:name]`` loads), with ``provenance.json``: the command, data and results."""
+    ``--policy pretrained[:name]`` loads), with ``provenance.json``: the command, data and results.
+    ``act_set`` (the acting changes the shipped evaluation used) is written into the shipped
+    config, so the policy acts by default as it was measured."""
     import shutil
 
+    from vihe.config import save_json
     from vihe.io import write_json as write_json_atomic
+    from vihe.policies.vihe.configuration import load_saved_config
 
-    target = REPO / "src" / "vihe" / "pretrained" / name
+    target = (root or REPO / "src" / "vihe" / "pretrained") / name
     target.mkdir(parents=True, exist_ok=True)
-    for f in ("model.safetensors", "config.json"):
-        tmp = target / f".{f}.tmp"
-        shutil.copyfile(ckpt / f, tmp)
-        tmp.replace(target / f)
+    tmp = target / ".model.safetensors.tmp"
+    shutil.copyfile(ckpt / "model.safetensors", tmp)
+    tmp.replace(target / "model.safetensors")
+    save_json(load_saved_config(ckpt / "config.json", act_set or []), target / "config.json")
     write_json_atomic(target / "provenance.json", provenance)
     return target
 
@@ -130,7 +134,9 @@ def reproduce_commands(protocol: dict, args) -> dict:
     base += f" --tasks {' '.join(protocol['tasks'])} --demos {protocol['demos']} --steps {protocol['steps']}"
     return {
         "demonstrations_and_training": f"{base} --max-minutes {args.max_minutes:g} --train-only",
-        "evaluation_and_shipping": f"{base} --skip-train --episodes {args.episodes} --ship {args.ship}",
+        "evaluation_and_shipping": f"{base} --skip-train --episodes {args.episodes}"
+        + "".join(f' --act-set "{o}"' for o in args.act_set)
+        + f" --ship {args.ship}",
     }
 
 
@@ -256,6 +262,7 @@ def main() -> None:
             "command": "python benchmarks/recipe.py " + " ".join(sys.argv[1:]),
             "code": commit.stdout.strip(),
             "checkpoint_step": at,
+            "acting": args.act_set,  # written into the shipped config.json
             "protocol": protocol,
             "demos": {t: {k: v for k, v in d.items() if k != "records"} for t, d in results["demos"].items()},
             "training": results.get("training", []),
@@ -263,7 +270,7 @@ def main() -> None:
             "eval_seed": args.eval_seed,
             "reproduce": reproduce_commands(protocol, args),
         }
-        print(f"shipped {ckpt} -> {ship(ckpt, args.ship, provenance)}")
+        print(f"shipped {ckpt} -> {ship(ckpt, args.ship, provenance, args.act_set)}")
 
 
 if __name__ == "__main__":

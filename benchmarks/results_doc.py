@@ -74,6 +74,12 @@ def suite_section() -> list[str]:
     ]
 
 
+def training_minutes(recipe: dict) -> float:
+    """Minutes a recipe trained: ``active_minutes`` where ``benchmarks/training_minutes.py``
+    measured them (a sitting that was paused), else the sittings' wall-clock minutes."""
+    return sum(t.get("active_minutes", t["minutes"]) for t in recipe.get("training", []))
+
+
 def policy_section() -> tuple[list[str], dict]:
     recipes = {}
     for path in sorted(RESULTS.glob("recipe_*.json")):
@@ -91,7 +97,7 @@ def policy_section() -> tuple[list[str], dict]:
         step, _ = evaluation_of(r)  # the latest plain step
         finals[config] = (step, evals[step])
         p = r["protocol"]
-        minutes = sum(t["minutes"] for t in r.get("training", []))
+        minutes = training_minutes(r)
         lines.append(
             f"- `{config}`{' (' + ', '.join(f'`{c}`' for c in p['set']) + ')' if p.get('set') else ''}: "
             f"{p['demos']} demonstrations per task, {step.replace('_', ' ')} of {p['steps']}, "
@@ -102,7 +108,7 @@ def policy_section() -> tuple[list[str], dict]:
         for config, r in recipes.items():
             trained = r.get("training", [])
             done = trained[-1]["steps"] if trained else 0
-            minutes = sum(t["minutes"] for t in trained)
+            minutes = training_minutes(r)
             lines.append(
                 f"- `{config}`: trained to step {done} of {r['protocol']['steps']} ({minutes:.0f} min so far); "
                 "no checkpoint evaluated yet."
@@ -130,7 +136,76 @@ def policy_section() -> tuple[list[str], dict]:
     return lines, recipes
 
 
+def shipped_section(root: Path | None = None) -> list[str]:
+    """Per-task success of the shipped ``pretrained`` and ``pretrained:rvt`` as they act (their
+    shipped configs include the acting changes they were evaluated with): the evaluation each
+    policy's ``provenance.json`` names, read from its recipe's JSON."""
+    import shlex
+
+    root = root or REPO / "src" / "vihe" / "pretrained"
+    columns, evaluations, notes = [], {}, []
+    for name, label in (("vihe", "`pretrained` (VIHE)"), ("rvt", "`pretrained:rvt` (RVT baseline)")):
+        path = root / name / "provenance.json"
+        if not path.is_file():
+            continue
+        prov = json.loads(path.read_text())
+        argv = shlex.split(prov["command"])
+        json_path = (
+            argv[argv.index("--json") + 1]
+            if "--json" in argv
+            else f"benchmarks/results/recipe_{prov['protocol']['config']}.json"
+        )
+        recipe = json.loads((REPO / json_path).read_text())
+        key = f"step_{prov['checkpoint_step']}" + "".join(f"+{o}" for o in prov.get("acting", []))
+        evaluation = recipe.get("evaluations", {}).get(key)
+        if evaluation is None:
+            notes.append(f"{label}: `{key}` not in `{json_path}`.")
+            continue
+        columns.append(label)
+        evaluations[label] = evaluation
+        acting = ", ".join(f"`{o}`" for o in prov.get("acting", [])) or "the preset's"
+        notes.append(
+            f"{label}: `{json_path}`, step {prov['checkpoint_step']} of {prov['protocol']['steps']}, "
+            f"{prov['protocol']['demos']} demonstrations per task, {training_minutes(recipe):.0f} min of training; "
+            f"acting {acting}; {evaluation['episodes']} episodes per task from seed {evaluation['eval_seed']}."
+        )
+    if not columns:
+        return []
+    tasks = list(dict.fromkeys(t for e in evaluations.values() for t in e.get("tasks", {})))
+    rows = []
+    for t in tasks:
+        row = {"task": t.removesuffix("-v1")}
+        for c in columns:
+            row[c] = rate(evaluations[c]["tasks"][t]) if t in evaluations[c]["tasks"] else "not run"
+        rows.append(row)
+    rows.append({"task": "mean"})
+    for c in columns:
+        done = evaluations[c]["tasks"].values()
+        rows[-1][c] = f"{sum(e['success'] for e in done) / len(done):.2f}"
+    # The expert on the same seeds (``recipe.py --oracle``), from any recipe that ran it.
+    recipes = [json.loads(f.read_text()) for f in sorted(RESULTS.glob("recipe_*.json"))]
+    oracle = next((r["evaluations"]["oracle"] for r in recipes if "oracle" in r.get("evaluations", {})), {})
+    if oracle:
+        expert = oracle.get("tasks", {})
+        for row, t in zip(rows, [*tasks, None], strict=True):
+            if t is None:
+                row["expert, same seeds"] = f"{sum(e['expert_success'] for e in expert.values()) / len(expert):.2f}"
+            else:
+                row["expert, same seeds"] = f"{expert[t]['expert_success']:.2f}" if t in expert else "not run"
+    return [
+        "## The shipped policies, as they act",
+        "",
+        *[f"- {n}" for n in notes],
+        "",
+        markdown_table(rows, list(rows[0])),
+        "",
+    ]
+
+
 INSERTION_TASKS = ("PegInsertionSide-v1", "PlugCharger-v1")
+# Pairs at an equal training time rather than an equal number of steps: the RVT baseline's 96 px
+# views make its step ~1.45x slower, so at the recipe's two-hour cap it gets fewer steps.
+EQUAL_TIME_PAIRS = {"cpu-small_d40_10000": "rvt-small_d40_8000"}
 
 
 def comparison_lines(finals: dict, recipes: dict | None = None) -> list[str]:
@@ -143,27 +218,31 @@ def comparison_lines(finals: dict, recipes: dict | None = None) -> list[str]:
     for config in sorted(finals):
         if not config.startswith("cpu-small"):
             continue
-        suffix = config.removeprefix("cpu-small")
-        baseline = f"rvt-small{suffix}"
+        baseline = EQUAL_TIME_PAIRS.get(config, "rvt-small" + config.removeprefix("cpu-small"))
         if baseline not in finals:
             continue
-        (step, vihe), (_, rvt) = finals[config], finals[baseline]
+        (step, vihe), (rvt_step, rvt) = finals[config], finals[baseline]
         pairs = [("", vihe, rvt)]
         if recipes:
             ours, theirs = recipes[config].get("evaluations", {}), recipes[baseline].get("evaluations", {})
             pairs += [
-                (key.partition("+")[2], ours[key], theirs[key])
+                (key.partition("+")[2], ours[key], theirs[key.replace(step, rvt_step, 1)])
                 for key in ours
-                if key.startswith(step + "+") and key in theirs
+                if key.startswith(step + "+") and key.replace(step, rvt_step, 1) in theirs
             ]
+        budget = None
+        if config in EQUAL_TIME_PAIRS and recipes:
+            budget = (training_minutes(recipes[config]), training_minutes(recipes[baseline]))
         for change, v, r in pairs:
-            line = _lead_line(config, baseline, v, r, change)
+            line = _lead_line(config, baseline, v, r, change, budget)
             if line:
                 lines += [line, ""]
     return lines
 
 
-def _lead_line(config: str, baseline: str, vihe: dict, rvt: dict, change: str) -> str | None:
+def _lead_line(
+    config: str, baseline: str, vihe: dict, rvt: dict, change: str, minutes: tuple | None = None
+) -> str | None:
     common = sorted(set(vihe.get("tasks", {})) & set(rvt.get("tasks", {})))
     if not common:
         return None
@@ -173,8 +252,11 @@ def _lead_line(config: str, baseline: str, vihe: dict, rvt: dict, change: str) -
 
     lead = 100 * (mean(vihe, common) - mean(rvt, common))
     both = f", both acting with `{change.replace('+', ', ')}`" if change else ""
+    same = "recipe and seeds"
+    if minutes is not None:
+        same = f"seeds and equal training time ({minutes[0]:.0f} and {minutes[1]:.0f} min)"
     line = (
-        f"VIHE (`{config}`) minus the RVT baseline (`{baseline}`), same demonstrations, recipe and seeds{both}: "
+        f"VIHE (`{config}`) minus the RVT baseline (`{baseline}`), same demonstrations, {same}{both}: "
         f"**{lead:+.0f} points** on the mean of {len(common)} tasks (target: +10)"
     )
     insertion = [t for t in INSERTION_TASKS if t in common]
@@ -426,7 +508,7 @@ def _retrained_rows(table: dict) -> tuple[list[dict], list[str], dict]:
             row[t.removesuffix("-v1")] = rate(e["tasks"][t]) if t in e.get("tasks", {}) else "not run"
         done = e.get("tasks", {})
         row["mean"] = f"{sum(x['success'] for x in done.values()) / max(1, len(done)):.2f}"
-        row["steps / min"] = f"{step} / {sum(t['minutes'] for t in r.get('training', [])):.0f}"
+        row["steps / min"] = f"{step} / {training_minutes(r):.0f}"
         rows.append(row)
     return rows, missing, finals_by_row
 
@@ -625,6 +707,7 @@ def main() -> None:
         "Generated by `benchmarks/results_doc.py` from `benchmarks/results/*.json`; do not edit by hand.",
         "",
         *suite_section(),
+        *shipped_section(),
         *policy,
         *curve_section(recipes, out.parent),
         *traces_section(recipes),

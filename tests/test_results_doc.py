@@ -30,3 +30,59 @@ def test_the_lead_is_given_per_pair_and_per_acting_change_both_ran():
     assert "**-15 points** on the insertion tasks" in lines[1]
     # without the recipes only the latest steps compare
     assert [line for line in comparison_lines(finals) if line] == lines[:1]
+
+
+def test_an_equal_time_pair_is_compared_across_different_step_counts():
+    from benchmarks.results_doc import EQUAL_TIME_PAIRS
+
+    config, baseline = next(iter(EQUAL_TIME_PAIRS.items()))
+    tasks = ("PickCube-v1", "PlugCharger-v1")
+    change = "+action.test_time_yaws_deg=[-20,-10,10,20]"
+    vihe = {
+        "step_10": _evaluation(dict(zip(tasks, (1.0, 0.4)))),
+        "step_10" + change: _evaluation(dict(zip(tasks, (1.0, 0.6)))),
+    }
+    rvt = {
+        "step_7": _evaluation(dict(zip(tasks, (0.6, 0.0)))),
+        "step_7" + change: _evaluation(dict(zip(tasks, (0.8, 0.2)))),
+    }
+    recipes = {
+        config: {"evaluations": vihe, "training": [{"minutes": 120.0, "active_minutes": 80.0}, {"minutes": 20.0}]},
+        baseline: {"evaluations": rvt, "training": [{"minutes": 99.0}]},
+    }
+    finals = {config: ("step_10", vihe["step_10"]), baseline: ("step_7", rvt["step_7"])}
+    lines = [line for line in comparison_lines(finals, recipes) if line]
+    assert len(lines) == 2  # plain, and the change both ran (each at its own latest step)
+    assert "equal training time (100 and 99 min)" in lines[0]  # the paused sitting counts its active minutes
+    assert "**+40 points** on the mean of 2 tasks" in lines[0] and "**+40 points** on the insertion" in lines[0]
+    assert "**+30 points** on the mean" in lines[1] and "**+40 points** on the insertion" in lines[1]
+
+
+def test_the_shipped_table_reads_the_evaluation_each_provenance_names(tmp_path):
+    import json
+
+    from benchmarks.results_doc import shipped_section
+
+    change = "+action.test_time_yaws_deg=[-20,-10,10,20]"
+    recipe = {
+        "protocol": {"config": "cpu-small", "demos": 4, "steps": 10},
+        "training": [{"minutes": 50.0, "active_minutes": 30.0}],
+        "evaluations": {
+            "step_10": {"eval_seed": 7, "episodes": 4, "tasks": {"PickCube-v1": {"success": 0.25, "episodes": 4}}},
+            "step_10" + change: {"eval_seed": 7, "episodes": 4, "tasks": {"PickCube-v1": {"success": 0.75, "episodes": 4}}},
+        },
+    }
+    results = tmp_path / "recipe_x.json"
+    results.write_text(json.dumps(recipe))
+    (tmp_path / "vihe").mkdir()
+    provenance = {
+        "command": f"python benchmarks/recipe.py --config cpu-small --json {results} --act-set '{change[1:]}' --ship vihe",
+        "checkpoint_step": 10,
+        "acting": [change[1:]],
+        "protocol": recipe["protocol"],
+    }
+    (tmp_path / "vihe" / "provenance.json").write_text(json.dumps(provenance))
+    text = "\n".join(shipped_section(tmp_path))
+    assert "| PickCube | 0.75 [0.30, 0.95] (3/4) |" in text  # the shipped acting, not the plain 0.25
+    assert "30 min of training" in text and "from seed 7" in text
+    assert "pretrained:rvt" not in text  # no baseline shipped under that root
