@@ -69,14 +69,18 @@ def test_the_shipped_table_reads_the_evaluation_each_provenance_names(tmp_path):
         "training": [{"minutes": 50.0, "active_minutes": 30.0}],
         "evaluations": {
             "step_10": {"eval_seed": 7, "episodes": 4, "tasks": {"PickCube-v1": {"success": 0.25, "episodes": 4}}},
-            "step_10" + change: {"eval_seed": 7, "episodes": 4, "tasks": {"PickCube-v1": {"success": 0.75, "episodes": 4}}},
+            "step_10" + change: {
+                "eval_seed": 7,
+                "episodes": 4,
+                "tasks": {"PickCube-v1": {"success": 0.75, "episodes": 4}},
+            },
         },
     }
     results = tmp_path / "recipe_x.json"
     results.write_text(json.dumps(recipe))
     (tmp_path / "vihe").mkdir()
     provenance = {
-        "command": f"python benchmarks/recipe.py --config cpu-small --json {results} --act-set '{change[1:]}' --ship vihe",
+        "command": f"python benchmarks/recipe.py --json {results} --act-set '{change[1:]}' --ship vihe",
         "checkpoint_step": 10,
         "acting": [change[1:]],
         "protocol": recipe["protocol"],
