@@ -74,6 +74,11 @@ def suite_section() -> list[str]:
     ]
 
 
+def expert_evaluation(recipes) -> dict:
+    """The expert on the recipe's evaluation seeds (``recipe.py --oracle``), from any recipe that ran it."""
+    return next((r["evaluations"]["oracle"] for r in recipes if "oracle" in r.get("evaluations", {})), {})
+
+
 def training_minutes(recipe: dict) -> float:
     """Minutes a recipe trained: ``active_minutes`` where ``benchmarks/training_minutes.py``
     measured them (a sitting that was paused), else the sittings' wall-clock minutes."""
@@ -115,8 +120,7 @@ def policy_section() -> tuple[list[str], dict]:
             )
         return [*lines, ""], recipes
     tasks = sorted({t for _, e in finals.values() for t in e.get("tasks", {})})
-    # The expert on the same evaluation seeds (``recipe.py --oracle``), from any recipe that ran it.
-    oracle = next((r["evaluations"]["oracle"] for r in recipes.values() if "oracle" in r.get("evaluations", {})), {})
+    oracle = expert_evaluation(recipes.values())
     rows = []
     for task in tasks:
         row = {"task": task.removesuffix("-v1")}
@@ -182,9 +186,7 @@ def shipped_section(root: Path | None = None) -> list[str]:
     for c in columns:
         done = evaluations[c]["tasks"].values()
         rows[-1][c] = f"{sum(e['success'] for e in done) / len(done):.2f}"
-    # The expert on the same seeds (``recipe.py --oracle``), from any recipe that ran it.
-    recipes = [json.loads(f.read_text()) for f in sorted(RESULTS.glob("recipe_*.json"))]
-    oracle = next((r["evaluations"]["oracle"] for r in recipes if "oracle" in r.get("evaluations", {})), {})
+    oracle = expert_evaluation(json.loads(f.read_text()) for f in sorted(RESULTS.glob("recipe_*.json")))
     if oracle:
         expert = oracle.get("tasks", {})
         for row, t in zip(rows, [*tasks, None], strict=True):
