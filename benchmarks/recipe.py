@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -129,13 +130,13 @@ def torch_threads() -> int:
 def reproduce_commands(protocol: dict, args) -> dict:
     """The two commands that remake a shipped policy: demonstrations + training, then evaluation + shipping."""
     base = f"python benchmarks/recipe.py --config {protocol['config']}" + "".join(
-        f" --set {o}" for o in protocol["set"]
+        f" --set {shlex.quote(o)}" for o in protocol["set"]
     )
     base += f" --tasks {' '.join(protocol['tasks'])} --demos {protocol['demos']} --steps {protocol['steps']}"
     return {
         "demonstrations_and_training": f"{base} --max-minutes {args.max_minutes:g} --train-only",
         "evaluation_and_shipping": f"{base} --skip-train --episodes {args.episodes}"
-        + "".join(f' --act-set "{o}"' for o in args.act_set)
+        + "".join(f" --act-set {shlex.quote(o)}" for o in args.act_set)
         + f" --ship {args.ship}",
     }
 
@@ -259,7 +260,7 @@ def main() -> None:
         git = ["git", "rev-parse", "--short", "HEAD"]
         commit = subprocess.run(git, cwd=REPO, capture_output=True, text=True, check=False)
         provenance = {
-            "command": "python benchmarks/recipe.py " + " ".join(sys.argv[1:]),
+            "command": shlex.join(["python", "benchmarks/recipe.py", *sys.argv[1:]]),
             "code": commit.stdout.strip(),
             "checkpoint_step": at,
             "acting": args.act_set,  # written into the shipped config.json

@@ -268,16 +268,39 @@ def _lead_line(
     return line + "."
 
 
-def curve_section(recipes: dict, out_dir: Path) -> list[str]:
-    points = {
-        config: sorted(
-            (int(k.split("_")[1]), e["mean"], len(e.get("tasks", {})))
-            for k, e in r.get("evaluations", {}).items()
-            # "+key=value": an acting override (ablation), not the curve; "oracle": the expert
-            if "mean" in e and "+" not in k and k.startswith("step_")
+def curve_points(recipe: dict) -> list[dict]:
+    """A recipe's plain checkpoint evaluations, by step: ``step``, ``samples``, ``minutes`` and
+    ``mean`` success (``tasks`` evaluated). Minutes at a checkpoint are the run's training minutes
+    (:func:`training_minutes`) times the fraction of its trained steps: a run's pace is steady
+    within a sitting, and the events that time each step are not in the repository."""
+    from vihe.training.config import load_train_config
+
+    protocol = recipe["protocol"]
+    # Samples, not steps: the recipes differ in batch size (``training.batch_size`` in their --set).
+    batch = load_train_config(protocol["config"], protocol.get("set", [])).training.batch_size
+    trained = max((t["steps"] for t in recipe.get("training", [])), default=0)
+    minutes = training_minutes(recipe)
+    points = []
+    for key, e in recipe.get("evaluations", {}).items():
+        # "+key=value": an acting override (ablation), not the curve; "oracle": the expert
+        if "mean" not in e or "+" in key or not key.startswith("step_"):
+            continue
+        step = int(key.split("_")[1])
+        points.append(
+            {
+                "step": step,
+                "samples": step * batch,
+                "minutes": minutes * step / trained if trained else None,
+                "mean": e["mean"],
+                "tasks": len(e.get("tasks", {})),
+            }
         )
-        for config, r in recipes.items()
-    }
+    return sorted(points, key=lambda p: p["step"])
+
+
+def curve_section(recipes: dict, out_dir: Path) -> list[str]:
+    points = {config: curve_points(r) for config, r in recipes.items()}
+    points = {c: p for c, p in points.items() if p}  # a single point (only the final step) still shows
     if not any(len(p) >= 2 for p in points.values()):
         return ["## Learning curves", "", "Not enough evaluated checkpoints yet (`recipe.py --checkpoints ...`).", ""]
     import matplotlib
@@ -285,23 +308,45 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vihe.training.config import load_train_config
-
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    points = {c: p for c, p in points.items() if p}  # a single point (only the final step) still shows
+    fig, (by_samples, by_minutes) = plt.subplots(1, 2, figsize=(9.5, 3.6), sharey=True)
     for config, p in points.items():
-        # Samples, not steps: the recipes differ in batch size (``training.batch_size`` in their --set).
-        protocol = recipes[config]["protocol"]
-        batch = load_train_config(protocol["config"], protocol.get("set", [])).training.batch_size
-        ax.plot([s * batch / 1000 for s, *_ in p], [m for _, m, _ in p], marker="o", label=config)
-    ax.set_xlabel("training samples (thousands)")
-    ax.set_ylabel("mean success")
-    ax.set_ylim(0, 1)
-    ax.legend()
+        style = {"marker": "o", "label": config, "linestyle": "-" if len(p) > 1 else "none"}
+        by_samples.plot([q["samples"] / 1000 for q in p], [q["mean"] for q in p], **style)
+        timed = [q for q in p if q["minutes"] is not None]
+        by_minutes.plot([q["minutes"] for q in timed], [q["mean"] for q in timed], **style)
+    by_samples.set_xlabel("training samples (thousands)")
+    by_minutes.set_xlabel("training minutes (this 2-core CPU)")
+    by_samples.set_ylabel("mean success (10 tasks, 25 seeds each)")
+    by_samples.set_ylim(0, 1)
+    for ax in (by_samples, by_minutes):
+        ax.grid(alpha=0.3)
+    by_minutes.legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize=8)
     fig.tight_layout()
     png = out_dir / "learning_curve.png"
     fig.savefig(png, dpi=120)
-    return ["## Learning curves", "", f"![mean closed-loop success against training samples]({png.name})", ""]
+    rows = [
+        {
+            "recipe": config,
+            "step": q["step"],
+            "samples": q["samples"],
+            "minutes": f"{q['minutes']:.0f}" if q["minutes"] is not None else "-",
+            "mean success": f"{q['mean']:.3f}" + (f" ({q['tasks']} tasks)" if q["tasks"] != 10 else ""),
+        }
+        for config, p in points.items()
+        if len(p) > 1
+        for q in p
+    ]
+    return [
+        "## Learning curves",
+        "",
+        f"![mean closed-loop success against training samples and minutes]({png.name})",
+        "",
+        "Every evaluated checkpoint of a recipe (plain argmax acting; the same 25 seeds per task as its"
+        " final row). Minutes at a checkpoint: the run's training minutes times its share of the steps.",
+        "",
+        markdown_table(rows, list(rows[0])) if rows else "",
+        "",
+    ]
 
 
 def traces_section(recipes: dict) -> list[str]:

@@ -90,3 +90,24 @@ def test_the_shipped_table_reads_the_evaluation_each_provenance_names(tmp_path):
     assert "| PickCube | 0.75 [0.30, 0.95] (3/4) |" in text  # the shipped acting, not the plain 0.25
     assert "30 min of training" in text and "from seed 7" in text
     assert "pretrained:rvt" not in text  # no baseline shipped under that root
+
+
+def test_curve_points_are_the_plain_checkpoints_in_samples_and_minutes():
+    from benchmarks.results_doc import curve_points
+
+    recipe = {
+        "protocol": {"config": "cpu-small", "set": ["training.batch_size=8"], "tasks": [], "demos": 1, "steps": 10},
+        "training": [{"steps": 6, "minutes": 50.0, "active_minutes": 30.0}, {"steps": 10, "minutes": 20.0}],
+        "evaluations": {
+            "step_10": {"mean": 0.6, "tasks": {"a": {}, "b": {}}},
+            "step_5": {"mean": 0.4, "tasks": {"a": {}}},
+            "step_5+inference_stages=1": {"mean": 0.1},  # an acting change: not on the curve
+            "oracle": {"mean": 1.0},
+            "step_8": {"tasks": {}},  # started, not finished: no mean yet
+        },
+    }
+    points = curve_points(recipe)
+    assert [p["step"] for p in points] == [5, 10]
+    assert [p["samples"] for p in points] == [40, 80]  # batch 8 from the recipe's --set
+    assert [p["minutes"] for p in points] == [25.0, 50.0]  # 30 active + 20 minutes over 10 steps
+    assert [(p["mean"], p["tasks"]) for p in points] == [(0.4, 1), (0.6, 2)]
