@@ -341,8 +341,10 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
         "",
         f"![mean closed-loop success against training samples and minutes]({png.name})",
         "",
-        "Every evaluated checkpoint of a recipe (plain argmax acting; the same 25 seeds per task as its"
-        " final row). Minutes at a checkpoint: the run's training minutes times its share of the steps.",
+        (
+            "Every evaluated checkpoint of a recipe (plain argmax acting; the same 25 seeds per task as its"
+            " final row). Minutes at a checkpoint: the run's training minutes times its share of the steps."
+        ),
         "",
         markdown_table(rows, list(rows[0])) if rows else "",
         "",
