@@ -11,6 +11,14 @@ Per stage and offset: the median answered relative yaw and the median error agai
 stage the least-squares ``gain`` of the answer against ``-d`` (1: the turn is read in full, 0:
 ignored). Only the stage being probed has its rig moved (the earlier stages' rigs sit at the
 ground truth), so each row isolates one stage's reading.
+
+Per stage also a ``readout``: how much of the turn the head's own inputs carry (the pooled features
+its MLP reads, ``ActionHead.pooled_inputs``). A ridge regression from them to ``-d`` is fitted on
+two thirds of the samples (all offsets; the penalty chosen by 3-fold cross-validation over those
+samples) and scored on the other third: its correlation with ``-d`` and mean absolute error,
+against the error of always answering the mean. A head that answers the prior while its inputs
+read the turn has not learned what it is given; inputs that do not read it mean the network never
+extracts it.
 """
 
 from __future__ import annotations
@@ -26,8 +34,48 @@ sys.path.insert(0, str(REPO))
 from benchmarks.common import markdown_table, write_json
 
 
+def linear_readout(X, y, groups, penalties=(0.1, 1.0, 10.0, 100.0, 1000.0)) -> dict:
+    """Ridge regression ``y ~ X`` scored on held-out groups (samples). ``X (n, D)``, ``y (n,)``,
+    ``groups (n,)`` ints: the first two thirds of the groups fit, the rest score. Returns the
+    held-out ``correlation``, ``mae`` and ``mae_constant`` (always the fitted mean), and the
+    chosen ``penalty``."""
+    import numpy as np
+
+    X, y, groups = np.asarray(X, dtype=np.float64), np.asarray(y, dtype=np.float64), np.asarray(groups)
+    ids = np.unique(groups)
+    fit_ids = ids[: len(ids) * 2 // 3]
+    fit = np.isin(groups, fit_ids)
+
+    def solve(rows, penalty):
+        mu, sd = X[rows].mean(0), X[rows].std(0) + 1e-6
+        A = (X[rows] - mu) / sd
+        w = np.linalg.solve(A.T @ A + penalty * np.eye(A.shape[1]), A.T @ (y[rows] - y[rows].mean()))
+        return lambda Z: ((Z - mu) / sd) @ w + y[rows].mean()
+
+    def cv_error(penalty):
+        folds = np.array_split(fit_ids, 3)
+        errors = []
+        for fold in folds:
+            held = np.isin(groups, fold)
+            predict = solve(fit & ~held, penalty)
+            errors.append(np.abs(predict(X[held]) - y[held]).mean())
+        return float(np.mean(errors))
+
+    penalty = min(penalties, key=cv_error)
+    predicted = solve(fit, penalty)(X[~fit])
+    truth = y[~fit]
+    return {
+        "correlation": float(np.corrcoef(predicted, truth)[0, 1]) if predicted.std() > 0 else 0.0,
+        "mae": float(np.abs(predicted - truth).mean()),
+        "mae_constant": float(np.abs(y[fit].mean() - truth).mean()),
+        "penalty": penalty,
+        "held_out": int((~fit).sum()),
+    }
+
+
 def probe(policy, batch: dict, offsets: list[float]) -> dict:
-    """``{stage: {"answers": [median per offset], "errors": [...], "gain": g}}`` for stages >= 1."""
+    """``{stage: {"answers": [median per offset], "errors": [...], "gain": g, "readout": {...}}}``
+    for stages >= 1 (:func:`linear_readout` of the head's inputs)."""
     import math
 
     import torch
@@ -40,7 +88,10 @@ def probe(policy, batch: dict, offsets: list[float]) -> dict:
     language = policy.encode_language(batch["instruction"])
     proprio = policy.proprio_input(batch["proprio"], batch.get("gripper_pose"))
     out = {}
+    inputs = []  # what the probed head reads, per run
     for stage in range(1, policy.config.num_stages):
+        head = policy.heads[stage]
+        hook = head.register_forward_hook(lambda module, args, _out: inputs.append(module.pooled_inputs(*args).float()))
         answers, errors, xs, ys = [], [], [], []
         for d in offsets:
             D = euler_to_matrix(torch.tensor([[0.0, 0.0, math.radians(d)]]).expand(n, 3))
@@ -58,11 +109,15 @@ def probe(policy, batch: dict, offsets: list[float]) -> dict:
             errors.append(float((yaw + d).abs().median()))
             xs += [-d] * n
             ys += yaw.tolist()
+        hook.remove()
         x = torch.tensor(xs, dtype=torch.float64)
         y = torch.tensor(ys, dtype=torch.float64)
         xc = x - x.mean()
         gain = float((xc * (y - y.mean())).sum() / (xc * xc).sum().clamp(min=1e-12))
-        out[stage] = {"answers": answers, "errors": errors, "gain": gain}
+        features = torch.cat(inputs).numpy()
+        inputs.clear()
+        readout = linear_readout(features, xs, [i % n for i in range(len(xs))])
+        out[stage] = {"answers": answers, "errors": errors, "gain": gain, "readout": readout}
     return out
 
 
@@ -100,6 +155,9 @@ def main() -> None:
                     "data": Path(data).name,
                     "stage": stage,
                     "gain": f"{row['gain']:.2f}",
+                    "inputs' readout r (MAE / constant)": "{correlation:.2f} ({mae:.1f}° / {mae_constant:.1f}°)".format(
+                        **row["readout"]
+                    ),
                     **{
                         f"{d:+g}°": f"{a:+.1f} ({e:.1f})"
                         for d, a, e in zip(args.offsets, row["answers"], row["errors"])

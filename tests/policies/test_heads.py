@@ -124,3 +124,47 @@ def test_soft_rotation_loss_is_the_cross_entropy_against_the_soft_targets():
     lo = classification_losses(near, zero.expand(1, 3), zero, zero, target)["rotation"]
     hi = classification_losses(far, zero.expand(1, 3), zero, zero, target)["rotation"]
     assert lo < hi
+
+
+def test_head_input_norm_puts_every_pooled_input_at_unit_scale_and_keeps_its_statistics():
+    from vihe.policies.vihe.heads import ActionHead
+
+    torch.manual_seed(0)
+    B, V, F, S, dim = 16, 5, 4, 6, 8
+    head = ActionHead(V, F, dim, hidden=16, n_bins=12, input_norm="batch")
+    plain = ActionHead(V, F, dim, hidden=16, n_bins=12)
+    assert plain.input_norm is None
+    heatmap, pooled = torch.randn(B, V, S, S), torch.randn(B, dim)
+    features = torch.randn(B, V, F, S, S) * torch.logspace(-1, 1, F)[:, None, None]  # channels 100x apart
+    seen = []
+    head.mlp[0].register_forward_hook(lambda m, args, out: seen.append(args[0]))
+    head.train()
+    x = head.pooled_inputs(heatmap, features, pooled)
+    head(heatmap, features, pooled)
+    normalised = seen[-1]
+    assert torch.allclose(normalised.mean(0), torch.zeros(x.shape[1]), atol=1e-5)
+    variance = normalised.var(0, unbiased=False)  # 1 but for BatchNorm's eps against the smallest channels
+    assert x.var(0).max() / x.var(0).min() > 1000 and ((variance > 0.9) & (variance < 1.0 + 1e-4)).all()
+    assert head.input_norm.num_batches_tracked.item() == 1
+    # acting reads the running statistics, not the batch: one scene decides alone
+    head.eval()
+    one = head(heatmap[:1], features[:1], pooled[:1])["rotation"]
+    assert torch.allclose(one, head(heatmap, features, pooled)["rotation"][:1], atol=1e-5)
+
+
+def test_running_standardize_uses_the_same_statistics_in_training_and_acting():
+    from vihe.policies.vihe.heads import RunningStandardize
+
+    torch.manual_seed(0)
+    norm = RunningStandardize(3, momentum=0.5)
+    first = torch.randn(64, 3) * torch.tensor([0.01, 1.0, 100.0]) + 5
+    out = norm(first)  # the first batch sets the statistics outright
+    assert torch.allclose(out.mean(0), torch.zeros(3), atol=1e-4)
+    assert torch.allclose(out.var(0, unbiased=False), torch.ones(3), atol=0.02)  # eps against the 0.01 scale
+    second = torch.randn(64, 3)
+    mean, var = norm.mean.clone(), norm.var.clone()
+    trained = norm(second)  # moved by the momentum, not replaced
+    assert torch.allclose(norm.mean, 0.5 * mean + 0.5 * second.mean(0), atol=1e-6)
+    norm.eval()
+    assert torch.equal(norm(second), trained)  # acting: the statistics training last used
+    assert norm.batches.item() == 2 and torch.allclose(norm.var, 0.5 * var + 0.5 * second.var(0, unbiased=False))

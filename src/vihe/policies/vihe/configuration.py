@@ -71,6 +71,12 @@ class NetworkConfig:
             matrix and position in workspace units, moved with the scene augmentation), as 3D
             Diffuser Actor's does: "lift without turning" is then the identity of an input, not
             a rotation read off the gripper's points. RVT and the paper's VIHE go without it.
+        head_input_norm: ``batch`` standardises every input of the rotation/gripper/collision
+            MLPs over the batch (``BatchNorm1d``; running statistics when acting), ``running``
+            with running statistics in training too (no dependence on a small batch's other
+            samples), ``none`` feeds them as pooled. The pooled features' scales differ by ~100x
+            across channels, and the channels that follow an in-hand rig's turn are among the
+            smallest (``benchmarks/rig_turn_probe.py``): gradient steps move them ~100x slower.
     """
 
     stem_channels: int = 64
@@ -94,6 +100,7 @@ class NetworkConfig:
     rig_pose_input: bool = False
     xyz_frame: Literal["rig", "world"] = "rig"
     gripper_pose_input: bool = False
+    head_input_norm: Literal["none", "batch", "running"] = "none"
 
     @property
     def uses_learned_positions(self) -> bool:
@@ -111,6 +118,8 @@ class NetworkConfig:
             raise ConfigError(f"network.candidate_resolution: expected >= 0, got {self.candidate_resolution}")
         if self.learned_positions not in ("auto", "on", "off"):
             raise ConfigError(f"network.learned_positions: expected auto, on or off, got {self.learned_positions!r}")
+        if self.head_input_norm not in ("none", "batch", "running"):
+            raise ConfigError(f"network.head_input_norm: expected none, batch or running, got {self.head_input_norm!r}")
 
 
 @dataclass(frozen=True)
@@ -419,8 +428,8 @@ CONFIG_VERSION = 4
 """Version 1: checkpoints written before the issue-10 switches existed (no ``version`` key);
 version 2: before ``action.refinement_rotation_decoding`` (they decoded with the argmax);
 version 3: the optimisation settings (``training``) were saved inside the policy's config.
-Keys added since with a default that is the old behaviour (``network.gripper_pose_input``)
-need no new version."""
+Keys added since with a default that is the old behaviour (``network.gripper_pose_input``,
+``network.head_input_norm``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

@@ -151,6 +151,30 @@ def heatmap_loss(heatmap: Tensor, target: Tensor, visible: Tensor) -> Tensor:
     return (ce * vis).sum(-1) / vis.sum(-1).clamp(min=1)
 
 
+class RunningStandardize(nn.Module):
+    """``(x - mean) / std`` per feature with running statistics in training and acting alike
+    (momentum ``momentum`` per training batch, no gradient through them; a batch-norm whose
+    training step does not depend on the other samples of a small batch). ``(B, D) -> (B, D)``."""
+
+    def __init__(self, width: int, momentum: float = 0.05, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.momentum, self.eps = momentum, eps
+        self.register_buffer("mean", torch.zeros(width))
+        self.register_buffer("var", torch.ones(width))
+        self.register_buffer("batches", torch.zeros((), dtype=torch.long))
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.training:
+            with torch.no_grad():
+                # The first batches set the statistics outright (an average over them), later
+                # ones move them by ``momentum``.
+                rate = max(self.momentum, 1.0 / float(self.batches + 1))
+                self.mean.lerp_(x.mean(0), rate)
+                self.var.lerp_(x.var(0, unbiased=False), rate)
+                self.batches += 1
+        return (x - self.mean) * torch.rsqrt(self.var + self.eps)
+
+
 class ActionHead(nn.Module):
     """Rotation (3 x n_bins), gripper open (2) and collision (2) logits of one stage.
 
@@ -162,13 +186,26 @@ class ActionHead(nn.Module):
     """
 
     def __init__(
-        self, views: int, feature_channels: int, dim: int, hidden: int, n_bins: int, detach_weights: bool = True
+        self,
+        views: int,
+        feature_channels: int,
+        dim: int,
+        hidden: int,
+        n_bins: int,
+        detach_weights: bool = True,
+        input_norm: str = "none",
     ) -> None:
         super().__init__()
         self.n_bins = n_bins
         self.detach_weights = detach_weights
+        width = views * 2 * feature_channels + dim
+        # ``network.head_input_norm``: every pooled input at unit scale, over the batch (``batch``)
+        # or over the recent batches (``running``: the same statistics in training and acting).
+        self.input_norm = {"batch": lambda: nn.BatchNorm1d(width), "running": lambda: RunningStandardize(width)}.get(
+            input_norm, lambda: None
+        )()
         self.mlp = nn.Sequential(
-            nn.Linear(views * 2 * feature_channels + dim, hidden),
+            nn.Linear(width, hidden),
             nn.GELU(),
             nn.Linear(hidden, hidden),
             nn.GELU(),
@@ -180,6 +217,20 @@ class ActionHead(nn.Module):
     ) -> dict[str, Tensor]:
         """``heatmap (B, V, H, W), features (B, V, F, H, W), pooled (B, dim)``; ``weights (B, V, H*W)``
         (each view's rows sum to 1, or 0 where the view does not see the location) or None."""
+        x = self.pooled_inputs(heatmap, features, pooled, weights)
+        if self.input_norm is not None:
+            x = self.input_norm(x.float()).to(x.dtype)
+        out = self.mlp(x).float()
+        nb = self.n_bins
+        return {
+            "rotation": out[:, : 3 * nb].view(-1, 3, nb),
+            "open": out[:, 3 * nb : 3 * nb + 2],
+            "collision": out[:, 3 * nb + 2 :],
+        }
+
+    def pooled_inputs(self, heatmap: Tensor, features: Tensor, pooled: Tensor, weights: Tensor | None = None) -> Tensor:
+        """What the MLP reads (arguments as :meth:`forward`): per view the weighted and the
+        max-pooled features, then ``pooled``. ``-> (B, V * 2 F + dim)``."""
         if weights is None:
             heatmap = heatmap.detach() if self.detach_weights else heatmap
             weights = torch.softmax(heatmap.float().flatten(2), -1)  # (B, V, HW)
@@ -190,14 +241,7 @@ class ActionHead(nn.Module):
         feats = features.flatten(3).transpose(-1, -2)  # (B, V, HW, F)
         weighted = (weights[..., None, :] @ feats).squeeze(-2)  # (B, V, F)
         maxed = feats.max(-2).values
-        x = torch.cat((weighted.flatten(1), maxed.flatten(1), pooled.to(features.dtype)), -1)
-        out = self.mlp(x).float()
-        nb = self.n_bins
-        return {
-            "rotation": out[:, : 3 * nb].view(-1, 3, nb),
-            "open": out[:, 3 * nb : 3 * nb + 2],
-            "collision": out[:, 3 * nb + 2 :],
-        }
+        return torch.cat((weighted.flatten(1), maxed.flatten(1), pooled.to(features.dtype)), -1)
 
 
 def classification_losses(

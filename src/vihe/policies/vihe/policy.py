@@ -93,7 +93,15 @@ class VIHEPolicy(nn.Module):
         nb = round(360.0 / config.action.rotation_resolution_deg)
         net = config.network
         self.heads = nn.ModuleList(
-            ActionHead(len(VIEW_NAMES), net.feature_channels, net.dim, net.head_hidden, nb, net.detach_heatmap_weights)
+            ActionHead(
+                len(VIEW_NAMES),
+                net.feature_channels,
+                net.dim,
+                net.head_hidden,
+                nb,
+                net.detach_heatmap_weights,
+                net.head_input_norm,
+            )
             for _ in range(config.num_stages)
         )
         lang = config.language
