@@ -661,6 +661,45 @@ def oracle_precision_section() -> list[str]:
     ]
 
 
+def rig_turn_section() -> list[str]:
+    """``benchmarks/rig_turn_probe.py``: do the relative heads read their rig's turn, and is the
+    turn in what they read (``rig_turn_readout.json``)?"""
+    r = load("rig_turn_readout.json")
+    if r is None:
+        return []
+    rows = []
+    for name, run in r["runs"].items():
+        probe = run["probe"]
+        loss = run.get("rotation_loss_last_200_steps")
+        rows.append(
+            {
+                "policy": f"`{name}`: {run['what']}" + (f", {run['steps']} steps" if run.get("steps") else ""),
+                "gain (stage 1 / 2)": " / ".join(f"{probe[s]['gain']:.2f}" for s in sorted(probe)),
+                "readout r": " / ".join(f"{probe[s]['readout']['correlation']:.2f}" for s in sorted(probe)),
+                "readout MAE (constant answer)": " / ".join(
+                    f"{probe[s]['readout']['mae']:.1f}° ({probe[s]['readout']['mae_constant']:.1f}°)"
+                    for s in sorted(probe)
+                ),
+                "rotation loss, last 200 steps (stage 1 / 2)": (
+                    " / ".join(f"{loss[s]:.2f}" for s in ("1", "2")) if loss else "-"
+                ),
+            }
+        )
+    return [
+        "## Do the relative stages read their rig's turn? (`benchmarks/rig_turn_probe.py`)",
+        "",
+        (
+            f"Data: {r['data']}; probe: `{r['probe']}`. Gain: the least-squares slope of a stage's answered"
+            " relative yaw against the one its rig's turn calls for (1: read in full, 0: ignored). Readout: a"
+            " ridge regression from the head's own inputs to the turn, scored on held-out samples. The"
+            " perturbation prior's entropy is 2.52 nats."
+        ),
+        "",
+        markdown_table(rows, list(rows[0])),
+        "",
+    ]
+
+
 def refinement_rows_section() -> list[str]:
     """``benchmarks/refinement_rows.py``: switches aimed at the refinement stages' rotation, offline."""
     if load("refinement_rows.json") is None:
@@ -764,6 +803,7 @@ def main() -> None:
         *lr_sweep_section(),
         *offline_curve_section(out.parent),
         *refinement_rows_section(),
+        *rig_turn_section(),
         *oracle_precision_section(),
         *decoding_section(),
         *latency_section(),

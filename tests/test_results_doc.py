@@ -111,3 +111,32 @@ def test_curve_points_are_the_plain_checkpoints_in_samples_and_minutes():
     assert [p["samples"] for p in points] == [40, 80]  # batch 8 from the recipe's --set
     assert [p["minutes"] for p in points] == [25.0, 50.0]  # 30 active + 20 minutes over 10 steps
     assert [(p["mean"], p["tasks"]) for p in points] == [(0.4, 1), (0.6, 2)]
+
+
+def test_the_rig_turn_section_has_a_row_per_probed_policy(monkeypatch):
+    import benchmarks.results_doc as doc
+
+    readout = {"correlation": 0.5, "mae": 12.0, "mae_constant": 17.1}
+    probe = {"1": {"gain": 0.0, "readout": readout}, "2": {"gain": 0.25, "readout": readout}}
+    data = {
+        "data": "demos",
+        "probe": "probe command",
+        "runs": {
+            "trained": {
+                "what": "a run",
+                "steps": 10,
+                "probe": probe,
+                "rotation_loss_last_200_steps": {"1": 2.5, "2": 2.4},
+            },
+            "shipped": {"what": "the shipped one", "probe": probe},
+        },
+    }
+    monkeypatch.setattr(doc, "load", lambda name: data if name == "rig_turn_readout.json" else None)
+    lines = doc.rig_turn_section()
+    table = [row for line in lines for row in line.splitlines() if row.startswith("| `")]
+    assert len(table) == 2
+    assert (
+        "`trained`: a run, 10 steps | 0.00 / 0.25 | 0.50 / 0.50 | 12.0° (17.1°) / 12.0° (17.1°) | 2.50 / 2.40 |"
+        in table[0]
+    )
+    assert table[1].endswith("| - |")
