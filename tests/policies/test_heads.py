@@ -168,3 +168,20 @@ def test_running_standardize_uses_the_same_statistics_in_training_and_acting():
     norm.eval()
     assert torch.equal(norm(second), trained)  # acting: the statistics training last used
     assert norm.batches.item() == 2 and torch.allclose(norm.var, 0.5 * var + 0.5 * second.var(0, unbiased=False))
+
+
+def test_a_policy_with_standardised_head_inputs_saves_and_loads_its_statistics(tmp_path):
+    from vihe.policies.vihe.configuration import load_config
+    from vihe.policies.vihe.policy import VIHEPolicy
+
+    torch.manual_seed(0)
+    policy = VIHEPolicy(load_config("cpu-small", ["network.head_input_norm=running"]))
+    norm = policy.heads[1].input_norm
+    norm.train()
+    norm(torch.randn(4, norm.mean.shape[0]) * 3 + 1)  # statistics a fresh policy does not have
+    policy.save_pretrained(tmp_path)
+    loaded = VIHEPolicy.from_pretrained(tmp_path)
+    assert loaded.config.network.head_input_norm == "running"
+    for key, value in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    assert loaded.heads[1].input_norm.batches.item() == 1

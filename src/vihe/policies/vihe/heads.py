@@ -201,9 +201,11 @@ class ActionHead(nn.Module):
         width = views * 2 * feature_channels + dim
         # ``network.head_input_norm``: every pooled input at unit scale, over the batch (``batch``)
         # or over the recent batches (``running``: the same statistics in training and acting).
-        self.input_norm = {"batch": lambda: nn.BatchNorm1d(width), "running": lambda: RunningStandardize(width)}.get(
-            input_norm, lambda: None
-        )()
+        self.input_norm: nn.Module | None = None
+        if input_norm == "batch":
+            self.input_norm = nn.BatchNorm1d(width)
+        elif input_norm == "running":
+            self.input_norm = RunningStandardize(width)
         self.mlp = nn.Sequential(
             nn.Linear(width, hidden),
             nn.GELU(),
