@@ -400,26 +400,38 @@ def traces_section(recipes: dict) -> list[str]:
     ]
 
 
-def offline_section() -> list[str]:
-    r = load("learning_protocol_1200.json")
+def offline_section(
+    name: str = "learning_protocol_1200.json",
+    title: str = "Offline: RLBench open_drawer (1200-step protocol)",
+    command: str = "benchmarks/learning_protocol.py --steps 1200",
+) -> list[str]:
+    """Per-stage errors of ``benchmarks/learning_protocol.py`` rows on the unseen episodes 4-5
+    (all 25 sample starts): median translation / mean rotation, and the share within 1 cm and 10°."""
+    r = load(name)
     if r is None:
         return []
     rows = []
-    for name, v in r["variants"].items():
+    for variant, v in r["variants"].items():
         a = v.get("all_frames", v)
-        row = {"row": name}
+        row = {
+            "row": variant + (f" ({v['steps']} steps, {v['train_minutes']:.0f} min)" if v.get("train_minutes") else "")
+        }
         for s in (0, 1, 2):
             st = a.get(f"stage{s}")
-            row[f"stage {s} cm / deg"] = (
-                f"{st['trans_err_cm_median']:.1f} / {st['rot_err_deg_mean']:.1f}" if st else "-"
+            row[f"stage {s} cm / deg / within"] = (
+                f"{st['trans_err_cm_median']:.1f} / {st['rot_err_deg_mean']:.1f} / {st['within_1cm_10deg']:.2f}"
+                if st
+                else "-"
             )
+        last = a.get("stage2") or a.get("stage0")
+        row["open accuracy (last stage)"] = f"{last['open_acc']:.2f}" if last else "-"
         rows.append(row)
     return [
-        "## Offline: RLBench open_drawer (1200-step protocol)",
+        f"## {title}",
         "",
         (
-            "Median translation error (cm) / mean rotation error (deg) per stage on the unseen episodes 4-5 "
-            "(`benchmarks/learning_protocol.py --steps 1200`; episodes 0-3 train)."
+            "Median translation error (cm) / mean rotation error (deg) / share of decisions within 1 cm and 10°,"
+            f" per stage, on all 25 sample starts of the unseen episodes 4-5 (`{command}`; episodes 0-3 train)."
         ),
         "",
         markdown_table(rows, list(rows[0])),
@@ -800,6 +812,11 @@ def main() -> None:
         *curve_section(recipes, out.parent),
         *traces_section(recipes),
         *offline_section(),
+        *offline_section(
+            "learning_protocol_recipe.json",
+            "Offline: RLBench open_drawer with the closed-loop recipe's settings",
+            "benchmarks/learning_protocol.py --set training.batch_size=8 --set training.warmup_steps=200",
+        ),
         *lr_sweep_section(),
         *offline_curve_section(out.parent),
         *refinement_rows_section(),
