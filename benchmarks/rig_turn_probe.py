@@ -13,8 +13,8 @@ ignored). Only the stage being probed has its rig moved (the earlier stages' rig
 ground truth), so each row isolates one stage's reading.
 
 Per stage also a ``readout``: how much of the turn the head's own inputs carry (the pooled features
-its MLP reads, ``ActionHead.pooled_inputs``). A ridge regression from them to ``-d`` is fitted on
-two thirds of the samples (all offsets; the penalty chosen by 3-fold cross-validation over those
+its MLP reads, ``ActionHead.pooled_inputs``, as the MLP receives them). A ridge regression from
+them to ``-d`` is fitted on two thirds of the samples (all offsets; the penalty chosen by 3-fold cross-validation over those
 samples) and scored on the other third: its correlation with ``-d`` and mean absolute error,
 against the error of always answering the mean. A head that answers the prior while its inputs
 read the turn has not learned what it is given; inputs that do not read it mean the network never
@@ -91,7 +91,9 @@ def probe(policy, batch: dict, offsets: list[float]) -> dict:
     inputs = []  # what the probed head reads, per run
     for stage in range(1, policy.config.num_stages):
         head = policy.heads[stage]
-        hook = head.register_forward_hook(lambda module, args, _out: inputs.append(module.pooled_inputs(*args).float()))
+        # The MLP's own input: the pooled features (standardised where network.head_input_norm
+        # says so, which a standardising readout cannot tell apart), not computed a second time.
+        hook = head.mlp.register_forward_pre_hook(lambda _module, args: inputs.append(args[0].float()))
         answers, errors, xs, ys = [], [], [], []
         for d in offsets:
             D = euler_to_matrix(torch.tensor([[0.0, 0.0, math.radians(d)]]).expand(n, 3))
