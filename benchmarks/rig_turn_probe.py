@@ -14,8 +14,8 @@ ground truth), so each row isolates one stage's reading.
 
 Per stage also a ``readout``: how much of the turn the head's own inputs carry (the pooled features
 its MLP reads, ``ActionHead.pooled_inputs``, as the MLP receives them). A ridge regression from
-them to ``-d`` is fitted on two thirds of the samples (all offsets; the penalty chosen by 3-fold cross-validation over those
-samples) and scored on the other third: its correlation with ``-d`` and mean absolute error,
+them to ``-d`` is fitted on two thirds of the samples (all offsets; the penalty chosen by 3-fold
+cross-validation over those samples) and scored on the other third: its correlation with ``-d`` and mean absolute error,
 against the error of always answering the mean. A head that answers the prior while its inputs
 read the turn has not learned what it is given; inputs that do not read it mean the network never
 extracts it.
