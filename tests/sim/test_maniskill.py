@@ -156,6 +156,27 @@ def test_collision_labels_follow_the_contact_moves_rule():
     assert labels.tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
 
 
+def test_keyposes_take_the_command_where_contact_blocks_or_shut_fingers_press():
+    from vihe.sim.demos import Trajectory
+
+    # Keyframes 1..6: measured TCP at the origin, the command 2 mm below it (1, 3, 4), 2 mm aside
+    # (2), 15 mm aside (5), 2 mm below with the gripper open (6).
+    n = 7
+    measured = np.tile([0.0, 0, 0.05, 0, 0, 0, 1], (n, 1))
+    command = measured.copy()
+    command[[1, 3, 4, 6], 2] -= 0.002
+    command[2, 0] += 0.002
+    command[5, 0] += 0.015
+    fingers = np.zeros((n, 2))
+    fingers[3] = 0.02  # closed on a cube: it holds it, and a held load's lag is no press
+    opened = np.array([1, 0, 0, 0, 0, 0, 1], dtype=float)
+    zeros = np.zeros((n, 7))
+    t = Trajectory("t", 0, True, 0.0, zeros, zeros, fingers, measured, opened, command_tcp_poses=command)
+    poses = t.keyposes(list(range(1, n)))
+    assert [bool(np.allclose(poses[k], command[k])) for k in range(1, n)] == [True, False, False, True, True, False]
+    assert np.allclose(poses[[0, 2, 3, 6]], measured[[0, 2, 3, 6]])
+
+
 def test_held_object_target_puts_the_object_where_the_expert_had_it():
     from scipy.spatial.transform import Rotation
 
@@ -230,8 +251,18 @@ def test_executor_kinematics_time_profile_and_load_offset(pick_cube):
     steps = np.abs(np.diff(np.vstack([path[:1], timed]), axis=0)).max(axis=1)
     assert np.allclose(timed[-1], path[-1], atol=1e-6) and steps.max() <= 0.5 * env.unwrapped.control_timestep * 1.05
     assert steps[0] < 0.5 * steps.max() and steps[-1] < 0.5 * steps.max()
-    # The load's offset is added to every aim; corrections learn it back; opening clears it.
-    executor.gripper = executor.CLOSED
+    # The load's offset is added to every aim; corrections learn it back; opening clears it. The
+    # gripper holds the cube (shut on nothing, paths start from the arm: the next test).
+    from vihe.sim.maniskill import object_pose
+
+    cube = object_pose(env, "cube")[:3]
+    above = executor.tcp()
+    above[:3] = cube + [0, 0, 0.05]
+    assert executor.execute(above, gripper_open=True, collision_avoidance=False).status == "ok"
+    at_cube = above.copy()
+    at_cube[:3] = cube
+    assert executor.execute(at_cube, gripper_open=False, collision_avoidance=False).status == "ok"
+    assert executor.qpos()[7:9].sum() > 0.02 and not executor.fingers_shut()  # the cube is between them
     executor.corrections, executor.offset = 0, np.array([0.0, 0.0, 0.003])
     target = executor.tcp() + np.array([0.03, 0.0, 0.0, 0, 0, 0, 0])
     assert executor.execute(target, gripper_open=False, collision_avoidance=False).status == "ok"
@@ -242,6 +273,35 @@ def test_executor_kinematics_time_profile_and_load_offset(pick_cube):
     assert move.status == "ok" and move.position_error_mm < 1.0 and abs(executor.offset[2]) < 0.0015
     executor.set_gripper(True)
     assert not executor.offset.any()
+
+
+@needs_sim
+def test_shut_fingers_leave_a_pressed_cube_where_it_is(pick_cube):
+    """Closed on nothing, the fingers press 3 mm into the cube's top (a push from above, as
+    StackPyramid's expert drags cube A), then the arm leaves almost sideways: a path from that
+    pressing command would drag the cube along (17 mm here); from the arm's measured joints, as
+    the expert plans, it stays within a millimetre."""
+    from vihe.sim.executor import KeyposeExecutor
+    from vihe.sim.maniskill import object_pose
+
+    env, _ = pick_cube
+    env.reset(seed=1)
+    executor = KeyposeExecutor(env, corrections=0)
+    executor.set_gripper(False)
+    assert executor.fingers_shut()
+    cube = object_pose(env, "cube")[:3]
+    target = executor.tcp()
+    target[:3] = cube + [0, 0, 0.06]
+    assert executor.execute(target, gripper_open=False, collision_avoidance=False).status == "ok"
+    target[2] = cube[2] + 0.027  # the shut fingertips meet the top with the TCP at ~ +0.030
+    assert executor.execute(target, gripper_open=False, collision_avoidance=False).status == "ok"
+    pressed = object_pose(env, "cube")[:3]
+    assert executor.tcp()[2] - target[2] > 0.002  # held up by the cube: pressing
+    np.testing.assert_allclose(executor.start_configuration(), executor.qpos())  # from the arm
+    away = target.copy()
+    away[:3] += [0.0, 0.15, 0.015]
+    assert executor.execute(away, gripper_open=False, collision_avoidance=False).status == "ok"
+    assert np.linalg.norm(object_pose(env, "cube")[:3] - pressed) < 1e-3
 
 
 @needs_sim

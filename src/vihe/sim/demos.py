@@ -16,6 +16,7 @@ import numpy as np
 from vihe.data.keyframes import command_stops, discover_keyframes, merge_keyframes
 from vihe.errors import ConfigError
 from vihe.geometry.se3 import wxyz_to_xyzw
+from vihe.sim.executor import SHUT_FINGERS_M
 from vihe.sim.maniskill import _np, sensors_off, tcp_pose
 
 EXPERTS = {
@@ -36,6 +37,10 @@ MANISKILL_STOPPING_DELTA = 0.02
 
 BLOCKED_M = 0.01
 """A keyframe whose commanded TCP is this far (metres) from the measured one was blocked by contact."""
+
+PRESSING_M = 1e-3
+"""A keyframe with the fingers shut on nothing whose commanded TCP is this far (metres) below the
+measured one presses down on an object (StackPyramid's push of cube A)."""
 
 
 @dataclass
@@ -75,13 +80,19 @@ class Trajectory:
         Some experts act through contact: PullCube's and StackPyramid's press the closed fingers
         onto a cube (the command aims at the cube's centre, the arm stops on its top) and drag it;
         the measured pose of such a keyframe, replayed, arrives without pressing and drags nothing.
-        The command is what the expert asked for. Free moves (lag of a few mm) keep the measured pose.
+        The command is what the expert asked for. So is it where the shut fingers press down by
+        only ``PRESSING_M`` (the friction that drags StackPyramid's cube A comes from those
+        millimetres). Free moves (lag of a few mm) keep the measured pose.
         """
         poses = self.tcp_poses.copy()
         if self.command_tcp_poses is None:
             return poses
         for k in keyframes:
-            if np.linalg.norm(self.command_tcp_poses[k, :3] - self.tcp_poses[k, :3]) > blocked_m:
+            lag = self.command_tcp_poses[k, :3] - self.tcp_poses[k, :3]
+            pressing = (
+                self.gripper_open[k] < 0.5 and self.finger_positions[k].sum() < SHUT_FINGERS_M and lag[2] < -PRESSING_M
+            )
+            if np.linalg.norm(lag) > blocked_m or pressing:
                 poses[k] = self.command_tcp_poses[k]
         return poses
 

@@ -12,6 +12,8 @@
   error (the arm sags a few mm when it carries something, against 3 mm insertion clearance);
   the shift is kept as the load's sag offset and added to the following moves until the gripper
   opens, and every path starts from the last command, not from the sagging measured joints;
+  with the fingers shut on nothing (a push) paths start from the measured joints instead: the
+  last command may press into the pushed object, and a path from it drags the object along;
 * then the gripper opens or closes.
 
 Failures (no IK, no plan) are returned as a status, never raised, so an evaluation counts them.
@@ -28,6 +30,9 @@ import numpy as np
 import torch
 
 from vihe.geometry.se3 import quat_angle, quat_normalize, quat_slerp, wxyz_to_xyzw, xyzw_to_wxyz
+
+SHUT_FINGERS_M = 2e-3
+"""Panda finger joints summing to less than this (metres) hold nothing: the fingers are shut."""
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
@@ -141,11 +146,18 @@ class KeyposeExecutor:
         self.offset = np.zeros(3)  # learned sag of the current load (m): added to every aim
 
     def start_configuration(self) -> np.ndarray:
-        """Where a new path starts: the last command, unless contact left the arm far from it.
+        """Where a new path starts: the last command, unless contact left the arm far from it or
+        the fingers are shut on nothing.
 
         Starting from the measured joints would drop the command by the sag the corrections
-        compensated (a held peg then sinks 3-6 mm and hits the rim of its hole)."""
+        compensated (a held peg then sinks 3-6 mm and hits the rim of its hole). Shut fingers
+        carry no load; their last command may press into an object (a push from above), and a
+        path from it would drag the object along: they start where the arm is, as ManiSkill's
+        expert plans. The offset stays: at a press the corrections deepen it by the error, and
+        StackPyramid's drag of cube A needs that (oracle 0.95 with it, 0.85 without)."""
         measured = self.qpos()
+        if self.fingers_shut():
+            self.command = None
         if self.command is None:
             return measured
         if np.linalg.norm(self.forward_kinematics(self.command)[:3] - self.tcp()[:3]) > self.max_lag_m:
@@ -248,6 +260,10 @@ class KeyposeExecutor:
         for _ in range(self.settle_steps):
             self._step(positions[-1])
         return len(positions) + self.settle_steps
+
+    def fingers_shut(self) -> bool:
+        """The gripper is closed on nothing (pushing, pressing, or a missed grasp)."""
+        return self.closed and float(self.qpos()[7:9].sum()) < SHUT_FINGERS_M
 
     def correct(self, target: np.ndarray) -> int:
         """Re-aim at ``target``, shifting the command by the remaining position error; the total
