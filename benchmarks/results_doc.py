@@ -144,7 +144,6 @@ def shipped_section(root: Path | None = None) -> list[str]:
     """Per-task success of the shipped ``pretrained`` and ``pretrained:rvt`` as they act (their
     shipped configs include the acting changes they were evaluated with): the evaluation each
     policy's ``provenance.json`` names, read from its recipe's JSON."""
-    import shlex
 
     root = root or REPO / "src" / "vihe" / "pretrained"
     columns, evaluations, notes = [], {}, []
@@ -153,15 +152,7 @@ def shipped_section(root: Path | None = None) -> list[str]:
         if not path.is_file():
             continue
         prov = json.loads(path.read_text())
-        argv = shlex.split(prov["command"])
-        json_path = (
-            argv[argv.index("--json") + 1]
-            if "--json" in argv
-            else f"benchmarks/results/recipe_{prov['protocol']['config']}.json"
-        )
-        recipe = json.loads((REPO / json_path).read_text())
-        key = f"step_{prov['checkpoint_step']}" + "".join(f"+{o}" for o in prov.get("acting", []))
-        evaluation = recipe.get("evaluations", {}).get(key)
+        json_path, key, recipe, evaluation = provenance_evaluation(prov)
         if evaluation is None:
             notes.append(f"{label}: `{key}` not in `{json_path}`.")
             continue
@@ -202,6 +193,66 @@ def shipped_section(root: Path | None = None) -> list[str]:
         markdown_table(rows, list(rows[0])),
         "",
     ]
+
+
+SHIPPED_REEVALUATIONS = (("vihe", "pretrained", "VIHE"), ("rvt", "pretrained:rvt", "RVT"))
+
+
+def reevaluation_section(root: Path | None = None, results: Path | None = None) -> list[str]:
+    """The shipped pair re-evaluated with the current executor (``vihe sim eval --policy
+    pretrained[:rvt] ... --json benchmarks/results/shipped_eval_<name>.json``) beside the
+    evaluation their ``provenance.json`` names (the executor they were shipped with)."""
+    root, results = root or REPO / "src" / "vihe" / "pretrained", results or RESULTS
+    columns, notes = {}, []
+    for name, policy, label in SHIPPED_REEVALUATIONS:
+        report_path, prov_path = results / f"shipped_eval_{name}.json", root / name / "provenance.json"
+        if not (report_path.is_file() and prov_path.is_file()):
+            continue
+        report = json.loads(report_path.read_text())
+        episodes = max(e["episodes"] for e in report["tasks"].values())
+        notes.append(
+            f"- {label}: `vihe sim eval --policy {policy} --tasks {','.join(report['tasks'])} --episodes {episodes} "
+            f"--seed {report['seed']} --max-keyframe-steps {report['max_keyframe_steps']} --json "
+            f"benchmarks/results/shipped_eval_{name}.json`"
+        )
+        shipped = provenance_evaluation(json.loads(prov_path.read_text()))[3]
+        if shipped is not None:
+            columns[f"{label}, as shipped"] = shipped["tasks"]
+        columns[f"{label}, current executor"] = report["tasks"]
+    if not columns:
+        return []
+    tasks = list(dict.fromkeys(t for c in columns.values() for t in c))
+    table = [
+        {"task": t.removesuffix("-v1"), **{k: rate(c[t]) if t in c else "not run" for k, c in columns.items()}}
+        for t in tasks
+    ]
+    table.append(
+        {"task": "mean", **{k: f"{sum(e['success'] for e in c.values()) / len(c):.2f}" for k, c in columns.items()}}
+    )
+    return [
+        "## The shipped policies with the current executor",
+        "",
+        "The seeds of their recorded evaluation, run again after the executor changed (with the fingers shut on",
+        "nothing, paths start from the arm's measured joints; the oracle's StackPyramid went 0.30 -> 0.95).",
+        "",
+        *notes,
+        "",
+        markdown_table(table, list(table[0])),
+        "",
+    ]
+
+
+def provenance_evaluation(prov: dict) -> tuple[str, str, dict, dict | None]:
+    """Where a shipped policy's ``provenance.json`` says it was evaluated: ``(recipe JSON path,
+    evaluation key, the recipe's results, the evaluation or None)``."""
+    import shlex
+
+    argv = shlex.split(prov["command"])
+    config = prov["protocol"]["config"]
+    json_path = argv[argv.index("--json") + 1] if "--json" in argv else f"benchmarks/results/recipe_{config}.json"
+    recipe = json.loads((REPO / json_path).read_text())
+    key = f"step_{prov['checkpoint_step']}" + "".join(f"+{o}" for o in prov.get("acting", []))
+    return json_path, key, recipe, recipe.get("evaluations", {}).get(key)
 
 
 INSERTION_TASKS = ("PegInsertionSide-v1", "PlugCharger-v1")
@@ -808,6 +859,7 @@ def main() -> None:
         "",
         *suite_section(),
         *shipped_section(),
+        *reevaluation_section(),
         *policy,
         *curve_section(recipes, out.parent),
         *traces_section(recipes),

@@ -92,6 +92,28 @@ def test_the_shipped_table_reads_the_evaluation_each_provenance_names(tmp_path):
     assert "pretrained:rvt" not in text  # no baseline shipped under that root
 
 
+def test_the_reevaluation_sits_beside_the_shipped_evaluation(tmp_path):
+    import json
+
+    from benchmarks.results_doc import reevaluation_section
+
+    recipe = {
+        "protocol": {"config": "cpu-small", "demos": 4, "steps": 10},
+        "evaluations": {"step_10": {"tasks": {"PickCube-v1": {"success": 0.25, "episodes": 4}}}},
+    }
+    (tmp_path / "recipe_x.json").write_text(json.dumps(recipe))
+    (tmp_path / "vihe").mkdir()
+    provenance = {"command": f"recipe.py --json {tmp_path / 'recipe_x.json'}", "checkpoint_step": 10}
+    (tmp_path / "vihe" / "provenance.json").write_text(json.dumps({**provenance, "protocol": recipe["protocol"]}))
+    report = {"seed": 7, "max_keyframe_steps": 15, "tasks": {"PickCube-v1": {"success": 0.5, "episodes": 4}}}
+    assert reevaluation_section(tmp_path, tmp_path) == []  # nothing re-run yet
+    (tmp_path / "shipped_eval_vihe.json").write_text(json.dumps(report))
+    text = "\n".join(reevaluation_section(tmp_path, tmp_path))
+    assert "| PickCube | 0.25 [0.05, 0.70] (1/4) | 0.50 [0.15, 0.85] (2/4) |" in text
+    assert "| mean | 0.25 | 0.50 |" in text and "--seed 7 --max-keyframe-steps 15" in text
+    assert "RVT" not in text  # the baseline was not re-run
+
+
 def test_curve_points_are_the_plain_checkpoints_in_samples_and_minutes():
     from benchmarks.results_doc import curve_points
 
