@@ -1,11 +1,14 @@
 """How closed-loop episodes fail, from the per-decision traces (``keyposes``) of an evaluation.
 
     .venv/bin/python benchmarks/episode_traces.py RESULT.json [--evaluation step_5800] [--demos DIR] [--json OUT]
+    .venv/bin/python benchmarks/episode_traces.py REPORT.json --split   # traces out of a sim eval report
 
 ``RESULT.json`` is a ``vihe sim eval --json`` report or a ``benchmarks/recipe.py`` result (pick
 the checkpoint with ``--evaluation``; default: the latest step; the recipe keeps the traces
-gzipped beside its JSON, ``traces/<json stem>/<step>__<task>.json.gz``). Per task, over its failed
-episodes: how many ended with the policy asking for the same keypose again and again (the last
+gzipped beside its JSON, ``traces/<json stem>/<step>__<task>.json.gz``). ``--split`` does the same
+for a sim eval report (``traces/<json stem>/eval__<task>.json.gz``, the report rewritten without
+them: a ten-task report is ~1.5 MB of JSON with its traces), which is then read back the same way.
+Per task, over its failed episodes: how many ended with the policy asking for the same keypose again and again (the last
 three decisions within 1 cm and 5 degrees, same gripper state: stuck, the scene no longer changes
 its answer), how many had a move fail (IK or planning), the first decision after which the
 policy repeats itself, how far the decision after the first grasp turns the gripper (over every
@@ -105,6 +108,10 @@ def task_summary(task: str, entry: dict) -> dict:
     }
 
 
+SIM_EVAL_KEY = "eval"
+"""The evaluation key of a split ``vihe sim eval`` report's traces (it holds one evaluation)."""
+
+
 def traces_path(result: Path, key: str, task: str) -> Path:
     """Where a recipe result keeps one evaluation's traces of one task: beside the JSON, gzipped
     (a ten-task evaluation's traces are ~2 MB of JSON, ~10x less compressed)."""
@@ -181,6 +188,7 @@ def main() -> None:
     parser.add_argument("--evaluation", help="recipe results: the evaluation key (default: the latest step)")
     parser.add_argument("--demos", type=Path, help="also the turn after the grasp in these demonstrations")
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--split", action="store_true", help="move a sim eval report's traces beside it, gzipped")
     args = parser.parse_args()
     if not args.result.is_file():
         raise SystemExit(f"{args.result}: no such file")
@@ -189,8 +197,14 @@ def main() -> None:
     except json.JSONDecodeError as exc:
         raise SystemExit(f"{args.result}: not JSON ({exc})") from None
     key, evaluation = evaluation_of(report, args.evaluation)
-    if key is not None:  # a recipe's result: its traces live beside it
-        evaluation = attach_traces(args.result, key, evaluation)
+    if args.split:
+        if key is not None:
+            raise SystemExit(f"{args.result}: a recipe result keeps its traces beside it already")
+        tasks = {task: split_traces(args.result, SIM_EVAL_KEY, task, e) for task, e in report["tasks"].items()}
+        write_json(args.result, {**report, "tasks": tasks})
+        return
+    # Traces beside the JSON: a recipe's, or a split sim eval report's.
+    evaluation = attach_traces(args.result, key or SIM_EVAL_KEY, evaluation)
     if not has_traces(evaluation):
         raise SystemExit(f"{args.result}: its records have no per-decision traces (evaluated before they existed)")
     tasks = evaluation["tasks"]

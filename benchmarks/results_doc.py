@@ -144,7 +144,6 @@ def shipped_section(root: Path | None = None) -> list[str]:
     """Per-task success of the shipped ``pretrained`` and ``pretrained:rvt`` as they act (their
     shipped configs include the acting changes they were evaluated with): the evaluation each
     policy's ``provenance.json`` names, read from its recipe's JSON."""
-
     root = root or REPO / "src" / "vihe" / "pretrained"
     columns, evaluations, notes = [], {}, []
     for name, label in (("vihe", "`pretrained` (VIHE)"), ("rvt", "`pretrained:rvt` (RVT baseline)")):

@@ -96,3 +96,24 @@ def test_traces_leave_the_result_json_and_come_back_unchanged(tmp_path):
     assert attach_traces(result, key, evaluation)["tasks"]["PushCube-v1"] == entry
     with pytest.raises(SystemExit, match="no evaluation 'step_9'"):
         evaluation_of(report, "step_9")
+
+
+def test_a_sim_eval_report_splits_and_is_read_back_with_its_traces(tmp_path, monkeypatch, capsys):
+    import sys
+
+    from benchmarks import episode_traces
+
+    records = [{"seed": 7, "success": False, "keyposes": [_decision(), _decision(), _decision()]}]
+    report = {"seed": 7, "tasks": {"PushCube-v1": {"success": 0.0, "episodes": 1, "records": records}}}
+    path = tmp_path / "shipped_eval.json"
+    path.write_text(json.dumps(report))
+    monkeypatch.setattr(sys, "argv", ["episode_traces.py", str(path), "--split"])
+    episode_traces.main()
+    light = json.loads(path.read_text())
+    assert "keyposes" not in light["tasks"]["PushCube-v1"]["records"][0] and light["seed"] == 7
+    assert traces_path(path, episode_traces.SIM_EVAL_KEY, "PushCube-v1").is_file()
+    capsys.readouterr()
+    monkeypatch.setattr(sys, "argv", ["episode_traces.py", str(path)])
+    episode_traces.main()  # the split report reads as the whole one did: one stuck failure
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| PushCube |"))
+    assert row.startswith("| PushCube | 1 | 1 | 3 | 1 |")  # 1 episode, failed, 3 decisions, stuck
