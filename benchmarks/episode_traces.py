@@ -8,9 +8,9 @@ the checkpoint with ``--evaluation``; default: the latest step; the recipe keeps
 gzipped beside its JSON, ``traces/<json stem>/<step>__<task>.json.gz``). ``--split`` does the same
 for a sim eval report (``traces/<json stem>/eval__<task>.json.gz``, the report rewritten without
 them: a ten-task report is ~1.5 MB of JSON with its traces), which is then read back the same way.
-Per task, over its failed episodes: how many ended with the policy asking for the same keypose again and again (the last
-three decisions within 1 cm and 5 degrees, same gripper state: stuck, the scene no longer changes
-its answer), how many had a move fail (IK or planning), the first decision after which the
+Per task, over its failed episodes: how many ended with the policy asking for the same keypose
+again and again (the last three decisions within 1 cm and 5 degrees, same gripper state: stuck,
+the scene no longer changes its answer), how many had a move fail (IK or planning), the first decision after which the
 policy repeats itself, how far the decision after the first grasp turns the gripper (over every
 episode), which of the task's own flags (``is_grasped``, ``is_obj_placed``, ...)
 were ever true, and the task's distances and angles at the end and at their best.

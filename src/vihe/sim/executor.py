@@ -156,7 +156,7 @@ class KeyposeExecutor:
         expert plans. The offset stays: at a press the corrections deepen it by the error, and
         StackPyramid's drag of cube A needs that (oracle 0.95 with it, 0.85 without)."""
         measured = self.qpos()
-        if self.fingers_shut():
+        if self.fingers_shut(measured):
             self.command = None
         if self.command is None:
             return measured
@@ -261,9 +261,11 @@ class KeyposeExecutor:
             self._step(positions[-1])
         return len(positions) + self.settle_steps
 
-    def fingers_shut(self) -> bool:
-        """The gripper is closed on nothing (pushing, pressing, or a missed grasp)."""
-        return self.closed and float(self.qpos()[7:9].sum()) < SHUT_FINGERS_M
+    def fingers_shut(self, qpos: np.ndarray | None = None) -> bool:
+        """The gripper is closed on nothing (pushing, pressing, or a missed grasp); ``qpos``: the
+        measured joints if already read."""
+        qpos = self.qpos() if qpos is None else qpos
+        return self.closed and float(qpos[7:9].sum()) < SHUT_FINGERS_M
 
     def correct(self, target: np.ndarray) -> int:
         """Re-aim at ``target``, shifting the command by the remaining position error; the total
