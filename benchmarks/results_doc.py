@@ -232,7 +232,7 @@ def reevaluation_section(root: Path | None = None, results: Path | None = None) 
         "## The shipped policies with the current executor",
         "",
         "The seeds of their recorded evaluation, run again after the executor changed (with the fingers shut on",
-        "nothing, paths start from the arm's measured joints; the oracle's StackPyramid went 0.30 -> 0.95).",
+        "nothing, paths start from the arm's measured joints; the oracle in the suite table above).",
         "",
         *notes,
         "",
