@@ -1,7 +1,11 @@
 """Where the time of one training step goes: data, augmentation, rendering, network, heads, loss,
 backward, optimiser; plus PyTorch's top operators.
 
-    .venv/bin/python benchmarks/profile_step.py [--config cpu-small] [--steps 5] [--ops 25] [--json OUT]
+    .venv/bin/python benchmarks/profile_step.py [--config cpu-small] [--steps 5] [--ops 25] [--json OUT] \
+        [--data DIR ...]
+
+``--data``: episode folders to sample from, with the settings they declare (a simulator's
+workspace and cameras) applied as training applies them; default one open_drawer episode.
 
 Phases are timed with the device synchronised at each boundary (the step is slower than unprofiled
 by that much); ``--ops`` prints torch.profiler's table of the most expensive operators.
@@ -30,18 +34,22 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--ops", type=int, default=25)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--data", nargs="+", default=None, help="episode folders (default: one open_drawer episode)")
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "profile_step.json"))
     args = parser.parse_args()
 
     from vihe.policies.vihe.policy import VIHEPolicy
     from vihe.training.config import load_train_config
-    from vihe.training.loop import augment_batch, load_datasets, step_generator
+    from vihe.training.loop import augment_batch, load_datasets, load_training_config, step_generator
     from vihe.training.optim import autocast_for, build_optimizer, resolve_precision
 
     device = torch.device(args.device)
-    run_config = load_train_config(args.config, args.set)
+    data = args.data or [EPISODES / "episode0"]
+    run_config = (
+        load_training_config(args.config, data, args.set)[0] if args.data else load_train_config(args.config, args.set)
+    )
     config, tc = run_config.policy, run_config.training
-    dataset = load_datasets(config, [EPISODES / "episode0"], None, progress=False)
+    dataset = load_datasets(config, data, None, progress=False)
     torch.manual_seed(0)
     policy = VIHEPolicy(config).to(device).train()
     policy.language.get(dataset.instructions())
@@ -119,6 +127,7 @@ def main() -> None:
         {
             "config": args.config,
             "set": args.set,
+            "data": [str(d) for d in data] if args.data else "open_drawer episode0",
             "threads": torch.get_num_threads(),
             "ms_per_step": round(1e3 * total, 1),
             "phases": rows,
