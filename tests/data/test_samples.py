@@ -11,7 +11,7 @@ import torch
 from vihe.data.augment import color_noise, crop_to_bounds, scene_se3_augmentation
 from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
 from vihe.data.rlbench import RLBenchEpisode
-from vihe.data.samples import SampleDataset, cache_episodes, episode_samples
+from vihe.data.samples import PROPRIO_TIME, SampleDataset, cache_episodes, episode_samples, proprioception
 from vihe.geometry.se3 import quat_angle
 
 
@@ -195,6 +195,35 @@ def test_the_training_augmentation_moves_the_gripper_with_its_scene():
     off = {k: v.clone() for k, v in before.items()}
     augment_batch(off, apply_overrides(config, ["augmentation.scene=false"]), torch.Generator().manual_seed(0))
     assert torch.equal(off["gripper_pose"], before["gripper_pose"])
+
+
+def test_time_jitter_moves_the_time_input_by_whole_decisions_within_its_range():
+    """``augmentation.time_jitter=n``: each sample's time moves by k decisions, |k| <= n, every k
+    drawn, clipped at the episode's ends; off, the batch and the generator are untouched."""
+    from vihe.config import apply_overrides
+    from vihe.policies.vihe.configuration import load_config
+    from vihe.training.loop import augment_batch
+
+    config = apply_overrides(load_config("cpu-small"), ["augmentation.scene=false"])
+    M = config.data.max_keyframe_steps
+    B = 400
+    step = torch.randint(0, M, (B,), generator=torch.Generator().manual_seed(1))
+    proprio = proprioception(torch.ones(B), torch.zeros(B, 2), step, M)
+    batch = {"proprio": proprio.clone()}
+    augment_batch(batch, apply_overrides(config, ["augmentation.time_jitter=2"]), torch.Generator().manual_seed(0))
+    assert torch.equal(batch["proprio"][:, :PROPRIO_TIME], proprio[:, :PROPRIO_TIME])
+    # back from time to decisions: every sample's shift is a whole number within +-2, clipped
+    moved = (1.0 - batch["proprio"][:, PROPRIO_TIME]) * (M - 1) / 2.0
+    assert torch.allclose(moved, moved.round(), atol=1e-4)
+    shift = moved.round() - step
+    inside = (step >= 2) & (step <= M - 3)
+    assert set(shift[inside].long().tolist()) == {-2, -1, 0, 1, 2}
+    assert ((moved.round() >= 0) & (moved.round() <= M - 1)).all()
+    g = torch.Generator().manual_seed(0)
+    off = {"proprio": proprio.clone()}
+    augment_batch(off, config, g)
+    assert torch.equal(off["proprio"], proprio)
+    assert torch.equal(g.get_state(), torch.Generator().manual_seed(0).get_state())
 
 
 def test_color_noise_is_bounded_and_per_sample():

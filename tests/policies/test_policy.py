@@ -140,6 +140,28 @@ def test_forward_gives_a_loss_per_stage_and_gradients_everywhere(tiny_config, ov
     assert not missing, missing
 
 
+def test_without_the_time_input_the_decision_does_not_depend_on_the_time(tiny_config):
+    """``network.time_input=false``: the time entry is 0 for training and acting alike (one
+    place, ``proprio_input``), so two times give the same logits; on, they differ."""
+    from vihe.data.samples import PROPRIO_TIME
+
+    b = _fake_batch(tiny_config)
+    later = b["proprio"].clone()
+    later[:, PROPRIO_TIME] -= 0.5
+    for on in (True, False):
+        torch.manual_seed(0)
+        policy = VIHEPolicy(apply_overrides(tiny_config, [f"network.time_input={str(on).lower()}"])).eval()
+        args = (b["points"], b["colors"], b["valid"])
+        first = policy.act(*args, b["proprio"], b["language"], gripper_pose=b["gripper_pose"])
+        second = policy.act(*args, later, b["language"], gripper_pose=b["gripper_pose"])
+        for r1, r2 in zip(first, second, strict=True):
+            assert torch.allclose(r1.logits["rotation"], r2.logits["rotation"]) is not on, f"time_input={on}"
+        if not on:
+            features = policy.proprio_input(later, None)
+            assert (features[:, PROPRIO_TIME] == 0).all()
+            torch.testing.assert_close(features[:, :PROPRIO_TIME], later[:, :PROPRIO_TIME])
+
+
 def test_the_gripper_pose_input_changes_the_decision_only_when_switched_on(tiny_config):
     """With ``network.gripper_pose_input`` the same scene under two gripper poses gives different
     logits at every stage; without it the pose is ignored; a policy that needs it names it."""

@@ -239,6 +239,19 @@ def cache_episodes(
     return out
 
 
+PROPRIO_TIME = 3
+"""The column of :func:`proprioception` that holds the episode time."""
+
+
+def shift_time(proprio: Tensor, decisions: Tensor, max_steps: int) -> Tensor:
+    """``proprio (B, P)`` with its time moved ``decisions (B,)`` decisions later (earlier where
+    negative), clipped to the time's range ``[-1, 1]``; a new tensor."""
+    out = proprio.clone()
+    t = out[:, PROPRIO_TIME] - 2.0 * decisions.to(out.dtype) / float(max_steps - 1)
+    out[:, PROPRIO_TIME] = t.clamp(-1.0, 1.0)
+    return out
+
+
 def proprioception(gripper_open: Tensor, finger_joints: Tensor, step: Tensor, max_steps: int) -> Tensor:
     """``(B,), (B, 2), (B,) -> (B, 4)``: open, finger joints, episode time ``1 .. -1`` over the decisions (RVT)."""
     time = (1.0 - step.float() / float(max_steps - 1)) * 2.0 - 1.0

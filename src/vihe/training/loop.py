@@ -26,7 +26,7 @@ from vihe.checkpoint import load_training_state, resolve_checkpoint, save_checkp
 from vihe.config import to_dict
 from vihe.data.augment import color_noise, crop_to_bounds, scene_se3_augmentation
 from vihe.data.episodes import declared_settings
-from vihe.data.samples import SampleDataset, cache_episodes, check_targets_in_bounds
+from vihe.data.samples import SampleDataset, cache_episodes, check_targets_in_bounds, shift_time
 from vihe.errors import ConfigError, VIHEError
 from vihe.evaluation.offline import evaluate_offline
 from vihe.geometry.se3 import matrix_to_pose, pose_to_matrix
@@ -119,6 +119,10 @@ def augment_batch(batch: dict, config: VIHEConfig, generator: torch.Generator) -
             batch["valid"] = crop_to_bounds(batch["points"], batch.get("valid"), config.workspace)
     if aug.color_noise > 0:
         batch["colors"] = color_noise(batch["colors"], aug.color_noise, generator)
+    if aug.time_jitter > 0:
+        B, n = batch["proprio"].shape[0], aug.time_jitter
+        shift = torch.randint(-n, n + 1, (B,), generator=generator)
+        batch["proprio"] = shift_time(batch["proprio"], shift, config.data.max_keyframe_steps)
 
 
 def _config_diff(a: dict, b: dict, prefix="") -> list[str]:

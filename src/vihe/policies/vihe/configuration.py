@@ -77,6 +77,9 @@ class NetworkConfig:
             samples), ``none`` feeds them as pooled. The pooled features' scales differ by ~100x
             across channels, and the channels that follow an in-hand rig's turn are among the
             smallest (``benchmarks/rig_turn_probe.py``): gradient steps move them ~100x slower.
+        time_input: the proprioception carries the episode time (decisions made so far, as RVT
+            and PerAct); off, that entry is 0 in training and acting, so only the scene says
+            where in the task the policy is (``benchmarks/time_input_probe.py``).
     """
 
     stem_channels: int = 64
@@ -101,6 +104,7 @@ class NetworkConfig:
     xyz_frame: Literal["rig", "world"] = "rig"
     gripper_pose_input: bool = False
     head_input_norm: Literal["none", "batch", "running"] = "none"
+    time_input: bool = True
 
     @property
     def uses_learned_positions(self) -> bool:
@@ -256,6 +260,10 @@ class AugmentationConfig:
         scene_recrop: after the scene transform, points outside the workspace are dropped.
         color_noise: RVT's image noise on the point colours: each sample draws a level uniform in
             ``[0, color_noise]`` and adds uniform noise of that amplitude per channel (0 = off).
+        time_jitter: shift each sample's time input by a whole number of decisions drawn
+            uniformly from ``[-time_jitter, time_jitter]`` (clipped to the time's range; 0 = off).
+            Closed loop a policy takes more or fewer decisions than its demonstrations did, so a
+            time read as "which keypose is next" misleads it; jittered, the scene must say it.
     """
 
     scene: bool = True
@@ -269,6 +277,7 @@ class AugmentationConfig:
     in_hand_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 45.0)
     in_hand_rotation_frame: Literal["gripper", "world"] = "gripper"
     in_hand_rotation_distribution: Literal["normal", "uniform"] = "normal"
+    time_jitter: int = 0
 
     def __post_init__(self) -> None:
         if self.scene_pivot not in ("action", "workspace"):
@@ -285,6 +294,8 @@ class AugmentationConfig:
             )
         if not 0.0 <= self.color_noise <= 1.0:
             raise ConfigError(f"augmentation.color_noise: expected 0 .. 1, got {self.color_noise}")
+        if self.time_jitter < 0:
+            raise ConfigError(f"augmentation.time_jitter: expected >= 0 decisions, got {self.time_jitter}")
 
 
 @dataclass(frozen=True)
@@ -429,7 +440,7 @@ CONFIG_VERSION = 4
 version 2: before ``action.refinement_rotation_decoding`` (they decoded with the argmax);
 version 3: the optimisation settings (``training``) were saved inside the policy's config.
 Keys added since with a default that is the old behaviour (``network.gripper_pose_input``,
-``network.head_input_norm``) need no new version."""
+``network.head_input_norm``, ``network.time_input``, ``augmentation.time_jitter``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

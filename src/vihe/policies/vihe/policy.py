@@ -22,6 +22,7 @@ from torch import nn
 from vihe.config import save_json
 from vihe.data.augment import crop_to_bounds, in_hand_rig_placement
 from vihe.data.observation import Observation
+from vihe.data.samples import PROPRIO_TIME
 from vihe.errors import VIHEError
 from vihe.geometry.cameras import OrthographicCameras
 from vihe.geometry.se3 import (
@@ -136,7 +137,10 @@ class VIHEPolicy(nn.Module):
     def proprio_input(self, proprio: Tensor, gripper_pose: Tensor | None) -> Tensor:
         """The proprioception the network reads: ``proprio (B, 4)`` plus, with
         ``network.gripper_pose_input``, the current ``gripper_pose (B, 7)`` as rotation matrix and
-        position in workspace units. ``-> (B, 4)`` or ``(B, 16)``."""
+        position in workspace units; without ``network.time_input`` the time entry is 0.
+        ``-> (B, 4)`` or ``(B, 16)``."""
+        if not self.config.network.time_input:
+            proprio = torch.cat((proprio[:, :PROPRIO_TIME], torch.zeros_like(proprio[:, PROPRIO_TIME:])), -1)
         if not self.config.network.gripper_pose_input:
             return proprio
         if gripper_pose is None:
