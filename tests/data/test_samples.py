@@ -11,7 +11,14 @@ import torch
 from vihe.data.augment import color_noise, crop_to_bounds, scene_se3_augmentation
 from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
 from vihe.data.rlbench import RLBenchEpisode
-from vihe.data.samples import PROPRIO_TIME, SampleDataset, cache_episodes, episode_samples, proprioception
+from vihe.data.samples import (
+    PROPRIO_TIME,
+    SampleDataset,
+    cache_episodes,
+    episode_samples,
+    proprioception,
+    shift_time,
+)
 from vihe.geometry.se3 import quat_angle
 
 
@@ -224,6 +231,11 @@ def test_time_jitter_moves_the_time_input_by_whole_decisions_within_its_range():
     augment_batch(off, config, g)
     assert torch.equal(off["proprio"], proprio)
     assert torch.equal(g.get_state(), torch.Generator().manual_seed(0).get_state())
+    # a time already past the end (more decisions than max_keyframe_steps) stays where it was
+    past = proprioception(torch.ones(2), torch.zeros(2, 2), torch.tensor([M + 3, M + 3]), M)
+    shifted = shift_time(past, torch.tensor([0, -1]), M)
+    assert shifted[0, PROPRIO_TIME] == past[0, PROPRIO_TIME]
+    assert shifted[1, PROPRIO_TIME] > past[1, PROPRIO_TIME]
 
 
 def test_color_noise_is_bounded_and_per_sample():

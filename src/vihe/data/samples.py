@@ -245,10 +245,12 @@ PROPRIO_TIME = 3
 
 def shift_time(proprio: Tensor, decisions: Tensor, max_steps: int) -> Tensor:
     """``proprio (B, P)`` with its time moved ``decisions (B,)`` decisions later (earlier where
-    negative), clipped to the time's range ``[-1, 1]``; a new tensor."""
+    negative), clipped to the time's range ``[-1, 1]`` (a time already past its end, beyond
+    ``max_steps`` decisions, is not pulled back); a new tensor."""
     out = proprio.clone()
-    t = out[:, PROPRIO_TIME] - 2.0 * decisions.to(out.dtype) / float(max_steps - 1)
-    out[:, PROPRIO_TIME] = t.clamp(-1.0, 1.0)
+    t0 = out[:, PROPRIO_TIME]
+    t = t0 - 2.0 * decisions.to(out.dtype) / float(max_steps - 1)
+    out[:, PROPRIO_TIME] = torch.clamp(t, min=t0.clamp(max=-1.0), max=t0.clamp(min=1.0))
     return out
 
 
