@@ -53,14 +53,17 @@ def capture(
     url: str,
     out: str | Path,
     wait_for: tuple[str, ...] = (),
-    settle_s: float = 3.0,
+    settle_s: float = 1.0,
+    settle_timeout_s: float = 20.0,
     timeout_s: float = 60.0,
     size: tuple[int, int] = (1280, 800),
     offline: bool = False,
 ) -> PageReport:
     """Load ``url`` (``http://...`` or ``file://...``), wait until the client holds the scene nodes
-    ``wait_for`` (e.g. ``/frame/cloud``), then ``settle_s`` seconds for them to draw, and write a PNG
-    screenshot to ``out``. ``offline``: refuse every request that leaves the page's own origin
+    ``wait_for`` (e.g. ``/frame/cloud``), then until the page has stopped changing (two screenshots
+    ``settle_s`` apart are the same; textures and software WebGL take longer on a busy machine,
+    so no fixed wait is enough) or ``settle_timeout_s`` has passed (a recording plays, so its page
+    never stops changing), and write that PNG screenshot to ``out``. ``offline``: refuse every request that leaves the page's own origin
     (a ``file://`` page then gets nothing from any server) and list them in ``blocked``."""
     try:
         from playwright.sync_api import sync_playwright
@@ -105,11 +108,27 @@ def capture(
                     f"const s = t.getState(); return {names}.every((n) => n in s); }}",
                     timeout=timeout_s * 1000,
                 )
-            page.wait_for_timeout(settle_s * 1000)
             report.screenshot.parent.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(report.screenshot))
+            report.screenshot.write_bytes(_settled_screenshot(page, settle_s, settle_timeout_s))
             report.nodes = page.evaluate(_NODES_JS)
             report.drawn = page.evaluate(_DRAWN_JS)
         finally:
             browser.close()
     return report
+
+
+def _settled_screenshot(page, settle_s: float, timeout_s: float) -> bytes:
+    """The page's PNG once two screenshots ``settle_s`` apart are identical; after ``timeout_s``
+    the last one (a page that never settles, a playing recording, still gets a picture)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    page.wait_for_timeout(settle_s * 1000)
+    previous = page.screenshot()
+    while time.monotonic() < deadline:
+        page.wait_for_timeout(settle_s * 1000)
+        current = page.screenshot()
+        if current == previous:
+            return current
+        previous = current
+    return previous
