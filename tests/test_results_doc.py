@@ -1,8 +1,9 @@
-"""``benchmarks/results_doc.py``: the VIHE-RVT lead of recipe pairs, plain and under an acting change."""
+"""``benchmarks/results_sections``: the VIHE-RVT lead of recipe pairs (plain and under an acting
+change), the shipped, curve and rig-turn sections."""
 
 from __future__ import annotations
 
-from benchmarks.results_doc import comparison_lines
+from benchmarks.results_sections.closed_loop import comparison_lines
 
 
 def _evaluation(rates: dict) -> dict:
@@ -33,7 +34,7 @@ def test_the_lead_is_given_per_pair_and_per_acting_change_both_ran():
 
 
 def test_an_equal_time_pair_is_compared_across_different_step_counts():
-    from benchmarks.results_doc import EQUAL_TIME_PAIRS
+    from benchmarks.results_sections.closed_loop import EQUAL_TIME_PAIRS
 
     config, baseline = next(iter(EQUAL_TIME_PAIRS.items()))
     tasks = ("PickCube-v1", "PlugCharger-v1")
@@ -61,7 +62,7 @@ def test_an_equal_time_pair_is_compared_across_different_step_counts():
 def test_the_shipped_table_reads_the_evaluation_each_provenance_names(tmp_path):
     import json
 
-    from benchmarks.results_doc import shipped_section
+    from benchmarks.results_sections.closed_loop import shipped_section
 
     change = "+action.test_time_yaws_deg=[-20,-10,10,20]"
     recipe = {
@@ -95,7 +96,7 @@ def test_the_shipped_table_reads_the_evaluation_each_provenance_names(tmp_path):
 def test_the_reevaluation_sits_beside_the_shipped_evaluation(tmp_path):
     import json
 
-    from benchmarks.results_doc import reevaluation_section
+    from benchmarks.results_sections.closed_loop import reevaluation_section
 
     recipe = {
         "protocol": {"config": "cpu-small", "demos": 4, "steps": 10},
@@ -115,7 +116,7 @@ def test_the_reevaluation_sits_beside_the_shipped_evaluation(tmp_path):
 
 
 def test_curve_points_are_the_plain_checkpoints_in_samples_and_minutes():
-    from benchmarks.results_doc import curve_points
+    from benchmarks.results_sections.curves import curve_points
 
     recipe = {
         "protocol": {"config": "cpu-small", "set": ["training.batch_size=8"], "tasks": [], "demos": 1, "steps": 10},
@@ -136,7 +137,7 @@ def test_curve_points_are_the_plain_checkpoints_in_samples_and_minutes():
 
 
 def test_the_rig_turn_section_has_a_row_per_probed_policy(monkeypatch):
-    import benchmarks.results_doc as doc
+    import benchmarks.results_sections.diagnostics as doc
 
     readout = {"correlation": 0.5, "mae": 12.0, "mae_constant": 17.1}
     probe = {"1": {"gain": 0.0, "readout": readout}, "2": {"gain": 0.25, "readout": readout}}
