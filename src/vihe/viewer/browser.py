@@ -63,8 +63,9 @@ def capture(
     ``wait_for`` (e.g. ``/frame/cloud``), then until the page has stopped changing (two screenshots
     ``settle_s`` apart are the same; textures and software WebGL take longer on a busy machine,
     so no fixed wait is enough) or ``settle_timeout_s`` has passed (a recording plays, so its page
-    never stops changing), and write that PNG screenshot to ``out``. ``offline``: refuse every request that leaves the page's own origin
-    (a ``file://`` page then gets nothing from any server) and list them in ``blocked``."""
+    never stops changing), and write that PNG screenshot to ``out``. ``offline``: refuse every
+    request that leaves the page's own origin (a ``file://`` page then gets nothing from any
+    server) and list them in ``blocked``."""
     try:
         from playwright.sync_api import sync_playwright
     except ImportError as exc:
