@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -121,8 +122,6 @@ def capture(
 def _settled_screenshot(page, settle_s: float, timeout_s: float) -> bytes:
     """The page's PNG once two screenshots ``settle_s`` apart are identical; after ``timeout_s``
     the last one (a page that never settles, a playing recording, still gets a picture)."""
-    import time
-
     deadline = time.monotonic() + timeout_s
     page.wait_for_timeout(settle_s * 1000)
     previous = page.screenshot()
