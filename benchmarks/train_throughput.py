@@ -3,6 +3,11 @@ one optimisation step (render + forward + backward + LAMB), per config and preci
 the RVT baseline, on CPU and on CUDA when present.
 
     .venv/bin/python benchmarks/train_throughput.py [--configs cpu-small rvt-small] [--steps 3] [--json OUT]
+        [--variants "" "network.conv_kernel=1" --rounds 3]
+
+``--variants``: override lists (comma-separated; "" is the preset itself) measured on every config,
+alternately for ``--rounds`` rounds in the same process (a shared CPU drifts 10-30% over minutes);
+the table gives each variant's median round.
 
 FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one whole step (matmuls, convolutions,
 attention). Peaks: a square matmul in bf16 and in fp32 on the same device in the same run. The
@@ -81,8 +86,8 @@ def one_step(policy, optimizer, batch, precision, device, generator):
     return float(loss.detach())
 
 
-def measure(name, precision, device, steps, batch_size, peaks):
-    run_config = load_train_config(name)
+def measure(name, precision, device, steps, batch_size, peaks, overrides=()):
+    run_config = load_train_config(name, list(overrides))
     config = run_config.policy
     torch.manual_seed(0)
     policy = VIHEPolicy(config).to(device).train()
@@ -112,6 +117,7 @@ def measure(name, precision, device, steps, batch_size, peaks):
     return {
         "device": device.type,
         "config": name,
+        "variant": ",".join(overrides),
         "method": "RVT" if config.num_stages == 1 else "VIHE",
         "precision": precision,
         "batch": batch_size,
@@ -129,12 +135,38 @@ def measure(name, precision, device, steps, batch_size, peaks):
     }
 
 
+def measure_row(args, name, precision, device, peaks, variant: str) -> dict:
+    bs = (CUDA_BATCH if device.type == "cuda" else CPU_BATCH).get(name, 2)
+    steps = args.steps if device.type == "cuda" or name in ("cpu-small", "rvt-small") else max(2, args.steps - 1)
+    if precision == "bf16" and device.type == "cpu" and peaks["bf16"] < 0.05 * peaks["fp32"]:
+        steps = 2  # emulated bf16: minutes per step on the large configs, seconds on the small
+    overrides = [o.strip() for o in variant.split(",") if o.strip()]
+    return measure(name, precision, device, steps, bs, peaks, overrides)
+
+
+def median_rounds(rounds: list[dict]) -> list[dict]:
+    """One row per (device, config, precision, variant): its median round by step time."""
+    groups: dict[tuple, list[dict]] = {}
+    for row in rounds:
+        groups.setdefault((row["device"], row["config"], row["precision"], row["variant"]), []).append(row)
+    out = []
+    for group in groups.values():
+        ranked = sorted(group, key=lambda r: r["ms_per_step"])
+        row = dict(ranked[(len(ranked) - 1) // 2])
+        row["rounds_ms"] = [r["ms_per_step"] for r in group]
+        row.pop("round", None)
+        out.append(row)
+    return out
+
+
 def main() -> None:
     from vihe.training.optim import resolve_precision
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_arguments(parser, ["cpu-small", "rvt-small"], "train_throughput")
     parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--variants", nargs="+", default=[""], help="override lists, comma-separated")
+    parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument(
         "--precisions",
         nargs="+",
@@ -143,7 +175,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     devices = setup_devices(args)
-    rows, peaks_by_device = [], {}
+    rounds, peaks_by_device = [], {}
     for dev in devices:
         device = torch.device(dev)
         peaks = {"bf16": matmul_peak(torch.bfloat16, device), "fp32": matmul_peak(torch.float32, device)}
@@ -154,31 +186,26 @@ def main() -> None:
             f"training.precision=auto -> {auto}",
             flush=True,
         )
-        for name in args.configs:
-            small = name in ("cpu-small", "rvt-small") or device.type == "cuda"
-            for precision in args.precisions if small else [auto]:
-                bs = (CUDA_BATCH if device.type == "cuda" else CPU_BATCH).get(name, 2)
-                steps = (
-                    args.steps
-                    if device.type == "cuda" or name in ("cpu-small", "rvt-small")
-                    else max(2, args.steps - 1)
-                )
-                if precision == "bf16" and device.type == "cpu" and peaks["bf16"] < 0.05 * peaks["fp32"]:
-                    steps = 2  # emulated bf16: minutes per step on the large configs, seconds on the small
-                row = measure(name, precision, device, steps, bs, peaks)
-                row["auto"] = precision == auto
-                rows.append(row)
-                print(
-                    f"{dev:>4} {name:<10} {precision}: {row['ms_per_step']:9.1f} ms/step  "
-                    f"{row['samples_per_s']:7.2f} samples/s"
-                    f"  {row['gflop_per_step']:6.1f} GFLOP  {row['achieved_gflops']:7.1f} GFLOP/s  ratio "
-                    f"{row['ratio']:6.2f}"
-                    f"  peak {row['peak_mib']:8.1f} MiB",
-                    flush=True,
-                )
+        for round_ in range(args.rounds):
+            for name in args.configs:
+                small = name in ("cpu-small", "rvt-small") or device.type == "cuda"
+                for precision in args.precisions if small else [auto]:
+                    for variant in args.variants:
+                        row = measure_row(args, name, precision, device, peaks, variant)
+                        row.update(auto=precision == auto, round=round_)
+                        rounds.append(row)
+                        print(
+                            f"{dev:>4} {name:<10} {precision} {row['variant'] or '(preset)'}: "
+                            f"{row['ms_per_step']:9.1f} ms/step  {row['samples_per_s']:7.2f} samples/s"
+                            f"  {row['gflop_per_step']:6.1f} GFLOP  {row['achieved_gflops']:7.1f} GFLOP/s  ratio "
+                            f"{row['ratio']:6.2f}  peak {row['peak_mib']:8.1f} MiB",
+                            flush=True,
+                        )
+    rows = median_rounds(rounds)
     cols = [
         "device",
         "config",
+        "variant",
         "method",
         "precision",
         "auto",
@@ -206,6 +233,7 @@ def main() -> None:
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "peaks_gflops": peaks_by_device,
             "rows": rows,
+            **({"rounds": rounds} if args.rounds > 1 else {}),
         },
     )
 

@@ -225,3 +225,42 @@ def test_the_rig_pose_input_reaches_the_in_hand_stages_only_when_switched_on(tin
             net.forward_stage(0, images[0], positions[0], proprio, cache, language)
             with pytest.raises(ValueError, match="needs its rig pose"):
                 net.forward_stage(1, images[1], positions[1], proprio, cache, language)
+
+
+@pytest.mark.parametrize("kernel", [1, 3])
+def test_the_decoders_conv_kernel_sets_how_far_a_stem_pixel_reaches(kernel):
+    """``network.conv_kernel``: with tokens fixed, a change of the stem at one pixel moves the
+    decoder's outputs within ``(2 (k - 1) + 1)^2`` pixels of it (two convolutions of kernel k)
+    and nowhere else; with kernel 1 at that pixel alone."""
+    from vihe.policies.vihe.modeling import HeatmapDecoder
+
+    torch.manual_seed(0)
+    decoder = HeatmapDecoder(dim=16, stem=8, patch=4, feature_channels=5, kernel=kernel).eval()
+    tokens = torch.randn(1, 2, 9, 16)  # (B, V, T = 3 x 3 patches, dim): 12 x 12 pixel views
+    stem = torch.randn(2, 8, 12, 12)
+    moved = stem.clone()
+    moved[0, :, 6, 5] += 1.0
+    with torch.no_grad():
+        (h0, f0), (h1, f1) = decoder(tokens, stem), decoder(tokens, moved)
+    changed = ((h0 - h1).abs() > 0) | ((f0 - f1).abs() > 0).any(2)  # (B, V, H, W)
+    reach = kernel - 1
+    expected = torch.zeros_like(changed)
+    expected[0, 0, 6 - reach : 7 + reach, 5 - reach : 6 + reach] = True
+    assert torch.equal(changed, expected)
+
+
+def test_the_conv_kernel_must_be_odd_and_a_kernel_1_network_trains(tiny_config):
+    from vihe.config import apply_overrides
+    from vihe.errors import ConfigError
+    from vihe.policies.vihe.configuration import load_config
+
+    for bad in (0, 2):
+        with pytest.raises(ConfigError, match="network.conv_kernel"):
+            load_config("cpu-small", [f"network.conv_kernel={bad}"])
+    net = VIHENetwork(apply_overrides(tiny_config, ["network.conv_kernel=1"]))
+    assert all(m.kernel_size == (1, 1) for m in net.modules() if isinstance(m, torch.nn.Conv2d) and m.stride == (1, 1))
+    images, positions, proprio, language = _inputs(tiny_config, 1)
+    out = net.forward_stage(0, images[0], positions[0], proprio, StageCache(), language)
+    (out["heatmap"].square().mean() + out["features"].square().mean()).backward()
+    stem_conv = net.patch_embed.stem[2]
+    assert stem_conv.weight.grad is not None and stem_conv.weight.grad.abs().sum() > 0

@@ -80,6 +80,11 @@ class NetworkConfig:
         time_input: the proprioception carries the episode time (decisions made so far, as RVT
             and PerAct); off, that entry is 0 in training and acting, so only the scene says
             where in the task the policy is (``benchmarks/time_input_probe.py``).
+        conv_kernel: kernel size of the stem's and the decoder's full-resolution convolutions
+            (odd). 3 as RVT's; 1 makes both per-pixel MLPs: at 32 channels the three 3x3
+            convolutions are ~60% of a ``cpu-small`` step's FLOPs, and with kernel 1 a pixel's
+            heatmap logit and features come from its own stem features and its token's
+            per-pixel expansion (``benchmarks/train_throughput.py``).
     """
 
     stem_channels: int = 64
@@ -105,6 +110,7 @@ class NetworkConfig:
     gripper_pose_input: bool = False
     head_input_norm: Literal["none", "batch", "running"] = "none"
     time_input: bool = True
+    conv_kernel: int = 3
 
     @property
     def uses_learned_positions(self) -> bool:
@@ -122,6 +128,8 @@ class NetworkConfig:
             raise ConfigError(f"network.candidate_resolution: expected >= 0, got {self.candidate_resolution}")
         if self.learned_positions not in ("auto", "on", "off"):
             raise ConfigError(f"network.learned_positions: expected auto, on or off, got {self.learned_positions!r}")
+        if self.conv_kernel < 1 or self.conv_kernel % 2 == 0:
+            raise ConfigError(f"network.conv_kernel: expected an odd positive size (1, 3, ...), got {self.conv_kernel}")
         if self.head_input_norm not in ("none", "batch", "running"):
             raise ConfigError(f"network.head_input_norm: expected none, batch or running, got {self.head_input_norm!r}")
 
@@ -440,7 +448,8 @@ CONFIG_VERSION = 4
 version 2: before ``action.refinement_rotation_decoding`` (they decoded with the argmax);
 version 3: the optimisation settings (``training``) were saved inside the policy's config.
 Keys added since with a default that is the old behaviour (``network.gripper_pose_input``,
-``network.head_input_norm``, ``network.time_input``, ``augmentation.time_jitter``) need no new version."""
+``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``)
+need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

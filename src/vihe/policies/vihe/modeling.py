@@ -157,10 +157,12 @@ class AttentionBlock(nn.Module):
 class PatchEmbedding(nn.Module):
     """Per-pixel stem, patchify convolution, proprioception concatenated to every patch token."""
 
-    def __init__(self, stem: int, patch: int, proprio_channels: int, dim: int, proprio_dim: int = PROPRIO_DIM) -> None:
+    def __init__(
+        self, stem: int, patch: int, proprio_channels: int, dim: int, proprio_dim: int = PROPRIO_DIM, kernel: int = 3
+    ) -> None:
         super().__init__()
         self.stem = nn.Sequential(
-            nn.Conv2d(INPUT_CHANNELS, stem, 1), nn.GELU(), nn.Conv2d(stem, stem, 3, padding=1), nn.GELU()
+            nn.Conv2d(INPUT_CHANNELS, stem, 1), nn.GELU(), nn.Conv2d(stem, stem, kernel, padding=kernel // 2), nn.GELU()
         )
         self.patchify = nn.Conv2d(stem, stem, patch, stride=patch)
         self.proprio = nn.Sequential(
@@ -193,12 +195,15 @@ class PatchEmbedding(nn.Module):
 class HeatmapDecoder(nn.Module):
     """Tokens back to full resolution: per-pixel heatmap logit + features for the action heads."""
 
-    def __init__(self, dim: int, stem: int, patch: int, feature_channels: int) -> None:
+    def __init__(self, dim: int, stem: int, patch: int, feature_channels: int, kernel: int = 3) -> None:
         super().__init__()
         self.patch = patch
         self.expand = nn.Linear(dim, stem * patch * patch)
+        pad = kernel // 2
         self.refine = nn.Sequential(
-            nn.Conv2d(2 * stem, stem, 3, padding=1), nn.GELU(), nn.Conv2d(stem, 1 + feature_channels, 3, padding=1)
+            nn.Conv2d(2 * stem, stem, kernel, padding=pad),
+            nn.GELU(),
+            nn.Conv2d(stem, 1 + feature_channels, kernel, padding=pad),
         )
 
     def forward(self, tokens: Tensor, stem: Tensor) -> tuple[Tensor, Tensor]:
@@ -222,7 +227,7 @@ class VIHENetwork(nn.Module):
         self.config = config
         self.cross_stage = net.cross_stage_attention
         self.patch_embed = PatchEmbedding(
-            net.stem_channels, net.patch_size, net.proprio_channels, net.dim, proprio_dim(config)
+            net.stem_channels, net.patch_size, net.proprio_channels, net.dim, proprio_dim(config), net.conv_kernel
         )
         self.lang_proj = nn.Linear(config.language.embedding_dim, net.dim)
         self.lang_pos = nn.Parameter(torch.randn(config.language.max_tokens, net.dim) * 0.02)
@@ -242,7 +247,7 @@ class VIHENetwork(nn.Module):
         )
         self.rig_embed = nn.Linear(12, net.dim) if net.rig_pose_input and config.num_stages > 1 else None
         self.norm = nn.LayerNorm(net.dim)
-        self.decoder = HeatmapDecoder(net.dim, net.stem_channels, net.patch_size, net.feature_channels)
+        self.decoder = HeatmapDecoder(net.dim, net.stem_channels, net.patch_size, net.feature_channels, net.conv_kernel)
 
     def visible_groups(self, stage: int) -> list:
         """Cached groups the tokens of ``stage`` attend to (besides themselves)."""
