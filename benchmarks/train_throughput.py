@@ -102,16 +102,20 @@ def measure(name, precision, device, steps, batch_size, peaks, overrides=()):
         mem = nullcontext()
     else:
         mem = PeakTensorMemory()
-    times = []
+    times, cpu_times = [], []
     for i in range(steps):
         sync(device)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with mem if i == 0 else nullcontext():
             one_step(policy, optimizer, batch, precision, device, g)
         sync(device)
         times.append(time.perf_counter() - t0)
+        cpu_times.append(time.process_time() - c0)
     peak = (torch.cuda.max_memory_allocated(device) - base) if device.type == "cuda" else mem.peak_bytes
     ms = median_ms(times[1:] if len(times) > 1 and device.type == "cpu" else times)
+    # CPU seconds the process ran per step over its threads: what a step costs on this CPU even
+    # while the hypervisor steals time from the VM (the wall time then grows, this does not).
+    cpu_ms = median_ms(cpu_times[1:] if len(cpu_times) > 1 else cpu_times) / torch.get_num_threads()
     S = config.rig.image_size
     tokens = config.language.max_tokens + config.num_stages * 5 * (S // config.network.patch_size) ** 2
     return {
@@ -126,6 +130,7 @@ def measure(name, precision, device, steps, batch_size, peaks, overrides=()):
         "tokens": tokens,
         "params_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
         "ms_per_step": round(ms, 1),
+        "cpu_ms_per_step": round(cpu_ms, 1),
         "samples_per_s": round(batch_size / (ms / 1e3), 2),
         "gflop_per_step": round(flops / 1e9, 2),
         "achieved_gflops": round(flops / 1e9 / (ms / 1e3), 1),
@@ -196,7 +201,8 @@ def main() -> None:
                         rounds.append(row)
                         print(
                             f"{dev:>4} {name:<10} {precision} {row['variant'] or '(preset)'}: "
-                            f"{row['ms_per_step']:9.1f} ms/step  {row['samples_per_s']:7.2f} samples/s"
+                            f"{row['ms_per_step']:9.1f} ms/step ({row['cpu_ms_per_step']:.1f} CPU)"
+                            f"  {row['samples_per_s']:7.2f} samples/s"
                             f"  {row['gflop_per_step']:6.1f} GFLOP  {row['achieved_gflops']:7.1f} GFLOP/s  ratio "
                             f"{row['ratio']:6.2f}  peak {row['peak_mib']:8.1f} MiB",
                             flush=True,
@@ -213,6 +219,7 @@ def main() -> None:
         "tokens",
         "params_M",
         "ms_per_step",
+        "cpu_ms_per_step",
         "samples_per_s",
         "gflop_per_step",
         "achieved_gflops",
