@@ -82,7 +82,7 @@ class NetworkConfig:
             where in the task the policy is (``benchmarks/time_input_probe.py``).
         conv_kernel: kernel size of the stem's and the decoder's full-resolution convolutions
             (odd). 3 as RVT's; 1 makes both per-pixel MLPs: at 32 channels the three 3x3
-            convolutions are ~60% of a ``cpu-small`` step's FLOPs, and with kernel 1 a pixel's
+            convolutions are 54% of a ``cpu-small`` step's FLOPs, and with kernel 1 a pixel's
             heatmap logit and features come from its own stem features and its token's
             per-pixel expansion (``benchmarks/train_throughput.py``).
     """
