@@ -115,7 +115,7 @@ def measure(name, precision, device, steps, batch_size, peaks, overrides=()):
     ms = median_ms(times[1:] if len(times) > 1 and device.type == "cpu" else times)
     # CPU seconds the process ran per step over its threads: leaves out the time it waited for a
     # core (wall ~1.5-2.5x CPU time on a starved VM), though a starved host's slower cores still
-    # inflate it (945 against 370 ms on the same step, benchmarks/results/train_throughput_conv_kernel.json).
+    # inflate it (945 against 370 ms for one cpu-small step, two sittings on 2026-12-20).
     cpu_ms = median_ms(cpu_times[1:] if len(cpu_times) > 1 else cpu_times) / torch.get_num_threads()
     S = config.rig.image_size
     tokens = config.language.max_tokens + config.num_stages * 5 * (S // config.network.patch_size) ** 2
