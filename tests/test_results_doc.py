@@ -3,7 +3,7 @@ change), the shipped, curve and rig-turn sections."""
 
 from __future__ import annotations
 
-from benchmarks.results_sections.closed_loop import comparison_lines
+from benchmarks.results_sections.closed_loop import acting_change_lines, comparison_lines
 
 
 def _evaluation(rates: dict) -> dict:
@@ -31,6 +31,30 @@ def test_the_lead_is_given_per_pair_and_per_acting_change_both_ran():
     assert "**-15 points** on the insertion tasks" in lines[1]
     # without the recipes only the latest steps compare
     assert [line for line in comparison_lines(finals) if line] == lines[:1]
+
+
+def test_acting_change_tables_take_each_recipes_latest_step_and_skip_lone_changes():
+    change = "action.test_time_yaws_deg=[-20,-10,10,20]"
+    recipes = {
+        "a": {"evaluations": {  # plain and changed rows; the later change wins
+            "step_10": _evaluation({"PickCube-v1": 0.0}),
+            f"step_5+{change}": _evaluation({"PickCube-v1": 0.2}),
+            f"step_10+{change}": _evaluation({"PickCube-v1": 0.6}),
+            "step_10+inference_stages=1": _evaluation({"PickCube-v1": 0.1}),  # one recipe only
+        }},
+        "b": {"evaluations": {f"step_7+{change}": _evaluation({"PickCube-v1": 1.0, "PushCube-v1": 0.5})}},
+        "c": {"evaluations": {"oracle": {"tasks": {}}}},
+    }
+    for r in recipes.values():
+        for e in r["evaluations"].values():
+            for t in e["tasks"].values():
+                t["episodes"] = 5
+    lines = acting_change_lines(recipes)
+    assert sum(line.startswith("Acting with") for line in lines) == 1
+    assert f"`{change}` (`a` step 10, `b` step 7;" in lines[0]
+    table = "\n".join(lines)
+    assert "| PickCube | 0.60 " in table and "| PushCube | not run | 0.50 " in table
+    assert "| mean | 0.60 (1 tasks) | 0.75 (2 tasks) |" in table
 
 
 def test_an_equal_time_pair_is_compared_across_different_step_counts():

@@ -99,7 +99,41 @@ def policy_section() -> tuple[list[str], dict]:
     mean["expert, same seeds"] = f"{sum(experts) / len(experts):.2f}" if experts else "not run"
     rows.append(mean)
     lines += ["", markdown_table(rows, list(rows[0])), "", *comparison_lines(finals, recipes)]
+    lines += acting_change_lines(recipes)
     return lines, recipes
+
+
+def acting_change_lines(recipes: dict, min_recipes: int = 2) -> list[str]:
+    """One table per acting change (``recipe.py --act-set``) that at least ``min_recipes`` recipes
+    were evaluated with: each recipe's latest step evaluated with it. Recipes evaluated only with
+    a change (no plain row above) are in these tables alone."""
+    latest: dict[str, dict[str, tuple[int, dict]]] = {}
+    for config, r in recipes.items():
+        for key, evaluation in r.get("evaluations", {}).items():
+            step, plus, change = key.partition("+")
+            if not (plus and step.startswith("step_") and evaluation.get("tasks")):
+                continue
+            n = int(step.split("_")[1])
+            if n >= latest.setdefault(change, {}).get(config, (-1, None))[0]:
+                latest[change][config] = (n, evaluation)
+    lines = []
+    for change, runs in sorted(latest.items()):
+        if len(runs) < min_recipes:
+            continue
+        tasks = sorted({t for _, e in runs.values() for t in e["tasks"]})
+        rows = []
+        for task in [*tasks, "mean"]:
+            row = {"task": task.removesuffix("-v1")}
+            for config, (_, e) in runs.items():
+                done = e["tasks"]
+                if task == "mean":
+                    row[config] = f"{sum(t['success'] for t in done.values()) / len(done):.2f} ({len(done)} tasks)"
+                else:
+                    row[config] = rate(done[task]) if task in done else "not run"
+            rows.append(row)
+        steps = ", ".join(f"`{config}` step {n}" for config, (n, _) in runs.items())
+        lines += [f"Acting with `{change}` ({steps}; the same seeds):", "", markdown_table(rows, list(rows[0])), ""]
+    return lines
 
 
 def shipped_section(root: Path | None = None) -> list[str]:
