@@ -36,12 +36,14 @@ def test_the_lead_is_given_per_pair_and_per_acting_change_both_ran():
 def test_acting_change_tables_take_each_recipes_latest_step_and_skip_lone_changes():
     change = "action.test_time_yaws_deg=[-20,-10,10,20]"
     recipes = {
-        "a": {"evaluations": {  # plain and changed rows; the later change wins
-            "step_10": _evaluation({"PickCube-v1": 0.0}),
-            f"step_5+{change}": _evaluation({"PickCube-v1": 0.2}),
-            f"step_10+{change}": _evaluation({"PickCube-v1": 0.6}),
-            "step_10+inference_stages=1": _evaluation({"PickCube-v1": 0.1}),  # one recipe only
-        }},
+        "a": {
+            "evaluations": {  # plain and changed rows; the later change wins
+                "step_10": _evaluation({"PickCube-v1": 0.0}),
+                f"step_5+{change}": _evaluation({"PickCube-v1": 0.2}),
+                f"step_10+{change}": _evaluation({"PickCube-v1": 0.6}),
+                "step_10+inference_stages=1": _evaluation({"PickCube-v1": 0.1}),  # one recipe only
+            }
+        },
         "b": {"evaluations": {f"step_7+{change}": _evaluation({"PickCube-v1": 1.0, "PushCube-v1": 0.5})}},
         "c": {"evaluations": {"oracle": {"tasks": {}}}},
     }
