@@ -24,34 +24,34 @@ from benchmarks.common import markdown_table, write_json
 DEFAULT_TAGS = ["train/loss", "train/stage0/translation", "train/stage2/translation", "train/stage0/rotation"]
 
 
-def scalar_series(run: Path, tag: str) -> dict[int, float]:
-    """``step -> value`` of one scalar over all of a run's events files, in file order."""
+def scalar_series(run: Path, tags: list[str]) -> dict[str, dict[int, float]]:
+    """``tag -> {step: value}`` over all of a run's events files (each read once), in file order."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     files = sorted((run / "tensorboard").glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime)
     if not files:
         raise SystemExit(f"{run}: no TensorBoard events under {run / 'tensorboard'}")
-    series: dict[int, float] = {}
+    series: dict[str, dict[int, float]] = {tag: {} for tag in tags}
     for path in files:
         events = EventAccumulator(str(path), size_guidance={"scalars": 0})
         events.Reload()
-        if tag in events.Tags()["scalars"]:
-            series.update({e.step: e.value for e in events.Scalars(tag)})
+        logged = set(events.Tags()["scalars"])
+        for tag in tags:
+            if tag in logged:
+                series[tag].update({e.step: e.value for e in events.Scalars(tag)})
     return series
 
 
 def window_means(series: dict[int, float], window: int) -> dict[int, float]:
-    """Mean of the values logged in steps ``(end - window, end]``, keyed by ``end``; only whole
-    windows (the last one counts if a value at its end step or beyond was logged)."""
-    if not series:
-        return {}
-    last = max(series)
-    out = {}
-    for end in range(window, last + 1, window):
-        values = [v for s, v in series.items() if end - window < s <= end]
-        if values:
-            out[end] = sum(values) / len(values)
-    return out
+    """Mean of the values logged in steps ``(end - window, end]``, keyed by ``end``, for the whole
+    windows up to the last logged step."""
+    last = max(series, default=0)
+    sums: dict[int, list[float]] = {}
+    for step, value in series.items():
+        end = -(-step // window) * window  # the window's end step
+        if end <= last:
+            sums.setdefault(end, []).append(value)
+    return {end: sum(v) / len(v) for end, v in sorted(sums.items())}
 
 
 def main() -> None:
@@ -71,10 +71,8 @@ def main() -> None:
         if not Path(folder).is_dir():
             parser.error(f"--runs: {folder} is not a folder")
         runs[name] = Path(folder)
-    means = {
-        tag: {name: window_means(scalar_series(run, tag), args.window) for name, run in runs.items()}
-        for tag in args.tags
-    }
+    series = {name: scalar_series(run, args.tags) for name, run in runs.items()}
+    means = {tag: {name: window_means(series[name][tag], args.window) for name in runs} for tag in args.tags}
     for tag, per_run in means.items():
         ends = sorted({end for m in per_run.values() for end in m})
         rows = [

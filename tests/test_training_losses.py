@@ -29,9 +29,9 @@ def test_sittings_join_and_a_step_logged_twice_keeps_its_latest_value(tmp_path):
     board.mkdir(parents=True)
     _write(board, {1: 4.0, 2: 3.0, 3: 9.0}, mtime=1000.0)  # died after step 2's checkpoint
     _write(board, {3: 2.0, 4: 1.0}, mtime=2000.0)  # resumed at step 3
-    series = scalar_series(tmp_path / "run", "train/loss")
-    assert series == {1: 4.0, 2: 3.0, 3: 2.0, 4: 1.0}
-    assert scalar_series(tmp_path / "run", "train/other") == {}
+    series = scalar_series(tmp_path / "run", ["train/loss", "train/other"])
+    assert series["train/loss"] == {1: 4.0, 2: 3.0, 3: 2.0, 4: 1.0}
+    assert series["train/other"] == {}
 
 
 def test_window_means_cover_whole_windows_only():
@@ -42,4 +42,4 @@ def test_window_means_cover_whole_windows_only():
 
 def test_a_run_without_events_is_named(tmp_path):
     with pytest.raises(SystemExit, match="no TensorBoard events"):
-        scalar_series(tmp_path, "train/loss")
+        scalar_series(tmp_path, ["train/loss"])
