@@ -81,26 +81,34 @@ def policy_section() -> tuple[list[str], dict]:
                 "no checkpoint evaluated yet."
             )
         return [*lines, ""], recipes
-    tasks = sorted({t for _, e in finals.values() for t in e.get("tasks", {})})
     oracle = expert_evaluation(recipes.values())
-    rows = []
-    for task in tasks:
-        row = {"task": task.removesuffix("-v1")}
-        for config, (_, e) in finals.items():
-            row[config] = rate(e["tasks"][task]) if task in e.get("tasks", {}) else "not run"
-        expert = oracle.get("tasks", {}).get(task)
+    rows = success_rows({config: e for config, (_, e) in finals.items()})
+    for row in rows[:-1]:
+        expert = oracle.get("tasks", {}).get(row["task"] + "-v1")
         row["expert, same seeds"] = f"{expert['expert_success']:.2f} ({expert['seeds']})" if expert else "not run"
-        rows.append(row)
-    mean = {"task": "mean"}
-    for config, (_, e) in finals.items():
-        done = e.get("tasks", {})
-        mean[config] = f"{sum(t['success'] for t in done.values()) / max(1, len(done)):.2f} ({len(done)} tasks)"
     experts = [e["expert_success"] for e in oracle.get("tasks", {}).values()]
-    mean["expert, same seeds"] = f"{sum(experts) / len(experts):.2f}" if experts else "not run"
-    rows.append(mean)
+    rows[-1]["expert, same seeds"] = f"{sum(experts) / len(experts):.2f}" if experts else "not run"
     lines += ["", markdown_table(rows, list(rows[0])), "", *comparison_lines(finals, recipes)]
     lines += acting_change_lines(recipes)
     return lines, recipes
+
+
+def success_rows(evaluations: dict[str, dict]) -> list[dict]:
+    """Per-task success (with its interval) of each named evaluation, one row per task of any of
+    them, then their means over the tasks each ran."""
+    tasks = sorted({t for e in evaluations.values() for t in e.get("tasks", {})})
+    rows = [
+        {
+            "task": task.removesuffix("-v1"),
+            **{n: rate(e["tasks"][task]) if task in e.get("tasks", {}) else "not run" for n, e in evaluations.items()},
+        }
+        for task in tasks
+    ]
+    mean = {"task": "mean"}
+    for name, e in evaluations.items():
+        done = e.get("tasks", {})
+        mean[name] = f"{sum(t['success'] for t in done.values()) / max(1, len(done)):.2f} ({len(done)} tasks)"
+    return [*rows, mean]
 
 
 def acting_change_lines(recipes: dict, min_recipes: int = 2) -> list[str]:
@@ -120,17 +128,7 @@ def acting_change_lines(recipes: dict, min_recipes: int = 2) -> list[str]:
     for change, runs in sorted(latest.items()):
         if len(runs) < min_recipes:
             continue
-        tasks = sorted({t for _, e in runs.values() for t in e["tasks"]})
-        rows = []
-        for task in [*tasks, "mean"]:
-            row = {"task": task.removesuffix("-v1")}
-            for config, (_, e) in runs.items():
-                done = e["tasks"]
-                if task == "mean":
-                    row[config] = f"{sum(t['success'] for t in done.values()) / len(done):.2f} ({len(done)} tasks)"
-                else:
-                    row[config] = rate(done[task]) if task in done else "not run"
-            rows.append(row)
+        rows = success_rows({config: e for config, (_, e) in runs.items()})
         steps = ", ".join(f"`{config}` step {n}" for config, (n, _) in runs.items())
         lines += [f"Acting with `{change}` ({steps}; the same seeds):", "", markdown_table(rows, list(rows[0])), ""]
     return lines
