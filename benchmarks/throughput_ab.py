@@ -2,6 +2,10 @@
 minutes: ``train_throughput.py`` runs alternately in a worktree of ``--before`` and here.
 
     .venv/bin/python benchmarks/throughput_ab.py --before bbccb27 [--rounds 3] [--json OUT]
+        [--variants "" "network.conv_kernel=1"]
+
+``--variants``: override lists (comma-separated; "" is the preset) run on this checkout's side
+only, each in its own process after the before side in every round; each gets its own row.
 
 Shared, virtualised CPUs drift by 10-30% over minutes, so a before/after figure from two separate
 sittings says little; alternating runs and taking each side's median does. The worktree is made
@@ -26,7 +30,7 @@ sys.path.insert(0, str(REPO))
 from benchmarks.common import EPISODES, markdown_table, write_json
 
 
-def run_side(checkout: Path, out: Path, configs: list[str], steps: int) -> list[dict]:
+def run_side(checkout: Path, out: Path, configs: list[str], steps: int, variant: str = "") -> list[dict]:
     command = [
         sys.executable,
         str(checkout / "benchmarks" / "train_throughput.py"),
@@ -38,6 +42,7 @@ def run_side(checkout: Path, out: Path, configs: list[str], steps: int) -> list[
         str(steps),
         "--json",
         str(out),
+        *(["--variants", variant] if variant else []),
     ]
     # Both sides read this checkout's episodes (a worktree has no ../shared beside it).
     data = str(EPISODES.parents[2])
@@ -56,6 +61,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=9)
     parser.add_argument("--configs", nargs="+", default=["cpu-small", "rvt-small"])
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "train_throughput_ab.json"))
+    parser.add_argument("--variants", nargs="+", default=[""], help="override lists of the after side")
     args = parser.parse_args()
 
     def git(*argv: str) -> str:
@@ -63,14 +69,16 @@ def main() -> None:
 
     head, dirty = git("rev-parse", "--short", "HEAD"), git("status", "--porcelain", "src")
     after_label = head.strip() + ("+" if dirty.strip() else "")
-    runs: dict[str, list[list[dict]]] = {"before": [], "after": []}
+    sides = [("before", "")] + [(f"after {v}" if v else "after", v) for v in args.variants]
+    runs: dict[str, list[list[dict]]] = {side: [] for side, _ in sides}
     with tempfile.TemporaryDirectory() as tmp:
         worktree = Path(tmp) / "before"
         subprocess.run(["git", "worktree", "add", "--detach", "-q", str(worktree), args.before], cwd=REPO, check=True)
         try:
             for k in range(args.rounds):
-                for side, checkout in (("before", worktree), ("after", REPO)):
-                    rows = run_side(checkout, Path(tmp) / f"{side}{k}.json", args.configs, args.steps)
+                for i, (side, variant) in enumerate(sides):
+                    checkout = worktree if side == "before" else REPO
+                    rows = run_side(checkout, Path(tmp) / f"side{i}_{k}.json", args.configs, args.steps, variant)
                     runs[side].append(rows)
                     print(
                         f"round {k + 1} {side:6s} "
@@ -82,24 +90,27 @@ def main() -> None:
     table = []
     for config in args.configs:
         ms = {side: [r["ms_per_step"] for rows in runs[side] for r in rows if r["config"] == config] for side in runs}
-        first = next(r for r in runs["after"][0] if r["config"] == config)
-        flops, batch = first["gflop_per_step"], first["batch"]
-        before, after = statistics.median(ms["before"]), statistics.median(ms["after"])
-        table.append(
-            {
-                "config": config,
-                "before_ms": round(before, 1),
-                "after_ms": round(after, 1),
-                "speedup": round(before / after, 2),
-                "batch": batch,
-                "before_samples_per_s": round(1000 * batch / before, 2),
-                "after_samples_per_s": round(1000 * batch / after, 2),
-                "gflop_per_step": flops,
-                "before_runs_ms": ms["before"],
-                "after_runs_ms": ms["after"],
-            }
-        )
-    columns = ["config", "before_ms", "after_ms", "speedup", "after_samples_per_s", "gflop_per_step"]
+        before = statistics.median(ms["before"])
+        for side, variant in sides[1:]:
+            first = next(r for r in runs[side][0] if r["config"] == config)
+            flops, batch = first["gflop_per_step"], first["batch"]
+            after = statistics.median(ms[side])
+            table.append(
+                {
+                    "config": config,
+                    "variant": variant,
+                    "before_ms": round(before, 1),
+                    "after_ms": round(after, 1),
+                    "speedup": round(before / after, 2),
+                    "batch": batch,
+                    "before_samples_per_s": round(1000 * batch / before, 2),
+                    "after_samples_per_s": round(1000 * batch / after, 2),
+                    "gflop_per_step": flops,
+                    "before_runs_ms": ms["before"],
+                    "after_runs_ms": ms[side],
+                }
+            )
+    columns = ["config", "variant", "before_ms", "after_ms", "speedup", "after_samples_per_s", "gflop_per_step"]
     print(markdown_table(table, columns))
     write_json(
         args.json,

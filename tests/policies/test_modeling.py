@@ -249,6 +249,39 @@ def test_the_decoders_conv_kernel_sets_how_far_a_stem_pixel_reaches(kernel):
     assert torch.equal(changed, expected)
 
 
+def test_the_kernel_1_decoder_is_the_unfolded_one_with_expand_and_its_first_convolution_composed():
+    """With kernel 1 the decoder adds a stem projection instead of concatenating the stem and
+    convolving: a reference decoder that concatenates (the kernel-3 structure with 1x1 kernels)
+    gives the same outputs once ``expand`` absorbs its first convolution's token half."""
+    import torch.nn.functional as F
+
+    from vihe.policies.vihe.modeling import HeatmapDecoder
+
+    torch.manual_seed(0)
+    c, p, dim = 8, 4, 16
+    decoder = HeatmapDecoder(dim=dim, stem=c, patch=p, feature_channels=5, kernel=1).double().eval()
+    first = torch.nn.Conv2d(2 * c, c, 1).double()  # the reference's conv over cat(tokens, stem)
+    expand = torch.nn.Linear(dim, c * p * p).double()
+    W_tok, W_stem = first.weight[:, :c, 0, 0], first.weight[:, c:, 0, 0]  # (c, c) each
+    with torch.no_grad():
+        # expand's output channel (ch, i, j) is pixel_shuffle's channel ch at sub-pixel (i, j).
+        W = expand.weight.unflatten(0, (c, p * p))  # (c, p*p, dim)
+        decoder.expand.weight.copy_(torch.einsum("oc,cpd->opd", W_tok, W).flatten(0, 1))
+        decoder.expand.bias.copy_((W_tok @ expand.bias.unflatten(0, (c, p * p))).flatten())
+        decoder.stem_proj.weight.copy_(W_stem[..., None, None])
+        decoder.stem_proj.bias.copy_(first.bias)
+    tokens = torch.randn(2, 3, 9, dim, dtype=torch.double)  # (B, V, T, dim): 12 x 12 pixel views
+    stem = torch.randn(6, c, 12, 12, dtype=torch.double)
+    with torch.no_grad():
+        heat, feat = decoder(tokens, stem)
+        x = F.pixel_shuffle(expand(tokens.flatten(0, 1)).transpose(1, 2).unflatten(-1, (3, 3)), p)
+        ref = decoder.refine(first(torch.cat((x, stem), 1))).unflatten(0, (2, 3))
+    torch.testing.assert_close(heat, ref[:, :, 0], rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(feat, ref[:, :, 1:], rtol=1e-10, atol=1e-10)
+    convs = [m for m in decoder.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [m.in_channels for m in convs] == [c, c]  # no convolution reads the concatenation
+
+
 def test_the_conv_kernel_must_be_odd_and_a_kernel_1_network_trains(tiny_config):
     from vihe.config import apply_overrides
     from vihe.errors import ConfigError

@@ -200,8 +200,13 @@ class HeatmapDecoder(nn.Module):
         self.patch = patch
         self.expand = nn.Linear(dim, stem * patch * patch)
         pad = kernel // 2
+        # With kernel 1 the first convolution is linear per pixel in the upsampled tokens, as
+        # ``expand`` is: their product is one map of ``expand``'s shape, so the convolution reads
+        # only the stem and is added (no concatenation; the same function class, fewer FLOPs).
+        self.stem_proj = nn.Conv2d(stem, stem, 1) if kernel == 1 else None
+        first = [] if kernel == 1 else [nn.Conv2d(2 * stem, stem, kernel, padding=pad)]
         self.refine = nn.Sequential(
-            nn.Conv2d(2 * stem, stem, kernel, padding=pad),
+            *first,
             nn.GELU(),
             nn.Conv2d(stem, 1 + feature_channels, kernel, padding=pad),
         )
@@ -212,7 +217,10 @@ class HeatmapDecoder(nn.Module):
         g = round(math.sqrt(T))
         x = self.expand(tokens.flatten(0, 1)).transpose(1, 2).unflatten(-1, (g, g))  # (BV, c*p*p, g, g)
         x = F.pixel_shuffle(x, self.patch)  # (BV, c, H, W)
-        x = torch.cat((x, stem.to(x.dtype)), 1).contiguous(memory_format=torch.channels_last)
+        if self.stem_proj is None:
+            x = torch.cat((x, stem.to(x.dtype)), 1).contiguous(memory_format=torch.channels_last)
+        else:
+            x = x.contiguous(memory_format=torch.channels_last) + self.stem_proj(stem.to(x.dtype))
         out = self.refine(x).unflatten(0, (B, V))
         return out[:, :, 0], out[:, :, 1:]
 
