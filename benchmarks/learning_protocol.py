@@ -6,7 +6,10 @@ variant uses the same data, steps, seed and evaluation, so rows are comparable; 
 into one JSON keyed by variant name, and a variant already there is skipped (resumable).
 
     .venv/bin/python benchmarks/learning_protocol.py --variant NAME [--set key=value ...] \
-        [--config cpu-small] [--steps 400] [--json benchmarks/results/learning_protocol.json]
+        [--config cpu-small] [--steps 400] [--json benchmarks/results/learning_protocol.json] [--resume]
+
+``--resume`` continues a variant's stopped run (its ``train_minutes`` are then the resumed part's,
+and the row says from which step).
 """
 
 from __future__ import annotations
@@ -89,6 +92,11 @@ def main() -> None:
     parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "learning_protocol.json"))
     parser.add_argument("--force", action="store_true", help="rerun a variant already in the results")
     parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the variant's half-trained run folder (bit-exact) instead of starting it again",
+    )
+    parser.add_argument(
         "--evaluate-run",
         default=None,
         help="no training: evaluate this run folder of the same protocol (e.g. with --act-set)",
@@ -143,7 +151,8 @@ def main() -> None:
     else:
         config = load_train_config(args.config, args.set)
         run = Path(args.out) / args.variant
-        if run.exists():
+        resume = args.resume and (run / "latest").is_file()
+        if run.exists() and not resume:
             import shutil
 
             shutil.rmtree(run)
@@ -153,6 +162,7 @@ def main() -> None:
             [EPISODES / f"episode{i}" for i in args.train],
             run,
             args.steps,
+            resume=resume,
             progress=False,
             keep_every=args.keep_every,
         )
@@ -165,6 +175,7 @@ def main() -> None:
         "set": args.set,
         "steps": summary.steps if summary else policy_step(run),
         "train_minutes": round(minutes, 2) if minutes is not None else None,
+        **({"resumed_from_step": summary.start_step} if summary and summary.start_step else {}),
         "samples_per_second": round(summary.samples_per_second, 2) if summary else None,
         "final_loss": summary.final_loss if summary else None,
         **({"evaluated_run": str(run), "act_set": args.act_set} if args.evaluate_run or args.act_set else {}),

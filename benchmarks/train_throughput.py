@@ -3,11 +3,12 @@ one optimisation step (render + forward + backward + LAMB), per config and preci
 the RVT baseline, on CPU and on CUDA when present.
 
     .venv/bin/python benchmarks/train_throughput.py [--configs cpu-small rvt-small] [--steps 3] [--json OUT]
-        [--variants "" "network.conv_kernel=1" --rounds 3]
+        [--variants "" "network.conv_kernel=1" --rounds 3] [--batch 8]
 
 ``--variants``: override lists (comma-separated; "" is the preset itself) measured on every config,
 alternately for ``--rounds`` rounds in the same process (a shared CPU drifts 10-30% over minutes);
-the table gives each variant's median round.
+the table gives each variant's median round. ``--batch``: every config's batch (default 4 on CPU
+for the small configs, 2 for the large; the recipe trains ``cpu-small`` at 8).
 
 FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one whole step (matmuls, convolutions,
 attention). Peaks: a square matmul in bf16 and in fp32 on the same device in the same run. The
@@ -142,7 +143,7 @@ def measure(name, precision, device, steps, batch_size, peaks, overrides=()):
 
 
 def measure_row(args, name, precision, device, peaks, variant: str) -> dict:
-    bs = (CUDA_BATCH if device.type == "cuda" else CPU_BATCH).get(name, 2)
+    bs = args.batch or (CUDA_BATCH if device.type == "cuda" else CPU_BATCH).get(name, 2)
     steps = args.steps if device.type == "cuda" or name in ("cpu-small", "rvt-small") else max(2, args.steps - 1)
     if precision == "bf16" and device.type == "cpu" and peaks["bf16"] < 0.05 * peaks["fp32"]:
         steps = 2  # emulated bf16: minutes per step on the large configs, seconds on the small
@@ -173,6 +174,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--variants", nargs="+", default=[""], help="override lists, comma-separated")
     parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--batch", type=int, default=0, help="every config's batch (default: per config)")
     parser.add_argument(
         "--precisions",
         nargs="+",
