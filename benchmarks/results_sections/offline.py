@@ -22,9 +22,10 @@ def offline_section(
     rows = []
     for variant, v in r["variants"].items():
         a = v.get("all_frames", v)
-        row = {
-            "row": variant + (f" ({v['steps']} steps, {v['train_minutes']:.0f} min)" if v.get("train_minutes") else "")
-        }
+        trained = f" ({v['steps']} steps, {v['train_minutes']:.0f} min)" if v.get("train_minutes") else ""
+        if v.get("resumed_from_step"):  # a resumed row's minutes are its last sitting's
+            trained = f" ({v['steps']} steps; the last {v['train_minutes']:.0f} min from step {v['resumed_from_step']})"
+        row = {"row": variant + trained}
         for s in (0, 1, 2):
             st = a.get(f"stage{s}")
             row[f"stage {s} cm / deg / within"] = (
