@@ -39,6 +39,7 @@ CANDIDATES = {
     "location_features": ["action.rotation_feature_weights=location"],
     "world_xyz": ["network.xyz_frame=world"],
     "conv_kernel1": ["network.conv_kernel=1"],
+    "gripper_rig_frame": ["rig.in_hand_frame=gripper"],
 }
 """Changes beyond the paper, each on the same protocol, against the ``full`` row (``--only NAME``;
 not run by default)."""
