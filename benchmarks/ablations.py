@@ -41,8 +41,9 @@ CANDIDATES = {
     "conv_kernel1": ["network.conv_kernel=1"],
     "gripper_rig_frame": ["rig.in_hand_frame=gripper"],
 }
-"""Changes beyond the paper, each on the same protocol, against the ``full`` row (``--only NAME``;
-not run by default)."""
+"""Other switches on the same protocol, against the ``full`` row (``--only NAME``; not run by
+default): changes beyond the paper, and ``gripper_rig_frame``, the in-hand rig frame before issue 10
+(the rig in the unturned gripper frame, so no in-hand view looks down the fingers)."""
 
 
 def row_done(path: Path, episodes: int) -> bool:

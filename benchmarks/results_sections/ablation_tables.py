@@ -92,8 +92,8 @@ def retrained_ablation_lines() -> list[str]:
     if len(extra) > 1:
         lines += [
             (
-                "Changes beyond the paper on the same protocol (`benchmarks/ablations.py --only NAME`), "
-                "against the full row:"
+                "Other switches on the same protocol (`benchmarks/ablations.py --only NAME`; changes beyond "
+                "the paper, and `gripper_rig_frame`, the in-hand rig frame before issue 10), against the full row:"
             ),
             "",
             markdown_table(extra, list(extra[0])),
