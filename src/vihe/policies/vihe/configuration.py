@@ -84,8 +84,9 @@ class NetworkConfig:
             (odd). 3 as RVT's; 1 makes both per-pixel MLPs: at 32 channels the three 3x3
             convolutions are 54% of a ``cpu-small`` step's FLOPs, and with kernel 1 a pixel's
             heatmap logit and features come from its own stem features and its token's
-            per-pixel expansion (``benchmarks/train_throughput.py``); it learns less per step
-            (README, "Whether the policy learns as well without the 3x3 convolutions").
+            per-pixel expansion (``benchmarks/train_throughput.py``); it learns less, per step
+            and at equal compute (README, "Whether the policy learns as well without the 3x3
+            convolutions").
     """
 
     stem_channels: int = 64
