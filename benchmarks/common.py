@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"
 EPISODES = (
     Path(os.environ.get("VIHE_RLBENCH_DATA", REPO.parent / "shared" / "data" / "rlbench"))
     / "open_drawer"
@@ -79,10 +80,65 @@ def markdown_table(rows: list[dict], columns: list[str]) -> str:
 
 
 def write_json(path: str | Path, result: dict) -> None:
+    """Write a result atomically, with what recorded it (:func:`recorded`) as its ``recorded`` key."""
     from vihe.io import write_json as write
 
-    write(path, result)
+    write(path, {"recorded": recorded(), **{k: v for k, v in result.items() if k != "recorded"}})
     print(f"wrote {path}")
+
+
+def recorded() -> dict:
+    """Commit (``+dirty`` with uncommitted changes), machine and date of a result, so file names
+    can say what a result is and the file itself says where and when."""
+    import datetime
+    import platform
+    import subprocess
+
+    def git(*argv: str) -> str:
+        try:
+            return subprocess.run(["git", *argv], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return ""
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    if git("status", "--porcelain", "--untracked-files=no"):
+        commit += "+dirty"
+    return {
+        "commit": commit,
+        "machine": f"{cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}",
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux ``/proc/cpuinfo``; the platform's processor string elsewhere)."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def result_dirs() -> list[Path]:
+    """Where results live: the maintained benchmarks' folder, then each study's under ``experiments/``."""
+    return [RESULTS, *sorted(p for p in (REPO / "experiments").glob("*/results") if p.is_dir())]
+
+
+def result_path(name: str) -> Path:
+    """The result file called ``name`` (a bare file name, unique across :func:`result_dirs`), or
+    where the maintained benchmarks would write it when no folder has it."""
+    return next((d / name for d in result_dirs() if (d / name).is_file()), RESULTS / name)
+
+
+def result_paths(pattern: str) -> list[Path]:
+    """Every result file matching ``pattern`` in any results folder, ordered by file name."""
+    return sorted((p for d in result_dirs() for p in d.glob(pattern)), key=lambda p: p.name)
 
 
 def add_common_arguments(parser, configs: list[str], name: str) -> None:
@@ -90,7 +146,7 @@ def add_common_arguments(parser, configs: list[str], name: str) -> None:
     parser.add_argument("--configs", nargs="+", default=configs)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--devices", nargs="+", default=None)
-    parser.add_argument("--json", default=str(REPO / "benchmarks" / "results" / f"{name}.json"))
+    parser.add_argument("--json", default=str(RESULTS / f"{name}.json"))
 
 
 def setup_devices(args) -> list[str]:
@@ -143,7 +199,7 @@ def run_rows(commands: dict, results: Path, log_dir: Path, jobs: int) -> None:
             name = todo.pop(0)
             log = open(log_dir / f"{name}.log", "w")  # noqa: SIM115 (closed when the row ends)
             print(f"start {name}", flush=True)
-            running.append((name, subprocess.Popen(commands[name](threads), stdout=log, stderr=log), log))
+            running.append((name, subprocess.Popen(commands[name](threads), stdout=log, stderr=log, cwd=REPO), log))
         time.sleep(5)
         for item in list(running):
             name, proc, log = item
@@ -174,7 +230,8 @@ def protocol_command(name: str, steps: int, results: Path, out: Path, threads: i
     ``extra`` arguments)."""
     return [
         sys.executable,
-        str(REPO / "benchmarks" / "learning_protocol.py"),
+        "-m",
+        "benchmarks.learning_protocol",
         "--ad-hoc",
         "--variant",
         name,

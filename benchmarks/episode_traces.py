@@ -1,7 +1,7 @@
 """How closed-loop episodes fail, from the per-decision traces (``keyposes``) of an evaluation.
 
-    .venv/bin/python benchmarks/episode_traces.py RESULT.json [--evaluation step_5800] [--demos DIR] [--json OUT]
-    .venv/bin/python benchmarks/episode_traces.py REPORT.json --split   # traces out of a sim eval report
+    .venv/bin/python -m benchmarks.episode_traces RESULT.json [--evaluation step_5800] [--demos DIR] [--json OUT]
+    .venv/bin/python -m benchmarks.episode_traces REPORT.json --split   # traces out of a sim eval report
 
 ``RESULT.json`` is a ``vihe sim eval --json`` report or a ``benchmarks/recipe.py`` result (pick
 the checkpoint with ``--evaluation``; default: the latest step; the recipe keeps the traces
@@ -20,14 +20,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
-sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table, write_json
 

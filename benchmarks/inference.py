@@ -2,7 +2,7 @@
 render (rasterise + network input), network (transformer + decoder) and head (action heads +
 candidate-point argmax). CPU, and CUDA when present.
 
-    .venv/bin/python benchmarks/inference.py [--configs cpu-small paper rvt pretrained] [--repeats 10] [--json OUT]
+    .venv/bin/python -m benchmarks.inference [--configs cpu-small paper rvt pretrained] [--repeats 10] [--json OUT]
 
 A config named ``pretrained`` or ``pretrained:<name>`` is a shipped policy, with its weights.
 At every config's full depth ``ensemble_ms`` is the decision with the test-time ensemble
@@ -13,7 +13,6 @@ pass and the consensus).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -21,8 +20,6 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
-sys.path.insert(0, str(REPO))
 
 from benchmarks.common import (
     Stopwatch,

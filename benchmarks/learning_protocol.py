@@ -5,7 +5,7 @@ acting path on the keyframes of the unseen episodes 4-5, and record per-stage er
 variant uses the same data, steps, seed and evaluation, so rows are comparable; results merge
 into one JSON keyed by variant name, and a variant already there is skipped (resumable).
 
-    .venv/bin/python benchmarks/learning_protocol.py --variant NAME [--set key=value ...] \
+    .venv/bin/python -m benchmarks.learning_protocol --variant NAME [--set key=value ...] \
         [--config cpu-small] [--steps 400] [--json benchmarks/results/learning_protocol.json] [--resume]
 
 ``--resume`` continues a variant's stopped run (its ``train_minutes`` are then the resumed part's,
@@ -21,8 +21,6 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
-sys.path.insert(0, str(REPO))
 
 from benchmarks.common import EPISODES, write_json
 

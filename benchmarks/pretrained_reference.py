@@ -1,7 +1,7 @@
 """Freeze what the shipped policies answer on one stored observation, so a test can tell when
 loading, preprocessing or the model changed their decisions.
 
-    .venv/bin/python benchmarks/pretrained_reference.py [--observation-only] [--task PickCube-v1] [--seed 100000]
+    .venv/bin/python -m benchmarks.pretrained_reference [--observation-only] [--task PickCube-v1] [--seed 100000]
 
 Writes ``tests/fixtures/pretrained/observation`` (a one-frame native episode: the first
 observation of ``--task`` at ``--seed``, rendered by ManiSkill; only when missing, so the
@@ -12,11 +12,9 @@ shipped policy: every stage's pose, the open and collision decisions). Rerun aft
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
 
 FIXTURE = REPO / "tests" / "fixtures" / "pretrained"
 

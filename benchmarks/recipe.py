@@ -1,7 +1,7 @@
 """The CPU training recipe, end to end and resumable: expert demonstrations of the ManiSkill suite
 -> one multi-task policy -> closed-loop success per task on unseen seeds.
 
-    .venv/bin/python benchmarks/recipe.py [--config cpu-small|rvt-small] [--tasks ...] [--demos 20] \
+    .venv/bin/python -m benchmarks.recipe [--config cpu-small|rvt-small] [--tasks ...] [--demos 20] \
         [--steps 4000] [--max-minutes 110] [--episodes 25] [--eval-seed 100000] [--out outputs/recipe] \
         [--json benchmarks/results/recipe_<config>.json] [--checkpoints 1000 2000 ...]
 
@@ -22,8 +22,6 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
-sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table, write_json
 from benchmarks.episode_traces import split_traces
@@ -129,7 +127,7 @@ def torch_threads() -> int:
 
 def reproduce_commands(protocol: dict, args) -> dict:
     """The two commands that remake a shipped policy: demonstrations + training, then evaluation + shipping."""
-    base = f"python benchmarks/recipe.py --config {protocol['config']}" + "".join(
+    base = f"python -m benchmarks.recipe --config {protocol['config']}" + "".join(
         f" --set {shlex.quote(o)}" for o in protocol["set"]
     )
     base += f" --tasks {' '.join(protocol['tasks'])} --demos {protocol['demos']} --steps {protocol['steps']}"

@@ -5,7 +5,7 @@ in-hand stages, on CPU (and CUDA when present), against the slow reference kept 
 against the memory-bandwidth floor of the bytes the render must touch. Prints a table and writes
 JSON (default benchmarks/results/render.json).
 
-    .venv/bin/python benchmarks/render.py [--episode DIR] [--threads 2] [--repeats 20] [--json OUT]
+    .venv/bin/python -m benchmarks.render [--episode DIR] [--threads 2] [--repeats 20] [--json OUT]
 """
 
 from __future__ import annotations
@@ -21,8 +21,6 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
-sys.path.insert(0, str(REPO))
 
 from benchmarks.memory import PeakTensorMemory
 from vihe.data.pointcloud import fuse_point_cloud
@@ -150,7 +148,7 @@ def main() -> None:
 
     reference = None
     if not args.skip_reference:
-        from tests.rendering.reference import reference_rasterize
+        from vihe.testing.reference_rasterizer import reference_rasterize
 
         ws = Workspace()
         cams = stage_rig(ws, RigConfig(image_size=110), 0, None, 1)

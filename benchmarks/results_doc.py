@@ -1,7 +1,7 @@
 """Write ``docs/RESULTS.md`` (and its plots) from the JSON results under ``benchmarks/results``:
 never typed by hand, so every figure in it traces back to a run.
 
-    .venv/bin/python benchmarks/results_doc.py [--out docs/RESULTS.md]
+    .venv/bin/python -m benchmarks.results_doc [--out docs/RESULTS.md]
 
 Sections appear as their results exist; what has not been run is listed as such. The sections
 live in ``benchmarks/results_sections`` by subject; this script orders them.
@@ -10,12 +10,9 @@ live in ``benchmarks/results_sections`` by subject; this script orders them.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
-sys.path.insert(0, str(REPO))
 
 from benchmarks.results_sections.ablation_tables import ablation_section
 from benchmarks.results_sections.closed_loop import (

@@ -1,7 +1,7 @@
 """Load on a policy server over loopback: C concurrent clients x M requests against one
 ``vihe serve`` process (the shipped policy), with faulty clients in between.
 
-    .venv/bin/python benchmarks/serve.py [--clients 1 4 16] [--requests 50] [--cameras 4] \
+    .venv/bin/python -m benchmarks.serve [--clients 1 4 16] [--requests 50] [--cameras 4] \
         [--json benchmarks/results/serve.json]
 
 Each request carries ``--cameras`` of the stored 128 x 128 ManiSkill observation
@@ -25,8 +25,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
-sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table, write_json
 from vihe.ports import free_port

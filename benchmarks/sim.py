@@ -2,21 +2,18 @@
 observation rendering per frame (stock vs low-poly arm), executor time per keypose, and oracle
 success per task. Needs the sim extra (and software Vulkan without a GPU).
 
-    .venv/bin/python benchmarks/sim.py [--tasks ...] [--episodes 25] [--oracle-frame object|tcp] [--json OUT]
+    .venv/bin/python -m benchmarks.sim [--tasks ...] [--episodes 25] [--oracle-frame object|tcp] [--json OUT]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
-sys.path.insert(0, str(REPO))
 
 from benchmarks.common import markdown_table, write_json
 from vihe.sim.maniskill import TASKS

@@ -2,7 +2,7 @@
 one optimisation step (render + forward + backward + LAMB), per config and precision, VIHE against
 the RVT baseline, on CPU and on CUDA when present.
 
-    .venv/bin/python benchmarks/train_throughput.py [--configs cpu-small rvt-small] [--steps 3] [--json OUT]
+    .venv/bin/python -m benchmarks.train_throughput [--configs cpu-small rvt-small] [--steps 3] [--json OUT]
         [--variants "" "network.conv_kernel=1" --rounds 3] [--batch 8]
 
 ``--variants``: override lists (comma-separated; "" is the preset itself) measured on every config,
@@ -21,7 +21,6 @@ most tensor bytes alive at once during a step (``benchmarks/memory.py``).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from contextlib import nullcontext
 from pathlib import Path
@@ -29,8 +28,6 @@ from pathlib import Path
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "src"))
-sys.path.insert(0, str(REPO))
 
 from benchmarks.common import (
     add_common_arguments,

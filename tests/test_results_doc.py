@@ -107,7 +107,7 @@ def test_the_shipped_table_reads_the_evaluation_each_provenance_names(tmp_path):
     results.write_text(json.dumps(recipe))
     (tmp_path / "vihe").mkdir()
     provenance = {
-        "command": f"python benchmarks/recipe.py --json {results} --act-set '{change[1:]}' --ship vihe",
+        "command": f"python -m benchmarks.recipe --json {results} --act-set '{change[1:]}' --ship vihe",
         "checkpoint_step": 10,
         "acting": [change[1:]],
         "protocol": recipe["protocol"],

@@ -1,5 +1,5 @@
 """Ablations: acting changes of the same weights, and the retrained rows of
-``benchmarks/ablations.py`` against the paper's Table 2."""
+``experiments/ablations/ablations.py`` against the paper's Table 2."""
 
 from __future__ import annotations
 
@@ -44,9 +44,9 @@ def ablation_section(recipes: dict) -> list[str]:
 
 
 def _retrained_rows(table: dict) -> tuple[list[dict], list[str], dict]:
-    """Per ``benchmarks/ablations.py`` row of ``table`` (name -> switches): its table row, or its
+    """Per ``experiments/ablations/ablations.py`` row of ``table`` (name -> switches): its table row, or its
     name among the missing; and its final evaluation by name."""
-    from benchmarks.ablations import TASKS
+    from experiments.ablations.ablations import TASKS
 
     rows, missing, finals_by_row = [], [], {}
     for name, switches in table.items():
@@ -69,16 +69,16 @@ def _retrained_rows(table: dict) -> tuple[list[dict], list[str], dict]:
 
 
 def retrained_ablation_lines() -> list[str]:
-    """``benchmarks/ablations.py`` rows: each switch retrained on the 4-task subset at one budget;
+    """``experiments/ablations/ablations.py`` rows: each switch retrained on the 4-task subset at one budget;
     then its candidate rows (changes beyond the paper) that have run."""
-    from benchmarks.ablations import CANDIDATES, ROWS
+    from experiments.ablations.ablations import CANDIDATES, ROWS
 
     rows, missing, finals_by_row = _retrained_rows(ROWS)
     lines = ["### Retrained ablations (4-task subset, equal budget)", ""]
     if rows:
         lines += [
             (
-                "`benchmarks/ablations.py`: each row the recipe's settings with one switch, trained on 20 "
+                "`experiments/ablations/ablations.py`: each row the recipe's settings with one switch, trained on 20 "
                 "demonstrations of each task for the same minutes, evaluated on the recipe's seeds."
             ),
             "",
@@ -87,12 +87,12 @@ def retrained_ablation_lines() -> list[str]:
         ]
         lines += [ablation_ordering(finals_by_row), ""]
     if missing:
-        lines += [f"Not run yet: {', '.join(missing)} (`benchmarks/ablations.py --only ...`).", ""]
+        lines += [f"Not run yet: {', '.join(missing)} (`experiments/ablations/ablations.py --only ...`).", ""]
     extra, _, _ = _retrained_rows({"full": ROWS["full"], **CANDIDATES})
     if len(extra) > 1:
         lines += [
             (
-                "Other switches on the same protocol (`benchmarks/ablations.py --only NAME`; changes beyond "
+                "Other switches on the same protocol (`experiments/ablations/ablations.py --only NAME`; changes beyond "
                 "the paper, and `gripper_rig_frame`, the in-hand rig frame before issue 10), against the full row:"
             ),
             "",

@@ -15,6 +15,7 @@ from benchmarks.results_sections.common import (
     load,
     provenance_evaluation,
     rate,
+    result_paths,
     training_minutes,
 )
 
@@ -49,7 +50,7 @@ def suite_section() -> list[str]:
 
 def policy_section() -> tuple[list[str], dict]:
     recipes = {}
-    for path in sorted(RESULTS.glob("recipe_*.json")):
+    for path in result_paths("recipe_*.json"):
         recipes[path.stem.removeprefix("recipe_")] = json.loads(path.read_text())
     if not recipes:
         return ["## Trained policies", "", "Not run yet: `benchmarks/recipe.py`.", ""], recipes
@@ -170,7 +171,7 @@ def shipped_section(root: Path | None = None) -> list[str]:
     for c in columns:
         done = evaluations[c]["tasks"].values()
         rows[-1][c] = f"{sum(e['success'] for e in done) / len(done):.2f}"
-    oracle = expert_evaluation(json.loads(f.read_text()) for f in sorted(RESULTS.glob("recipe_*.json")))
+    oracle = expert_evaluation(json.loads(f.read_text()) for f in result_paths("recipe_*.json"))
     if oracle:
         expert = oracle.get("tasks", {})
         for row, t in zip(rows, [*tasks, None], strict=True):

@@ -7,8 +7,9 @@ import json
 import math
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
-RESULTS = REPO / "benchmarks" / "results"
+from benchmarks.common import REPO, RESULTS, result_path, result_paths
+
+__all__ = ["REPO", "RESULTS", "result_path", "result_paths"]
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -29,7 +30,7 @@ def rate(entry: dict) -> str:
 
 
 def load(name: str) -> dict | None:
-    path = RESULTS / name
+    path = result_path(name)
     return json.loads(path.read_text()) if path.is_file() else None
 
 
@@ -39,7 +40,7 @@ def expert_evaluation(recipes) -> dict:
 
 
 def training_minutes(recipe: dict) -> float:
-    """Minutes a recipe trained: ``active_minutes`` where ``benchmarks/training_minutes.py``
+    """Minutes a recipe trained: ``active_minutes`` where ``experiments/recipe_variants/training_minutes.py``
     measured them (a sitting that was paused), else the sittings' wall-clock minutes."""
     return sum(t.get("active_minutes", t["minutes"]) for t in recipe.get("training", []))
 
@@ -52,6 +53,8 @@ def provenance_evaluation(prov: dict) -> tuple[str, str, dict, dict | None]:
     argv = shlex.split(prov["command"])
     config = prov["protocol"]["config"]
     json_path = argv[argv.index("--json") + 1] if "--json" in argv else f"benchmarks/results/recipe_{config}.json"
-    recipe = json.loads((REPO / json_path).read_text())
+    path = result_path(Path(json_path).name)  # results may have moved into experiments/ since
+    json_path = path.relative_to(REPO).as_posix()
+    recipe = json.loads(path.read_text())
     key = f"step_{prov['checkpoint_step']}" + "".join(f"+{o}" for o in prov.get("acting", []))
     return json_path, key, recipe, recipe.get("evaluations", {}).get(key)

@@ -93,7 +93,7 @@ def curve_section(recipes: dict, out_dir: Path) -> list[str]:
 
 
 def offline_curve_section(out_dir: Path) -> list[str]:
-    """Offline error against training steps (``benchmarks/offline_curve.py``), one line per stage."""
+    """Offline error against training steps (``experiments/learning_fixes/offline_curve.py``), one line per stage."""
     r = load("offline_curve.json")
     if r is None or not r.get("rows"):
         return []
@@ -135,7 +135,8 @@ def offline_curve_section(out_dir: Path) -> list[str]:
         "",
         (
             "`cpu-small` on episodes 0-3, every 200 steps evaluated on every sample start of the unseen "
-            "episodes 4-5 (`benchmarks/offline_curve.py`); minutes are pro rata of the row's training time."
+            "episodes 4-5 (`experiments/learning_fixes/offline_curve.py`); minutes are pro rata of the row's "
+            "training time."
         ),
         "",
         f"![offline error against steps]({png.name})",

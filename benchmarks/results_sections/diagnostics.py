@@ -7,7 +7,7 @@ import json
 
 from benchmarks.common import markdown_table
 from benchmarks.episode_traces import evaluation_of
-from benchmarks.results_sections.common import RESULTS, load, rate
+from benchmarks.results_sections.common import load, rate, result_path, result_paths
 
 
 def traces_section(recipes: dict) -> list[str]:
@@ -24,12 +24,12 @@ def traces_section(recipes: dict) -> list[str]:
         if stored and stored.get("evaluation") == key:
             rows = sorted(stored["tasks"], key=lambda row: row["task"])
         else:
-            evaluation = attach_traces(RESULTS / f"recipe_{config}.json", key, evaluation)
+            evaluation = attach_traces(result_path(f"recipe_{config}.json"), key, evaluation)
             if not has_traces(evaluation):
                 continue
             rows = [task_summary(task, entry) for task, entry in sorted(evaluation["tasks"].items())]
         lines += [f"`{config}` at {key.replace('_', ' ')}:", "", markdown_table(rows, list(rows[0])), ""]
-    for path in sorted(RESULTS.glob("grasp_turn_*.json")):  # `vihe sim eval --json` of a shipped policy
+    for path in result_paths("grasp_turn_*.json"):  # `vihe sim eval --json` of a shipped policy
         report = json.loads(path.read_text())
         rows = [task_summary(task, entry) for task, entry in sorted(report["tasks"].items())]
         lines += [
@@ -60,7 +60,8 @@ def traces_section(recipes: dict) -> list[str]:
 
 
 def oracle_precision_section() -> list[str]:
-    """``benchmarks/oracle_precision.py``: the oracle with its keyposes rounded to action classes."""
+    """``experiments/insertion_precision/oracle_precision.py``:
+    the oracle with its keyposes rounded to action classes."""
     r = load("oracle_precision.json")
     if r is None:
         return []
@@ -77,7 +78,8 @@ def oracle_precision_section() -> list[str]:
         "## How precise must a keyframe be? The oracle, rounded",
         "",
         (
-            "`benchmarks/oracle_precision.py`: the oracle's keyposes rounded as a policy's action classes "
+            "`experiments/insertion_precision/oracle_precision.py`: the oracle's keyposes rounded as a policy's "
+            "action classes "
             "round them (rotations to world-frame Euler classes, positions to a world-aligned grid); "
             "counted on the seeds the expert solved."
         ),
@@ -88,7 +90,7 @@ def oracle_precision_section() -> list[str]:
 
 
 def rig_turn_section() -> list[str]:
-    """``benchmarks/rig_turn_probe.py``: do the relative heads read their rig's turn, and is the
+    """``experiments/rotation_refinement/rig_turn_probe.py``: do the relative heads read their rig's turn, and is the
     turn in what they read (``rig_turn_readout.json``)?"""
     r = load("rig_turn_readout.json")
     if r is None:
@@ -112,7 +114,7 @@ def rig_turn_section() -> list[str]:
             }
         )
     return [
-        "## Do the relative stages read their rig's turn? (`benchmarks/rig_turn_probe.py`)",
+        "## Do the relative stages read their rig's turn? (`experiments/rotation_refinement/rig_turn_probe.py`)",
         "",
         (
             f"Data: {r['data']}; probe: `{r['probe']}`. Gain: the least-squares slope of a stage's answered"

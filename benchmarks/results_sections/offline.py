@@ -50,13 +50,13 @@ def offline_section(
 
 
 def lr_sweep_section() -> list[str]:
-    """``cpu-small``'s optimisation settings, from ``benchmarks/lr_sweep.py``."""
+    """``cpu-small``'s optimisation settings, from ``experiments/learning_fixes/lr_sweep.py``."""
     if load("lr_sweep.json") is None:
         return []
-    from benchmarks.lr_sweep import SAMPLES, table
+    from experiments.learning_fixes.lr_sweep import SAMPLES, table
 
     return [
-        "## Offline: learning rate, warm-up and batch size (`benchmarks/lr_sweep.py`)",
+        "## Offline: learning rate, warm-up and batch size (`experiments/learning_fixes/lr_sweep.py`)",
         "",
         (
             f"`cpu-small` on open_drawer episodes 0-3, {SAMPLES} samples per row (steps = samples / batch), "
@@ -71,13 +71,14 @@ def lr_sweep_section() -> list[str]:
 
 
 def refinement_rows_section() -> list[str]:
-    """``benchmarks/refinement_rows.py``: switches aimed at the refinement stages' rotation, offline."""
+    """``experiments/rotation_refinement/refinement_rows.py``:
+    switches aimed at the refinement stages' rotation, offline."""
     if load("refinement_rows.json") is None:
         return []
-    from benchmarks.refinement_rows import table
+    from experiments.rotation_refinement.refinement_rows import table
 
     return [
-        "## Offline: the refinement stages' rotation (`benchmarks/refinement_rows.py`)",
+        "## Offline: the refinement stages' rotation (`experiments/rotation_refinement/refinement_rows.py`)",
         "",
         (
             "`cpu-small`, the 1200-step protocol at the preset's settings, every sample start of the unseen "
@@ -92,7 +93,7 @@ def refinement_rows_section() -> list[str]:
 
 
 def decoding_section() -> list[str]:
-    """``benchmarks/decoding_offline.py``: acting-time decoding switches of the shipped policy."""
+    """``experiments/rotation_refinement/decoding_offline.py``: acting-time decoding switches of the shipped policy."""
     r = load("decoding_offline.json")
     if r is None:
         return []
@@ -108,7 +109,10 @@ def decoding_section() -> list[str]:
                     )
             rows.append(entry)
     return [
-        "## Offline: translation decoding of the shipped policy (`benchmarks/decoding_offline.py`)",
+        (
+            "## Offline: translation decoding of the shipped policy "
+            "(`experiments/rotation_refinement/decoding_offline.py`)"
+        ),
         "",
         (
             f"`{r['policy']}`, the same weights, on the keyframes of its own training demonstrations "

@@ -6,8 +6,7 @@ from vihe.errors import ShapeError
 from vihe.geometry.se3 import invert_transform, pose_to_matrix, quat_normalize, transform_points
 from vihe.rendering.rasterizer import rasterize
 from vihe.rendering.rigs import Workspace, in_hand_rig, workspace_rig
-
-from .reference import reference_rasterize
+from vihe.testing.reference_rasterizer import reference_rasterize
 
 WS = Workspace()
 
