@@ -10,6 +10,7 @@ Every stage resumes where it stopped: demonstrations (``attempts.json`` per task
 evaluation (each task's result is written as soon as it is done and skipped when rerun). Seeds
 are fixed: demonstrations from seed 0 up, evaluation from ``--eval-seed`` (far from them).
 ``--checkpoints`` also evaluates earlier saved steps (the learning curve), each saved as it ends.
+Each evaluation records its checkpoint, so ``scripts/ship.py RESULTS --name NAME`` can ship it.
 """
 
 from __future__ import annotations
@@ -17,13 +18,10 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-
-from benchmarks.common import markdown_table, write_json
+from benchmarks.common import REPO, markdown_table, write_json
 from benchmarks.episode_traces import split_traces
 from vihe.sim.maniskill import TASKS
 
@@ -62,27 +60,6 @@ def checkpoint_step(run: Path, step: int | None) -> tuple[Path, int]:
         have = sorted(p.name for p in (run / "checkpoints").iterdir())
         raise SystemExit(f"{run}: no checkpoint at step {step} (have: {', '.join(have)})")
     return ckpt, step
-
-
-def ship(ckpt: Path, name: str, provenance: dict, act_set: list[str] | None = None, root: Path | None = None) -> Path:
-    """Copy a checkpoint's weights and config into ``src/vihe/pretrained/<name>/`` (what
-    ``--policy pretrained[:name]`` loads), with ``provenance.json``: the command, data and results.
-    ``act_set`` (the acting changes the shipped evaluation used) is written into the shipped
-    config, so the policy acts by default as it was measured."""
-    import shutil
-
-    from vihe.config import save_json
-    from vihe.io import write_json as write_json_atomic
-    from vihe.policies.vihe.configuration import load_saved_config
-
-    target = (root or REPO / "src" / "vihe" / "pretrained") / name
-    target.mkdir(parents=True, exist_ok=True)
-    tmp = target / ".model.safetensors.tmp"
-    shutil.copyfile(ckpt / "model.safetensors", tmp)
-    tmp.replace(target / "model.safetensors")
-    save_json(load_saved_config(ckpt / "config.json", act_set or []), target / "config.json")
-    write_json_atomic(target / "provenance.json", provenance)
-    return target
 
 
 def _evaluate_one(ckpt: str, task: str, episodes: int, seed: int, max_steps: int, act_set: list[str], threads: int):
@@ -125,17 +102,17 @@ def torch_threads() -> int:
     return torch.get_num_threads()
 
 
-def reproduce_commands(protocol: dict, args) -> dict:
-    """The two commands that remake a shipped policy: demonstrations + training, then evaluation + shipping."""
+def reproduce_commands(protocol: dict, args, results: Path) -> dict:
+    """The commands that remake a shipped policy: demonstrations + training, evaluation, shipping."""
     base = f"python -m benchmarks.recipe --config {protocol['config']}" + "".join(
         f" --set {shlex.quote(o)}" for o in protocol["set"]
     )
     base += f" --tasks {' '.join(protocol['tasks'])} --demos {protocol['demos']} --steps {protocol['steps']}"
     return {
         "demonstrations_and_training": f"{base} --max-minutes {args.max_minutes:g} --train-only",
-        "evaluation_and_shipping": f"{base} --skip-train --episodes {args.episodes}"
-        + "".join(f" --act-set {shlex.quote(o)}" for o in args.act_set)
-        + f" --ship {args.ship}",
+        "evaluation": f"{base} --skip-train --episodes {args.episodes}"
+        + "".join(f" --act-set {shlex.quote(o)}" for o in args.act_set),
+        "shipping": f"python scripts/ship.py {shlex.quote(str(results))} --name NAME",
     }
 
 
@@ -179,7 +156,6 @@ def main() -> None:
     parser.add_argument("--out", default=str(REPO / "outputs" / "recipe"))
     parser.add_argument("--json", default=None)
     parser.add_argument("--run-name", default=None, help="run folder under --out (default run-<config>)")
-    parser.add_argument("--ship", default=None, help="copy the final checkpoint to src/vihe/pretrained/NAME")
     args = parser.parse_args()
     if args.threads:
         import torch
@@ -231,6 +207,8 @@ def main() -> None:
             key = f"step_{at}" + "".join(f"+{o}" for o in args.act_set)
         done = results["evaluations"].setdefault(key, {"eval_seed": args.eval_seed, "episodes": args.episodes})
         done.setdefault("max_keyframe_steps", args.max_keyframe_steps)
+        if step != "oracle":  # what scripts/ship.py copies, and the acting it writes into the shipped config
+            done.update(checkpoint=str(Path(ckpt).resolve()), acting=list(args.act_set))
         seeds = (done["eval_seed"], done["episodes"], done["max_keyframe_steps"])
         if seeds != (args.eval_seed, args.episodes, args.max_keyframe_steps):
             raise SystemExit(f"{path}: {key} was evaluated on other seeds; pass another --json")
@@ -247,30 +225,11 @@ def main() -> None:
         print(f"\n{args.config} at step {at}:\n" + markdown_table(rows, list(rows[0])) + f"\nmean {done['mean']:.3f}")
         if step is None:
             final = (ckpt, at, done)
+    if final is not None:
+        results["reproduce"] = reproduce_commands(protocol, args, path)
+        write_json(path, results)
+        print(f"ship it with: {results['reproduce']['shipping']}")
     print(f"wrote {path}")
-    if args.ship:
-        import subprocess
-
-        if final is None:
-            raise SystemExit("--ship: ships the latest checkpoint, which --skip-latest did not evaluate")
-
-        ckpt, at, done = final
-        git = ["git", "rev-parse", "--short", "HEAD"]
-        commit = subprocess.run(git, cwd=REPO, capture_output=True, text=True, check=False)
-        provenance = {
-            "command": shlex.join(["python", "benchmarks/recipe.py", *sys.argv[1:]]),
-            "code": commit.stdout.strip(),
-            "checkpoint_step": at,
-            "acting": args.act_set,  # written into the shipped config.json
-            "protocol": protocol,
-            "demos": {t: {k: v for k, v in d.items() if k != "records"} for t, d in results["demos"].items()},
-            "training": results.get("training", []),
-            "evaluation": {t: {"success": r["success"], "episodes": r["episodes"]} for t, r in done["tasks"].items()},
-            "eval_seed": args.eval_seed,
-            "reproduce": reproduce_commands(protocol, args),
-        }
-        print(f"shipped {ckpt} -> {ship(ckpt, args.ship, provenance, args.act_set)}")
-
 
 if __name__ == "__main__":
     main()

@@ -47,14 +47,20 @@ def training_minutes(recipe: dict) -> float:
 
 def provenance_evaluation(prov: dict) -> tuple[str, str, dict, dict | None]:
     """Where a shipped policy's ``provenance.json`` says it was evaluated: ``(recipe JSON path,
-    evaluation key, the recipe's results, the evaluation or None)``."""
+    evaluation key, the recipe's results, the evaluation or None)``. ``scripts/ship.py`` names
+    both; older provenance gives the recipe command that shipped it."""
     import shlex
 
-    argv = shlex.split(prov["command"])
-    config = prov["protocol"]["config"]
-    json_path = argv[argv.index("--json") + 1] if "--json" in argv else f"benchmarks/results/recipe_{config}.json"
-    path = result_path(Path(json_path).name)  # results may have moved into experiments/ since
-    json_path = path.relative_to(REPO).as_posix()
+    if "results" in prov:
+        json_path, key = prov["results"], prov["evaluation_key"]
+    else:
+        argv = shlex.split(prov["command"])
+        config = prov["protocol"]["config"]
+        json_path = argv[argv.index("--json") + 1] if "--json" in argv else f"benchmarks/results/recipe_{config}.json"
+        key = f"step_{prov['checkpoint_step']}" + "".join(f"+{o}" for o in prov.get("acting", []))
+    path = REPO / json_path
+    if not path.is_file():  # results may have moved into experiments/ since
+        path = result_path(Path(json_path).name)
     recipe = json.loads(path.read_text())
-    key = f"step_{prov['checkpoint_step']}" + "".join(f"+{o}" for o in prov.get("acting", []))
-    return json_path, key, recipe, recipe.get("evaluations", {}).get(key)
+    shown = path.relative_to(REPO).as_posix() if path.is_relative_to(REPO) else str(path)
+    return shown, key, recipe, recipe.get("evaluations", {}).get(key)

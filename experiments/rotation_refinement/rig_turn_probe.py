@@ -3,7 +3,8 @@ demonstrations is run with each in-hand rig placed at the ground truth turned by
 about the gripper's approach axis (the perturbation training draws); a stage that reads its views
 answers the relative yaw ``-d``, one that learned only the prior answers the same for every ``d``.
 
-    .venv/bin/python -m experiments.rotation_refinement.rig_turn_probe --policy pretrained:vihe-d40 \
+    .venv/bin/python -m experiments.rotation_refinement.rig_turn_probe \
+        --policy experiments/recipe_variants/weights/vihe-d40 \
         --data outputs/recipe-d40/demos/PickCube-v1 outputs/recipe-d40/demos/StackCube-v1 \
         [--offsets -30 -20 -10 0 10 20 30] [--samples 64] [--json results/rig_turn_probe.json]
 

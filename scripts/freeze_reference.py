@@ -1,7 +1,7 @@
 """Freeze what the shipped policies answer on one stored observation, so a test can tell when
 loading, preprocessing or the model changed their decisions.
 
-    .venv/bin/python -m benchmarks.pretrained_reference [--observation-only] [--task PickCube-v1] [--seed 100000]
+    .venv/bin/python scripts/freeze_reference.py [--observation-only] [--task PickCube-v1] [--seed 100000]
 
 Writes ``tests/fixtures/pretrained/observation`` (a one-frame native episode: the first
 observation of ``--task`` at ``--seed``, rendered by ManiSkill; only when missing, so the
