@@ -9,6 +9,11 @@
 #                     driver that machines without a Vulkan device get (scripts/fetch_vulkan.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# pip's own output (index warnings, resolver notes) goes to a log: setup prints its own progress
+# lines, and the log's tail only when a step fails.
+log=$(mktemp)
+trap 'rm -f "$log"' EXIT
+quietly() { "$@" >>"$log" 2>&1 || { echo "[setup] failed: $*" >&2; tail -n 40 "$log" >&2; exit 1; }; }
 PY=${VIHE_PYTHON:-$(command -v python3.11 || command -v python3)}
 TORCH=${VIHE_TORCH:-torch==2.13.0}
 if [ "${VIHE_SIM:-1}" = "0" ]; then EXTRAS=${VIHE_EXTRAS:-dev}; else EXTRAS=${VIHE_EXTRAS:-dev,sim}; fi
@@ -17,20 +22,20 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 VPY=.venv/bin/python
-"$VPY" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+"$VPY" -m pip install -q --upgrade pip >>"$log" 2>&1 || true  # an old pip still works
 if ! "$VPY" -c "import torch" >/dev/null 2>&1; then
   echo "[setup] installing $TORCH"
   if [ -n "${VIHE_TORCH_INDEX:-}" ]; then
-    "$VPY" -m pip install -q "$TORCH" --index-url "$VIHE_TORCH_INDEX"
+    quietly "$VPY" -m pip install -q "$TORCH" --index-url "$VIHE_TORCH_INDEX"
   else
-    "$VPY" -m pip install -q "$TORCH"
+    quietly "$VPY" -m pip install -q "$TORCH"
   fi
 fi
 stamp=.venv/.vihe-installed
 want="$(cat pyproject.toml | sha1sum | cut -c1-16) $EXTRAS"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "[setup] installing vihe[$EXTRAS]"
-  "$VPY" -m pip install -q -e ".[$EXTRAS]"
+  quietly "$VPY" -m pip install -q -e ".[$EXTRAS]"
   echo "$want" > "$stamp"
 fi
 case ",$EXTRAS," in *,sim,*) bash scripts/fetch_vulkan.sh ;; esac
