@@ -231,5 +231,6 @@ def main() -> None:
         print(f"ship it with: {results['reproduce']['shipping']}")
     print(f"wrote {path}")
 
+
 if __name__ == "__main__":
     main()

@@ -93,7 +93,7 @@ def retrained_ablation_lines() -> list[str]:
         lines += [
             (
                 "Other switches on the same protocol (`experiments/ablations/ablations.py --only NAME`; changes beyond "
-                "the paper, and `gripper_rig_frame`, the in-hand rig frame before issue 10), against the full row:"
+                "the paper, and `gripper_rig_frame`, the earlier in-hand rig frame), against the full row:"
             ),
             "",
             markdown_table(extra, list(extra[0])),

@@ -248,8 +248,7 @@ def comparison_lines(finals: dict, recipes: dict | None = None) -> list[str]:
     """VIHE against the RVT baseline on the tasks both ran, for every pair of recipes that differ
     only in the preset (``cpu-small<suffix>`` and ``rvt-small<suffix>``: the same demonstrations,
     settings and seeds), at their latest step and under every acting change both were evaluated
-    with (``recipe.py --act-set``, the same key). The issue's targets are a lead of 10 points on the
-    mean and 15 on the insertion tasks."""
+    with (``recipe.py --act-set``, the same key): the lead on the mean and on the insertion tasks."""
     lines = []
     for config in sorted(finals):
         if not config.startswith("cpu-small"):
@@ -293,10 +292,10 @@ def _lead_line(
         same = f"seeds and equal training time ({minutes[0]:.0f} and {minutes[1]:.0f} min)"
     line = (
         f"VIHE (`{config}`) minus the RVT baseline (`{baseline}`), same demonstrations, {same}{both}: "
-        f"**{lead:+.0f} points** on the mean of {len(common)} tasks (target: +10)"
+        f"**{lead:+.0f} points** on the mean of {len(common)} tasks"
     )
     insertion = [t for t in INSERTION_TASKS if t in common]
     if insertion:
         lead_i = 100 * (mean(vihe, insertion) - mean(rvt, insertion))
-        line += f", **{lead_i:+.0f} points** on the insertion tasks (target: +15)"
+        line += f", **{lead_i:+.0f} points** on the insertion tasks"
     return line + "."
