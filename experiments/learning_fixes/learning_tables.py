@@ -15,8 +15,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
 DEFAULT = [
-    REPO / "benchmarks/results" / "learning_protocol.json",
-    REPO / "benchmarks/results" / "learning_protocol_1200.json",
+    REPO / "benchmarks" / "results" / "learning_protocol.json",
+    REPO / "benchmarks" / "results" / "learning_protocol_1200.json",
 ]
 
 

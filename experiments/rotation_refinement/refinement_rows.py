@@ -26,7 +26,7 @@ HERE = Path(__file__).resolve().parent
 from benchmarks.common import protocol_command, sweep_main
 
 RESULTS = HERE / "results" / "refinement_rows.json"
-REFERENCE = REPO / "experiments/learning_fixes/results" / "lr_sweep.json"
+REFERENCE = REPO / "experiments" / "learning_fixes" / "results" / "lr_sweep.json"
 PRESET = ["training.batch_size=4", "training.lr=0.003", "training.warmup_steps=100"]
 
 # name: (the row's switches, seed)
