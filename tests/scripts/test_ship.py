@@ -13,7 +13,7 @@ from safetensors.torch import save_file
 from vihe.config import save_json
 from vihe.policies.vihe.configuration import load_config, load_saved_config
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "ship.py"
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "ship.py"
 spec = importlib.util.spec_from_file_location("ship_script", SCRIPT)
 ship_script = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(ship_script)
