@@ -54,3 +54,15 @@ def test_clip_encoder_needs_a_real_file(tmp_path):
         CLIPTextEncoder(bogus)
     with pytest.raises(ConfigError, match="encoder"):
         build_encoder("bert", 8)
+
+
+def test_loading_minilm_prints_nothing_and_leaves_the_progress_bar_setting_as_it_was(capfd):
+    from transformers.utils import logging as hf_logging
+
+    for enabled in (True, False):
+        (hf_logging.enable_progress_bar if enabled else hf_logging.disable_progress_bar)()
+        MiniLMEncoder(max_tokens=8)
+        out, err = capfd.readouterr()
+        assert out == "" and err == ""  # no "Loading weights" bar
+        assert hf_logging.is_progress_bar_enabled() is enabled
+    hf_logging.enable_progress_bar()

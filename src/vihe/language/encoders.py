@@ -58,11 +58,20 @@ class MiniLMEncoder(TextEncoder):
 
     def __init__(self, max_tokens: int = 77, model_dir: str | Path | None = None) -> None:
         from transformers import AutoModel, AutoTokenizer
+        from transformers.utils import logging as hf_logging
 
         path = Path(model_dir) if model_dir is not None else minilm_model_dir()
         self.max_tokens = max_tokens
-        self.tokenizer = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
-        self.model = AutoModel.from_pretrained(str(path), local_files_only=True).eval()
+        # transformers draws a "Loading weights" bar for a 90 MB local file on every load: noise
+        # in every command's output. Off while loading, then as the caller had it.
+        was_on = hf_logging.is_progress_bar_enabled()
+        hf_logging.disable_progress_bar()
+        try:
+            self.tokenizer = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
+            self.model = AutoModel.from_pretrained(str(path), local_files_only=True).eval()
+        finally:
+            if was_on:
+                hf_logging.enable_progress_bar()
         for p in self.model.parameters():
             p.requires_grad_(False)
 
