@@ -25,7 +25,7 @@ def write_observation(task: str, seed: int, path: Path) -> None:
     """The first observation of ``task`` at ``seed`` as a one-frame native episode."""
     import numpy as np
 
-    from vihe.data.native import write_episode
+    from vihe.data.recording import write_episode
     from vihe.sim.maniskill import _import_maniskill, make_env, task_spec, to_observation
 
     _import_maniskill()

@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from vihe.data.episodes import FindsKeyframes, episode_keyframes, find_episodes, open_episode
-from vihe.data.native import NativeEpisode, write_episode
+from vihe.data.episodes import episode_keyframes, find_episodes, open_episode
+from vihe.data.native import NativeEpisode
 from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS
+from vihe.data.recording import write_episode
 from vihe.data.rlbench import RLBenchEpisode
 from vihe.data.samples import cache_episodes, episode_samples
 from vihe.errors import EpisodeFormatError
@@ -49,7 +50,6 @@ def test_native_episode_reads_like_its_rlbench_source(episode_dir, tmp_path):
     assert native.keyframes == source.keyframes and native.instructions == source.instructions
     # Thresholds apply where a format finds its keyframes (RLBench); a native episode keeps the
     # ones recorded with it, whatever the thresholds.
-    assert isinstance(source, FindsKeyframes) and not isinstance(native, FindsKeyframes)
     assert episode_keyframes(source, 0.02) == source.find_keyframes(0.02) != source.keyframes
     assert episode_keyframes(native, 0.02) == native.keyframes
     frame = starts[1]
@@ -157,10 +157,31 @@ def test_episodes_declare_their_scene_settings_and_training_applies_them(episode
         declared_settings([tmp_path / "a", tmp_path / "b"])
 
 
-def test_both_formats_implement_the_episode_interface(episode_dir, tmp_path):
+def test_both_formats_share_the_episode_base(episode_dir, tmp_path):
+    """What the base gives both readers: the folder checks, the marker, repr, settings, frame
+    count and the summary's common keys, read the same from an RLBench episode and its copy."""
     from vihe.data.episodes import Episode
 
-    path, _ = _convert(RLBenchEpisode(episode_dir), tmp_path / "n" / "episode0", stride=1000)
-    for episode in (RLBenchEpisode(episode_dir), NativeEpisode(path)):
-        assert isinstance(episode, Episode), type(episode).__name__
-        assert episode.settings == {} and episode.keyframes == RLBenchEpisode(episode_dir).keyframes
+    source = RLBenchEpisode(episode_dir)
+    path, _ = _convert(source, tmp_path / "n" / "episode0", stride=1000)
+    expected = {
+        "path": None,
+        "frames": 125,
+        "keyframes": source.keyframes,
+        "instructions": source.instructions,
+        "variation": 2,
+    }
+    for episode, marker, kind in (
+        (source, "low_dim_obs.pkl", "an RLBench episode folder"),
+        (NativeEpisode(path), "episode.json", "a vihe episode folder"),
+    ):
+        cls = type(episode)
+        assert isinstance(episode, Episode) and repr(episode) == f"{cls.__name__}({str(episode.path)!r})"
+        assert episode.marker_file == episode.path / marker and episode.marker_file.is_file()
+        assert episode.settings == {} and episode.num_frames == 125
+        summary = episode.describe()
+        assert {k: summary[k] for k in expected} == {**expected, "path": str(episode.path)}
+        with pytest.raises(EpisodeFormatError, match="nowhere: episode folder not found"):
+            cls(tmp_path / "nowhere")
+        with pytest.raises(EpisodeFormatError, match=f"n: no {marker}; not {kind}"):
+            cls(tmp_path / "n")

@@ -5,75 +5,155 @@ from __future__ import annotations
 
 import json
 import re
+from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import ClassVar
 
 import numpy as np
 
-from vihe.data.native import EPISODE_FILE, NativeEpisode
-from vihe.data.rlbench import LOW_DIM_FILE, RLBenchEpisode
+from vihe.data.observation import CameraObservation, LowDimState, Observation
 from vihe.errors import ConfigError, EpisodeFormatError
+from vihe.geometry.cameras import PinholeCamera
 
-MARKERS = {LOW_DIM_FILE: RLBenchEpisode, EPISODE_FILE: NativeEpisode}
 
+class Episode(ABC):
+    """One recorded demonstration folder, whatever its format; what the data pipeline and the
+    commands read. A format names the file that makes a folder one of its episodes
+    (:attr:`marker`) and reads the rest; ``states[t]`` is a :class:`LowDimState` per frame."""
 
-@runtime_checkable
-class Episode(Protocol):
-    """One recorded demonstration, whatever its format; what the data pipeline and the
-    commands read. ``states[t]`` is a :class:`~vihe.data.rlbench.LowDimState` per frame."""
+    marker: ClassVar[str]  # the file that makes a folder an episode of this format
+    format_name: ClassVar[str]  # how messages name the format: "RLBench", "vihe"
+    kind: ClassVar[str]  # how errors name such a folder: "an RLBench episode folder"
 
-    path: Path
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise EpisodeFormatError(f"{self.path}: episode folder not found")
+        if not self.marker_file.is_file():
+            raise EpisodeFormatError(f"{self.path}: no {self.marker}; not {self.kind}")
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({str(self.path)!r})"
 
     @property
-    def marker_file(self) -> Path: ...  # the file that makes the folder an episode
+    def marker_file(self) -> Path:
+        """The file that makes the folder an episode; its change invalidates caches of it."""
+        return self.path / self.marker
+
     @property
-    def settings(self) -> dict: ...  # config settings the episode declares (may be empty)
+    def settings(self) -> dict:
+        """Config settings the episode declares (``{"workspace": [...], "data.cameras": [...]}``);
+        none unless the format records them."""
+        return {}
+
+    # -- metadata
     @property
-    def states(self) -> list: ...
+    @abstractmethod
+    def states(self) -> list[LowDimState]: ...
+
     @property
-    def num_frames(self) -> int: ...
+    def num_frames(self) -> int:
+        return len(self.states)
+
     @property
+    @abstractmethod
     def instructions(self) -> list[str]: ...
+
     @property
+    @abstractmethod
     def variation(self) -> int | None: ...
+
     @property
+    @abstractmethod
     def cameras(self) -> tuple[str, ...]: ...
+
     @property
-    def keyframes(self) -> list[int]: ...  # recorded, or found with the default thresholds
+    @abstractmethod
+    def keyframes(self) -> list[int]:
+        """Recorded, or found with the default thresholds."""
+
+    def keyframes_with(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]:
+        """The keyframes found with these thresholds where the format finds them from the gripper
+        and the joint velocities (RLBench, as PerAct does); a format that stores the ones found
+        when it was recorded (vihe's native episodes: they include the expert's planned stops)
+        returns those, whatever the thresholds."""
+        return self.keyframes
+
+    # -- per frame
+    @abstractmethod
     def has_images(self, frame: int) -> bool: ...
-    def rgb(self, name: str, frame: int) -> np.ndarray: ...
-    def observation(self, frame: int, cameras: tuple[str, ...] | None = None): ...
-    def describe(self) -> dict: ...  # summary for ``vihe inspect --json``
+
+    def _check(self, camera: str, frame: int) -> None:
+        if camera not in self.cameras:
+            raise EpisodeFormatError(
+                f"{self.path}: unknown camera {camera!r}; this episode has {', '.join(self.cameras) or 'none'}"
+            )
+        if not 0 <= frame < self.num_frames:
+            raise EpisodeFormatError(f"{self.path}: frame {frame} out of range (0..{self.num_frames - 1})")
+
+    @abstractmethod
+    def camera(self, name: str, frame: int, size: tuple[int, int] | None = None) -> PinholeCamera:
+        """The camera of ``name`` at ``frame``; ``size`` (H, W), where known, saves reading it."""
+
+    @abstractmethod
+    def rgb(self, name: str, frame: int) -> np.ndarray:
+        """``(H, W, 3)`` uint8."""
+
+    @abstractmethod
+    def depth(self, name: str, frame: int, camera: PinholeCamera | None = None) -> np.ndarray:
+        """``(H, W)`` float32 metres."""
+
+    @abstractmethod
+    def camera_view(self, name: str, frame: int, with_masks: bool = False) -> CameraObservation:
+        """Camera ``name``'s images and calibration at ``frame``."""
+
+    def observation(self, frame: int, cameras: tuple[str, ...] | None = None, with_masks: bool = False) -> Observation:
+        """The recorded frame as the policy sees it: ``cameras`` (default: all the episode has)
+        and the robot's state."""
+        cameras = self.cameras if cameras is None else tuple(cameras)
+        views = {name: self.camera_view(name, frame, with_masks) for name in cameras}
+        return Observation.from_state(views, self.states[frame])
+
+    def _summary(self) -> dict:
+        """What every format's :meth:`describe` starts with (keyframes: :attr:`keyframes`)."""
+        return {
+            "path": str(self.path),
+            "frames": self.num_frames,
+            "keyframes": self.keyframes,
+            "instructions": self.instructions,
+            "variation": self.variation,
+        }
+
+    @abstractmethod
+    def describe(self) -> dict:
+        """Summary for ``vihe inspect --json``."""
 
 
-@runtime_checkable
-class FindsKeyframes(Protocol):
-    """A format that records no keyframes and finds them from the gripper and the joint
-    velocities, with thresholds (RLBench, as PerAct does). vihe's native episodes store the ones
-    found when they were recorded (which include the expert's planned stops) and take none."""
+def episode_formats() -> tuple[type[Episode], ...]:
+    """The on-disk formats, in the order a folder is tried (the readers import this module)."""
+    from vihe.data.native import NativeEpisode
+    from vihe.data.rlbench import RLBenchEpisode
 
-    def find_keyframes(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]: ...
+    return (RLBenchEpisode, NativeEpisode)
 
 
 def episode_keyframes(episode: Episode, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]:
-    """The keyframes of ``episode``: found with these thresholds where the format finds them
-    (:class:`FindsKeyframes`), else the recorded ones."""
-    if isinstance(episode, FindsKeyframes):
-        return episode.find_keyframes(stopping_delta, stopped_buffer)
-    return episode.keyframes
+    """The keyframes of ``episode``: found with these thresholds where the format finds them, else
+    the recorded ones (:meth:`Episode.keyframes_with`)."""
+    return episode.keyframes_with(stopping_delta, stopped_buffer)
 
 
 def open_episode(path: str | Path) -> Episode:
     """An :class:`RLBenchEpisode` or a :class:`NativeEpisode`, by the file the folder holds."""
     path = Path(path)
-    for marker, cls in MARKERS.items():
-        if (path / marker).is_file():
+    formats = episode_formats()
+    for cls in formats:
+        if (path / cls.marker).is_file():
             return cls(path)
     if not path.is_dir():
         raise EpisodeFormatError(f"{path}: episode folder not found")
-    raise EpisodeFormatError(
-        f"{path}: neither {LOW_DIM_FILE} (RLBench) nor {EPISODE_FILE} (vihe); not an episode folder"
-    )
+    either = " nor ".join(f"{cls.marker} ({cls.format_name})" for cls in formats)
+    raise EpisodeFormatError(f"{path}: neither {either}; not an episode folder")
 
 
 def _order(path: Path) -> tuple:
@@ -88,11 +168,12 @@ def find_episodes(path: str | Path) -> list[Episode]:
         raise EpisodeFormatError(f"{path}: no such file or folder")
     if not path.is_dir():
         raise EpisodeFormatError(f"{path}: expected a folder")
-    if any((path / m).is_file() for m in MARKERS):
+    markers = [cls.marker for cls in episode_formats()]
+    if any((path / m).is_file() for m in markers):
         return [open_episode(path)]
-    found = sorted({p.parent for m in MARKERS for p in path.rglob(m)}, key=_order)
+    found = sorted({p.parent for m in markers for p in path.rglob(m)}, key=_order)
     if not found:
-        raise EpisodeFormatError(f"{path}: no episodes found (no {LOW_DIM_FILE} or {EPISODE_FILE} below it)")
+        raise EpisodeFormatError(f"{path}: no episodes found (no {' or '.join(markers)} below it)")
     return [open_episode(p) for p in found]
 
 

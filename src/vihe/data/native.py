@@ -1,5 +1,6 @@
-"""vihe's native episode format (simulation demonstrations), read through the same interface as
-:class:`vihe.data.rlbench.RLBenchEpisode`, so every command that reads RLBench episodes reads it.
+"""vihe's native episode format (simulation demonstrations), read through the episode interface
+(:class:`vihe.data.episodes.Episode`) as RLBench's is, so every command that reads RLBench episodes
+reads it. :func:`vihe.data.recording.write_episode` and ``EpisodeWriter`` write it.
 
 One episode folder::
 
@@ -23,13 +24,12 @@ from __future__ import annotations
 
 import json
 from functools import cached_property
-from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
-from vihe.data.observation import CameraObservation, Observation
-from vihe.data.rlbench import LowDimState
+from vihe.data.episodes import Episode
+from vihe.data.observation import CameraObservation, LowDimState
 from vihe.errors import EpisodeFormatError
 from vihe.geometry.cameras import PinholeCamera
 
@@ -38,22 +38,12 @@ FORMAT = "vihe-episode"
 VERSION = 1
 
 
-class NativeEpisode:
+class NativeEpisode(Episode):
     """A native episode folder (see the module docstring)."""
 
     marker = EPISODE_FILE
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        if not (self.path / EPISODE_FILE).is_file():
-            raise EpisodeFormatError(f"{self.path}: no {EPISODE_FILE}; not a vihe episode folder")
-
-    def __repr__(self) -> str:
-        return f"NativeEpisode({str(self.path)!r})"
-
-    @property
-    def marker_file(self) -> Path:
-        return self.path / EPISODE_FILE
+    format_name = "vihe"
+    kind = "a vihe episode folder"
 
     @property
     def settings(self) -> dict:
@@ -100,10 +90,6 @@ class NativeEpisode:
             raise EpisodeFormatError(f"{self.marker_file}: bad per-frame data ({exc!r})") from exc
 
     @property
-    def num_frames(self) -> int:
-        return len(self.states)
-
-    @property
     def instructions(self) -> list[str]:
         return list(self.meta["instructions"])
 
@@ -123,12 +109,7 @@ class NativeEpisode:
         return str(frame) in self.meta["camera_params"]
 
     def _check(self, camera: str, frame: int) -> None:
-        if camera not in self.cameras:
-            raise EpisodeFormatError(
-                f"{self.path}: unknown camera {camera!r}; this episode has {', '.join(self.cameras)}"
-            )
-        if not 0 <= frame < self.num_frames:
-            raise EpisodeFormatError(f"{self.path}: frame {frame} out of range (0..{self.num_frames - 1})")
+        super()._check(camera, frame)
         if str(frame) not in self.meta["camera_params"]:
             raise EpisodeFormatError(
                 f"{self.path}: frame {frame} has no images (rendered frames: "
@@ -172,77 +153,20 @@ class NativeEpisode:
             raise EpisodeFormatError(f"{path}: shape {depth.shape}, expected ({camera.height}, {camera.width})")
         return depth.astype(np.float32)
 
-    def observation(self, frame: int, cameras: tuple[str, ...] | None = None, with_masks: bool = False) -> Observation:
-        cameras = self.cameras if cameras is None else tuple(cameras)
-        views = {}
-        for name in cameras:
-            camera = self.camera(name, frame)
-            views[name] = CameraObservation(
-                rgb=self.rgb(name, frame), depth=self.depth(name, frame, camera), camera=camera, name=name
-            )
-        s = self.states[frame]
-        return Observation.from_state(views, s)
+    def camera_view(self, name: str, frame: int, with_masks: bool = False) -> CameraObservation:
+        """No masks are recorded: ``with_masks`` gives none."""
+        camera = self.camera(name, frame)
+        return CameraObservation(
+            rgb=self.rgb(name, frame), depth=self.depth(name, frame, camera), camera=camera, name=name
+        )
 
     def describe(self) -> dict:
         """Summary for ``vihe inspect --json``."""
         rendered = self.meta["rendered"]
         return {
-            "path": str(self.path),
-            "frames": self.num_frames,
-            "keyframes": self.keyframes,
-            "instructions": self.instructions,
-            "variation": self.variation,
+            **self._summary(),
             "task": self.meta.get("task"),
             "seed": self.meta.get("seed"),
             "rendered_frames": rendered,
             "cameras": {name: self.camera(name, rendered[0]).to_dict() for name in self.cameras} if rendered else {},
         }
-
-
-def write_episode(
-    path: str | Path,
-    *,
-    task: str,
-    seed: int,
-    instructions: list[str],
-    frames: dict,
-    keyframes: list[int],
-    observations: dict[int, Observation],
-    variation: int = 0,
-    settings: dict | None = None,
-    extra: dict | None = None,
-) -> Path:
-    """Write a native episode atomically from whole arrays (:class:`vihe.data.recording.EpisodeWriter`
-    records one frame at a time; this calls it).
-
-    ``frames``: per-frame lists ``gripper_pose, gripper_open, gripper_joint_positions,
-    joint_positions, joint_velocities, ignore_collisions``; ``observations``: frame -> the
-    rendered :class:`Observation`; ``settings``: config settings the scene implies (workspace,
-    cameras: see :func:`vihe.data.episodes.declared_settings`).
-    """
-    from vihe.data.recording import EpisodeWriter
-
-    n = len(frames["gripper_pose"])
-    for key in ("gripper_open", "gripper_joint_positions", "joint_positions", "joint_velocities", "ignore_collisions"):
-        if len(frames[key]) != n:
-            raise EpisodeFormatError(f"write_episode: frames[{key!r}] has {len(frames[key])} entries, expected {n}")
-    if not observations:
-        raise EpisodeFormatError("write_episode: no rendered observation")
-    if not keyframes:
-        raise EpisodeFormatError("write_episode: no keyframe")
-    marked = set(keyframes)
-    with EpisodeWriter(
-        path, task=task, instructions=instructions, seed=seed, variation=variation, settings=settings, extra=extra
-    ) as writer:
-        for t in range(n):
-            writer.add_frame(
-                frames["gripper_pose"][t],
-                frames["gripper_open"][t],
-                observations[t].cameras if t in observations else None,
-                gripper_joint_positions=frames["gripper_joint_positions"][t],
-                joint_positions=frames["joint_positions"][t],
-                joint_velocities=frames["joint_velocities"][t],
-                ignore_collisions=frames["ignore_collisions"][t],
-                keyframe=t in marked,
-            )
-    return path

@@ -1,4 +1,5 @@
-"""The observation of one decision: calibrated RGB-D images plus proprioception.
+"""The observation of one decision: calibrated RGB-D images plus proprioception, and the robot's
+low-dimensional state that a recorded frame holds.
 
 This is the boundary type between data sources (RLBench episodes, simulators, a real robot) and
 the policy; nothing downstream knows where an observation came from.
@@ -12,6 +13,20 @@ import numpy as np
 
 from vihe.errors import ShapeError
 from vihe.geometry.cameras import PinholeCamera
+
+
+@dataclass(frozen=True)
+class LowDimState:
+    """The proprioceptive record of one frame, whatever the episode format (the fields of
+    RLBench's Observation we use); :meth:`Observation.from_state` adds the images."""
+
+    gripper_pose: np.ndarray  # (7,) xyz + quaternion xyzw
+    gripper_open: float
+    gripper_joint_positions: np.ndarray  # (2,)
+    joint_positions: np.ndarray  # (7,)
+    joint_velocities: np.ndarray  # (7,)
+    ignore_collisions: float
+    misc: dict  # the format's other per-frame data (RLBench: camera parameters); empty for native
 
 
 @dataclass
@@ -70,8 +85,8 @@ class Observation:
     colors: np.ndarray | None = None
 
     @classmethod
-    def from_state(cls, cameras: dict[str, CameraObservation], state) -> Observation:
-        """The cameras plus the robot state of a recorded frame (a ``LowDimState``)."""
+    def from_state(cls, cameras: dict[str, CameraObservation], state: LowDimState) -> Observation:
+        """The cameras plus the robot state of a recorded frame."""
         return cls(
             cameras=cameras,
             gripper_pose=state.gripper_pose,

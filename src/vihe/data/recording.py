@@ -12,6 +12,7 @@ folder, renamed into place when the episode closes; an exception inside the ``wi
 discards it, so a reader never sees half an episode. Keyframes are the frames marked
 ``keyframe=True`` (kinesthetic teaching: the teacher marks them) or, if none is marked, found
 afterwards by PerAct's heuristic on the joint velocities (``stopping_delta``, ``stopped_buffer``).
+:func:`write_episode` writes a whole episode at once (a simulator's, which has every array).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from PIL import Image
 
 from vihe.data.keyframes import discover_keyframes
 from vihe.data.native import EPISODE_FILE, FORMAT, VERSION
-from vihe.data.observation import CameraObservation
+from vihe.data.observation import CameraObservation, Observation
 from vihe.errors import EpisodeFormatError
 
 PER_FRAME = ("gripper_pose", "gripper_open", "gripper_joint_positions", "joint_positions", "joint_velocities")
@@ -188,3 +189,50 @@ class EpisodeWriter:
             self.close()
         else:
             self.discard()
+
+
+def write_episode(
+    path: str | Path,
+    *,
+    task: str,
+    seed: int,
+    instructions: list[str],
+    frames: dict,
+    keyframes: list[int],
+    observations: dict[int, Observation],
+    variation: int = 0,
+    settings: dict | None = None,
+    extra: dict | None = None,
+) -> Path:
+    """Write a native episode atomically from whole arrays (:class:`EpisodeWriter` records one
+    frame at a time; this calls it).
+
+    ``frames``: per-frame lists ``gripper_pose, gripper_open, gripper_joint_positions,
+    joint_positions, joint_velocities, ignore_collisions``; ``observations``: frame -> the
+    rendered :class:`Observation`; ``settings``: config settings the scene implies (workspace,
+    cameras: see :func:`vihe.data.episodes.declared_settings`).
+    """
+    n = len(frames["gripper_pose"])
+    for key in ("gripper_open", "gripper_joint_positions", "joint_positions", "joint_velocities", "ignore_collisions"):
+        if len(frames[key]) != n:
+            raise EpisodeFormatError(f"write_episode: frames[{key!r}] has {len(frames[key])} entries, expected {n}")
+    if not observations:
+        raise EpisodeFormatError("write_episode: no rendered observation")
+    if not keyframes:
+        raise EpisodeFormatError("write_episode: no keyframe")
+    marked = set(keyframes)
+    with EpisodeWriter(
+        path, task=task, instructions=instructions, seed=seed, variation=variation, settings=settings, extra=extra
+    ) as writer:
+        for t in range(n):
+            writer.add_frame(
+                frames["gripper_pose"][t],
+                frames["gripper_open"][t],
+                observations[t].cameras if t in observations else None,
+                gripper_joint_positions=frames["gripper_joint_positions"][t],
+                joint_positions=frames["joint_positions"][t],
+                joint_velocities=frames["joint_velocities"][t],
+                ignore_collisions=frames["ignore_collisions"][t],
+                keyframe=t in marked,
+            )
+    return path

@@ -17,15 +17,15 @@ Episodes are found under ``<task>/all_variations/episodes/`` and ``<task>/variat
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
+from vihe.data.episodes import Episode
 from vihe.data.keyframes import discover_keyframes
-from vihe.data.observation import CameraObservation, Observation
+from vihe.data.observation import CameraObservation, LowDimState
 from vihe.data.safe_pickle import PickledDemo, PickledObservation, load_pickle, load_plain_pickle
 from vihe.errors import EpisodeFormatError
 from vihe.geometry.cameras import PinholeCamera
@@ -33,19 +33,6 @@ from vihe.geometry.cameras import PinholeCamera
 KNOWN_CAMERAS = ("front", "left_shoulder", "right_shoulder", "overhead", "wrist")
 DEPTH_SCALE = float(2**24 - 1)
 LOW_DIM_FILE = "low_dim_obs.pkl"
-
-
-@dataclass(frozen=True)
-class LowDimState:
-    """The proprioceptive record of one frame (the fields of RLBench's Observation we use)."""
-
-    gripper_pose: np.ndarray  # (7,) xyz + quaternion xyzw
-    gripper_open: float
-    gripper_joint_positions: np.ndarray  # (2,)
-    joint_positions: np.ndarray  # (7,)
-    joint_velocities: np.ndarray  # (7,)
-    ignore_collisions: float
-    misc: dict
 
 
 def _field(record: PickledObservation, name: str, source: str, frame: int, shape: tuple[int, ...] | None):
@@ -120,28 +107,13 @@ def decode_mask(rgb_coded: np.ndarray) -> np.ndarray:
     return rgb[..., 0] + rgb[..., 1] * 256 + rgb[..., 2] * 65536
 
 
-class RLBenchEpisode:
-    """One demonstration folder. Images are decoded on demand; the pickles once."""
+class RLBenchEpisode(Episode):
+    """One demonstration folder. Images are decoded on demand; the pickles once. RLBench episodes
+    declare no config settings (the presets are RLBench's) and find their keyframes."""
 
-    @property
-    def settings(self) -> dict:
-        """RLBench episodes declare no config settings: the presets are RLBench's."""
-        return {}
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        if not self.path.is_dir():
-            raise EpisodeFormatError(f"{self.path}: episode folder not found")
-        if not (self.path / LOW_DIM_FILE).is_file():
-            raise EpisodeFormatError(f"{self.path}: no {LOW_DIM_FILE}; not an RLBench episode folder")
-
-    def __repr__(self) -> str:
-        return f"RLBenchEpisode({str(self.path)!r})"
-
-    @property
-    def marker_file(self) -> Path:
-        """The file whose change invalidates caches of this episode."""
-        return self.path / LOW_DIM_FILE
+    marker = LOW_DIM_FILE
+    format_name = "RLBench"
+    kind = "an RLBench episode folder"
 
     def has_images(self, frame: int) -> bool:
         return 0 <= frame < self.num_frames
@@ -151,10 +123,6 @@ class RLBenchEpisode:
     def states(self) -> list[LowDimState]:
         source = self.path / LOW_DIM_FILE
         return _low_dim_states(load_pickle(source), str(source))
-
-    @property
-    def num_frames(self) -> int:
-        return len(self.states)
 
     @cached_property
     def instructions(self) -> list[str]:
@@ -193,7 +161,11 @@ class RLBenchEpisode:
     def keyframes(self) -> list[int]:
         return self.find_keyframes()
 
+    def keyframes_with(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]:
+        return self.find_keyframes(stopping_delta, stopped_buffer)
+
     def find_keyframes(self, stopping_delta: float = 0.1, stopped_buffer: int = 4) -> list[int]:
+        """PerAct's keyframe discovery on the gripper and the joint velocities."""
         states = self.states
         velocities = np.stack([s.joint_velocities for s in states])
         return discover_keyframes(
@@ -201,14 +173,6 @@ class RLBenchEpisode:
         )
 
     # -- per frame
-    def _check(self, camera: str, frame: int) -> None:
-        if camera not in self.cameras:
-            raise EpisodeFormatError(
-                f"{self.path}: unknown camera {camera!r}; this episode has {', '.join(self.cameras) or 'none'}"
-            )
-        if not 0 <= frame < self.num_frames:
-            raise EpisodeFormatError(f"{self.path}: frame {frame} out of range (0..{self.num_frames - 1})")
-
     def camera(self, name: str, frame: int, size: tuple[int, int] | None = None) -> PinholeCamera:
         """The camera of ``name`` at ``frame``; ``size`` (H, W) saves reading the PNG header."""
         self._check(name, frame)
@@ -241,12 +205,10 @@ class RLBenchEpisode:
             raise EpisodeFormatError(f"{path}: cannot read the PNG ({exc})") from exc
 
     def rgb(self, name: str, frame: int) -> np.ndarray:
-        """``(H, W, 3)`` uint8."""
         self._check(name, frame)
         return _read_png(self.path / f"{name}_rgb" / f"{frame}.png", "RGB")
 
     def depth(self, name: str, frame: int, camera: PinholeCamera | None = None) -> np.ndarray:
-        """``(H, W)`` float32 metres."""
         camera = camera if camera is not None else self.camera(name, frame)
         path = self.path / f"{name}_depth" / f"{frame}.png"
         coded = _read_png(path, "RGB")
@@ -265,30 +227,17 @@ class RLBenchEpisode:
             return None
         return decode_mask(_read_png(path, "RGB"))
 
-    def observation(self, frame: int, cameras: tuple[str, ...] | None = None, with_masks: bool = False) -> Observation:
-        cameras = self.cameras if cameras is None else tuple(cameras)
-        views = {}
-        for name in cameras:
-            rgb = self.rgb(name, frame)
-            camera = self.camera(name, frame, size=rgb.shape[:2])
-            mask = self.mask(name, frame) if with_masks else None
-            if mask is not None and mask.shape != rgb.shape[:2]:
-                raise EpisodeFormatError(
-                    f"{self.path / f'{name}_mask' / f'{frame}.png'}: size {mask.shape[::-1]} does not "
-                    "match the rgb image's"
-                )
-            depth = self.depth(name, frame, camera)
-            views[name] = CameraObservation(rgb=rgb, depth=depth, camera=camera, mask=mask, name=name)
-        state = self.states[frame]
-        return Observation.from_state(views, state)
+    def camera_view(self, name: str, frame: int, with_masks: bool = False) -> CameraObservation:
+        rgb = self.rgb(name, frame)
+        camera = self.camera(name, frame, size=rgb.shape[:2])
+        mask = self.mask(name, frame) if with_masks else None
+        if mask is not None and mask.shape != rgb.shape[:2]:
+            raise EpisodeFormatError(
+                f"{self.path / f'{name}_mask' / f'{frame}.png'}: size {mask.shape[::-1]} does not match the rgb image's"
+            )
+        depth = self.depth(name, frame, camera)
+        return CameraObservation(rgb=rgb, depth=depth, camera=camera, mask=mask, name=name)
 
     def describe(self) -> dict:
         """Summary for ``vihe inspect --json`` (keyframes found with the default thresholds)."""
-        return {
-            "path": str(self.path),
-            "frames": self.num_frames,
-            "keyframes": self.keyframes,
-            "instructions": self.instructions,
-            "variation": self.variation,
-            "cameras": {name: self.camera(name, 0).to_dict() for name in self.cameras},
-        }
+        return {**self._summary(), "cameras": {name: self.camera(name, 0).to_dict() for name in self.cameras}}

@@ -35,7 +35,7 @@ def _load_attempts(out: Path, task: str) -> dict[str, dict]:
 
 def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions) -> dict:
     """Run the expert for ``seed``; on success write the episode. Returns the attempt record."""
-    from vihe.data.native import write_episode
+    from vihe.data.recording import write_episode
     from vihe.sim.demos import MANISKILL_STOPPING_DELTA, demonstration_keyframes, record_expert, render_frame
     from vihe.sim.maniskill import SCENE_SETTINGS, task_spec
 
