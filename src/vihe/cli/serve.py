@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from vihe.cli_args import add_device, add_token_file, read_token
+from vihe.cli.args import add_device, add_token_file, read_token
 from vihe.errors import VIHEError
 
 

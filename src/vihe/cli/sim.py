@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from vihe.cli_args import add_device, add_set, add_tasks, add_token_file, read_token
+from vihe.cli.args import add_device, add_set, add_tasks, add_token_file, read_token
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:

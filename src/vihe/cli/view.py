@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import socket
 
-from vihe.cli_args import add_device, add_set
+from vihe.cli.args import add_device, add_set
 from vihe.errors import VIHEError
 
 

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from vihe.cli_args import add_device, add_tasks, positive_int
+from vihe.cli.args import add_device, add_tasks, positive_int
 from vihe.errors import VIHEError
 
 
@@ -250,17 +250,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_cmd_quickstart)
 
-    from vihe.cli_policy import add_policy_commands
+    from vihe.cli.policy import add_policy_commands
 
     add_policy_commands(sub)
-    from vihe.cli_sim import add_sim_commands
+    from vihe.cli.sim import add_sim_commands
 
     add_sim_commands(sub)
-    from vihe.cli_serve import add_import_command, add_serve_command
+    from vihe.cli.serve import add_import_command, add_serve_command
 
     add_serve_command(sub)
     add_import_command(sub)
-    from vihe.cli_view import add_view_command
+    from vihe.cli.view import add_view_command
 
     add_view_command(sub)
     return parser
@@ -292,7 +292,3 @@ def main(argv: list[str] | None = None) -> int:
     except VIHEError as exc:
         print(f"vihe {args.command}: error: {flag_message(exc, args)}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from vihe.cli_args import add_checkpoint, add_device, add_set
+from vihe.cli.args import add_checkpoint, add_device, add_set
 from vihe.errors import VIHEError
 
 
