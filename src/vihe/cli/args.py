@@ -1,4 +1,6 @@
-"""Command-line arguments several ``vihe`` commands share, defined once."""
+"""Command-line arguments several ``vihe`` commands share, defined once: one ``add_*`` per argument
+(or group of arguments) declared alike in several subcommands. Where the commands word the help
+differently, the helper takes it; the flag, its type and its default stay the helper's."""
 
 from __future__ import annotations
 
@@ -66,3 +68,62 @@ def add_checkpoint(parser) -> None:
         required=True,
         help="a run folder, a checkpoint folder, pretrained (the shipped VIHE) or pretrained:<name> (e.g. :rvt)",
     )
+
+
+def add_episode(parser, help: str) -> None:
+    """The positional ``episode``: one episode folder."""
+    parser.add_argument("episode", help=help)
+
+
+def add_frame(parser, help: str | None = None, required: bool = True) -> None:
+    """``--frame``: a frame index of the episode."""
+    parser.add_argument("--frame", type=int, required=required, help=help)
+
+
+def add_data(parser) -> None:
+    """``--data``: the recorded episodes a command reads."""
+    parser.add_argument("--data", nargs="+", required=True, help="episode, task or dataset folders")
+
+
+def add_cache(parser, help: str = "preprocessing cache folder") -> None:
+    parser.add_argument("--cache", help=help)
+
+
+def add_cameras(parser, help: str) -> None:
+    """``--cameras``: a subset of an episode's cameras, by name."""
+    parser.add_argument("--cameras", nargs="+", help=help)
+
+
+def add_image_size(parser, help: str | None = None) -> None:
+    """``--image-size``: pixels per side of the rendered views (default 110, the paper's)."""
+    parser.add_argument("--image-size", type=positive_int, default=110, help=help)
+
+
+def add_keyframe_thresholds(
+    parser,
+    delta_help: str = "keyframes: joint velocity tolerance of a stop (default 0.1)",
+    buffer_help: str = "keyframes: frames between two stops (default 4)",
+) -> None:
+    """``--stopping-delta``, ``--stopped-buffer``: PerAct's keyframe heuristic's thresholds
+    (``vihe.data.keyframes``; the library's defaults)."""
+    parser.add_argument("--stopping-delta", type=float, default=0.1, help=delta_help)
+    parser.add_argument("--stopped-buffer", type=int, default=4, help=buffer_help)
+
+
+def add_out(parser, help: str, default: str | None = None) -> None:
+    """``--out``: where a command writes; required unless it has a default."""
+    if default is None:
+        parser.add_argument("--out", required=True, help=help)
+    else:
+        parser.add_argument("--out", default=default, help=f"{help} (default {default})")
+
+
+def add_json_output(parser, what: str = "report") -> None:
+    """``--json PATH``: also write what the command printed as JSON."""
+    parser.add_argument("--json", help=f"also write the {what} as JSON")
+
+
+def add_listen_address(parser, port: int, host_help: str, port_help: str) -> None:
+    """``--host`` (the loopback unless told otherwise) and ``--port`` of a command that serves."""
+    parser.add_argument("--host", default="127.0.0.1", help=host_help)
+    parser.add_argument("--port", type=int, default=port, help=port_help)

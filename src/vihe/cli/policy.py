@@ -5,7 +5,17 @@ from __future__ import annotations
 import argparse
 import json
 
-from vihe.cli.args import add_checkpoint, add_device, add_set
+from vihe.cli.args import (
+    add_cache,
+    add_checkpoint,
+    add_data,
+    add_device,
+    add_episode,
+    add_frame,
+    add_json_output,
+    add_out,
+    add_set,
+)
 from vihe.errors import VIHEError
 
 
@@ -91,36 +101,36 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
 def add_policy_commands(sub) -> None:
     p = sub.add_parser("train", help="train a VIHE (or RVT-baseline) policy on RLBench-format episodes")
-    p.add_argument("--data", nargs="+", required=True, help="episode, task or dataset folders")
+    add_data(p)
     p.add_argument("--val-data", nargs="+", help="held-out episodes validated every training.val_every steps")
     p.add_argument("--config", help="cpu-small | paper | rvt | rvt-small | a config JSON (default cpu-small)")
     add_set(p)
     p.add_argument("--steps", type=int, required=True, help="optimisation steps (the schedule's length)")
-    p.add_argument("--out", required=True, help="run folder (checkpoints, TensorBoard events, summary)")
+    add_out(p, "run folder (checkpoints, TensorBoard events, summary)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     p.add_argument("--max-minutes", type=float, help="stop (and checkpoint) after this much wall time")
-    p.add_argument("--cache", help="preprocessing cache folder (default $VIHE_CACHE_DIR or ~/.cache/vihe/samples)")
+    add_cache(p, "preprocessing cache folder (default $VIHE_CACHE_DIR or ~/.cache/vihe/samples)")
     add_device(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate-offline", help="per-stage keyframe errors of a checkpoint on recorded episodes")
     add_checkpoint(p)
-    p.add_argument("--data", nargs="+", required=True, help="episode, task or dataset folders")
-    p.add_argument("--json", help="also write the report as JSON")
+    add_data(p)
+    add_json_output(p)
     p.add_argument("--stages", type=int, choices=(1, 2, 3), help="run this many stages (default: all trained)")
     p.add_argument("--batch-size", type=int, default=4)
     add_set(p)
-    p.add_argument("--cache", help="preprocessing cache folder")
+    add_cache(p)
     add_device(p)
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("predict", help="draw every stage's views, heatmaps and predicted gripper for one frame")
     add_checkpoint(p)
-    p.add_argument("episode", help="an episode folder (RLBench or vihe's native format)")
-    p.add_argument("--frame", type=int, required=True)
+    add_episode(p, "an episode folder (RLBench or vihe's native format)")
+    add_frame(p)
     p.add_argument("--instruction", help="default: the episode's first instruction")
-    p.add_argument("--out", required=True, help="PNG of the stages")
+    add_out(p, "PNG of the stages")
     add_set(p)
     add_device(p)
     p.set_defaults(func=_cmd_predict)

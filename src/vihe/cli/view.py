@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import socket
 
-from vihe.cli.args import add_device, add_set
+from vihe.cli.args import add_device, add_episode, add_frame, add_listen_address, add_set
 from vihe.errors import VIHEError
 
 
@@ -65,20 +65,19 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 def add_view_command(sub) -> None:
     p = sub.add_parser("view", help="interactive 3D viewer of an episode and a policy's stages (or one HTML file)")
-    p.add_argument("episode", help="an episode folder (RLBench, native or simulator recording)")
+    add_episode(p, "an episode folder (RLBench, native or simulator recording)")
     p.add_argument(
         "--checkpoint",
         help="also show a policy's stages: a run folder, a checkpoint folder, pretrained, pretrained:rvt",
     )
-    p.add_argument("--frame", type=int, help="start at this frame (with --html: show only it)")
+    add_frame(p, "start at this frame (with --html: show only it)", required=False)
     p.add_argument(
         "--frames",
         type=_frames,
         default="keyframes",
         help="frames offered: keyframes (frame 0 and every keyframe, default), all, or a comma-separated list",
     )
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    add_listen_address(p, 8080, host_help="address to listen on (default 127.0.0.1)", port_help="port (default 8080)")
     p.add_argument("--html", help="write one self-contained HTML file instead of serving")
     p.add_argument("--seconds-per-frame", type=float, default=2.0, help="--html timeline: seconds per frame")
     p.add_argument("--max-points", type=int, default=60_000, help="cloud points drawn per frame (default 60000)")
