@@ -4,32 +4,70 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
+import vihe
 from vihe.cli import main
-from vihe.data.pointcloud import DEFAULT_CAMERAS
+from vihe.data.episodes import find_episodes
+from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
 from vihe.data.rlbench import RLBenchEpisode
+from vihe.rendering.contact_sheet import render_sheet
+from vihe.rendering.rasterizer import rasterize
+from vihe.rendering.rigs import RigConfig, Workspace, stage_rig
+
+
+def _as_json(value):
+    """``value`` as the command prints it (tuples become lists, numpy scalars numbers)."""
+    return json.loads(json.dumps(value))
 
 
 def test_inspect_episode_json(episode_dir, capsys):
     assert main(["inspect", str(episode_dir), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert info["frames"] == 125
-    assert info["keyframes"] == RLBenchEpisode(episode_dir).keyframes
+    episode = RLBenchEpisode(episode_dir)
+    assert info == _as_json(episode.describe())  # every camera's calibration included
+    assert info["frames"] == 125 and info["keyframes"] == episode.keyframes
     assert info["instructions"][0] == "open the top drawer" and info["variation"] == 2
-    front = info["cameras"]["front"]
-    assert np.array(front["intrinsics"]).shape == (3, 3) and np.array(front["extrinsics"]).shape == (4, 4)
-    assert front["near"] < front["far"]
+    np.testing.assert_array_equal(info["cameras"]["front"]["extrinsics"], episode.camera("front", 0).extrinsics)
 
 
 def test_inspect_task_table_and_json(rlbench_data, capsys):
     task = rlbench_data / "open_drawer"
+    episodes = find_episodes(task)
     assert main(["inspect", str(task), "--json"]) == 0
-    infos = json.loads(capsys.readouterr().out)
-    assert isinstance(infos, list) and len(infos) == 6
+    assert json.loads(capsys.readouterr().out) == [_as_json(e.describe()) for e in episodes]
     assert main(["inspect", str(task)]) == 0
-    table = capsys.readouterr().out
-    assert "episode5" in table and "open the bottom drawer" in table
+    header, rule, *rows = capsys.readouterr().out.splitlines()
+    assert header.split() == ["episode", "var", "frames", "keyframes", "cameras", "instruction"] and set(rule) == {"-"}
+    assert [row.split(None, 5) for row in rows] == [
+        [
+            e.path.name,
+            str(e.variation),
+            str(e.num_frames),
+            ",".join(map(str, e.keyframes)),
+            ",".join(e.cameras),
+            e.instructions[0],
+        ]
+        for e in episodes
+    ]
+    assert rows[5].endswith("open the bottom drawer")
+
+
+def _library_views(episode_dir, frame: int, stage: int, image_size: int, pose=None):
+    """``(images (5, 7, H, W), mask (5, H, W), view names, points)`` of ``frame`` as the library
+    renders it without the command: RLBench's cameras fused in RLBench's workspace, through the
+    rig of RigConfig's defaults (the command's) at ``pose`` for the in-hand stages."""
+    workspace = Workspace(tuple(DEFAULT_BOUNDS))
+    observation = RLBenchEpisode(episode_dir).observation(frame, DEFAULT_CAMERAS)
+    points, colors = fuse_point_cloud(observation, DEFAULT_CAMERAS, workspace.bounds)
+    rig = RigConfig(image_size=image_size)
+    pose_t = None if pose is None else torch.tensor(np.asarray(pose)[None], dtype=torch.float32)
+    cameras = stage_rig(workspace, rig, stage, pose_t, 1, torch.device("cpu"))
+    render = rasterize(
+        torch.from_numpy(points)[None], torch.from_numpy(colors)[None], cameras, splat_radius=rig.splat_radius
+    )
+    return render.images[0].numpy(), render.mask[0].numpy(), list(cameras.names), len(points)
 
 
 @pytest.mark.parametrize("stage", [0, 1, 2])
@@ -50,22 +88,25 @@ def test_render_writes_sheet_and_npz(episode_dir, tmp_path, stage, capsys):
         str(npz),
     ]
     assert main(args) == 0
-    sheet = Image.open(out)
-    assert sheet.width > 5 * 64 and sheet.height > 2 * 64
     data = np.load(npz)
-    assert data["images"].shape == (5, 7, 64, 64) and data["images"].dtype == np.float32
-    assert data["mask"].shape == (5, 64, 64) and data["mask"].dtype == bool
-    assert data["mask"].any(axis=(1, 2)).sum() >= (5 if stage == 0 else 2)
+    ep = RLBenchEpisode(episode_dir)
+    pose = None if stage == 0 else ep.states[next(k for k in ep.keyframes if k > 5)].gripper_pose
+    images, mask, names, points = _library_views(episode_dir, 5, stage, 64, pose)
+    np.testing.assert_array_equal(data["mask"], mask)
+    np.testing.assert_allclose(data["images"], images, atol=1e-6)
+    assert data["images"].dtype == np.float32 and data["mask"].any(axis=(1, 2)).sum() >= (5 if stage == 0 else 2)
+    assert f"(5 views, 64x64, {points} points)" in capsys.readouterr().out
+    # The sheet's tiles (below the titles, right of the row names) are the library's sheet of them.
+    sheet, expected = np.asarray(Image.open(out).convert("RGB")), np.asarray(render_sheet(images, mask, names, "-"))
+    assert sheet.shape == expected.shape
+    np.testing.assert_array_equal(sheet[56:, 90:], expected[56:, 90:])
     assert list(data["channels"]) == ["r", "g", "b", "depth", "x", "y", "z"]
-    assert data["T_world_cam"].shape == (5, 4, 4) and data["half_extent"].shape == (5,)
     np.testing.assert_allclose(data["half_extent"], 0.5 / 2**stage)
     m = data["mask"]
     xyz = data["images"][:, 4:7].transpose(0, 2, 3, 1)[m]
     assert (xyz >= np.array([-0.3, -0.5, 0.6]) - 1e-6).all() and (xyz <= np.array([0.7, 0.5, 1.6]) + 1e-6).all()
     if stage > 0:  # default pose: the next keyframe's gripper pose
-        ep = RLBenchEpisode(episode_dir)
-        nxt = next(k for k in ep.keyframes if k > 5)
-        np.testing.assert_allclose(data["pose"], ep.states[nxt].gripper_pose)
+        np.testing.assert_allclose(data["pose"], pose)
         np.testing.assert_allclose(data["T_world_cam"][:, :3, 3], np.repeat(data["pose"][None, :3], 5, 0), atol=1e-6)
 
 
@@ -106,11 +147,16 @@ def test_errors_are_clear_and_exit_2(episode_dir, tmp_path, capsys):
     assert not (tmp_path / "x.png").exists()
 
 
-def test_console_script_runs():
-    result = subprocess.run(
-        [sys.executable, "-m", "vihe.cli", "--version"], capture_output=True, text=True, check=False
+def test_console_script_runs(tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "vihe.cli", *args], capture_output=True, text=True, check=False)
+
+    result = run("--version")
+    assert result.returncode == 0 and result.stdout == f"vihe {vihe.__version__}\n"
+    result = run("inspect", str(tmp_path / "missing"))  # python -m vihe.cli exits with main's status
+    assert (
+        result.returncode == 2 and result.stderr.startswith("vihe inspect: error: ") and "no such file" in result.stderr
     )
-    assert result.returncode == 0 and "vihe" in result.stdout
 
 
 def test_inspect_keyframe_thresholds(episode_dir, capsys):
@@ -148,7 +194,7 @@ def test_render_rejects_bad_pose(episode_dir, tmp_path, capsys):
     assert "only used by the in-hand stages" in capsys.readouterr().err
 
 
-def test_quickstart_renders_trains_evaluates_and_predicts(rlbench_data, tmp_path, capsys, monkeypatch):
+def test_quickstart_renders_trains_evaluates_and_predicts(rlbench_data, episode_dir, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("VIHE_RLBENCH_DATA", str(rlbench_data))
     monkeypatch.setenv("VIHE_CACHE_DIR", str(tmp_path / "cache"))
     from tests.conftest import TINY
@@ -177,10 +223,25 @@ def test_quickstart_renders_trains_evaluates_and_predicts(rlbench_data, tmp_path
         == 0
     )
     out = capsys.readouterr().out
-    assert (tmp_path / "qs" / "stage2.png").is_file()
+    # The sheets: frame 0 of the first episode, at --image-size, in-hand at its first keyframe.
+    episode = RLBenchEpisode(episode_dir)
+    for stage in (0, 1, 2):
+        data = np.load(tmp_path / "qs" / f"stage{stage}.npz")
+        pose = None if stage == 0 else episode.states[episode.keyframes[0]].gripper_pose
+        images, mask, _, _ = _library_views(episode_dir, 0, stage, 32, pose)
+        np.testing.assert_array_equal(data["mask"], mask)
+        np.testing.assert_allclose(data["images"], images, atol=1e-6)
+    # The run: --train-steps steps, then the offline report of its checkpoint on the held-out
+    # episode (the task's last): the errors the training loop's validation found for them.
+    from vihe.evaluation.offline import format_report
+
     (run,) = (tmp_path / "qs").glob("run-*")
-    assert (run / "stages.png").is_file() and (run / "latest").is_file()
-    assert "| stage2 |" in out and "done: run folder" in out
+    assert (run / "latest").read_text().strip() == "step_0000002" and (run / "stages.png").is_file()
+    summary, held_out = json.loads((run / "train_summary.json").read_text()), find_episodes(episode_dir.parent)[-1]
+    assert summary["steps"] == 2 and summary["validation"]["samples"] == len(held_out.keyframes)
+    assert f"validating on {held_out.path.name} ..." in out
+    assert format_report(summary["validation"]) in out
+    assert f"done: run folder {run} " in out
 
 
 def test_render_applies_the_settings_an_episode_declares(episode_dir, tmp_path, capsys):
