@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import functools
 import importlib.util
 import io
 import json
@@ -30,6 +32,9 @@ PLACEHOLDER = re.compile(r"^[A-Z][A-Z0-9_]*(:[A-Z0-9_]+)?$|\.\.\.")
 MODULE = re.compile(r"(?:\bpython3?|\btorchrun)\b[^`\n]*?\s-m\s+([A-Za-z_][\w.]*\w)(?![\w.<])")
 SCRIPT = re.compile(r"\b(?:bash|python3?|sh)\s+((?:\./)?scripts/[\w./-]+)")
 LINK = re.compile(r"\]\(([^)\s]+)\)")
+# Settings the docs show as mistakes, with the error they are documented to give.
+DOCUMENTED_MISTAKES = {("network.dpeth", "4"): "did you mean 'depth'?"}
+SETTING = re.compile(r"^([a-z_][a-z0-9_]*(?:\.[a-z_][a-z0-9_]*)*)=(.+)$")
 
 
 @dataclass(frozen=True)
@@ -219,6 +224,84 @@ def test_extraction_joins_continuations_splits_chains_and_drops_comments(tmp_pat
         (("train", "--data", "a", "--steps", "1", "--out", "r"), True),
         (("view", "EPISODE", "--html", "out.html"), False),
     ]
+
+
+def doc_settings(path: Path, root: Path = REPO) -> list[tuple[str, str, str]]:
+    """Every config setting ``key=value`` a doc names: each ``--set`` argument of its commands, and
+    each inline code span that is one setting with a dotted key (``rig.zoom=1``) or a top-level
+    policy key (``inference_stages=1``), or a ``--set key=value`` span. As (where, key, value)."""
+    from vihe.policies.vihe.configuration import VIHEConfig
+
+    top_level = {f.name for f in dataclasses.fields(VIHEConfig)}
+    found = []
+    for command in doc_commands(path, root):
+        found += [(str(command), a) for flag, a in zip(command.args, command.args[1:]) if flag == "--set"]
+    text = FENCE.sub(lambda m: "\n" * m.group(0).count("\n"), path.read_text())
+    for span in INLINE.finditer(text):
+        try:
+            tokens = shlex.split(span.group(1))
+        except ValueError:
+            continue
+        setting = tokens[1] if tokens[:1] == ["--set"] and len(tokens) == 2 else tokens[0] if len(tokens) == 1 else ""
+        found.append((f"{path.relative_to(root)}:{text.count(chr(10), 0, span.start()) + 1}", setting))
+    settings = []
+    for where, setting in found:
+        match = SETTING.match(setting)
+        if match and ("." in match.group(1) or match.group(1) in top_level):
+            settings.append((where, match.group(1), match.group(2)))
+    return settings
+
+
+@functools.cache
+def _preset(name: str):
+    from vihe.training.config import load_train_config
+
+    return load_train_config(name)
+
+
+def check_setting(key: str, value: str) -> str | None:
+    """Why ``--set key=value`` is refused by every preset (None when one accepts it). A placeholder
+    or a list of alternatives (``S``, ``on|off``) is checked as the key alone, with its default."""
+    from vihe.config import to_dict
+    from vihe.errors import ConfigError
+    from vihe.training.config import PRESETS
+
+    refusals = []
+    for preset in PRESETS:
+        config = _preset(preset)
+        text = value
+        if "|" in value or PLACEHOLDER.search(value):
+            node = {"training": to_dict(config.training), **to_dict(config.policy)}
+            for part in key.split("."):
+                node = node.get(part, "?") if isinstance(node, dict) else "?"
+            text = json.dumps(node)
+        try:
+            config.override([f"{key}={text}"])
+            return None
+        except ConfigError as exc:
+            refusals.append(f"{preset}: {exc}")
+    return "; ".join(refusals)
+
+
+def test_every_documented_config_setting_exists_and_takes_its_value():
+    settings = [s for doc in DOCS for s in doc_settings(doc)]
+    assert len({k for _, k, _ in settings}) >= 30, "the ablation table and the --set examples were not found"
+    problems = []
+    for where, key, value in settings:
+        why = check_setting(key, value)
+        if (key, value) in DOCUMENTED_MISTAKES:
+            expected = DOCUMENTED_MISTAKES[key, value]
+            if why is None or expected not in why:
+                problems.append(f"{where}: {key}={value}: documented as refused with {expected!r}, got {why}")
+        elif why:
+            problems.append(f"{where}: {key}={value}: {why}")
+    assert not problems, "\n".join(problems)
+
+
+def test_the_setting_check_refuses_a_misspelt_key_and_a_bad_value():
+    assert check_setting("rig.zoom", "1") is None and check_setting("network.learned_positions", "on|off") is None
+    assert "did you mean" in check_setting("network.dpeth", "4")
+    assert check_setting("rig.in_hand_placement", "sideways") is not None
 
 
 def _module_exists(name: str) -> bool:
