@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import importlib.util
 import io
+import itertools
 import json
 import re
 import shlex
@@ -235,15 +236,18 @@ def doc_settings(path: Path, root: Path = REPO) -> list[tuple[str, str, str]]:
     top_level = {f.name for f in dataclasses.fields(VIHEConfig)}
     found = []
     for command in doc_commands(path, root):
-        found += [(str(command), a) for flag, a in zip(command.args, command.args[1:]) if flag == "--set"]
+        found += [(str(command), a) for flag, a in itertools.pairwise(command.args) if flag == "--set"]
     text = FENCE.sub(lambda m: "\n" * m.group(0).count("\n"), path.read_text())
     for span in INLINE.finditer(text):
         try:
             tokens = shlex.split(span.group(1))
         except ValueError:
             continue
-        setting = tokens[1] if tokens[:1] == ["--set"] and len(tokens) == 2 else tokens[0] if len(tokens) == 1 else ""
-        found.append((f"{path.relative_to(root)}:{text.count(chr(10), 0, span.start()) + 1}", setting))
+        where = f"{path.relative_to(root)}:{text.count(chr(10), 0, span.start()) + 1}"
+        if tokens[:1] == ["--set"]:
+            found += [(where, a) for flag, a in itertools.pairwise(tokens) if flag == "--set"]
+        elif len(tokens) == 1:
+            found.append((where, tokens[0]))
     settings = []
     for where, setting in found:
         match = SETTING.match(setting)
