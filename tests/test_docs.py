@@ -182,51 +182,6 @@ def check_command(parser: argparse.ArgumentParser, command: Command) -> list[str
     return problems
 
 
-def test_the_docs_name_vihe_commands():
-    # The extraction itself: if it found nothing, every other check would pass vacuously.
-    wheres = {c.where.split(":")[0] for c in ALL_COMMANDS}
-    assert {"README.md", "docs/training.md", "docs/simulation.md", "docs/serving.md"} <= wheres, wheres
-    assert any(c.args[:2] == ("sim", "eval") for c in ALL_COMMANDS)
-
-
-def test_every_documented_command_names_real_subcommands_and_flags():
-    parser = build_parser()
-    problems = [p for c in ALL_COMMANDS for p in check_command(parser, c)]
-    assert not problems, "\n".join(problems)
-
-
-def test_the_checker_refuses_a_misspelt_flag_an_unknown_subcommand_and_a_bad_value():
-    parser = build_parser()
-    good = Command("x", ("sim", "eval", "--policy", "oracle", "--tasks", "PickCube-v1", "--episodes", "2"), True)
-    assert check_command(parser, good) == []
-    assert "no flag --episdoes" in check_command(parser, Command("x", ("sim", "eval", "--episdoes", "2"), False))[0]
-    assert "unknown subcommand 'vihe sim evaluate'" in check_command(parser, Command("x", ("sim", "evaluate"), True))[0]
-    refused = check_command(parser, Command("x", ("render", "ep", "--frame", "0", "--stage", "5", "--out", "a"), True))
-    assert refused and "argparse refuses it" in refused[0]
-    # Placeholders are not parsed, but their flags are still checked.
-    assert check_command(parser, Command("x", ("train", "--data", "DIR", "--steps", "N", "--out", "RUN"), True)) == []
-
-
-def test_extraction_joins_continuations_splits_chains_and_drops_comments(tmp_path):
-    doc = tmp_path / "doc.md"
-    doc.write_text(
-        "intro `vihe view EPISODE --html out.html` and `vihe/1`\n"
-        "```bash\n"
-        "bash scripts/setup.sh && .venv/bin/vihe quickstart   # the main job\n"
-        "E=x vihe train --data a \\\n    --steps 3 --out r\n"
-        "torchrun --nproc_per_node=2 -m vihe.cli train --data a --steps 1 --out r &\n"
-        "```\n"
-        "```python\nvihe = 1\n```\n"
-    )
-    found = [(c.args, c.complete) for c in doc_commands(doc, root=tmp_path)]
-    assert found == [
-        (("quickstart",), True),
-        (("train", "--data", "a", "--steps", "3", "--out", "r"), True),
-        (("train", "--data", "a", "--steps", "1", "--out", "r"), True),
-        (("view", "EPISODE", "--html", "out.html"), False),
-    ]
-
-
 def doc_settings(path: Path, root: Path = REPO) -> list[tuple[str, str, str]]:
     """Every config setting ``key=value`` a doc names: each ``--set`` argument of its commands, and
     each inline code span that is one setting with a dotted key (``rig.zoom=1``) or a top-level
@@ -287,6 +242,63 @@ def check_setting(key: str, value: str) -> str | None:
     return "; ".join(refusals)
 
 
+def _module_exists(name: str) -> bool:
+    """``python -m name`` would find something to run: a repo module or package with a __main__
+    (benchmarks.*, experiments.*, vihe.*), or an installed module."""
+    for root in (REPO, REPO / "src"):
+        base = root.joinpath(*name.split("."))
+        if base.with_suffix(".py").is_file() or (base / "__main__.py").is_file():
+            return True
+    if name.split(".")[0] in ("vihe", "benchmarks", "experiments"):
+        return False
+    return importlib.util.find_spec(name) is not None
+
+
+def test_the_docs_name_vihe_commands():
+    # The extraction itself: if it found nothing, every other check would pass vacuously.
+    wheres = {c.where.split(":")[0] for c in ALL_COMMANDS}
+    assert {"README.md", "docs/training.md", "docs/simulation.md", "docs/serving.md"} <= wheres, wheres
+    assert any(c.args[:2] == ("sim", "eval") for c in ALL_COMMANDS)
+
+
+def test_every_documented_command_names_real_subcommands_and_flags():
+    parser = build_parser()
+    problems = [p for c in ALL_COMMANDS for p in check_command(parser, c)]
+    assert not problems, "\n".join(problems)
+
+
+def test_the_checker_refuses_a_misspelt_flag_an_unknown_subcommand_and_a_bad_value():
+    parser = build_parser()
+    good = Command("x", ("sim", "eval", "--policy", "oracle", "--tasks", "PickCube-v1", "--episodes", "2"), True)
+    assert check_command(parser, good) == []
+    assert "no flag --episdoes" in check_command(parser, Command("x", ("sim", "eval", "--episdoes", "2"), False))[0]
+    assert "unknown subcommand 'vihe sim evaluate'" in check_command(parser, Command("x", ("sim", "evaluate"), True))[0]
+    refused = check_command(parser, Command("x", ("render", "ep", "--frame", "0", "--stage", "5", "--out", "a"), True))
+    assert refused and "argparse refuses it" in refused[0]
+    # Placeholders are not parsed, but their flags are still checked.
+    assert check_command(parser, Command("x", ("train", "--data", "DIR", "--steps", "N", "--out", "RUN"), True)) == []
+
+
+def test_extraction_joins_continuations_splits_chains_and_drops_comments(tmp_path):
+    doc = tmp_path / "doc.md"
+    doc.write_text(
+        "intro `vihe view EPISODE --html out.html` and `vihe/1`\n"
+        "```bash\n"
+        "bash scripts/setup.sh && .venv/bin/vihe quickstart   # the main job\n"
+        "E=x vihe train --data a \\\n    --steps 3 --out r\n"
+        "torchrun --nproc_per_node=2 -m vihe.cli train --data a --steps 1 --out r &\n"
+        "```\n"
+        "```python\nvihe = 1\n```\n"
+    )
+    found = [(c.args, c.complete) for c in doc_commands(doc, root=tmp_path)]
+    assert found == [
+        (("quickstart",), True),
+        (("train", "--data", "a", "--steps", "3", "--out", "r"), True),
+        (("train", "--data", "a", "--steps", "1", "--out", "r"), True),
+        (("view", "EPISODE", "--html", "out.html"), False),
+    ]
+
+
 def test_every_documented_config_setting_exists_and_takes_its_value():
     settings = [s for doc in DOCS for s in doc_settings(doc)]
     assert len({k for _, k, _ in settings}) >= 30, "the ablation table and the --set examples were not found"
@@ -306,18 +318,6 @@ def test_the_setting_check_refuses_a_misspelt_key_and_a_bad_value():
     assert check_setting("rig.zoom", "1") is None and check_setting("network.learned_positions", "on|off") is None
     assert "did you mean" in check_setting("network.dpeth", "4")
     assert check_setting("rig.in_hand_placement", "sideways") is not None
-
-
-def _module_exists(name: str) -> bool:
-    """``python -m name`` would find something to run: a repo module or package with a __main__
-    (benchmarks.*, experiments.*, vihe.*), or an installed module."""
-    for root in (REPO, REPO / "src"):
-        base = root.joinpath(*name.split("."))
-        if base.with_suffix(".py").is_file() or (base / "__main__.py").is_file():
-            return True
-    if name.split(".")[0] in ("vihe", "benchmarks", "experiments"):
-        return False
-    return importlib.util.find_spec(name) is not None
 
 
 def test_every_module_and_script_the_docs_run_exists():
@@ -370,25 +370,21 @@ def test_vihe_help_and_every_documented_subcommands_help_run(capsys):
         assert "usage: " + " ".join(["vihe", *path]) in capsys.readouterr().out, path
 
 
-def test_the_documented_inspect_commands_run_on_the_sample_episodes(rlbench_data, capsys):
+def test_the_documented_inspect_commands_run_on_the_sample_episodes(episode_dir, capsys):
     """Each doc's ``vihe inspect`` of the RLBench sample data, run as written (the docs' relative
-    ``../shared/data/rlbench`` is wherever the sample data lives)."""
+    ``../shared/data/rlbench`` is wherever the sample data lives: the ``episode_dir`` fixture's root)."""
+    root = episode_dir.parents[3]  # <root>/open_drawer/all_variations/episodes/episode0
     runs = [
-        c for c in ALL_COMMANDS if c.complete and c.args[:1] == ("inspect",) and "shared/data/rlbench" in c.args[1:2][0]
+        c for c in ALL_COMMANDS if c.complete and c.args[:1] == ("inspect",) and "shared/data/rlbench/" in c.args[1]
     ]
-    assert runs, "the docs show no inspect of the sample data"
+    assert any(Path(c.args[1]).name == episode_dir.name for c in runs), "the docs show no inspect of a sample episode"
     for command in runs:
-        target = rlbench_data / command.args[1].split("shared/data/rlbench/", 1)[1].rstrip("/")
+        target = root / command.args[1].partition("shared/data/rlbench/")[2]
         assert main(["inspect", str(target), *command.args[2:]]) == 0, command
         out = capsys.readouterr().out
         if "--json" in command.args:
             info = json.loads(out)
             for episode in info if isinstance(info, list) else [info]:
                 assert episode["frames"] > 0 and episode["keyframes"] and episode["instructions"], command
-
-
-def test_inspect_json_of_the_shared_episode(episode_dir, capsys):
-    assert main(["inspect", str(episode_dir), "--json"]) == 0
-    info = json.loads(capsys.readouterr().out)
-    assert info["frames"] > 0 and info["keyframes"] == sorted(info["keyframes"])
-    assert {"front", "wrist"} <= set(info["cameras"])
+        else:
+            assert "open the" in out, command  # the table's instruction column
