@@ -388,3 +388,11 @@ def test_the_documented_inspect_commands_run_on_the_sample_episodes(episode_dir,
                 assert episode["frames"] > 0 and episode["keyframes"] and episode["instructions"], command
         else:
             assert "open the" in out, command  # the table's instruction column
+
+
+def test_the_readme_shows_the_setup_and_test_commands_ci_runs():
+    lines = [line.split("#", 1)[0].strip() for _, line in _shell_lines((REPO / "README.md").read_text())]
+    assert "bash scripts/setup.sh && .venv/bin/vihe quickstart" in lines
+    assert "bash scripts/test.sh" in lines
+    ci = [line.strip() for line in (REPO / ".ci" / "run").read_text().splitlines()]
+    assert "bash scripts/test.sh" in ci, "CI must run the README's test command"
