@@ -158,3 +158,12 @@ def test_ddp_two_gloo_processes_match_one_process_of_twice_the_batch(tiny_config
     a, b = _weights(tmp_path / "ddp"), _weights(tmp_path / "one")
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4, msg=k)
+
+
+def test_a_bare_cuda_device_under_torchrun_is_the_process_own_gpu():
+    from vihe.training.loop import DistInfo, pick_device
+
+    assert pick_device("cuda", DistInfo(rank=3, world=4, local_rank=1)) == torch.device("cuda", 1)
+    assert pick_device("cuda:0", DistInfo(rank=3, world=4, local_rank=1)) == torch.device("cuda", 0)  # as asked
+    assert pick_device("cuda", DistInfo()) == torch.device("cuda")  # one process: torch's current device
+    assert pick_device("cpu", DistInfo(rank=1, world=2, local_rank=1)) == torch.device("cpu")

@@ -61,8 +61,13 @@ def init_distributed() -> DistInfo:
 
 
 def pick_device(device: str | None, info: DistInfo) -> torch.device:
+    """``device`` as given, except that a bare ``cuda`` under torchrun is this process's own GPU
+    (``cuda:LOCAL_RANK``): one process per GPU, as the launcher intends."""
     if device:
-        return torch.device(device)
+        chosen = torch.device(device)
+        if chosen.type == "cuda" and chosen.index is None and info.world > 1:
+            return torch.device("cuda", info.local_rank)
+        return chosen
     if torch.cuda.is_available():
         return torch.device("cuda", info.local_rank)
     return torch.device("cpu")
