@@ -1,8 +1,8 @@
 """The ``vihe/1`` policy-server protocol: requests checked field by field into an
 :class:`~vihe.data.observation.Observation`, replies and errors built as plain maps.
 
-Every check names the field, what it got and what it expected (``docs``: README "Serving a
-policy"). Camera requests are fused here into one world-frame cloud, the trained cameras first in
+Every check names the field, what it got and what it expected (the specification:
+``docs/serving.md``). Camera requests are fused here into one world-frame cloud, the trained cameras first in
 the policy's order, so a request carrying the cameras a policy was trained with answers exactly
 what the local policy answers.
 """

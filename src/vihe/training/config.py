@@ -59,8 +59,8 @@ class TrainingConfig:
                 raise ConfigError(f"training.{name}: expected >= 0, got {getattr(self, name)}")
 
 
-# Measured on the fixed offline protocol (README "Learning"): LAMB at 1e-3 leaves the translation
-# heatmaps near uniform for hundreds of steps; at equal samples (benchmarks/lr_sweep.py) batch 4
+# Measured on the fixed offline protocol (experiments/learning_fixes): LAMB at 1e-3 leaves the translation
+# heatmaps near uniform for hundreds of steps; at equal samples (its lr_sweep.py) batch 4
 # beats 8, lr 3e-3 ties 6e-3 and beats 1.5e-3, and 100 warm-up steps do what 300 do.
 _CPU_SMALL = TrainingConfig(batch_size=4, lr=3e-3, warmup_steps=100, val_every=200, save_every=200)
 
