@@ -6,7 +6,7 @@ at one equal, smaller budget, then evaluated closed loop on the recipe's unseen 
     .venv/bin/python -m experiments.ablations.ablations --list
 
 Every row is a ``benchmarks/recipe.py`` run of its own (``outputs/ablations/<row>``; results in
-``benchmarks/results/ablation_<row>.json``), so the study resumes where it stopped and grows one
+``experiments/ablations/results/ablation_<row>.json``), so the study resumes where it stopped and grows one
 row per sitting: a row whose evaluation is complete is skipped, one that is half trained resumes.
 The demonstrations are the recipe's (``outputs/recipe/demos``, 20 per task). The acting-only
 ablations (inference from stage 0 or 1 with the same weights) are ``recipe.py --act-set`` rows of
@@ -43,7 +43,7 @@ CANDIDATES = {
     "gripper_rig_frame": ["rig.in_hand_frame=gripper"],
 }
 """Other switches on the same protocol, against the ``full`` row (``--only NAME``; not run by
-default): changes beyond the paper, and ``gripper_rig_frame``, the in-hand rig frame before issue 10
+default): changes beyond the paper, and ``gripper_rig_frame``, the earlier in-hand rig frame (the gripper's own axes)
 (the rig in the unturned gripper frame, so no in-hand view looks down the fingers)."""
 
 

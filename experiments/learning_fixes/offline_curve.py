@@ -5,7 +5,8 @@ Train the row with ``learning_protocol.py --keep-every 200`` (``lr_sweep.py`` do
 checkpoints stay, then
 
     .venv/bin/python -m experiments.learning_fixes.offline_curve --row NAME --run RUN_FOLDER \
-        [--results results/lr_sweep.json] [--json results/offline_curve.json]
+        [--results experiments/learning_fixes/results/lr_sweep.json] \
+        [--json experiments/learning_fixes/results/offline_curve.json]
 
 Minutes are the row's training minutes pro rata of its steps (the step time is steady after the
 data loads). Points already in the JSON are skipped, so it resumes.

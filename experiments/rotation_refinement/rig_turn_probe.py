@@ -6,7 +6,8 @@ answers the relative yaw ``-d``, one that learned only the prior answers the sam
     .venv/bin/python -m experiments.rotation_refinement.rig_turn_probe \
         --policy experiments/recipe_variants/weights/vihe-d40 \
         --data outputs/recipe-d40/demos/PickCube-v1 outputs/recipe-d40/demos/StackCube-v1 \
-        [--offsets -30 -20 -10 0 10 20 30] [--samples 64] [--json results/rig_turn_probe.json]
+        [--offsets -30 -20 -10 0 10 20 30] [--samples 64] \
+        [--json experiments/rotation_refinement/results/rig_turn_probe.json]
 
 Per stage and offset: the median answered relative yaw and the median error against ``-d``; per
 stage the least-squares ``gain`` of the answer against ``-d`` (1: the turn is read in full, 0:

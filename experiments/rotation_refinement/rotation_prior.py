@@ -8,7 +8,8 @@ recalls that keyframe's rotation), and a training target drawn at random (the me
 A policy whose rotation error is above these is not yet reading what it could simply recall;
 one below the second reads orientation from the scene.
 
-    .venv/bin/python -m experiments.rotation_refinement.rotation_prior [--json results/rotation_prior.json]
+    .venv/bin/python -m experiments.rotation_refinement.rotation_prior \
+        [--json experiments/rotation_refinement/results/rotation_prior.json]
     .venv/bin/python -m experiments.rotation_refinement.rotation_prior --data outputs/recipe/demos/PlugCharger-v1 ...
 
 With ``--data`` (demonstration folders, e.g. the recipe's), per folder and keyframe by keyframe:
@@ -67,7 +68,7 @@ def same_keyframe_prior(folder: str, config) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--json", default=None, help="default: benchmarks/results/rotation_prior[_demos].json")
+    parser.add_argument("--json", default=None, help="default: rotation_prior[_demos].json in the study's results/")
     parser.add_argument("--data", nargs="+", help="demonstration folders instead of the offline protocol")
     args = parser.parse_args()
     results = HERE / "results"

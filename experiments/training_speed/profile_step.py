@@ -34,7 +34,7 @@ def main() -> None:
     parser.add_argument("--ops", type=int, default=25)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--data", nargs="+", default=None, help="episode folders (default: one open_drawer episode)")
-    parser.add_argument("--json", default=str(HERE / "results" / "profile_step.json"))
+    parser.add_argument("--json", default=str(HERE / "results" / "profile_step_new.json"))
     args = parser.parse_args()
 
     from vihe.policies.vihe.policy import VIHEPolicy

@@ -10,7 +10,8 @@ only, each in its own process after the before side in every round; each gets it
 Shared, virtualised CPUs drift by 10-30% over minutes, so a before/after figure from two separate
 sittings says little; alternating runs and taking each side's median does. The worktree is made
 under a temporary directory and removed afterwards; both sides use this checkout's interpreter.
-Results: ``benchmarks/results/train_throughput_ab.json``.
+Results: ``--json`` (default ``experiments/training_speed/results/train_throughput_ab_new.json``; the
+stored A/B runs are the ``runs`` of ``results/throughput_ab.json``).
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--steps", type=int, default=9)
     parser.add_argument("--configs", nargs="+", default=["cpu-small", "rvt-small"])
-    parser.add_argument("--json", default=str(HERE / "results" / "train_throughput_ab.json"))
+    parser.add_argument("--json", default=str(HERE / "results" / "train_throughput_ab_new.json"))
     parser.add_argument("--variants", nargs="+", default=[""], help="override lists of the after side")
     args = parser.parse_args()
 

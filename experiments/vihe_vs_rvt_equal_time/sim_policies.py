@@ -36,7 +36,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--device", default=None)
     parser.add_argument("--out", default=str(REPO / "outputs" / "bench_sim_policies"))
-    parser.add_argument("--json", default=str(HERE / "results" / "sim_policies.json"))
+    parser.add_argument("--json", default=str(HERE / "results" / "sim_policies_new.json"))
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = parser.parse_args()
     if args.threads:
