@@ -4,7 +4,9 @@ candidate-point argmax). CPU, and CUDA when present.
 
     .venv/bin/python -m benchmarks.inference [--configs cpu-small paper rvt pretrained] [--repeats 10] [--json OUT]
 
-A config named ``pretrained`` or ``pretrained:<name>`` is a shipped policy, with its weights.
+A config named ``pretrained`` or ``pretrained:<name>``, or a saved policy's folder (a run or
+checkpoint, e.g. an older pair under ``experiments/recipe_variants/weights/``), is timed with its
+weights; a preset name at random weights.
 At every config's full depth ``ensemble_ms`` is the decision with the test-time ensemble
 (``action.test_time_yaws_deg``, ``--ensemble-yaws``: the decision plus the turned copies' batched
 pass and the consensus).
@@ -36,9 +38,9 @@ from vihe.policies.vihe.policy import VIHEPolicy
 
 
 def build(name: str, stages: int, device, extra: tuple[str, ...] = ()) -> VIHEPolicy:
-    """A preset at random weights, or a shipped policy (``pretrained[:<name>]``)."""
+    """A preset at random weights, or a saved policy (``pretrained[:<name>]`` or a folder)."""
     overrides = [f"inference_stages={stages}", *extra]
-    if name.startswith("pretrained"):
+    if name.startswith("pretrained") or Path(name).is_dir():
         return VIHEPolicy.from_pretrained(name, device=device, overrides=overrides).eval()
     torch.manual_seed(0)
     return VIHEPolicy(apply_overrides(load_config(name), overrides)).to(device).eval()
