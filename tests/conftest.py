@@ -1,13 +1,55 @@
-"""Shared fixtures: the real RLBench episodes in ../shared (or $VIHE_RLBENCH_DATA)."""
+"""Shared fixtures: the real RLBench episodes in ../shared (or $VIHE_RLBENCH_DATA); the
+``needs_sim`` marker of tests that run the simulator."""
 
 from __future__ import annotations
 
+import functools
+import importlib.util
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+# Rendering once is the one test of a usable Vulkan driver (ensure_vulkan may point at a driver
+# that does not load); in a child process, so that a driver's crash or log stays out of this one.
+_VULKAN_PROBE = (
+    "from vihe.sim.vulkan import ensure_vulkan; ensure_vulkan(); import sapien; sapien.render.RenderSystem()"
+)
+
+
+@functools.cache
+def simulator_missing() -> str | None:
+    """Why the simulator cannot run here (no ManiSkill, no working Vulkan), None if it can."""
+    if importlib.util.find_spec("mani_skill") is None:
+        return "needs the sim extra (pip install 'vihe[sim]')"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    probe = subprocess.run(
+        [sys.executable, "-c", _VULKAN_PROBE], env=env, capture_output=True, text=True, timeout=120, check=False
+    )
+    if probe.returncode != 0:
+        last = (probe.stderr.strip().splitlines() or ["(no output)"])[-1]
+        return f"needs a Vulkan driver (a GPU's, or scripts/fetch_vulkan.sh): {last}"
+    return None
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line("markers", "needs_sim: runs ManiSkill (skipped without it; a failure under CI)")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item) -> None:
+    if item.get_closest_marker("needs_sim") is None:
+        return
+    reason = simulator_missing()
+    if reason is None:
+        return
+    if os.environ.get("CI"):  # in CI the simulator is part of the setup, as the data: its absence is a failure
+        pytest.fail(f"simulator unavailable: {reason}")
+    pytest.skip(reason)
 
 
 def rlbench_root() -> Path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from vihe.cli_args import add_device, add_set, add_tasks, add_token_file, read_token
 
@@ -46,6 +47,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         overrides=args.set,
         oracle_frame=args.oracle_frame,
         token=read_token(args.token_file),
+        workers=args.workers,
     )
     print(format_table(report))
     if args.json:
@@ -79,6 +81,7 @@ def add_sim_commands(sub) -> None:
     add_tasks(e)
     e.add_argument("--episodes", type=int, default=25)
     e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes (default: 1 per core)")
     add_device(e)
     e.add_argument("--json", help="also write the report as JSON")
     e.add_argument("--video", help="write one video per episode into this folder")

@@ -4,17 +4,12 @@ in-process."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import pytest
 
-needs_sim = pytest.mark.skipif(
-    importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)"
-)
 
-
-@needs_sim
+@pytest.mark.needs_sim
 def test_sim_eval_through_the_server_matches_the_policy_in_process(tmp_path, capsys):
     from vihe.cli import main
     from vihe.policies.factory import make_policy

@@ -13,10 +13,6 @@ import pytest
 
 from vihe.errors import ConfigError
 
-needs_sim = pytest.mark.skipif(
-    importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)"
-)
-
 
 @pytest.fixture(scope="module")
 def pick_cube():
@@ -28,7 +24,7 @@ def pick_cube():
     env.close()
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_camera_geometry_back_projects_onto_the_cube(pick_cube):
     from vihe.data.pointcloud import fuse_point_cloud
     from vihe.sim.maniskill import CAMERAS, WORKSPACE, to_observation
@@ -57,7 +53,7 @@ def test_camera_geometry_back_projects_onto_the_cube(pick_cube):
     assert np.isclose(np.linalg.norm(o.gripper_pose[3:]), 1.0) and o.gripper_pose[6] >= 0
 
 
-@needs_sim
+@pytest.mark.needs_sim
 @pytest.mark.parametrize("task, channel", [("PickCube-v1", 1), ("PushCube-v1", 0), ("PullCube-v1", 0)])
 def test_the_goal_is_in_the_point_cloud_at_the_goal(task, channel):
     """Every task's goal marker shows in RGB and depth, so the fused cloud has points of its colour
@@ -89,7 +85,7 @@ def test_unknown_task_is_named():
         task_spec("PickCub-v1")
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_expert_recording_finds_keyframes_and_renders_restored_states(pick_cube):
     from vihe.sim.demos import record_expert, render_frame
 
@@ -115,7 +111,7 @@ def test_expert_recording_finds_keyframes_and_renders_restored_states(pick_cube)
     assert obs.gripper_open == trajectory.gripper_open[frame]
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_generate_writes_resumable_episodes_the_trainer_reads(tmp_path):
     import json
 
@@ -210,7 +206,7 @@ def test_held_object_target_puts_the_object_where_the_expert_had_it():
     assert np.allclose(matrix(target) @ slipped, expert_object, atol=1e-9)
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_executor_reaches_keyposes_within_a_millimetre_and_the_oracle_succeeds(pick_cube):
     from vihe.sim.evaluate import evaluate
     from vihe.sim.executor import KeyposeExecutor
@@ -234,7 +230,7 @@ def test_executor_reaches_keyposes_within_a_millimetre_and_the_oracle_succeeds(p
     assert all(r["object_keyframes"] >= 1 for r in task["records"])
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_executor_kinematics_time_profile_and_load_offset(pick_cube):
     from vihe.sim.executor import KeyposeExecutor
 
@@ -275,7 +271,7 @@ def test_executor_kinematics_time_profile_and_load_offset(pick_cube):
     assert not executor.offset.any()
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_shut_fingers_leave_a_pressed_cube_where_it_is(pick_cube):
     """Closed on nothing, the fingers press 3 mm into the cube's top (a push from above, as
     StackPyramid's expert drags cube A), then the arm leaves almost sideways: a path from that
@@ -304,7 +300,7 @@ def test_shut_fingers_leave_a_pressed_cube_where_it_is(pick_cube):
     assert np.linalg.norm(object_pose(env, "cube")[:3] - pressed) < 1e-3
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_lowpoly_robot_keeps_the_physics_and_swaps_visuals(tmp_path, monkeypatch):
     import xml.etree.ElementTree as ET
 
@@ -336,7 +332,7 @@ def test_lowpoly_robot_keeps_the_physics_and_swaps_visuals(tmp_path, monkeypatch
     assert PandaWristCam.urdf_path == source and not hasattr(PandaWristCam, "planning_urdf_path")
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_eval_writes_a_video_per_episode(tmp_path):
     from vihe.sim.evaluate import evaluate
 
@@ -361,10 +357,12 @@ def test_sim_commands_fail_clearly(tmp_path, capsys):
         assert "pip install 'vihe[sim]'" in capsys.readouterr().err
 
 
-@needs_sim
-def test_every_started_episode_counts(monkeypatch):
-    """A policy that raises fails its episodes (errors counted, denominator kept); an oracle
-    episode that raises after its expert succeeded is a failure, not left out of the rate."""
+@pytest.mark.needs_sim
+def test_a_policy_error_stops_the_run_and_a_simulator_error_fails_its_episode(monkeypatch):
+    """A plain policy's RuntimeError (a torch error's type) is a bug: it stops the run, though
+    ManiSkill's rollout exceptions are RuntimeErrors too. The simulator's RuntimeError is a
+    failed episode: an oracle episode that raises after its expert succeeded counts as a
+    failure (not left out of the rate), and the next episode runs."""
     from vihe.sim import evaluate as ev
 
     class Raising:
@@ -374,10 +372,8 @@ def test_every_started_episode_counts(monkeypatch):
         def select_action(self, observation, instruction):
             raise RuntimeError("broken policy")
 
-    report = ev.evaluate(Raising(), ["PushCube-v1"], 2, seed=0, image_size=32, progress=False)
-    task = report["tasks"]["PushCube-v1"]
-    assert (task["success"], task["episodes"], task["seeds"], task["errors"]) == (0.0, 2, 2, 2)
-    assert all("broken policy" in r["error"] for r in task["records"]) and report["policy"] == "Raising"
+    with pytest.raises(RuntimeError, match="broken policy"):
+        ev.evaluate(Raising(), ["PushCube-v1"], 2, seed=0, image_size=32, progress=False)
 
     from vihe.sim import executor as ex
 
@@ -399,11 +395,32 @@ def test_every_started_episode_counts(monkeypatch):
 
     monkeypatch.setattr(ex.KeyposeExecutor, "execute", flaky)
     monkeypatch.setattr(OraclePolicy, "begin_episode", begin)
-    report = ev.evaluate("oracle", ["PushCube-v1"], 2, seed=0, image_size=32, progress=False)
+    report = ev.evaluate("oracle", ["PushCube-v1"], 3, seed=0, image_size=32, progress=False)
     task = report["tasks"]["PushCube-v1"]
-    first, second = task["records"]
+    first, second, third = task["records"]
     assert first["expert_success"] and first["success"] and second["expert_success"] and not second["success"]
-    assert "executor crashed" in second["error"] and (task["success"], task["episodes"], task["errors"]) == (0.5, 2, 1)
+    assert third["success"]  # the run went on after the failed episode
+    assert second["error"] == "RuntimeError: executor crashed"
+    assert (task["success"], task["episodes"], task["errors"]) == (2 / 3, 3, 1)
+
+
+@pytest.mark.needs_sim
+def test_eval_in_two_worker_processes_gives_the_serial_records():
+    """Each worker builds its own env and oracle: the records are the serial ones, in seed order
+    (timings aside), whichever worker ran which seed."""
+    from vihe.sim.evaluate import evaluate
+
+    def without_timing(report):
+        return [
+            {k: v for k, v in r.items() if k not in ("seconds", "planning_ms")}
+            for r in report["tasks"]["PickCube-v1"]["records"]
+        ]
+
+    serial = evaluate("oracle", ["PickCube-v1"], 2, seed=0, image_size=32, progress=False)
+    parallel = evaluate("oracle", ["PickCube-v1"], 2, seed=0, image_size=32, progress=False, workers=2)
+    assert [r["seed"] for r in parallel["tasks"]["PickCube-v1"]["records"]] == [0, 1]
+    assert without_timing(parallel) == without_timing(serial) and len(without_timing(serial)[0]["keyposes"]) >= 2
+    assert parallel["policy"] == serial["policy"] == "oracle" and parallel["mean"] == serial["mean"]
 
 
 def test_failure_causes_name_why_each_episode_failed():
@@ -421,7 +438,7 @@ def test_failure_causes_name_why_each_episode_failed():
     assert failure_causes(records) == {"error": 1, "ik_failed": 1, "not_achieved": 1, "timeout": 1}
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_policy_counts_replaying_the_expert_scores_one_and_standing_still_times_out():
     """The policy path counts what it should: a policy that sends the expert's own keyposes of
     each seed succeeds on every seed, one that never moves times out on every seed."""
@@ -485,7 +502,7 @@ def test_policy_counts_replaying_the_expert_scores_one_and_standing_still_times_
     assert all(len(r["keyposes"]) == 2 and all(k["status"] == "ok" for k in r["keyposes"]) for r in t["records"])
 
 
-@needs_sim
+@pytest.mark.needs_sim
 def test_lift_peg_upright_keyframes_include_the_planned_stops_and_the_oracle_succeeds():
     """LiftPegUpright's expert lifts, swings the peg upright and lowers it without the arm coming to
     rest in between: those keyframes are the ends of its planned moves (command stops). Its loose

@@ -5,17 +5,12 @@ Needs the sim extra and a Vulkan device (or the software one scripts/setup.sh fe
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import pytest
 
-needs_sim = pytest.mark.skipif(
-    importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)"
-)
 
-
-@needs_sim
+@pytest.mark.needs_sim
 def test_quickstart_generates_trains_and_evaluates_in_simulation(tmp_path, capsys):
     from vihe.cli import main
 

@@ -154,7 +154,7 @@ def test_the_html_file_opens_from_disk_with_no_network(episode_dir, checkpoint, 
     _assert_drawn(tmp_path / "bare.png")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("mani_skill") is None, reason="needs the sim extra (mani-skill)")
+@pytest.mark.needs_sim
 def test_a_simulator_recording_with_the_shipped_policy(tmp_path, capsys):
     _browser_or_skip()
     from vihe.sim.generate import generate

@@ -24,12 +24,12 @@ offset, planner), and split apart they would pass it around.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from vihe.geometry.se3 import quat_angle, quat_normalize, quat_slerp, wxyz_to_xyzw, xyzw_to_wxyz
+from vihe.sim.env_base import MoveResult
 
 SHUT_FINGERS_M = 2e-3
 """Panda finger joints summing to less than this (metres) hold nothing: the fingers are shut."""
@@ -42,15 +42,6 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
 def _angle(q0: np.ndarray, q1: np.ndarray) -> float:
     """Geodesic angle (radians) between two xyzw quaternions, normalised first."""
     return float(quat_angle(quat_normalize(torch.from_numpy(q0)), quat_normalize(torch.from_numpy(q1))))
-
-
-@dataclass
-class MoveResult:
-    status: str  # "ok", "ik_failed", "plan_failed"
-    planning_ms: float  # IK / RRT time only, not the simulated motion
-    steps: int
-    position_error_mm: float
-    rotation_error_deg: float
 
 
 class KeyposeExecutor:

@@ -10,6 +10,8 @@ extrinsics; depth images are millimetres (int16, 0 = no reading) and become metr
 
 from __future__ import annotations
 
+import logging
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -129,17 +131,44 @@ def task_spec(name: str) -> TaskSpec:
     return TASKS[name]
 
 
+KNOWN_HARMLESS_LOGS = (
+    # The tasks that do not list the wrist-camera Panda still set it up: ManiSkill's table scene
+    # initialises "panda_wristcam" itself (it is the Panda with a hand camera), and every vihe
+    # figure was measured on it.
+    "panda_wristcam is not in the task's list of supported robots",
+    # A machine without CUDA renders on the CPU (lavapipe, or a CPU Vulkan device): what vihe
+    # asks for there. Rendering is not disabled: a missing Vulkan driver fails with its own error.
+    'Requested to use render device "sapien_cuda", but CUDA device was not found',
+)
+"""Starts of ManiSkill log messages that every vihe env prints on a CPU machine and that mean
+nothing is wrong; :func:`_import_maniskill` drops them, every other message still shows."""
+
+
+class _DropKnownHarmless(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith(KNOWN_HARMLESS_LOGS)
+
+
 def _import_maniskill():
     from vihe.sim.vulkan import ensure_vulkan
 
     ensure_vulkan()
+    # SAPIEN looks for libvulkan.so.1 only in LD_LIBRARY_PATH and /usr/lib*; ensure_vulkan has
+    # loaded the project's loader by absolute path (or the system has its own driver), so SAPIEN's
+    # bundled loader, which it falls back to, finds the same driver: nothing to warn about.
+    warnings.filterwarnings(
+        "ignore", message="Failed to find system libvulkan", category=UserWarning, module=r"sapien\._vulkan_tricks"
+    )
     try:
         import gymnasium  # noqa: F401
         import mani_skill.envs  # noqa: F401  (registers the tasks)
+        from mani_skill.utils.logging_utils import logger
     except ImportError as exc:
         raise VIHEError(
             "simulation needs the sim extra: pip install 'vihe[sim]' (then scripts/fetch_vulkan.sh)"
         ) from exc
+    if not any(isinstance(f, _DropKnownHarmless) for f in logger.filters):
+        logger.addFilter(_DropKnownHarmless())
 
 
 def make_env(

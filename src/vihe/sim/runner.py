@@ -1,76 +1,71 @@
-"""The ManiSkill env runner: ``ManiSkillRunner(tasks, episodes, seed).run(policy) -> dict``.
+"""The env runner: ``EnvRunner(tasks, episodes, seed).run(policy) -> dict``.
 
 It owns what an evaluation is made of, as diffusion_policy's ``BaseImageRunner`` does: the
-environments, the seeds, the executor that moves the arm between keyposes, the videos and the
-report; the policy only answers ``select_action(observation, instruction)``. Every policy, the
-oracle included, runs through the same episode loop:
+environments (any :class:`~vihe.sim.env_base.EnvBase`; ManiSkill by default), the seeds, the
+worker processes, the videos and the report; the policy only answers
+``select_action(observation, instruction)``. Every policy, the oracle included, runs through the
+same episode loop:
 
-* the episode starts at ``env.reset(seed)``; a privileged policy first gets the
+* the episode starts at ``env.reset(seed)``; a privileged policy first gets the env's
   :class:`~vihe.policies.base.EpisodeContext` (the oracle runs the expert there);
-* each decision renders the cameras (unless the policy does not observe), asks for an action and
-  executes it with the sensors off; the episode ends at the first success, after
-  ``max_keyframe_steps`` decisions (a timeout), or when the policy returns ``None`` (then the
-  scene settles and is scored);
-* an exception is a failed episode with its error recorded, never the end of the run.
+* each decision observes (unless the policy does not observe), asks for an action and executes
+  it; the episode ends at the first success, after ``max_keyframe_steps`` decisions (a timeout),
+  or when the policy returns ``None`` (then the scene settles and is scored);
+* an exception the env declares (:attr:`~vihe.sim.env_base.EnvBase.rollout_exceptions`: the
+  simulator's, the planner's) is a failed episode with its error recorded; any other exception,
+  and anything a policy that does not read the simulator raises, stops the run: it is a bug.
+
+With ``workers`` > 1 the (task, seed) episodes are dealt round-robin to spawned processes, each
+building its own envs and its own copy of the policy (``build_policy``); the report is the
+serial one: the same records, in seed order.
 """
 
 from __future__ import annotations
 
+import copy
+import multiprocessing as mp
+import os
 import time
-from contextlib import nullcontext
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
 
 from vihe.errors import ConfigError
-from vihe.policies.base import EpisodeContext, PrivilegedPolicy
+from vihe.policies.base import Policy, PrivilegedPolicy
 
 MAX_KEYFRAME_STEPS = 25
 
 
-class VideoRecorder:
-    """Frames of the env's render camera every ``every`` control steps, saved as mp4 (imageio,
-    which ManiSkill brings) or, without it, as an animated GIF."""
+class _PolicyRaised(Exception):
+    """Carries what a policy that does not read the simulator raised past the episode's guard of
+    rollout exceptions, which may share its type (a torch ``RuntimeError``)."""
 
-    def __init__(self, env, every: int = 2) -> None:
-        self.env, self.every, self.frames, self.count = env, every, [], 0
-
-    def __call__(self) -> None:
-        self.count += 1
-        if self.count % self.every == 0:
-            image = self.env.render()
-            image = image[0] if getattr(image, "ndim", 3) == 4 else image
-            self.frames.append(np.asarray(image.cpu() if hasattr(image, "cpu") else image, dtype=np.uint8))
-
-    def save(self, path) -> str:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if not self.frames:
-            return ""
-        try:
-            import imageio.v2 as imageio
-
-            out = path.with_suffix(".mp4")
-            imageio.mimwrite(out, self.frames, fps=20)
-        except Exception:  # noqa: BLE001 - no ffmpeg backend: fall back to a GIF
-            from PIL import Image
-
-            out = path.with_suffix(".gif")
-            images = [Image.fromarray(f) for f in self.frames]
-            images[0].save(out, save_all=True, append_images=images[1:], duration=50, loop=0)
-        self.frames, self.count = [], 0
-        return str(out)
+    def __init__(self, error: Exception) -> None:
+        super().__init__(str(error))
+        self.error = error
 
 
-class ManiSkillRunner:
-    """Closed-loop success of a policy on ManiSkill tasks.
+def _ask(call: Callable, *args):
+    try:
+        return call(*args)
+    except Exception as exc:
+        raise _PolicyRaised(exc) from exc
+
+
+class EnvRunner:
+    """Closed-loop success of a policy on simulated tasks.
 
     Args:
-        tasks: task names (:data:`vihe.sim.maniskill.TASKS`).
+        tasks: task names (for ManiSkill, :data:`vihe.sim.maniskill.TASKS`).
         episodes: seeds per task, ``seed .. seed + episodes - 1``.
         image_size: the observation cameras' resolution.
         max_keyframe_steps: decisions per episode before it times out.
         video_dir: with it, one video per episode in ``video_dir/<task>/seed<S>.mp4``.
+        workers: processes running episodes at once (1: all in this process).
+        env_class: the :class:`~vihe.sim.env_base.EnvBase` adapter (default: ManiSkill's), built
+            as ``env_class(task, image_size=..., video=...)`` once per task and process.
     """
 
     def __init__(
@@ -82,90 +77,109 @@ class ManiSkillRunner:
         max_keyframe_steps: int = MAX_KEYFRAME_STEPS,
         video_dir: str | Path | None = None,
         progress: bool = True,
+        *,
+        workers: int = 1,
+        env_class: type | None = None,
     ) -> None:
-        from vihe.sim.maniskill import task_spec
+        if env_class is None:
+            from vihe.sim.maniskill_env import ManiSkillEnv
 
+            env_class = ManiSkillEnv
         if max_keyframe_steps < 1:
-            raise ConfigError(f"max_keyframe_steps: expected >= 1, got {max_keyframe_steps}")
+            raise ConfigError(
+                f"max_keyframe_steps: expected >= 1, got {max_keyframe_steps}", param="max_keyframe_steps"
+            )
+        if workers < 1:
+            raise ConfigError(f"workers: expected >= 1, got {workers}", param="workers")
         for task in tasks:
-            task_spec(task)  # unknown names fail before any simulator starts
+            env_class.check_task(task)  # unknown names fail before any simulator starts
         self.tasks, self.episodes, self.seed = list(tasks), episodes, seed
         self.image_size, self.max_keyframe_steps = image_size, max_keyframe_steps
         self.video_dir, self.progress = video_dir, progress
+        self.workers, self.env_class = workers, env_class
 
-    def run(self, policy, name: str | None = None) -> dict:
-        """Evaluate ``policy`` on every task; returns the report (JSON-ready): per task the success
+    def run(
+        self, policy: Policy | None = None, name: str | None = None, *, build_policy: Callable[[], Policy] | None = None
+    ) -> dict:
+        """Evaluate a policy on every task: ``policy`` itself (one process only) or
+        ``build_policy``, a picklable callable without arguments that returns one (each worker
+        process calls it for its own copy). Returns the report (JSON-ready): per task the success
         rate over the counted episodes, counts of move failures, timeouts and errors, the failure
         causes and every episode's record."""
-        from tqdm import tqdm
-
-        from vihe.sim.executor import KeyposeExecutor
-        from vihe.sim.maniskill import _import_maniskill, make_env, task_spec
-
-        _import_maniskill()
+        if (policy is None) == (build_policy is None):
+            raise ConfigError("run: give either policy or build_policy")
+        pairs = [(task, s) for task in self.tasks for s in range(self.seed, self.seed + self.episodes)]
+        workers = min(self.workers, len(pairs))
+        if workers > 1:
+            if build_policy is None:
+                raise ConfigError(f"workers: {workers} processes build their own policy: pass build_policy")
+            policy_name, records = self._run_in_workers(build_policy, pairs, workers)
+        else:
+            policy = policy if policy is not None else build_policy()
+            policy_name, records = _policy_name(policy), self.run_episodes(policy, pairs)
         report = {
-            "policy": name or getattr(policy, "name", type(policy).__name__),
+            "policy": name or policy_name,
             "seed": self.seed,
             "max_keyframe_steps": self.max_keyframe_steps,
-            "tasks": {},
+            "tasks": {task: task_entry(records.get(task, [])) for task in self.tasks},
         }
-        for task in self.tasks:
-            video = {"render_mode": "rgb_array", "human_render_camera_configs": {"width": 256, "height": 256}}
-            env = make_env(task, image_size=self.image_size, **(video if self.video_dir else {}))
-            spec = task_spec(task)
-            executor = KeyposeExecutor(
-                env, direct_move=spec.direct_move, speed=spec.joint_speed, closing_command=spec.closing_command
-            )
-            recorder = VideoRecorder(env) if self.video_dir else None
-            executor.on_step = recorder  # frames only while the executor moves the arm
-            records = []
-            seeds = range(self.seed, self.seed + self.episodes)
-            for s in tqdm(seeds, desc=f"eval {task}", unit="episode", disable=not self.progress):
-                record = {"seed": s}
-                try:
-                    self.run_episode(env, executor, policy, task, s, record)
-                except Exception as exc:  # noqa: BLE001 - a crash is a failed episode, never the end of the run
-                    record.update(success=False, error=f"{type(exc).__name__}: {exc}")
-                records.append(record)
-                if recorder is not None:
-                    record["video"] = recorder.save(f"{self.video_dir}/{task}/seed{s}")
-            env.close()
-            report["tasks"][task] = task_entry(records)
         report["mean"] = float(np.mean([t["success"] for t in report["tasks"].values()])) if report["tasks"] else 0.0
         return report
 
-    def run_episode(self, env, executor, policy, task: str, seed: int, record: dict) -> dict:
-        """One episode of ``policy`` on ``task`` at ``seed``, filling ``record`` as it goes (so a
-        crash still leaves what happened before it)."""
-        from vihe.sim.maniskill import sensors_off, task_spec, to_observation
+    def run_episodes(self, policy: Policy, pairs: list[tuple[str, int]]) -> dict[str, list[dict]]:
+        """The episodes ``pairs`` (task, seed) of ``policy`` in this process, one env per task;
+        ``-> {task: records}`` in the order given."""
+        from tqdm import tqdm
 
+        records: dict[str, list[dict]] = {}
+        for task in dict.fromkeys(t for t, _ in pairs):
+            seeds = [s for t, s in pairs if t == task]
+            env = self.env_class(task, image_size=self.image_size, video=bool(self.video_dir))
+            try:
+                for s in tqdm(seeds, desc=f"eval {task}", unit="episode", disable=not self.progress):
+                    record, bug = {"seed": s}, None
+                    try:
+                        self.run_episode(env, policy, s, record)
+                    except _PolicyRaised as raised:
+                        bug = raised.error
+                    except env.rollout_exceptions as exc:  # the simulator's: a failed episode, the run goes on
+                        record.update(success=False, error=f"{type(exc).__name__}: {exc}")
+                    if bug is not None:
+                        raise bug  # outside the except block: the policy's error as it was, no wrapper chained
+                    records.setdefault(task, []).append(record)
+                    if self.video_dir:
+                        record["video"] = env.save_video(f"{self.video_dir}/{task}/seed{s}")
+            finally:
+                env.close()
+        return records
+
+    def run_episode(self, env, policy: Policy, seed: int, record: dict) -> dict:
+        """One episode of ``policy`` in ``env`` at ``seed``, filling ``record`` as it goes (so a
+        failed episode still leaves what happened before it)."""
         privileged = isinstance(policy, PrivilegedPolicy)
         observes = not privileged or policy.observes
+        # A privileged policy reads the simulator: what it raises may be the simulator's. A plain
+        # one's every exception is its own (_ask), whatever its type.
+        ask = (lambda call, *args: call(*args)) if privileged else _ask
         if privileged:
-            record.update(policy.begin_episode(EpisodeContext(env, executor, task, seed)))
+            record.update(policy.begin_episode(env.episode_context(seed)))
             if record.get("expert_success") is False:
                 return record  # nothing to score on this seed; it does not count
-        with nullcontext() if observes else sensors_off(env):
-            env.reset(seed=seed)
-        executor.reset()
-        policy.reset()
-        instruction = task_spec(task).instructions[0]
+        env.reset(seed, observe=observes)
+        ask(policy.reset)
+        instruction = env.instruction
         t0 = time.perf_counter()
         moves, success, ended = [], False, False
         record["keyposes"] = trace = []  # one entry per decision, filled as it goes (a crash keeps them)
         for _ in range(self.max_keyframe_steps):
-            obs = None
-            if observes:
-                obs = to_observation(env.unwrapped.get_obs(unflattened=True), env, executor.gripper > 0)
-            action = policy.select_action(obs, instruction)
+            obs = env.observe() if observes else None
+            action = ask(policy.select_action, obs, instruction)
             if action is None:  # the policy has nothing more to do: let the scene settle, then score
-                with sensors_off(env):
-                    success, ended = executor.wait_for_success(), True
+                success, ended = env.settle(), True
                 break
-            with sensors_off(env):  # no rendering while the arm moves
-                moves.append(executor.execute(action.pose, action.gripper_open, action.collision_avoidance))
-            trace.append(keypose_entry(action, moves[-1], executor.task_metrics()))
-            if executor.success():
+            moves.append(env.execute(action))
+            trace.append(keypose_entry(action, moves[-1], env.task_metrics()))
+            if env.success():
                 success = True
                 break
         record.update(
@@ -176,11 +190,51 @@ class ManiSkillRunner:
             timed_out=not (success or ended),
             seconds=round(time.perf_counter() - t0, 3),
             planning_ms=round(float(np.mean([m.planning_ms for m in moves])), 2) if moves else 0.0,
-            task_metrics=executor.task_metrics(),
+            task_metrics=env.task_metrics(),
         )
         if privileged:
             record.update(policy.episode_info())
         return record
+
+    def _run_in_workers(self, build_policy, pairs, workers: int) -> tuple[str, dict[str, list[dict]]]:
+        from tqdm import tqdm
+
+        quiet = copy.copy(self)
+        quiet.progress = False  # one bar, here
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        records: dict[str, list[dict]] = {}
+        names = []
+        bar = tqdm(total=len(pairs), desc=f"eval ({workers} workers)", unit="episode", disable=not self.progress)
+        # spawn, not fork: a forked child inherits the parent's simulator, renderer and torch threads.
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            jobs = {pool.submit(_worker, quiet, build_policy, pairs[i::workers], threads): i for i in range(workers)}
+            for job in as_completed(jobs):
+                name, done = job.result()  # a worker's error (a policy's bug) stops the run here
+                names.append(name)
+                for task, task_records in done.items():
+                    records.setdefault(task, []).extend(task_records)
+                    bar.update(len(task_records))
+        bar.close()
+        for task_records in records.values():
+            task_records.sort(key=lambda r: r["seed"])
+        return names[0], records
+
+
+def _worker(runner: EnvRunner, build_policy, pairs, threads: int) -> tuple[str, dict[str, list[dict]]]:
+    """A worker process's share of the episodes: its own policy copy, torch on ``threads`` threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    policy = build_policy()
+    return _policy_name(policy), runner.run_episodes(policy, pairs)
+
+
+def _policy_name(policy) -> str:
+    return getattr(policy, "name", type(policy).__name__)
+
+
+ManiSkillRunner = EnvRunner
+"""The runner's former name (it ran ManiSkill only); ManiSkill is still its default env."""
 
 
 def keypose_entry(action, move, metrics: dict) -> dict:

@@ -1,0 +1,127 @@
+"""The environment interface on ManiSkill3: one task of :func:`vihe.sim.maniskill.make_env`, moved
+between keyposes by :class:`vihe.sim.executor.KeyposeExecutor`."""
+
+from __future__ import annotations
+
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+
+from vihe.data.observation import Observation
+from vihe.policies.base import Action, EpisodeContext
+from vihe.sim.env_base import EnvBase, MoveResult
+from vihe.sim.maniskill import make_env, sensors_off, task_spec, to_observation
+
+VIDEO_SIZE = 256
+"""Side of the render camera's frames in episode videos (pixels)."""
+
+
+class VideoRecorder:
+    """Frames of the env's render camera every ``every`` control steps, saved as mp4 (imageio,
+    which ManiSkill brings) or, without it, as an animated GIF."""
+
+    def __init__(self, env, every: int = 2) -> None:
+        self.env, self.every, self.frames, self.count = env, every, [], 0
+
+    def __call__(self) -> None:
+        self.count += 1
+        if self.count % self.every == 0:
+            image = self.env.render()
+            image = image[0] if getattr(image, "ndim", 3) == 4 else image
+            self.frames.append(np.asarray(image.cpu() if hasattr(image, "cpu") else image, dtype=np.uint8))
+
+    def save(self, path) -> str:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.frames:
+            return ""
+        try:
+            import imageio.v2 as imageio
+
+            out = path.with_suffix(".mp4")
+            imageio.mimwrite(out, self.frames, fps=20)
+        except Exception:  # noqa: BLE001 - no ffmpeg backend: fall back to a GIF
+            from PIL import Image
+
+            out = path.with_suffix(".gif")
+            images = [Image.fromarray(f) for f in self.frames]
+            images[0].save(out, save_all=True, append_images=images[1:], duration=50, loop=0)
+        self.frames, self.count = [], 0
+        return str(out)
+
+
+class ManiSkillEnv(EnvBase):
+    """A ManiSkill task with vihe's camera rig (:func:`~vihe.sim.maniskill.make_env`), its moves
+    made by the keypose executor with the task's settings (:class:`~vihe.sim.maniskill.TaskSpec`).
+
+    Args:
+        task: a name of :data:`vihe.sim.maniskill.TASKS`.
+        image_size: the observation cameras' resolution.
+        video: record the executor's moves (:meth:`save_video`).
+    """
+
+    rollout_exceptions = (RuntimeError,)
+    """SAPIEN's and PhysX's C++ errors reach Python as ``RuntimeError`` (pybind11), and so do
+    mplib's: its RRT plans are time-parameterised inside ``plan_qpos_to_pose``, which raises
+    ``RuntimeError("Fail to parameterize path")`` when TOPP-RA finds no profile (the executor
+    catches that only on its own paths); ManiSkill's motion-planning experts (the oracle runs them
+    at the start of an episode) fail the same way. A policy's own ``RuntimeError`` (a torch
+    error) is not one of these: the runner never guards a plain policy's calls with them."""
+
+    def __init__(self, task: str, image_size: int = 128, video: bool = False) -> None:
+        from vihe.sim.executor import KeyposeExecutor
+
+        self.task, self.spec = task, task_spec(task)
+        render = {"width": VIDEO_SIZE, "height": VIDEO_SIZE}
+        extra = {"render_mode": "rgb_array", "human_render_camera_configs": render} if video else {}
+        self.env = make_env(task, image_size=image_size, **extra)
+        self.executor = KeyposeExecutor(
+            self.env,
+            direct_move=self.spec.direct_move,
+            speed=self.spec.joint_speed,
+            closing_command=self.spec.closing_command,
+        )
+        self.recorder = VideoRecorder(self.env) if video else None
+        self.executor.on_step = self.recorder  # frames only while the executor moves the arm
+
+    @classmethod
+    def check_task(cls, task: str) -> None:
+        task_spec(task)
+
+    @property
+    def instruction(self) -> str:
+        return self.spec.instructions[0]
+
+    def reset(self, seed: int, observe: bool = True) -> None:
+        with nullcontext() if observe else sensors_off(self.env):
+            self.env.reset(seed=seed)
+        self.executor.reset()
+
+    def observe(self) -> Observation:
+        obs = self.env.unwrapped.get_obs(unflattened=True)
+        return to_observation(obs, self.env, self.executor.gripper > 0)
+
+    def execute(self, action: Action) -> MoveResult:
+        with sensors_off(self.env):  # no rendering while the arm moves
+            return self.executor.execute(action.pose, action.gripper_open, action.collision_avoidance)
+
+    def settle(self) -> bool:
+        with sensors_off(self.env):
+            return self.executor.wait_for_success()
+
+    def success(self) -> bool:
+        return self.executor.success()
+
+    def task_metrics(self) -> dict[str, float | list[float]]:
+        return self.executor.task_metrics()
+
+    def episode_context(self, seed: int) -> EpisodeContext:
+        # The oracle runs ManiSkill's expert on the gym env and reads the executor's gripper.
+        return EpisodeContext(self.env, self.executor, self.task, seed)
+
+    def save_video(self, path) -> str:
+        return self.recorder.save(path) if self.recorder is not None else ""
+
+    def close(self) -> None:
+        self.env.close()
