@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -62,7 +63,9 @@ def test_openpi_client_unchanged_gets_the_local_policys_answer(server, observati
     assert meta["protocol"] == "vihe/1" and meta["policy"] == "pretrained" and meta["stages"] == 3
     assert meta["cameras"] == ["front", "left_shoulder", "right_shoulder", "overhead", "wrist"]
     assert len(meta["workspace"]) == 6
+    sent = time.perf_counter()
     reply = client.infer(_request(observation))
+    round_trip_ms = (time.perf_counter() - sent) * 1e3
     assert reply["type"] == "action" and reply["id"] == 7 and reply["clamped"] is False
     assert reply["position"].dtype == np.float64 and reply["stage_poses"].shape == (3, 7)
     np.testing.assert_allclose(reply["stage_poses"], np.stack(local.stage_poses), atol=1e-5)
@@ -70,7 +73,8 @@ def test_openpi_client_unchanged_gets_the_local_policys_answer(server, observati
     assert abs(float(np.dot(reply["quaternion"], local.action.quaternion))) == pytest.approx(1.0, abs=1e-6)
     assert reply["gripper_open"] == local.action.gripper_open
     assert reply["collision_avoidance"] == local.action.collision_avoidance
-    assert 0 < reply["timing"]["infer_ms"] <= reply["timing"]["total_ms"]
+    # the server's own timing, in ms, fits in the client's round trip (a wrong unit does not)
+    assert 0 < reply["timing"]["infer_ms"] <= reply["timing"]["total_ms"] < round_trip_ms
 
 
 def test_our_client_through_the_factory_and_a_points_request(server, observation, local):
