@@ -14,25 +14,26 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
-# Rendering once is the one test of a usable Vulkan driver (ensure_vulkan may point at a driver
-# that does not load); in a child process, so that a driver's crash or log stays out of this one.
-_VULKAN_PROBE = (
-    "from vihe.sim.vulkan import ensure_vulkan; ensure_vulkan(); import sapien; sapien.render.RenderSystem()"
+# Importing ManiSkill (an install can be broken: numpy 2 under mplib) and creating a renderer
+# (ensure_vulkan may find no driver, or one that does not load) are the one test that the
+# simulator runs; in a child process, so that a driver's crash or log stays out of this one.
+_SIM_PROBE = (
+    "from vihe.sim.maniskill import _import_maniskill; _import_maniskill(); import sapien; sapien.render.RenderSystem()"
 )
 
 
 @functools.cache
 def simulator_missing() -> str | None:
-    """Why the simulator cannot run here (no ManiSkill, no working Vulkan), None if it can."""
+    """Why the simulator cannot run here (ManiSkill not importable, no working Vulkan), None if it can."""
     if importlib.util.find_spec("mani_skill") is None:
         return "needs the sim extra (pip install 'vihe[sim]')"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     probe = subprocess.run(
-        [sys.executable, "-c", _VULKAN_PROBE], env=env, capture_output=True, text=True, timeout=120, check=False
+        [sys.executable, "-c", _SIM_PROBE], env=env, capture_output=True, text=True, timeout=120, check=False
     )
     if probe.returncode != 0:
         last = (probe.stderr.strip().splitlines() or ["(no output)"])[-1]
-        return f"needs a Vulkan driver (a GPU's, or scripts/fetch_vulkan.sh): {last}"
+        return f"ManiSkill cannot run here (no Vulkan driver? scripts/fetch_vulkan.sh): {last}"
     return None
 
 

@@ -84,6 +84,7 @@ class ManiSkillEnv(EnvBase):
         )
         self.recorder = VideoRecorder(self.env) if video else None
         self.executor.on_step = self.recorder  # frames only while the executor moves the arm
+        self._rebuilt_for: int | None = None  # the seed whose episode started with a rebuilt scene
 
     @classmethod
     def check_task(cls, task: str) -> None:
@@ -94,8 +95,15 @@ class ManiSkillEnv(EnvBase):
         return self.spec.instructions[0]
 
     def reset(self, seed: int, observe: bool = True) -> None:
+        # An episode starts from a rebuilt scene (once: a privileged policy's episode_context
+        # did it already, before the expert ran): PhysX keeps contact and solver state across
+        # plain resets, and an episode's moves then differ by tenths of a millimetre with the
+        # episodes run before it. Rebuilt, an episode depends on its seed only, and worker
+        # processes give the serial records.
+        options = {} if self._rebuilt_for == seed else {"reconfigure": True}
         with nullcontext() if observe else sensors_off(self.env):
-            self.env.reset(seed=seed)
+            self.env.reset(seed=seed, options=options)
+        self._rebuilt_for = None
         self.executor.reset()
 
     def observe(self) -> Observation:
@@ -117,6 +125,9 @@ class ManiSkillEnv(EnvBase):
         return self.executor.task_metrics()
 
     def episode_context(self, seed: int) -> EpisodeContext:
+        with sensors_off(self.env):  # the episode starts here, from a rebuilt scene (see reset)
+            self.env.reset(seed=seed, options={"reconfigure": True})
+        self._rebuilt_for = seed
         # The oracle runs ManiSkill's expert on the gym env and reads the executor's gripper.
         return EpisodeContext(self.env, self.executor, self.task, seed)
 

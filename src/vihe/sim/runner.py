@@ -155,7 +155,8 @@ class EnvRunner:
 
     def run_episode(self, env, policy: Policy, seed: int, record: dict) -> dict:
         """One episode of ``policy`` in ``env`` at ``seed``, filling ``record`` as it goes (so a
-        failed episode still leaves what happened before it)."""
+        failed episode still leaves what happened before it). What a plain policy raises comes
+        out wrapped in ``_PolicyRaised``, which :meth:`run_episodes` unwraps."""
         privileged = isinstance(policy, PrivilegedPolicy)
         observes = not privileged or policy.observes
         # A privileged policy reads the simulator: what it raises may be the simulator's. A plain
