@@ -525,3 +525,31 @@ def test_lift_peg_upright_keyframes_include_the_planned_stops_and_the_oracle_suc
     assert lift(keyframes) > 0.15 and lift(measured_only) < 0.01  # the arm's rests alone miss the lift
     report = evaluate("oracle", ["LiftPegUpright-v1"], 1, seed=2, image_size=32, progress=False)
     assert report["tasks"]["LiftPegUpright-v1"]["success"] == 1.0
+
+
+@pytest.mark.needs_sim
+def test_known_harmless_simulator_messages_are_dropped_and_others_still_show():
+    import logging
+    import warnings
+
+    from vihe.sim.maniskill import _import_maniskill
+
+    _import_maniskill()
+    from mani_skill.utils.logging_utils import logger
+
+    logged = []
+    handler = logging.Handler()
+    handler.emit = lambda record: logged.append(record.getMessage())
+    logger.addHandler(handler)
+    try:
+        logger.warning("panda_wristcam is not in the task's list of supported robots. Code may not run as intended")
+        logger.warning('Requested to use render device "sapien_cuda", but CUDA device was not found. Falling back')
+        logger.warning("panda is not in the task's list of supported robots. Code may not run as intended")
+    finally:
+        logger.removeHandler(handler)
+    assert logged == ["panda is not in the task's list of supported robots. Code may not run as intended"]
+    with warnings.catch_warnings(record=True) as caught:
+        for module in ("sapien._vulkan_tricks", "sapien.render"):
+            message = "Failed to find system libvulkan. Fallback to SAPIEN builtin libvulkan."
+            warnings.warn_explicit(message, UserWarning, "x.py", 1, module=module, registry={})
+    assert len(caught) == 1  # dropped from SAPIEN's loader check only: from elsewhere it still shows
