@@ -24,12 +24,11 @@ def write_observation(task: str, seed: int, path: Path) -> None:
     import numpy as np
 
     from vihe.data.recording import write_episode
-    from vihe.sim.maniskill import _import_maniskill, make_env, task_spec, to_observation
+    from vihe.sim.maniskill_env import ManiSkillEnv
 
-    _import_maniskill()
-    env = make_env(task, image_size=128)
-    env.reset(seed=seed)
-    obs = to_observation(env.unwrapped.get_obs(unflattened=True), env, gripper_open=1.0)
+    env = ManiSkillEnv(task, image_size=128)
+    env.reset(seed)
+    obs, instruction = env.observe(), env.instruction
     env.close()
     frames = {
         "gripper_pose": [obs.gripper_pose],
@@ -44,7 +43,7 @@ def write_observation(task: str, seed: int, path: Path) -> None:
         path,
         task=task,
         seed=seed,
-        instructions=list(task_spec(task).instructions[:1]),
+        instructions=[instruction],
         frames=frames,
         keyframes=[0],
         observations={0: obs},
