@@ -73,7 +73,7 @@ def main() -> None:
     parser.add_argument("--json", default=str(HERE / "results" / "oracle_precision.json"))
     args = parser.parse_args()
 
-    from vihe.sim.runner import ManiSkillRunner
+    from vihe.sim.runner import EnvRunner
 
     path = Path(args.json)
     results = json.loads(path.read_text()) if path.is_file() else {"rows": {}}
@@ -83,7 +83,7 @@ def main() -> None:
             print(f"{name}: done")
             continue
         rotation_deg, cell_m = ROWS[name]
-        report = ManiSkillRunner(args.tasks, args.episodes, seed=args.seed).run(RoundedOracle(rotation_deg, cell_m))
+        report = EnvRunner(args.tasks, args.episodes, seed=args.seed).run(RoundedOracle(rotation_deg, cell_m))
         results["rows"][name] = {
             "protocol": protocol,
             "rotation_class_deg": rotation_deg,

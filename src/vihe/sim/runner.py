@@ -234,10 +234,6 @@ def _policy_name(policy) -> str:
     return getattr(policy, "name", type(policy).__name__)
 
 
-ManiSkillRunner = EnvRunner
-"""The runner's former name (it ran ManiSkill only); ManiSkill is still its default env."""
-
-
 def keypose_entry(action, move, metrics: dict) -> dict:
     """One decision of an episode, JSON-ready: what the policy asked for (pose xyz + xyzw, open,
     collision avoidance), how the move went (status, where the arm ended against the target) and
