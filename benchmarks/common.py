@@ -29,7 +29,7 @@ def scene_batch(config, batch_size: int, device, seed: int = 0) -> tuple[dict, s
     Language tokens are random tensors of the right shape: the encoder runs once per instruction
     and is not part of a step.
     """
-    from vihe.data.samples import proprioception
+    from vihe.policies.vihe.processor_vihe import proprioception
 
     g = torch.Generator().manual_seed(seed)
     if (EPISODES / "episode0").is_dir():

@@ -72,9 +72,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=100_000)
     parser.add_argument("--observation-only", action="store_true")
     args = parser.parse_args()
+    from vihe.checkpoint import available_pretrained
     from vihe.data.native import NativeEpisode
     from vihe.io import write_json
-    from vihe.policies.factory import available_pretrained
 
     episode_dir = FIXTURE / "observation"
     if not episode_dir.is_dir():

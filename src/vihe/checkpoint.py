@@ -8,10 +8,15 @@
 A checkpoint folder is written under a temporary name and renamed into place; then
 ``RUN_DIR/latest`` (written atomically) names it. A crash at any point leaves the previous
 checkpoint intact and ``latest`` pointing at a complete one.
+
+Also here: what a policy name stands for on disk (:func:`resolve_policy_path`: the shipped
+policies under :data:`PRETRAINED_DIR`) and which kind of policy a saved ``config.json`` holds
+(:func:`saved_policy_type`), so that loading a policy needs nothing of the factory.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import tempfile
 from pathlib import Path
@@ -22,6 +27,16 @@ from vihe.errors import VIHEError
 from vihe.io import atomic_open
 
 KEEP = 2
+
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+"""Where the shipped policies live: ``<name>/model.safetensors`` + ``<name>/config.json``."""
+
+DEFAULT_PRETRAINED = "vihe"
+"""The shipped policy a bare ``pretrained`` names."""
+
+LEGACY_POLICY_TYPE = "vihe"
+"""The type of a saved ``config.json`` without a ``type`` key: run folders written before policies
+had types hold VIHE policies (the RVT baseline included: it is VIHE's one-stage configuration)."""
 
 
 def save_checkpoint(
@@ -117,3 +132,44 @@ def load_weights(path: str | Path) -> dict:
         return load_file(str(path))
     except (SafetensorError, OSError) as exc:
         raise VIHEError(f"{path}: not a readable safetensors file ({exc})") from exc
+
+
+def available_pretrained(root: Path = PRETRAINED_DIR) -> list[str]:
+    """Names of the shipped policies (folders holding a config and weights)."""
+    if not root.is_dir():
+        return []
+    return sorted(
+        p.name for p in root.iterdir() if (p / "config.json").is_file() and (p / "model.safetensors").is_file()
+    )
+
+
+def resolve_policy_path(name_or_path: str | Path, root: Path = PRETRAINED_DIR) -> Path:
+    """The folder a policy name stands for: ``pretrained`` (:data:`DEFAULT_PRETRAINED`) and
+    ``pretrained:<name>`` are shipped policies under ``root``; anything else is a path."""
+    text = str(name_or_path)
+    if text == "pretrained" or text.startswith("pretrained:"):
+        name = text.partition(":")[2] or DEFAULT_PRETRAINED
+        shipped = available_pretrained(root)
+        if name not in shipped:
+            have = ", ".join(f"pretrained:{n}" for n in shipped) or "none in this installation"
+            raise VIHEError(f"{text}: no shipped policy named {name!r} (shipped: {have})")
+        return root / name
+    return Path(name_or_path)
+
+
+def saved_policy_type(checkpoint: str | Path) -> str:
+    """The ``type`` a checkpoint folder's ``config.json`` declares (:data:`LEGACY_POLICY_TYPE`
+    where it has none)."""
+    path = Path(checkpoint) / "config.json"
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise VIHEError(f"{path}: config file not found") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise VIHEError(f"{path}: not readable JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise VIHEError(f"{path}: expected a JSON object")
+    kind = data.get("type", LEGACY_POLICY_TYPE)
+    if not isinstance(kind, str):
+        raise VIHEError(f"{path}: type: expected a string, got {kind!r}")
+    return kind

@@ -8,18 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from vihe.data.augment import color_noise, crop_to_bounds, scene_se3_augmentation
+from vihe.data.augment import color_noise, scene_se3_augmentation
 from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
 from vihe.data.rlbench import RLBenchEpisode
-from vihe.data.samples import (
-    PROPRIO_TIME,
-    SampleDataset,
-    cache_episodes,
-    episode_samples,
-    proprioception,
-    shift_time,
-)
+from vihe.data.samples import SampleDataset, cache_episodes, episode_samples, shift_time
 from vihe.geometry.se3 import quat_angle
+from vihe.policies.vihe.processor_vihe import PROPRIO_TIME, proprioception, valid_inside_bounds
 
 
 def test_episode_samples_start_frames_and_next_keyframes():
@@ -162,7 +156,7 @@ def test_scene_augmentation_pivots_about_the_action_and_turns_its_orientation():
     torch.testing.assert_close(pose_to_matrix(new_pose), T @ pose_to_matrix(pose), atol=1e-5, rtol=0)
     assert torch.rad2deg(torch.acos(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1))).max() > 20
     # Re-cropping drops exactly what left the workspace.
-    valid = crop_to_bounds(new_pts, torch.ones(B, 200, dtype=torch.bool), bounds)
+    valid = valid_inside_bounds(new_pts, torch.ones(B, 200, dtype=torch.bool), bounds)
     inside = ((new_pts >= lo) & (new_pts <= hi)).all(-1)
     assert torch.equal(valid, inside) and not valid.all()
 

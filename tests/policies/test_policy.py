@@ -143,7 +143,7 @@ def test_forward_gives_a_loss_per_stage_and_gradients_everywhere(tiny_config, ov
 def test_without_the_time_input_the_decision_does_not_depend_on_the_time(tiny_config):
     """``network.time_input=false``: the time entry is 0 for training and acting alike (one
     place, ``proprio_input``), so two times give the same logits; on, they differ."""
-    from vihe.data.samples import PROPRIO_TIME
+    from vihe.policies.vihe.processor_vihe import PROPRIO_TIME
 
     b = _fake_batch(tiny_config)
     later = b["proprio"].clone()

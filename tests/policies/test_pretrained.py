@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vihe.checkpoint import DEFAULT_PRETRAINED, available_pretrained
 from vihe.data.native import NativeEpisode
 from vihe.errors import VIHEError
-from vihe.policies.factory import DEFAULT_PRETRAINED, available_pretrained, make_policy
+from vihe.policies.factory import make_policy
 from vihe.policies.vihe.policy import VIHEPolicy
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "pretrained"

@@ -60,7 +60,7 @@ def test_the_scene_holds_the_episode_and_every_stage(episode_dir, checkpoint):
     from scipy.spatial.transform import Rotation
 
     from vihe.data.episodes import episode_keyframes, open_episode
-    from vihe.data.pointcloud import crop_to_bounds
+    from vihe.data.pointcloud import points_inside_bounds
     from vihe.policies.factory import make_policy
     from vihe.viewer.scene import SceneBuilder
 
@@ -76,7 +76,7 @@ def test_the_scene_holds_the_episode_and_every_stage(episode_dir, checkpoint):
 
     frame = builder.frame(keyframes[0])  # a decision after the first keyframe, towards the second
     assert frame.target_keyframe == keyframes[1] and frame.step == 1
-    assert len(frame.points) > 1000 and crop_to_bounds(frame.points, cfg.workspace).all()
+    assert len(frame.points) > 1000 and points_inside_bounds(frame.points, cfg.workspace).all()
 
     observation = episode.observation(keyframes[0], tuple(cfg.data.cameras))
     prediction = policy.predict(observation, episode.instructions[0], step=1)

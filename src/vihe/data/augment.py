@@ -7,8 +7,9 @@ moves the scene and the action together by ``x -> R (x - c) + c + t``. The pivot
 action's position (PerAct, RVT: the target moves by exactly ``t`` and the scene turns around it)
 or the workspace centre (which can carry a target near the edge ~0.3 m away). A draw that would
 put the action outside the workspace is redrawn (up to ``tries`` times, as PerAct); a sample with
-no valid draw is left unperturbed. :func:`crop_to_bounds` then drops what the transform carried
-out of the workspace cube, as PerAct re-crops after it.
+no valid draw is left unperturbed. The training loop then switches off what the transform
+carried out of the workspace cube (:func:`vihe.policies.vihe.processor_vihe.valid_inside_bounds`),
+as PerAct re-crops after it.
 """
 
 from __future__ import annotations
@@ -61,14 +62,6 @@ def scene_se3_augmentation(
     new_points = points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
     new_pose = matrix_to_pose(T @ pose_to_matrix(pose.float()))
     return new_points, new_pose, T
-
-
-def crop_to_bounds(points: Tensor, valid: Tensor | None, bounds: tuple[float, ...]) -> Tensor:
-    """``valid (B, N)`` with the points outside the workspace ``bounds`` switched off."""
-    lo = torch.tensor(bounds[:3], dtype=points.dtype, device=points.device)
-    hi = torch.tensor(bounds[3:], dtype=points.dtype, device=points.device)
-    inside = ((points >= lo) & (points <= hi)).all(-1)
-    return inside if valid is None else valid & inside
 
 
 def color_noise(colors: Tensor, level: float, generator: torch.Generator | None = None) -> Tensor:

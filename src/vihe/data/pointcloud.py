@@ -16,8 +16,9 @@ DEFAULT_BOUNDS = (-0.3, -0.5, 0.6, 0.7, 0.5, 1.6)
 """RLBench scene bounds ``[x_min, y_min, z_min, x_max, y_max, z_max]`` (metres)."""
 
 
-def crop_to_bounds(points: np.ndarray, bounds: Sequence[float]) -> np.ndarray:
-    """Boolean mask of finite points inside ``bounds`` (inclusive). ``(N, 3) -> (N,)``."""
+def points_inside_bounds(points: np.ndarray, bounds: Sequence[float]) -> np.ndarray:
+    """Which points are finite and inside ``bounds`` (inclusive): the mask that selects them.
+    ``(N, 3) -> (N,)`` bool."""
     lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
     with np.errstate(invalid="ignore"):
         return np.isfinite(points).all(-1) & (points >= lo).all(-1) & (points <= hi).all(-1)
@@ -49,7 +50,7 @@ def fuse_point_cloud(
             raise EpisodeFormatError(f"camera {name!r}: the depth image has no finite value (all NaN/inf)")
         points = view.camera.depth_to_world(view.depth).reshape(-1, 3)
         colors = view.rgb.reshape(-1, 3)
-        keep = crop_to_bounds(points, bounds) if bounds is not None else np.isfinite(points).all(-1)
+        keep = points_inside_bounds(points, bounds) if bounds is not None else np.isfinite(points).all(-1)
         all_points.append(points[keep].astype(np.float32))
         all_colors.append(colors[keep].astype(np.float32) / 255.0)
     if not all_points:

@@ -17,7 +17,8 @@ actions and the instructions, so epochs never decode a PNG again. One folder per
 
 ``key`` hashes the episode's path and pickle (size, mtime) with every preprocessing setting. The
 folder is written under a temporary name and renamed into place, so a crash mid-write leaves no
-half cache; a concurrent writer of the same key simply loses the rename race. Samples, cache
+half cache; a concurrent writer of the same key simply loses the rename race. A batch's point
+subset and proprioception are encoded as acting encodes them (``vihe.policies.vihe.processor_vihe``). Samples, cache
 and batching stay in one file (a little over 300 lines): the cache layout is what the batches read.
 """
 
@@ -37,6 +38,7 @@ import torch
 from vihe.data.episodes import episode_keyframes, find_episodes
 from vihe.data.pointcloud import fuse_point_cloud
 from vihe.errors import ConfigError, EpisodeFormatError
+from vihe.policies.vihe.processor_vihe import PROPRIO_TIME, proprioception, subsample_indices
 
 CACHE_VERSION = 2  # 2: samples keep the start frame's gripper pose
 Tensor = torch.Tensor
@@ -239,10 +241,6 @@ def cache_episodes(
     return out
 
 
-PROPRIO_TIME = 3
-"""The column of :func:`proprioception` that holds the episode time."""
-
-
 def shift_time(proprio: Tensor, decisions: Tensor, max_steps: int) -> Tensor:
     """``proprio (B, P)`` with its time moved ``decisions (B,)`` decisions later (earlier where
     negative), clipped to the time's range ``[-1, 1]`` (a time already past its end, beyond
@@ -252,19 +250,6 @@ def shift_time(proprio: Tensor, decisions: Tensor, max_steps: int) -> Tensor:
     t = t0 - 2.0 * decisions.to(out.dtype) / float(max_steps - 1)
     out[:, PROPRIO_TIME] = torch.clamp(t, min=t0.clamp(max=-1.0), max=t0.clamp(min=1.0))
     return out
-
-
-def proprioception(gripper_open: Tensor, finger_joints: Tensor, step: Tensor, max_steps: int) -> Tensor:
-    """``(B,), (B, 2), (B,) -> (B, 4)``: open, finger joints, episode time ``1 .. -1`` over the decisions (RVT)."""
-    time = (1.0 - step.float() / float(max_steps - 1)) * 2.0 - 1.0
-    return torch.cat((gripper_open.float()[:, None], finger_joints.float(), time[:, None]), -1)
-
-
-def subsample_indices(n: int, max_points: int, generator: torch.Generator | None) -> np.ndarray | None:
-    """Sorted random subset of ``max_points`` of ``n`` points, or None to keep all."""
-    if not max_points or n <= max_points:
-        return None
-    return torch.randperm(n, generator=generator)[:max_points].sort().values.numpy()
 
 
 class SampleDataset:

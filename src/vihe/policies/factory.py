@@ -1,43 +1,24 @@
 """One place that turns a name into a policy: ``make_policy("runs/x")``.
 
 Accepted names: a run folder (its latest checkpoint), a checkpoint folder, ``pretrained`` (the
-shipped VIHE policy), ``pretrained:<name>`` (another shipped one, e.g. ``pretrained:rvt``) and
+shipped VIHE policy), ``pretrained:<name>`` (another shipped one, e.g. ``pretrained:rvt``),
 ``oracle`` (the simulator's expert keyframes replayed: :class:`vihe.sim.oracle.OraclePolicy`) and
 ``ws://host:port`` (a policy server's client: :class:`vihe.serving.PolicyClient`).
-Shipped policies live in ``vihe/pretrained/<name>/`` (``model.safetensors`` + ``config.json``).
+
+A saved policy is loaded by the class its ``config.json``'s ``type`` names
+(:mod:`vihe.policies.registry`; no ``type``: VIHE, as older run folders are); where names and
+checkpoints point on disk is :mod:`vihe.checkpoint`'s. Each kind's module is imported only when
+a name asks for it.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from vihe.checkpoint import resolve_checkpoint, resolve_policy_path, saved_policy_type
 from vihe.errors import VIHEError
 from vihe.policies.base import Policy
-
-PRETRAINED_DIR = Path(__file__).resolve().parents[1] / "pretrained"
-DEFAULT_PRETRAINED = "vihe"
-
-
-def available_pretrained(root: Path = PRETRAINED_DIR) -> list[str]:
-    """Names of the shipped policies (folders holding a config and weights)."""
-    if not root.is_dir():
-        return []
-    return sorted(
-        p.name for p in root.iterdir() if (p / "config.json").is_file() and (p / "model.safetensors").is_file()
-    )
-
-
-def resolve_policy_path(name_or_path: str | Path, root: Path = PRETRAINED_DIR) -> Path:
-    """The folder a policy name stands for (a shipped policy's, or the path itself)."""
-    text = str(name_or_path)
-    if text == "pretrained" or text.startswith("pretrained:"):
-        name = text.partition(":")[2] or DEFAULT_PRETRAINED
-        shipped = available_pretrained(root)
-        if name not in shipped:
-            have = ", ".join(f"pretrained:{n}" for n in shipped) or "none in this installation"
-            raise VIHEError(f"{text}: no shipped policy named {name!r} (shipped: {have})")
-        return root / name
-    return Path(name_or_path)
+from vihe.policies.registry import get_policy_class
 
 
 def make_policy(
@@ -62,7 +43,6 @@ def make_policy(
         from vihe.sim.oracle import OraclePolicy
 
         return OraclePolicy(oracle_frame)
-    from vihe.policies.vihe.policy import VIHEPolicy
-
-    # Every saved policy today is a VIHEPolicy (the RVT baseline is its one-stage configuration).
-    return VIHEPolicy.from_pretrained(resolve_policy_path(name_or_path), device=device, overrides=overrides)
+    directory = resolve_checkpoint(resolve_policy_path(name_or_path))
+    policy_class = get_policy_class(saved_policy_type(directory), directory / "config.json")
+    return policy_class.from_pretrained(directory, device=device, overrides=overrides)

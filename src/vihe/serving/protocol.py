@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vihe.data.observation import Observation
-from vihe.data.pointcloud import crop_to_bounds
+from vihe.data.pointcloud import points_inside_bounds
 from vihe.geometry.cameras import PinholeCamera
 
 PROTOCOL = "vihe/1"
@@ -149,7 +149,7 @@ def parse_request(message, workspace, trained_cameras=(), limits: Limits | None 
         if not np.isfinite(fingers).all():
             raise ProtocolError("finger_positions: expected finite values")
     points, colors = _cloud(message, trained_cameras, limits)
-    keep = crop_to_bounds(points, workspace)
+    keep = points_inside_bounds(points, workspace)
     if not keep.any():
         raise ProtocolError(
             f"the cloud has no point inside the workspace {list(map(float, workspace))} "

@@ -114,8 +114,8 @@ def evaluate_shipped(
 ) -> dict | None:
     """Closed-loop success of the shipped VIHE policy (``pretrained``) on ``episodes`` unseen
     seeds per task, with videos in ``out/shipped_videos``; None when this install ships none."""
+    from vihe.checkpoint import DEFAULT_PRETRAINED, available_pretrained
     from vihe.io import write_json
-    from vihe.policies.factory import DEFAULT_PRETRAINED, available_pretrained
     from vihe.sim.evaluate import format_table
 
     if DEFAULT_PRETRAINED not in available_pretrained():

@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from vihe.checkpoint import load_training_state, resolve_checkpoint, save_checkpoint
 from vihe.config import to_dict
-from vihe.data.augment import color_noise, crop_to_bounds, scene_se3_augmentation
+from vihe.data.augment import color_noise, scene_se3_augmentation
 from vihe.data.episodes import declared_settings
 from vihe.data.samples import SampleDataset, cache_episodes, check_targets_in_bounds, shift_time
 from vihe.errors import ConfigError, VIHEError
@@ -33,6 +33,7 @@ from vihe.geometry.se3 import matrix_to_pose, pose_to_matrix
 from vihe.io import write_json
 from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
 from vihe.policies.vihe.policy import VIHEPolicy
+from vihe.policies.vihe.processor_vihe import valid_inside_bounds
 from vihe.training.config import TrainConfig, load_train_config, saved_training_settings
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler, resolve_precision
 
@@ -116,7 +117,7 @@ def augment_batch(batch: dict, config: VIHEConfig, generator: torch.Generator) -
         if "gripper_pose" in batch:  # the gripper moves with the scene it stands in
             batch["gripper_pose"] = matrix_to_pose(T @ pose_to_matrix(batch["gripper_pose"].float()))
         if aug.scene_recrop:
-            batch["valid"] = crop_to_bounds(batch["points"], batch.get("valid"), config.workspace)
+            batch["valid"] = valid_inside_bounds(batch["points"], batch.get("valid"), config.workspace)
     if aug.color_noise > 0:
         batch["colors"] = color_noise(batch["colors"], aug.color_noise, generator)
     if aug.time_jitter > 0:

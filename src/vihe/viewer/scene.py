@@ -15,10 +15,11 @@ import torch
 
 from vihe.data.episodes import Episode, episode_keyframes
 from vihe.data.pointcloud import DEFAULT_BOUNDS, DEFAULT_CAMERAS, fuse_point_cloud
-from vihe.data.samples import decision_step, subsample_indices
+from vihe.data.samples import decision_step
 from vihe.errors import VIHEError
 from vihe.evaluation.prediction_sheet import overlay_heatmap
 from vihe.geometry.se3 import quat_angle
+from vihe.policies.vihe.processor_vihe import subsample_indices
 
 # Candidates drawn per stage: the best-scoring ones (a full 36^3 grid would hide the scene).
 MAX_CANDIDATES = 400

@@ -340,6 +340,9 @@ class VIHEConfig:
     :class:`vihe.training.config.TrainingConfig`, saved apart in the run).
 
     Attributes:
+        type: the policy type (:mod:`vihe.policies.registry`); the class that loads a saved
+            config is chosen by it. The RVT baseline is ``vihe`` too (a one-stage configuration);
+            a saved config without it (written before types existed) is ``vihe``.
         version: the layout of a saved config (:data:`CONFIG_VERSION`); older checkpoints are
             read with the behaviour they were trained with (:func:`load_saved_config`).
         name: the preset it came from (informative).
@@ -348,6 +351,7 @@ class VIHEConfig:
         workspace: cube bounds ``[x_min, y_min, z_min, x_max, y_max, z_max]`` (metres).
     """
 
+    type: Literal["vihe"] = "vihe"
     version: int = 4
     name: str = "paper"
     num_stages: int = 3
@@ -450,8 +454,8 @@ CONFIG_VERSION = 4
 version 2: before ``action.refinement_rotation_decoding`` (they decoded with the argmax);
 version 3: the optimisation settings (``training``) were saved inside the policy's config.
 Keys added since with a default that is the old behaviour (``network.gripper_pose_input``,
-``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``)
-need no new version."""
+``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``,
+``type``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

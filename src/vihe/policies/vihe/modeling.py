@@ -15,6 +15,12 @@ never computed (:func:`attention`: PyTorch's fused kernel; explicit matmuls in b
 The same incremental pass serves training (all poses known) and acting (each stage's pose comes
 from the previous stage), so there is one stage loop; ``tests/policies/test_modeling.py`` checks
 it against an explicit masked softmax over the whole sequence.
+
+One module on purpose: every part here (rotary encoding, attention with its stage cache, patch
+embedding, heatmap decoder, and the three functions at the end that shape a render and a rig pose
+into what the network reads) serves :meth:`VIHENetwork.forward_stage` alone and shares the one
+token layout above; split by part, each file would restate that layout. The action heads, which
+read the network's outputs, are ``heads.py``.
 """
 
 from __future__ import annotations

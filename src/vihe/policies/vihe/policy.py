@@ -11,18 +11,18 @@ than the others because the stage loop and the per-stage geometry it needs read 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
+from vihe.checkpoint import load_weights, resolve_checkpoint, resolve_policy_path
 from vihe.config import save_json
-from vihe.data.augment import crop_to_bounds, in_hand_rig_placement
+from vihe.data.augment import in_hand_rig_placement
 from vihe.data.observation import Observation
-from vihe.data.samples import PROPRIO_TIME
 from vihe.errors import VIHEError
 from vihe.geometry.cameras import OrthographicCameras
 from vihe.geometry.se3 import (
@@ -35,8 +35,9 @@ from vihe.geometry.se3 import (
 )
 from vihe.language.encoders import EmbeddingCache, build_encoder
 from vihe.policies.base import Action
+from vihe.policies.registry import register_policy
 from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
-from vihe.policies.vihe.ensemble import consensus, turn_points, turn_poses, yaw_transforms
+from vihe.policies.vihe.ensemble import consensus, turn_poses, yaw_transforms
 from vihe.policies.vihe.heads import (
     ActionHead,
     best_candidate_index,
@@ -46,7 +47,7 @@ from vihe.policies.vihe.heads import (
 )
 from vihe.policies.vihe.losses import check_batch, stage_losses, stage_targets
 from vihe.policies.vihe.modeling import StageCache, VIHENetwork, patch_positions, rig_pose_features, stage_input
-from vihe.policies.vihe.processor_vihe import Prediction, VIHEProcessor
+from vihe.policies.vihe.processor_vihe import PROPRIO_TIME, Consensus, ModelInputs, Prediction, VIHEProcessor
 from vihe.rendering.rasterizer import Render, rasterize
 from vihe.rendering.rigs import VIEW_NAMES, Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
 
@@ -81,8 +82,10 @@ def full_precision(device: torch.device):
     return torch.autocast(device.type, enabled=False)
 
 
+@register_policy("vihe")
 class VIHEPolicy(nn.Module):
-    """The VIHE network, its per-stage heads and the stage loop around the renderer."""
+    """The VIHE network, its per-stage heads and the stage loop around the renderer (policy type
+    ``vihe``; the RVT baseline is its one-stage configuration)."""
 
     def __init__(self, config: VIHEConfig, language: EmbeddingCache | None = None) -> None:
         super().__init__()
@@ -361,6 +364,13 @@ class VIHEPolicy(nn.Module):
         proprio = self.proprio_input(proprio, gripper_pose)
         return self.run_stages(points, colors, valid, proprio, language, n, lambda s, prev: prev.pose, on_lap=on_lap)
 
+    def act_on(self, inputs: ModelInputs, num_stages: int | None = None) -> list[StageResult]:
+        """:meth:`act` on the inputs the processor made."""
+        i = inputs
+        return self.act(
+            i.points, i.colors, i.valid, i.proprio, i.instructions, num_stages=num_stages, gripper_pose=i.gripper_pose
+        )
+
     def reset(self) -> None:
         """Start a new episode: the decision count (the proprioception's time input) goes to 0."""
         self.decisions = 0
@@ -373,21 +383,9 @@ class VIHEPolicy(nn.Module):
         was_training = self.training
         self.eval()
         inputs = self.processor.preprocess(observation, instruction, step, self.device)
-        results = self.act(
-            inputs.points, inputs.colors, None, inputs.proprio, inputs.instructions, gripper_pose=inputs.gripper_pose
-        )
-        prediction = self.processor.postprocess(results)
-        if self.config.action.test_time_yaws_deg:
-            i = inputs
-            pose, open_p, collision_p, detail = self.turned_consensus(
-                i.points, i.colors, None, i.proprio, i.instructions, i.gripper_pose, results[-1]
-            )
-            prediction.action = Action(
-                pose=pose[0].cpu().numpy().astype(np.float64),
-                gripper_open=bool(open_p[0] > 0.5),
-                collision_avoidance=bool(collision_p[0] > 0.5),
-            )
-            prediction.ensemble = {key: value[0] for key, value in detail.items()}
+        results = self.act_on(inputs)
+        ensemble = self.consensus_of_turns(inputs, results[-1]) if self.config.action.test_time_yaws_deg else None
+        prediction = self.processor.postprocess(results, ensemble)
         self.train(was_training)
         return prediction
 
@@ -402,33 +400,25 @@ class VIHEPolicy(nn.Module):
         gripper_pose: Tensor | None,
         answer: StageResult,
     ) -> tuple[Tensor, Tensor, Tensor, dict]:
+        """:meth:`consensus_of_turns` for batched callers holding the inputs of :meth:`act`:
+        returns ``pose (B, 7)``, open and collision probabilities ``(B,)`` and the detail."""
+        inputs = ModelInputs(points, colors, proprio, instructions, gripper_pose, valid)
+        out = self.consensus_of_turns(inputs, answer)
+        return out.pose, out.open, out.collision, out.detail
+
+    @torch.no_grad()
+    def consensus_of_turns(self, inputs: ModelInputs, answer: StageResult) -> Consensus:
         """Decide again on each scene turned about the vertical axis through ``answer``'s
         position by each of ``action.test_time_yaws_deg`` and take the consensus of ``answer``
-        and the turned decisions turned back (:mod:`.ensemble`). Inputs as :meth:`act` (``B``
-        scenes), ``answer`` the last stage of their unturned decision.
-
-        Returns ``pose (B, 7)``, open and collision probabilities ``(B,)``, and per scene the
-        detail: ``yaws_deg``, every answer's world pose ``(K + 1, 7)``, which were averaged.
-        """
+        and the turned decisions turned back (:mod:`.ensemble`). ``inputs``: ``B`` scenes,
+        ``answer`` the last stage of their unturned decision."""
         yaws = self.config.action.test_time_yaws_deg
-        B, K = points.shape[0], len(yaws)
+        B, K = inputs.points.shape[0], len(yaws)
         T = torch.stack([yaw_transforms(p, yaws) for p in answer.pose[:, :3]])  # (B, K, 4, 4)
-        flat = T.flatten(0, 1)
-        repeat = lambda x: x.repeat_interleave(K, 0)
-        turned_points = turn_points(repeat(points), flat)
-        keep = crop_to_bounds(turned_points, None if valid is None else repeat(valid), tuple(self.config.workspace))
-        language = instructions if torch.is_tensor(instructions) else self.encode_language(list(instructions))
-        turned_gripper = None if gripper_pose is None else turn_poses(repeat(gripper_pose), flat)
-        last = self.act(
-            turned_points,
-            repeat(colors),
-            keep,
-            repeat(proprio),
-            repeat(language),
-            num_stages=answer.stage + 1,
-            gripper_pose=turned_gripper,
-        )[-1]
-        back = turn_poses(last.pose, torch.linalg.inv(flat)).view(B, K, 7)
+        if not torch.is_tensor(inputs.instructions):  # encoded once, not once per turn
+            inputs = dataclasses.replace(inputs, instructions=self.encode_language(list(inputs.instructions)))
+        last = self.act_on(self.processor.turn(inputs, T), num_stages=answer.stage + 1)[-1]
+        back = turn_poses(last.pose, torch.linalg.inv(T.flatten(0, 1))).view(B, K, 7)
         poses = torch.cat((answer.pose[:, None].float(), back), 1)  # (B, K + 1, 7)
         probs = {
             k: torch.cat((answer.logits[k][:, None], last.logits[k].view(B, K, -1)), 1).float().softmax(-1)[..., 1]
@@ -444,7 +434,7 @@ class VIHEPolicy(nn.Module):
             detail["yaws_deg"].append([0.0, *yaws])
             detail["poses"].append(poses[b].cpu().numpy())
             detail["averaged"].append(used.cpu().numpy())
-        return torch.stack(out_pose), torch.tensor(out_open), torch.tensor(out_collision), detail
+        return Consensus(torch.stack(out_pose), torch.tensor(out_open), torch.tensor(out_collision), detail)
 
     def select_action(self, observation: Observation, instruction: str, step: int | None = None) -> Action:
         """The next keyframe action; counts one decision of the episode."""
@@ -469,9 +459,6 @@ class VIHEPolicy(nn.Module):
     def from_pretrained(cls, path: str | Path, device=None, overrides: list[str] | None = None) -> VIHEPolicy:
         """Load a policy from a run folder (its latest checkpoint), a checkpoint folder, or a
         shipped one: ``pretrained`` (VIHE) or ``pretrained:<name>`` (e.g. ``pretrained:rvt``)."""
-        from vihe.checkpoint import load_weights, resolve_checkpoint
-        from vihe.policies.factory import resolve_policy_path
-
         directory = resolve_checkpoint(resolve_policy_path(path))
         config = load_saved_config(directory / "config.json", overrides)
         policy = cls(config)
