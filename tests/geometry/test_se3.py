@@ -109,7 +109,18 @@ def test_rotation_bins_match_rvt():
     ours = se3.quat_to_bins(torch.tensor(q), 5.0).numpy()
     ref = np.stack([rvt_quaternion_to_discrete_euler(x, 5.0) for x in q])
     assert (ours == ref).mean() > 0.999  # only exact .5 rounding ties may differ
-    assert ours.min() >= 0 and ours.max() < 72
+    # By hand, bin = round((deg + 180) / 5) mod 72: negatives count up from bin 0 at -180, and
+    # +180 (and anything rounding up to it, 179) wraps around to bin 0.
+    by_hand = {
+        (0.0, 0.0, 0.0): (36, 36, 36),
+        (10.0, -20.0, 30.0): (38, 32, 42),
+        (-90.0, 45.0, -2.6): (18, 45, 35),
+        (179.0, 0.0, -177.4): (0, 36, 1),
+        (177.4, -60.0, 180.0): (71, 24, 0),
+    }
+    euler = np.array(list(by_hand))
+    bins = se3.quat_to_bins(torch.tensor(Rotation.from_euler("xyz", euler, degrees=True).as_quat()), 5.0)
+    assert bins.tolist() == [list(b) for b in by_hand.values()]
 
 
 def test_gimbal_snap_near_the_lock():

@@ -265,6 +265,48 @@ def test_xyz_channels_are_in_the_frame_the_switch_names(tiny_config, frame):
         torch.testing.assert_close(inputs[:, :, 4:7] * m, expected * m, atol=1e-5, rtol=0)
 
 
+def _assert_action_is_the_last_stage_decoded(policy, pred):
+    """Decode the last stage's heatmaps and logits again, by brute force and in numpy (not the
+    policy's lookup tables and torch decoding), and check the action is that decision: the
+    best-scoring candidate point, the rotation of its classes (argmax at stage 0, the circular
+    mean relative to the previous stage's pose after), the open / collision argmax."""
+    from scipy.spatial.transform import Rotation
+
+    last, cfg = pred.stages[-1], policy.config
+    assert cfg.action.translation_decoding == "argmax" and cfg.action.refinement_rotation_decoding == "mean"
+    r = policy.candidate_resolution()
+    g = (2 * np.arange(r) + 1) / r - 1
+    unit = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    T = last.T_world_rig[0].double().numpy()
+    world = unit * last.half_size @ T[:3, :3].T + T[:3, 3]
+    uv, depth = last.cameras.project(torch.from_numpy(world)[None])
+    uv, depth = uv[0].numpy(), depth[0].numpy()  # (V, N, 2), (V, N)
+    near, far = last.cameras.near[0].double().numpy()[:, None], last.cameras.far[0].double().numpy()[:, None]
+    seen = (depth >= near - 1e-6) & (depth <= far + 1e-6)
+    S = last.heatmap.shape[-1]
+    probs = torch.softmax(last.heatmap[0].double().flatten(1), -1).numpy() * S * S  # (V, S*S)
+    px = np.clip(np.rint(uv), 0, S - 1).astype(int)
+    per_view = np.take_along_axis(probs, px[..., 1] * S + px[..., 0], 1)  # (V, N)
+    scores = (per_view * seen).sum(0) / np.maximum(seen.sum(0), 1)
+    nearest = np.linalg.norm(world - pred.action.position, axis=-1).argmin()
+    assert np.linalg.norm(world[nearest] - pred.action.position) < 1e-5  # a candidate point...
+    assert scores[nearest] >= scores.max() * (1 - 1e-6)  # ...and the best one
+
+    logits = last.logits["rotation"][0].double().numpy()  # (3, 72)
+    centres = np.deg2rad(np.arange(logits.shape[-1]) * cfg.action.rotation_resolution_deg - 180.0)
+    if last.stage == 0:
+        angles, reference = centres[logits.argmax(-1)], Rotation.identity()
+    else:
+        p = np.exp(logits - logits.max(-1, keepdims=True))
+        p /= p.sum(-1, keepdims=True)
+        angles = np.arctan2((p * np.sin(centres)).sum(-1), (p * np.cos(centres)).sum(-1))
+        reference = Rotation.from_quat(pred.stage_poses[-2][3:])
+    expected = reference * Rotation.from_euler("xyz", angles)
+    assert (expected.inv() * Rotation.from_quat(pred.action.quaternion)).magnitude() < 1e-4
+    for key, decided in (("open", pred.action.gripper_open), ("collision", pred.action.collision_avoidance)):
+        assert decided == bool(last.logits[key][0].argmax() == 1)
+
+
 def test_inference_stages_switch(tiny_config, episode_dir):
     from vihe.data.rlbench import RLBenchEpisode
 
@@ -273,7 +315,7 @@ def test_inference_stages_switch(tiny_config, episode_dir):
         policy = VIHEPolicy(apply_overrides(tiny_config, [f"inference_stages={n}"]))
         pred = policy.predict(obs, "open the top drawer")
         assert len(pred.stage_poses) == n and len(pred.heatmaps) == n and len(pred.views) == n
-        np.testing.assert_allclose(pred.action.pose, pred.stage_poses[-1], atol=1e-6)
+        _assert_action_is_the_last_stage_decoded(policy, pred)
         assert pred.views[0].shape == (5, 7, 32, 32) and pred.heatmaps[0].shape == (5, 32, 32)
         # each view's heatmap is the softmax over that view's pixels of the raw logits (numpy reference)
         logits = pred.stages[-1].heatmap[0].detach().double().numpy().reshape(5, -1)

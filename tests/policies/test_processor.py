@@ -34,7 +34,15 @@ def test_preprocess_crops_subsamples_and_encodes_proprioception(observation):
     points = first.points[0].numpy()
     assert first.points.shape == (1, 3000, 3) and first.colors.shape == (1, 3000, 3)
     assert ((points >= lo - 1e-6) & (points <= hi + 1e-6)).all()
-    assert float(first.colors.min()) >= 0.0 and float(first.colors.max()) <= 1.0
+    # each kept point keeps its own pixel's colour, scaled to [0, 1]: the pixel it was back-projected from
+    source = {}
+    for name in config.data.cameras:
+        view = observation.cameras[name]
+        world = view.camera.depth_to_world(view.depth).reshape(-1, 3).astype(np.float32)
+        source.update(zip(map(bytes, world), view.rgb.reshape(-1, 3)))
+    pixels = np.stack([source[bytes(p)] for p in points]).astype(np.float64)
+    np.testing.assert_allclose(first.colors[0].numpy() * 255.0, pixels, atol=1e-3)
+    assert len(np.unique(pixels, axis=0)) > 10  # a scene of many colours, not one
     # open, both finger joints, then time: +1 at the first decision, -1 at the last allowed one
     expected = [1.0, *observation.gripper_joint_positions, 1.0]
     torch.testing.assert_close(first.proprio[0].double(), torch.tensor(expected, dtype=torch.float64))

@@ -40,6 +40,11 @@ OVERRIDES = [
 ]
 MAX_TRANSLATION_CM = 6.0  # median over the episode's keyframe decisions, stages 0 and 2
 MAX_ROTATION_DEG = 15.0  # mean, stages 0 and 2
+# How much better stage 2 must be than stage 0: a stage that never refines ties it (exactly, up to
+# float rounding), which these margins refuse. Measured (2 threads): 2.96 -> 1.40 cm, 2.590 -> 2.558 deg;
+# the smallest translation gain recorded above is 0.25 cm (AMX).
+MIN_TRANSLATION_GAIN_CM = 0.1
+MIN_ROTATION_GAIN_DEG = 0.01
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +56,7 @@ def fitted(episodes_dir, sample_cache, tmp_path_factory):
     dataset = load_datasets(policy.config, [episode], sample_cache, keyframes_only=True, progress=False)
     report = evaluate_offline(policy, dataset, progress=False)
     summary = {
-        s: (round(report[s]["trans_err_cm_median"], 2), round(report[s]["rot_err_deg_mean"], 1))
+        s: (round(report[s]["trans_err_cm_median"], 2), round(report[s]["rot_err_deg_mean"], 3))
         for s in ("stage0", "stage1", "stage2")
     }
     return report, summary
@@ -71,5 +76,8 @@ def test_the_last_stage_is_more_precise_than_the_first(fitted):
     (the 1200-step protocol) each stage beats the one before in translation."""
     report, summary = fitted
     print(f"sanity (stage: median cm, mean deg): {summary}")  # in the CI log
-    assert report["stage2"]["trans_err_cm_median"] < report["stage0"]["trans_err_cm_median"], summary
-    assert report["stage2"]["rot_err_deg_mean"] <= report["stage0"]["rot_err_deg_mean"], summary
+    gain_cm = report["stage0"]["trans_err_cm_median"] - report["stage2"]["trans_err_cm_median"]
+    gain_deg = report["stage0"]["rot_err_deg_mean"] - report["stage2"]["rot_err_deg_mean"]
+    print(f"stage 2 over stage 0: {gain_cm:.3f} cm, {gain_deg:.4f} deg better")
+    assert gain_cm > MIN_TRANSLATION_GAIN_CM, summary
+    assert gain_deg > MIN_ROTATION_GAIN_DEG, summary

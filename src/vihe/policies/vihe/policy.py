@@ -402,7 +402,7 @@ class VIHEPolicy(nn.Module):
     ) -> tuple[Tensor, Tensor, Tensor, dict]:
         """:meth:`consensus_of_turns` for batched callers holding the inputs of :meth:`act`:
         returns ``pose (B, 7)``, open and collision probabilities ``(B,)`` and the detail."""
-        inputs = ModelInputs(points, colors, proprio, instructions, gripper_pose, valid)
+        inputs = ModelInputs(points, colors, proprio, instructions, gripper_pose=gripper_pose, valid=valid)
         out = self.consensus_of_turns(inputs, answer)
         return out.pose, out.open, out.collision, out.detail
 
