@@ -40,9 +40,11 @@ OVERRIDES = [
 ]
 MAX_TRANSLATION_CM = 6.0  # median over the episode's keyframe decisions, stages 0 and 2
 MAX_ROTATION_DEG = 15.0  # mean, stages 0 and 2
-# How much better stage 2 must be than stage 0: a stage that never refines ties it (exactly, up to
-# float rounding), which these margins refuse. Measured (2 threads): 2.96 -> 1.40 cm, 2.590 -> 2.558 deg;
-# the smallest translation gain recorded above is 0.25 cm (AMX).
+# How much better stage 2 must be than stage 0: in-hand stages that never refine tie it (up to float
+# rounding), which these margins refuse. Measured at this revision on the 2-core CPU, stage 0 -> stage 2:
+# 1 thread 1.61 -> 1.33 cm, 2.590 -> 2.545 deg; 2 threads 2.96 -> 1.40 cm, 2.590 -> 2.558 deg (the
+# smallest gains, 0.28 cm and 0.032 deg, clear the margins; the smallest translation gain recorded
+# above is 0.25 cm, AMX).
 MIN_TRANSLATION_GAIN_CM = 0.1
 MIN_ROTATION_GAIN_DEG = 0.01
 

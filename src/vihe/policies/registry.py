@@ -28,7 +28,8 @@ def register_policy(policy_type: str):
 
     def register(cls: type) -> type:
         known = _registered.get(policy_type)
-        if known is not None and known.__qualname__ != cls.__qualname__:
+        # The same class again (its module reloaded) replaces itself; another class is a clash.
+        if known is not None and (known.__module__, known.__qualname__) != (cls.__module__, cls.__qualname__):
             raise ValueError(f"policy type {policy_type!r}: already registered by {known.__qualname__}")
         cls.policy_type = policy_type
         _registered[policy_type] = cls
