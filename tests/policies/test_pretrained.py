@@ -1,5 +1,5 @@
 """The shipped policies load by name and still answer what they answered when they were shipped
-(``benchmarks/pretrained_reference.py`` froze that on a stored observation)."""
+(``scripts/freeze_reference.py`` froze that on a stored observation)."""
 
 from __future__ import annotations
 
