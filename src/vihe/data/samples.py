@@ -94,7 +94,7 @@ def _cache_key(episode, settings: dict) -> str:
 WORKSPACE_HINT = (
     "set `workspace` to this data's scene (ManiSkill demonstrations from `vihe sim generate` "
     "declare theirs; older ones need --set 'workspace=[-0.45,-0.5,-0.05,0.55,0.5,0.95]', "
-    "see the README's Simulation section)"
+    "see docs/simulation.md)"
 )
 
 

@@ -85,8 +85,7 @@ class NetworkConfig:
             convolutions are 54% of a ``cpu-small`` step's FLOPs, and with kernel 1 a pixel's
             heatmap logit and features come from its own stem features and its token's
             per-pixel expansion (``benchmarks/train_throughput.py``); it learns less, per step
-            and at equal compute (README, "Whether the policy learns as well without the 3x3
-            convolutions").
+            and at equal compute (``experiments/training_speed``).
     """
 
     stem_channels: int = 64
@@ -176,7 +175,7 @@ class ActionConfig:
             unsure of its rig's offset spreads its mass about "no correction"; the argmax of
             that spread picks a neighbouring 5-degree bin at random and adds 1-5 degrees per
             stage, while the mean stays at the previous stage's answer (measured on the
-            1200-step protocol, README).
+            1200-step protocol, ``experiments/learning_fixes``).
         refinement_rotation_span_deg: per relative stage (1, 2, ...), the range of correction
             angles its rotation classes cover, per axis, centred on "no correction": 360 (RVT,
             VIHE) spreads the classes over the full circle, 5 degrees apart; 90 puts the same
