@@ -11,7 +11,6 @@ JSON (default benchmarks/results/render.json).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -22,6 +21,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 
+from benchmarks.common import write_json
 from benchmarks.memory import PeakTensorMemory
 from vihe.data.pointcloud import fuse_point_cloud
 from vihe.data.rlbench import RLBenchEpisode
@@ -201,12 +201,7 @@ def main() -> None:
         "rows": rows,
         "reference": reference,
     }
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(out)
-    print(f"wrote {out}")
+    write_json(args.json, result)
 
 
 if __name__ == "__main__":
