@@ -545,9 +545,14 @@ def test_known_harmless_simulator_messages_are_dropped_and_others_still_show():
         logger.warning("panda_wristcam is not in the task's list of supported robots. Code may not run as intended")
         logger.warning('Requested to use render device "sapien_cuda", but CUDA device was not found. Falling back')
         logger.warning("panda is not in the task's list of supported robots. Code may not run as intended")
+        logger.warning("No initial pose set for actor builder of goal_region, setting to default pose q=[1,0,0,0]")
+        logger.warning("No initial pose set for actor builder of cube, setting to default pose q=[1,0,0,0]")
     finally:
         logger.removeHandler(handler)
-    assert logged == ["panda is not in the task's list of supported robots. Code may not run as intended"]
+    assert logged == [
+        "panda is not in the task's list of supported robots. Code may not run as intended",
+        "No initial pose set for actor builder of cube, setting to default pose q=[1,0,0,0]",
+    ]
     with warnings.catch_warnings(record=True) as caught:
         for module in ("sapien._vulkan_tricks", "sapien.render"):
             message = "Failed to find system libvulkan. Fallback to SAPIEN builtin libvulkan."

@@ -139,6 +139,9 @@ KNOWN_HARMLESS_LOGS = (
     # A machine without CUDA renders on the CPU (lavapipe, or a CPU Vulkan device): what vihe
     # asks for there. Rendering is not disabled: a missing Vulkan driver fails with its own error.
     'Requested to use render device "sapien_cuda", but CUDA device was not found',
+    # PushCube's and PullCube's goal markers are built without a pose and placed when each episode
+    # starts; ManiSkill warns at every scene build, and vihe rebuilds the scene every episode.
+    "No initial pose set for actor builder of goal_region,",
 )
 """Starts of ManiSkill log messages that every vihe env prints on a CPU machine and that mean
 nothing is wrong; :func:`_import_maniskill` drops them, every other message still shows."""
