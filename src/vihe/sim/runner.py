@@ -27,7 +27,7 @@ import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
@@ -126,17 +126,24 @@ class EnvRunner:
         report["mean"] = float(np.mean([t["success"] for t in report["tasks"].values()])) if report["tasks"] else 0.0
         return report
 
-    def run_episodes(self, policy: Policy, pairs: list[tuple[str, int]]) -> dict[str, list[dict]]:
+    def run_episodes(
+        self, policy: Policy, pairs: list[tuple[str, int]], link: _WorkerLink | None = None
+    ) -> dict[str, list[dict]]:
         """The episodes ``pairs`` (task, seed) of ``policy`` in this process, one env per task;
-        ``-> {task: records}`` in the order given."""
+        ``-> {task: records}`` in the order given. ``link``: a worker's line to the parent (each
+        finished episode reported; stop early when another worker has failed)."""
         from tqdm import tqdm
 
         records: dict[str, list[dict]] = {}
         for task in dict.fromkeys(t for t, _ in pairs):
             seeds = [s for t, s in pairs if t == task]
+            if link is not None and link.stop.is_set():
+                break
             env = self.env_class(task, image_size=self.image_size, video=bool(self.video_dir))
             try:
                 for s in tqdm(seeds, desc=f"eval {task}", unit="episode", disable=not self.progress):
+                    if link is not None and link.stop.is_set():
+                        break
                     record, bug = {"seed": s}, None
                     try:
                         self.run_episode(env, policy, s, record)
@@ -149,6 +156,8 @@ class EnvRunner:
                     records.setdefault(task, []).append(record)
                     if self.video_dir:
                         record["video"] = env.save_video(f"{self.video_dir}/{task}/seed{s}")
+                    if link is not None:
+                        link.done.put(1)
             finally:
                 env.close()
         return records
@@ -207,27 +216,48 @@ class EnvRunner:
         names = []
         bar = tqdm(total=len(pairs), desc=f"eval ({workers} workers)", unit="episode", disable=not self.progress)
         # spawn, not fork: a forked child inherits the parent's simulator, renderer and torch threads.
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            jobs = {pool.submit(_worker, quiet, build_policy, pairs[i::workers], threads): i for i in range(workers)}
-            for job in as_completed(jobs):
-                name, done = job.result()  # a worker's error (a policy's bug) stops the run here
-                names.append(name)
-                for task, task_records in done.items():
-                    records.setdefault(task, []).extend(task_records)
-                    bar.update(len(task_records))
+        context = mp.get_context("spawn")
+        with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
+            link = _WorkerLink(manager.Queue(), manager.Event())
+            pending = {
+                pool.submit(_worker, quiet, build_policy, pairs[i::workers], threads, link) for i in range(workers)
+            }
+            try:
+                while pending:
+                    finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                    while not link.done.empty():  # the bar moves with every finished episode
+                        bar.update(link.done.get())
+                    for job in finished:
+                        name, done = job.result()  # a worker's error (a policy's bug) stops the run here
+                        names.append(name)
+                        for task, task_records in done.items():
+                            records.setdefault(task, []).extend(task_records)
+            except BaseException:
+                link.stop.set()  # the other workers stop after their current episode
+                raise
         bar.close()
         for task_records in records.values():
             task_records.sort(key=lambda r: r["seed"])
         return names[0], records
 
 
-def _worker(runner: EnvRunner, build_policy, pairs, threads: int) -> tuple[str, dict[str, list[dict]]]:
+class _WorkerLink:
+    """What a worker process shares with the runner: a queue it reports each finished episode
+    on, and an event telling it to stop early (another worker failed)."""
+
+    def __init__(self, done, stop) -> None:
+        self.done, self.stop = done, stop
+
+
+def _worker(
+    runner: EnvRunner, build_policy, pairs, threads: int, link: _WorkerLink
+) -> tuple[str, dict[str, list[dict]]]:
     """A worker process's share of the episodes: its own policy copy, torch on ``threads`` threads."""
     import torch
 
     torch.set_num_threads(threads)
     policy = build_policy()
-    return _policy_name(policy), runner.run_episodes(policy, pairs)
+    return _policy_name(policy), runner.run_episodes(policy, pairs, link)
 
 
 def _policy_name(policy) -> str:
