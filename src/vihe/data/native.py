@@ -28,6 +28,7 @@ from functools import cached_property
 import numpy as np
 from PIL import Image
 
+from vihe.data.episode_schema import validate_episode_meta
 from vihe.data.episodes import Episode
 from vihe.data.observation import CameraObservation, LowDimState
 from vihe.errors import EpisodeFormatError
@@ -52,21 +53,23 @@ class NativeEpisode(Episode):
 
     @cached_property
     def meta(self) -> dict:
+        """``episode.json``, checked against the schema (:mod:`vihe.data.episode_schema`)."""
         path = self.marker_file
         try:
-            meta = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise EpisodeFormatError(f"{path}: not valid JSON ({exc})") from exc
+            meta = json.loads(path.read_bytes())
+        except RecursionError:  # "[[[[..." deeper than the decoder's recursion limit
+            raise EpisodeFormatError(f"{path}: not valid JSON (nested too deeply)") from None
+        except ValueError as exc:  # JSONDecodeError, or bytes that are not UTF-8/16/32 text
+            raise EpisodeFormatError(f"{path}: not valid JSON ({str(exc)[:200]})") from exc
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-            raise EpisodeFormatError(f"{path}: format {found!r}, expected {FORMAT!r}")
-        if not isinstance(meta.get("version"), int) or not 1 <= meta["version"] <= VERSION:
+            raise EpisodeFormatError(f"{path}: format {repr(found)[:60]}, expected {FORMAT!r}")
+        version = meta.get("version")
+        if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= VERSION:
             raise EpisodeFormatError(
-                f"{path}: version {meta.get('version')!r}; this vihe reads versions 1..{VERSION} (upgrade vihe?)"
+                f"{path}: version {repr(version)[:60]}; this vihe reads versions 1..{VERSION} (upgrade vihe?)"
             )
-        for key in ("frames", "instructions", "keyframes", "rendered", "cameras", "camera_params"):
-            if key not in meta:
-                raise EpisodeFormatError(f"{path}: missing key {key!r}")
+        validate_episode_meta(meta, path)
         return meta
 
     @cached_property

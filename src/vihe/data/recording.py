@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from vihe.data.episode_schema import check_camera_name, validate_episode_meta
 from vihe.data.keyframes import discover_keyframes
 from vihe.data.native import EPISODE_FILE, FORMAT, VERSION
 from vihe.data.observation import CameraObservation, Observation
@@ -117,6 +118,8 @@ class EpisodeWriter:
         if keyframe:
             self.marked.append(t)
         if cameras:
+            for name in cameras:  # checked before anything is written: a name becomes a folder name
+                check_camera_name(name, f"{self.path}: frame {t}")
             self.params[str(t)] = {}
             for name, view in cameras.items():
                 for kind in ("rgb", "depth"):
@@ -165,7 +168,8 @@ class EpisodeWriter:
                 "settings": self.settings,
                 **self.extra,
             }
-            (self._tmp / EPISODE_FILE).write_text(json.dumps(meta))
+            validate_episode_meta(meta, self.path / EPISODE_FILE)  # what readers accept, nothing else
+            (self._tmp / EPISODE_FILE).write_text(json.dumps(meta, allow_nan=False))
             if self.path.exists():
                 shutil.rmtree(self.path)
             os.rename(self._tmp, self.path)
