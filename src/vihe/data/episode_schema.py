@@ -25,6 +25,9 @@ never reach outside it (no ``/``, no leading ``.``, no ``..``)."""
 
 CAMERA_NAME_RULE = "letters, digits, '_', '.', '-' (1-64 characters, not starting with '.' or '-', no '..')"
 
+QUATERNION_TOLERANCE = 1e-2
+"""How far from 1 the norm of a recorded gripper quaternion may be (float32 storage is far closer)."""
+
 _NUMBER = {"type": "number"}
 _FRAME_INDEX = {"type": "integer", "minimum": 0}
 
@@ -86,7 +89,7 @@ EPISODE_SCHEMA: dict = {
             "properties": {
                 "gripper_pose": {"type": "array", "minItems": 1, "items": _vector(7)},
                 "gripper_open": {"type": "array", "items": _NUMBER},
-                "gripper_joint_positions": {"type": "array", "items": _vector()},
+                "gripper_joint_positions": {"type": "array", "items": _vector(2)},
                 "joint_positions": {"type": "array", "items": _vector()},
                 "joint_velocities": {"type": "array", "items": _vector()},
                 "ignore_collisions": {"type": "array", "items": _NUMBER},
@@ -118,6 +121,8 @@ def key_path(parts) -> str:
     """``("frames", "gripper_pose", 3)`` -> ``frames.gripper_pose[3]`` (``<root>`` for none)."""
     text = ""
     for part in parts:
+        if not isinstance(part, int) and not re.fullmatch(r"[\w-]{1,40}", str(part)):
+            part = _quote(str(part))  # a key of the file's own making: quoted, and short
         text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else str(part))
     return text or "<root>"
 
@@ -206,6 +211,16 @@ def validate_episode_meta(meta, where) -> None:
         if isinstance(values, list) and len(values) != n:
             raise EpisodeFormatError(
                 f"{where}: frames.{key}: expected {n} entries (one per frame, as frames.gripper_pose), got {len(values)}"
+            )
+    for key in ("joint_positions", "joint_velocities"):
+        widths = {len(v) for v in frames[key]}
+        if len(widths) > 1:
+            raise EpisodeFormatError(f"{where}: frames.{key}: expected the same number of joints at every frame, got {sorted(widths)}")
+    for t, pose in enumerate(frames["gripper_pose"]):
+        norm = math.hypot(*pose[3:])
+        if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+            raise EpisodeFormatError(
+                f"{where}: frames.gripper_pose[{t}]: expected a unit quaternion (qx qy qz qw), got norm {norm:.4g}"
             )
     for key in ("keyframes", "rendered"):
         for i, t in enumerate(meta[key]):
