@@ -137,7 +137,9 @@ _scalars = st.one_of(
     st.sampled_from(["../../x/front", "/abs/path", "..", ".hidden", "front", "0", "NaN"]),
 )
 json_values = st.recursive(
-    _scalars, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4), max_leaves=10
+    _scalars,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4),
+    max_leaves=10,
 )
 
 
@@ -151,9 +153,13 @@ def mutated_episode(draw, base: dict) -> bytes:
         return draw(st.binary(max_size=200))
     if kind == "nest":
         depth = draw(st.integers(1, 200_000))
-        return ("[" * depth).encode() if draw(st.booleans()) else json.dumps({**doc, "settings": 0}).replace(
-            '"settings": 0', '"settings": ' + "[" * depth + "]" * depth
-        ).encode()
+        return (
+            ("[" * depth).encode()
+            if draw(st.booleans())
+            else json.dumps({**doc, "settings": 0})
+            .replace('"settings": 0', '"settings": ' + "[" * depth + "]" * depth)
+            .encode()
+        )
     if kind == "set":
         doc = _set(doc, draw(st.sampled_from(paths)), draw(json_values))
     elif kind == "drop":

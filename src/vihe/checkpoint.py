@@ -113,7 +113,7 @@ def load_training_state(checkpoint: Path) -> dict:
     import pickle
 
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         raise VIHEError(
             f"{path}: holds objects other than tensors and plain values; refused, since loading "
@@ -121,6 +121,37 @@ def load_training_state(checkpoint: Path) -> dict:
         ) from exc
     except Exception as exc:  # truncated or not a torch file at all
         raise VIHEError(f"{path}: not a readable training state ({type(exc).__name__}: {exc})") from exc
+    return _checked_training_state(state, path, Path(checkpoint).name)
+
+
+def _checked_training_state(state, path: Path, folder: str) -> dict:
+    """``state`` if it is what :func:`save_checkpoint` writes: a step (the one the folder
+    ``step_NNNNNNN`` names) and the optimizer's and scheduler's state dicts."""
+    if not isinstance(state, dict) or not {"step", "optimizer", "scheduler"} <= set(state):
+        keys = sorted(map(str, state)) if isinstance(state, dict) else type(state).__name__
+        raise VIHEError(f"{path}: not a training state (expected step, optimizer, scheduler; got {str(keys)[:100]})")
+    step = state["step"]
+    if not isinstance(step, int) or isinstance(step, bool) or step < 0:
+        raise VIHEError(f"{path}: step: expected a non-negative integer, got {repr(step)[:60]}")
+    named = folder.rsplit("_", 1)[-1]
+    if folder.startswith("step_") and named.isdigit() and int(named) != step:
+        raise VIHEError(
+            f"{path}: step {step}, but the checkpoint folder {folder} is step {int(named)}; the file was altered"
+        )
+    for key in ("optimizer", "scheduler"):
+        if not isinstance(state[key], dict):
+            raise VIHEError(f"{path}: {key}: expected a state dict, got {type(state[key]).__name__}")
+    return state
+
+
+def remove_partial_checkpoints(run_dir: str | Path) -> list[Path]:
+    """Delete the temporary ``checkpoints/.step_*`` folders a killed :func:`save_checkpoint` left
+    (never read: ``latest`` only names complete ones). Returns what was removed."""
+    root = Path(run_dir) / "checkpoints"
+    partial = sorted(p for p in root.glob(".step_*") if p.is_dir()) if root.is_dir() else []
+    for folder in partial:
+        shutil.rmtree(folder, ignore_errors=True)
+    return partial
 
 
 def load_weights(path: str | Path) -> dict:

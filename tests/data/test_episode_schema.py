@@ -60,9 +60,11 @@ def _view() -> CameraObservation:
 def test_a_camera_name_that_is_a_path_is_refused_on_write_and_nothing_is_written(tmp_path, name):
     view = _view()
     root = tmp_path / "root"
-    with pytest.raises(EpisodeFormatError, match="camera name") as info:
-        with EpisodeWriter(root / "a" / "b" / "episode0", task="t", instructions=["x"]) as writer:
-            writer.add_frame([0, 0, 0, 0, 0, 0, 1], 1.0, {name: view}, keyframe=True)
+    with (
+        pytest.raises(EpisodeFormatError, match="camera name") as info,
+        EpisodeWriter(root / "a" / "b" / "episode0", task="t", instructions=["x"]) as writer,
+    ):
+        writer.add_frame([0, 0, 0, 0, 0, 0, 1], 1.0, {name: view}, keyframe=True)
     assert repr(name) in str(info.value)
     assert [p.name for p in tmp_path.rglob("*") if p.is_file()] == []  # nothing inside or outside the folder
     assert not (tmp_path / "x").exists() and not (root / "abs").exists()
@@ -87,20 +89,29 @@ CASES = {
     "cameras a string": (_set(["cameras"], "front"), r"cameras: expected array, got a string"),
     "no instruction": (_set(["instructions"], []), r"instructions: expected at least 1 item"),
     "instructions a number": (_set(["instructions"], 5), r"instructions: expected array, got an integer"),
-    "one instruction string": (_set(["instructions"], "open the drawer"), r"instructions: expected array, got a string"),
+    "one instruction string": (
+        _set(["instructions"], "open the drawer"),
+        r"instructions: expected array, got a string",
+    ),
     "rendered a number": (_set(["rendered"], 5), r"rendered: expected array, got an integer"),
     "intrinsics a string": (
         _set(["camera_params", "0", "front", "intrinsics"], "K"),
         r"camera_params\.0\.front\.intrinsics: expected array, got a string",
     ),
-    "near a string": (_set(["camera_params", "2", "wrist", "near"], "abc"), r"camera_params\.2\.wrist\.near: expected number"),
+    "near a string": (
+        _set(["camera_params", "2", "wrist", "near"], "abc"),
+        r"camera_params\.2\.wrist\.near: expected number",
+    ),
     "a camera without parameters": (_drop_camera_params, r"camera_params\.0: missing camera 'wrist'"),
     "settings a list": (_set(["settings"], [1, 2]), r"settings: expected object, got an array"),
     "keyframe a string": (_set(["keyframes"], ["a"]), r"keyframes\[0\]: expected integer, got a string"),
     "keyframe out of range": (_set(["keyframes"], [1, 3]), r"keyframes\[1\]: frame 3 out of range \(the episode has 3"),
     "keyframe negative": (_set(["keyframes"], [-1]), r"keyframes\[0\]: expected >= 0"),
     "rendered out of range": (_set(["rendered"], [0, 7]), r"rendered\[1\]: frame 7 out of range"),
-    "NaN pose": (_set(["frames", "gripper_pose", 1, 0], NAN), r"frames\.gripper_pose\[1\]\[0\]: expected a finite number"),
+    "NaN pose": (
+        _set(["frames", "gripper_pose", 1, 0], NAN),
+        r"frames\.gripper_pose\[1\]\[0\]: expected a finite number",
+    ),
     "inf extrinsics": (
         _set(["camera_params", "0", "front", "extrinsics", 0, 3], float("inf")),
         r"camera_params\.0\.front\.extrinsics\[0\]\[3\]: expected a finite number",
@@ -118,7 +129,10 @@ CASES = {
         _set(["camera_params", "0", "front", "intrinsics"], [[1, 0], [0, 1]]),
         r"camera_params\.0\.front\.intrinsics: expected 3 item",
     ),
-    "zero quaternion": (_set(["frames", "gripper_pose", 0], [0] * 7), r"frames\.gripper_pose\[0\]: expected a unit quaternion"),
+    "zero quaternion": (
+        _set(["frames", "gripper_pose", 0], [0] * 7),
+        r"frames\.gripper_pose\[0\]: expected a unit quaternion",
+    ),
     "missing frames": (lambda m: m.pop("frames"), r"<root>: missing key 'frames'"),
     "height a float": (_set(["camera_params", "0", "front", "height"], 4.5), r"height: expected integer"),
 }
@@ -175,10 +189,14 @@ def test_the_tiny_episode_is_valid_and_every_command_reader_validates(tiny, tmp_
 
 
 def test_the_writer_refuses_what_readers_would_refuse(tmp_path):
-    with pytest.raises(EpisodeFormatError, match="frame 0: gripper_pose must be 7 finite numbers"):
-        with EpisodeWriter(tmp_path / "e", task="t", instructions=["x"]) as writer:
-            writer.add_frame([np.nan, 0, 0, 0, 0, 0, 1], 1.0)
-    with pytest.raises(EpisodeFormatError, match=r"frames\.gripper_open\[0\]: expected a finite number"):
-        with EpisodeWriter(tmp_path / "e", task="t", instructions=["x"]) as writer:
-            writer.add_frame([0, 0, 0, 0, 0, 0, 1], float("nan"), {"front": _view()}, keyframe=True)
+    with (
+        pytest.raises(EpisodeFormatError, match="frame 0: gripper_pose must be 7 finite numbers"),
+        EpisodeWriter(tmp_path / "e", task="t", instructions=["x"]) as writer,
+    ):
+        writer.add_frame([np.nan, 0, 0, 0, 0, 0, 1], 1.0)
+    with (
+        pytest.raises(EpisodeFormatError, match=r"frames\.gripper_open\[0\]: expected a finite number"),
+        EpisodeWriter(tmp_path / "e", task="t", instructions=["x"]) as writer,
+    ):
+        writer.add_frame([0, 0, 0, 0, 0, 0, 1], float("nan"), {"front": _view()}, keyframe=True)
     assert not (tmp_path / "e").exists()

@@ -5,6 +5,7 @@ differently, the helper takes it; the flag, its type and its default stay the he
 from __future__ import annotations
 
 import argparse
+import math
 
 
 def positive_int(text: str) -> int:
@@ -12,6 +13,64 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
     return value
+
+
+def positive_float(text: str) -> float:
+    value = finite_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
+    return value
+
+
+def port_number(text: str) -> int:
+    """A TCP port, 0 (any free one) to 65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port from 0 to 65535, got {text}")
+    return value
+
+
+def check_bounds(flag: str, bounds) -> None:
+    """``bounds`` (x0 y0 z0 x1 y1 z1, finite by their type) has each minimum below its maximum."""
+    from vihe.errors import VIHEError
+
+    if bounds is not None and not all(bounds[i] < bounds[i + 3] for i in range(3)):
+        raise VIHEError(f"{flag} {' '.join(map(str, bounds))}: expected x0 < x1, y0 < y1, z0 < z1")
+
+
+def check_output_file(flag: str, path: str | None) -> None:
+    """``path`` can be written as a file: not a folder, and its nearest existing parent is a
+    writable folder (missing folders are created on writing). Checked before any heavy work."""
+    import os
+    from pathlib import Path
+
+    from vihe.errors import VIHEError
+
+    if path is None:
+        return
+    file = Path(path)
+    if file.is_dir():
+        raise VIHEError(f"{flag} {path}: is a folder; expected a file path")
+    parent = file.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise VIHEError(f"{flag} {path}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK) or (file.exists() and not os.access(file, os.W_OK)):
+        raise VIHEError(f"{flag} {path}: not writable")
 
 
 def task_list(text: str) -> list[str]:
@@ -126,4 +185,4 @@ def add_json_output(parser, what: str = "report") -> None:
 def add_listen_address(parser, port: int, host_help: str, port_help: str) -> None:
     """``--host`` (the loopback unless told otherwise) and ``--port`` of a command that serves."""
     parser.add_argument("--host", default="127.0.0.1", help=host_help)
-    parser.add_argument("--port", type=int, default=port, help=port_help)
+    parser.add_argument("--port", type=port_number, default=port, help=port_help)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from vihe.cli.args import (
     add_cache,
@@ -15,6 +16,8 @@ from vihe.cli.args import (
     add_json_output,
     add_out,
     add_set,
+    check_output_file,
+    positive_int,
 )
 from vihe.errors import VIHEError
 
@@ -38,18 +41,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
         config, declared = load_training_config(args.config or "cpu-small", args.data, args.set)
         if declared:
             print(f"settings the data declares (--set wins): {' '.join(declared)}")
-    summary = train(
-        config,
-        args.data,
-        args.out,
-        args.steps,
-        resume=args.resume,
-        val_data=args.val_data,
-        cache_dir=args.cache,
-        device=args.device,
-        max_minutes=args.max_minutes,
-        progress=not args.no_progress,
-    )
+    try:
+        summary = train(
+            config,
+            args.data,
+            args.out,
+            args.steps,
+            resume=args.resume,
+            val_data=args.val_data,
+            cache_dir=args.cache,
+            device=args.device,
+            max_minutes=args.max_minutes,
+            progress=not args.no_progress,
+        )
+    except KeyboardInterrupt:
+        print(_interrupted_message(args), file=sys.stderr)
+        return 130  # 128 + SIGINT, as a shell reports it
     import torch.distributed as dist
 
     if not dist.is_initialized() or dist.get_rank() == 0:
@@ -65,12 +72,49 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _resume_command(args: argparse.Namespace) -> str:
+    """The ``vihe train ... --resume`` command that continues the run ``args`` started."""
+    import shlex
+
+    words = ["vihe", "train", "--data", *args.data]
+    if args.val_data:
+        words += ["--val-data", *args.val_data]
+    if args.config:
+        words += ["--config", args.config]
+    for item in args.set:
+        words += ["--set", item]
+    words += ["--steps", str(args.steps), "--out", args.out]
+    for flag, value in (("--cache", args.cache), ("--device", args.device), ("--max-minutes", args.max_minutes)):
+        if value is not None:
+            words += [flag, str(value)]
+    if args.no_progress:
+        words.append("--no-progress")
+    return shlex.join([*words, "--resume"])
+
+
+def _interrupted_message(args: argparse.Namespace) -> str:
+    """Where an interrupted ``vihe train`` stopped (its last complete checkpoint) and how to go on."""
+    from pathlib import Path
+
+    latest = Path(args.out) / "latest"
+    name = latest.read_text().strip() if latest.is_file() else None
+    if name is None:
+        command = _resume_command(args).removesuffix(" --resume")
+        return f"vihe train: interrupted before the first checkpoint; nothing to resume. Start again with:\n  {command}"
+    step = int(name.rsplit("_", 1)[-1]) if name.rsplit("_", 1)[-1].isdigit() else name
+    return (
+        f"vihe train: interrupted; the last checkpoint is step {step} ({Path(args.out) / 'checkpoints' / name}). "
+        f"Resume with:\n  {_resume_command(args)}"
+    )
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from vihe.evaluation.offline import evaluate_offline, format_report
     from vihe.io import write_json
     from vihe.policies.factory import make_policy
     from vihe.training.loop import load_datasets
 
+    check_output_file("--json", args.json)
     policy = make_policy(args.checkpoint, device=args.device, overrides=args.set)
     if args.stages and args.stages > policy.config.num_stages:
         raise VIHEError(
@@ -91,6 +135,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     from vihe.evaluation.prediction_sheet import prediction_sheet
     from vihe.policies.factory import make_policy
 
+    check_output_file("--out", args.out)
     policy = make_policy(args.checkpoint, device=args.device, overrides=args.set)
     sheet = prediction_sheet(policy, open_episode(args.episode), args.frame, args.instruction)
     sheet.save(args.out)
@@ -119,7 +164,7 @@ def add_policy_commands(sub) -> None:
     add_data(p)
     add_json_output(p)
     p.add_argument("--stages", type=int, choices=(1, 2, 3), help="run this many stages (default: all trained)")
-    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--batch-size", type=positive_int, default=4)
     add_set(p)
     add_cache(p)
     add_device(p)

@@ -13,10 +13,16 @@ from vihe.cli.args import (
     add_image_size,
     add_keyframe_thresholds,
     add_out,
+    check_bounds,
+    check_output_file,
+    finite_float,
 )
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
+    check_output_file("--out", args.out)
+    check_output_file("--npz", args.npz)
+    check_bounds("--bounds", args.bounds)
     from vihe.data.episodes import open_episode
     from vihe.rendering.rigs import RigConfig
     from vihe.rendering.stage_views import describe, render_episode_frame
@@ -53,7 +59,7 @@ def add_render_command(sub) -> None:
     p.add_argument("--stage", type=int, choices=(0, 1, 2), default=0, help="0: workspace views, 1-2: in-hand views")
     p.add_argument(
         "--pose",
-        type=float,
+        type=finite_float,
         nargs=7,
         metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
         help="in-hand rig pose (default: the gripper pose of the next keyframe)",
@@ -74,7 +80,7 @@ def add_render_command(sub) -> None:
     add_cameras(p, "cameras fused into the point cloud (default: the episode's declared cameras, else RLBench's)")
     p.add_argument(
         "--bounds",
-        type=float,
+        type=finite_float,
         nargs=6,
         help="workspace bounds x0 y0 z0 x1 y1 z1 (default: the episode's declared workspace, else RLBench's)",
     )

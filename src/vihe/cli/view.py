@@ -6,7 +6,15 @@ from __future__ import annotations
 import argparse
 import socket
 
-from vihe.cli.args import add_device, add_episode, add_frame, add_listen_address, add_set
+from vihe.cli.args import (
+    add_device,
+    add_episode,
+    add_frame,
+    add_listen_address,
+    add_set,
+    check_output_file,
+    positive_float,
+)
 from vihe.errors import VIHEError
 
 
@@ -25,6 +33,7 @@ def _cmd_view(args: argparse.Namespace) -> int:
     from vihe.viewer.app import LiveViewer, write_html
     from vihe.viewer.scene import NOT_STAGED, SceneBuilder
 
+    check_output_file("--html", args.html)
     if args.html is None:  # a taken port is reported before minutes of loading
         check_port_free(args.host, args.port)
     episode = open_episode(args.episode)
@@ -79,7 +88,7 @@ def add_view_command(sub) -> None:
     )
     add_listen_address(p, 8080, host_help="address to listen on (default 127.0.0.1)", port_help="port (default 8080)")
     p.add_argument("--html", help="write one self-contained HTML file instead of serving")
-    p.add_argument("--seconds-per-frame", type=float, default=2.0, help="--html timeline: seconds per frame")
+    p.add_argument("--seconds-per-frame", type=positive_float, default=2.0, help="--html timeline: seconds per frame")
     p.add_argument("--max-points", type=int, default=60_000, help="cloud points drawn per frame (default 60000)")
     add_device(p, default="cpu")
     add_set(p, help="override a key of the checkpoint's config for acting, e.g. inference_stages=2")

@@ -160,11 +160,13 @@ def _expected(error) -> str:
         missing = next((k for k in want if isinstance(got, dict) and k not in got), want)
         return f"missing key {missing!r}"
     if kind in ("minItems", "maxItems"):
-        size = f"{want} item(s)" if error.schema.get("minItems") == error.schema.get("maxItems") else None
-        bound = "at least" if kind == "minItems" else "at most"
-        return f"expected {size or f'{bound} {want} item(s)'}, got {len(got)}"
-    if kind in ("minimum", "exclusiveMinimum", "minLength"):
-        return f"expected {'>' if kind == 'exclusiveMinimum' else '>='} {want}{' characters' if kind == 'minLength' else ''}, got {_quote(got)}"
+        exact = error.schema.get("minItems") == error.schema.get("maxItems")
+        bound = "" if exact else ("at least " if kind == "minItems" else "at most ")
+        return f"expected {bound}{want} item(s), got {len(got)}"
+    if kind == "minLength":
+        return f"expected at least {want} character(s), got {_quote(got)}"
+    if kind in ("minimum", "exclusiveMinimum"):
+        return f"expected {'>' if kind == 'exclusiveMinimum' else '>='} {want}, got {_quote(got)}"
     if kind == "pattern" and error.relative_path and error.relative_path[0] == "cameras":
         return f"camera name {_quote(got)}: expected {CAMERA_NAME_RULE}"
     if kind == "propertyNames":
@@ -210,12 +212,15 @@ def validate_episode_meta(meta, where) -> None:
     for key, values in frames.items():
         if isinstance(values, list) and len(values) != n:
             raise EpisodeFormatError(
-                f"{where}: frames.{key}: expected {n} entries (one per frame, as frames.gripper_pose), got {len(values)}"
+                f"{where}: frames.{key}: expected {n} entries (one per frame, as frames.gripper_pose), "
+                f"got {len(values)}"
             )
     for key in ("joint_positions", "joint_velocities"):
         widths = {len(v) for v in frames[key]}
         if len(widths) > 1:
-            raise EpisodeFormatError(f"{where}: frames.{key}: expected the same number of joints at every frame, got {sorted(widths)}")
+            raise EpisodeFormatError(
+                f"{where}: frames.{key}: expected the same number of joints at every frame, got {sorted(widths)}"
+            )
     for t, pose in enumerate(frames["gripper_pose"]):
         norm = math.hypot(*pose[3:])
         if abs(norm - 1.0) > QUATERNION_TOLERANCE:

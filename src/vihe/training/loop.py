@@ -22,7 +22,13 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from vihe.checkpoint import load_training_state, resolve_checkpoint, save_checkpoint
+from vihe.checkpoint import (
+    load_training_state,
+    load_weights,
+    remove_partial_checkpoints,
+    resolve_checkpoint,
+    save_checkpoint,
+)
 from vihe.config import to_dict
 from vihe.data.augment import color_noise, scene_se3_augmentation
 from vihe.data.episodes import declared_settings
@@ -142,6 +148,15 @@ def _config_diff(a: dict, b: dict, prefix="") -> list[str]:
     return out
 
 
+def _check_optimizer_state(optimizer) -> None:
+    """A loaded optimizer state whose tensors have other shapes than their parameters would only
+    fail inside the first step: refuse it here (ValueError)."""
+    for param, values in optimizer.state.items():
+        for key, value in values.items():
+            if torch.is_tensor(value) and value.ndim > 0 and value.shape != param.shape:
+                raise ValueError(f"state {key!r}: shape {tuple(value.shape)} for a parameter of {tuple(param.shape)}")
+
+
 @dataclass
 class TrainSummary:
     run_dir: str
@@ -208,10 +223,20 @@ def train(
                 f"resume: the config differs from the checkpoint's ({'; '.join(diff[:5])})", param="resume"
             )
         state = load_training_state(ckpt)
-        start_step = int(state["step"])
+        start_step = state["step"]
+        if start_step >= steps:
+            raise ConfigError(
+                f"steps: the run in {out} is already at step {start_step} ({ckpt}), not before step {steps}; "
+                f"pass a larger --steps to train it further (the schedule then spans the new length)",
+                param="steps",
+            )
+        weights = load_weights(ckpt / "model.safetensors")  # read (and checked) before the data
     elif (out / "latest").exists():
         raise VIHEError(f"{out}: already holds a run; pass --resume to continue it or choose another --out")
 
+    if info.main:
+        for partial in remove_partial_checkpoints(out):
+            logger.info("removed %s (a checkpoint whose writing was interrupted)", partial)
     show = progress and info.main
     if info.main:
         train_set = load_datasets(config, data, cache_dir, progress=show)
@@ -232,9 +257,10 @@ def train(
     instructions = train_set.instructions() + (val_set.instructions() if val_set else [])
     policy.language.get(instructions)  # encode every instruction once, before the first step
     if state is not None:
-        from safetensors.torch import load_file
-
-        policy.load_state_dict(load_file(str(resolve_checkpoint(out) / "model.safetensors")))
+        try:
+            policy.load_state_dict(weights)
+        except RuntimeError as exc:  # missing, unexpected or reshaped tensors
+            raise VIHEError(f"{ckpt / 'model.safetensors'}: does not fit the run's config ({str(exc)[:300]})") from exc
     model = policy
     if info.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(
@@ -243,8 +269,15 @@ def train(
     optimizer = build_optimizer(policy.parameters(), tc)
     scheduler = build_scheduler(optimizer, tc, steps)
     if state is not None:
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
+        try:
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            _check_optimizer_state(optimizer)
+        except (KeyError, ValueError, TypeError, RuntimeError, IndexError, AttributeError) as exc:
+            raise VIHEError(
+                f"{ckpt / 'training_state.pt'}: the optimizer or scheduler state does not fit this run "
+                f"({type(exc).__name__}: {str(exc)[:200]})"
+            ) from exc
 
     writer = None
     if info.main:
