@@ -319,3 +319,38 @@ def test_library_errors_name_parameters_and_the_command_line_names_its_flags(cap
 
     assert main(["train", "--data", ".", "--out", "x", "--steps", "3", "--set", "rig.zoom"]) == 2
     assert "vihe train: error: --set 'rig.zoom': expected key=value" in capsys.readouterr().err
+
+
+def test_bad_outputs_ports_and_numbers_are_refused_before_any_work(episode_dir, tmp_path, capsys):
+    """Each is a clean error, exit 2, checked before the episode, the model or the data is read."""
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    ep = str(episode_dir)
+    render = ["render", ep, "--frame", "0"]
+    for argv, message in (
+        ([*render, "--out", str(folder)], f"--out {folder}: is a folder"),
+        ([*render, "--out", str(a_file / "sheet.png")], f"{a_file} is not a folder"),
+        ([*render, "--out", str(tmp_path / "s.png"), "--npz", str(folder)], f"--npz {folder}: is a folder"),
+        ([*render, "--out", str(tmp_path / "s.png"), "--bounds", "0", "0", "0", "0", "1", "1"], "expected x0 < x1"),
+        (["view", ep, "--html", str(folder)], f"--html {folder}: is a folder"),
+        (["predict", "--checkpoint", "pretrained", ep, "--frame", "0", "--out", str(folder)], "is a folder"),
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (argv, err)
+    assert not (tmp_path / "s.png").exists()
+    # Values the argument's type refuses: argparse's usage error, exit 2, before anything loads.
+    for argv, message in (
+        ([*render, "--out", "s.png", "--bounds", "nan", "0", "0", "1", "1", "1"], "expected a finite number, got nan"),
+        ([*render, "--out", "s.png", "--bounds", "0", "0", "0", "inf", "1", "1"], "expected a finite number, got inf"),
+        (["serve", "--policy", "pretrained", "--port", "99999"], "expected a port from 0 to 65535, got 99999"),
+        (["view", ep, "--port", "99999"], "expected a port from 0 to 65535, got 99999"),
+        (["view", ep, "--html", "v.html", "--seconds-per-frame", "-1"], "expected a positive number, got -1"),
+        (["evaluate-offline", "--checkpoint", "pretrained", "--data", ep, "--batch-size", "0"], "positive integer"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        assert exit_info.value.code == 2, argv
+        assert message in capsys.readouterr().err, argv

@@ -252,3 +252,73 @@ def test_reachable_tracebacks_are_clear_errors(trained_run, tmp_path, capsys):
     (ckpt / "training_state.pt").write_bytes(b"PK\x03\x04 not a zip")
     assert main(resume) == 2
     assert "not a readable training state" in capsys.readouterr().err
+
+
+def test_resume_refuses_corrupt_tampered_or_finished_runs(trained_run, tmp_path, capsys):
+    """A run at step 2: each broken or finished resume is a clean error naming the file, exit 2."""
+    import torch
+
+    run, cache, episodes = trained_run
+
+    def resume(name: str, steps: int = 4) -> list[str]:
+        out = str(tmp_path / name)
+        data = ["--data", str(episodes / "episode0"), "--cache", str(cache)]
+        return ["train", *data, "--steps", str(steps), "--out", out, "--resume", "--no-progress"]
+
+    def refused(argv, *messages) -> None:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert all(m in err for m in messages) and "Traceback" not in err, err
+
+    ckpt = _copy_checkpoint(run, tmp_path / "weights")
+    (ckpt / "model.safetensors").write_bytes(b"not safetensors at all")
+    refused(resume("weights"), "model.safetensors", "not a readable safetensors file")
+
+    state = torch.load(resolve_state(run), weights_only=True)
+    assert state["step"] == 2
+    for name, change, message in (
+        ("word", {"step": "three"}, "step: expected a non-negative integer, got 'three'"),
+        ("huge", {"step": 10**9}, "step 1000000000, but the checkpoint folder step_0000002 is step 2"),
+        ("junk", {"optimizer": {"state": {}, "param_groups": [{"junk": 1}]}}, "optimizer or scheduler state"),
+        ("shapes", {"optimizer": _reshaped(state["optimizer"])}, "optimizer or scheduler state"),
+        ("nodict", {"scheduler": [1, 2]}, "scheduler: expected a state dict"),
+    ):
+        ckpt = _copy_checkpoint(run, tmp_path / name)
+        torch.save({**state, **change}, ckpt / "training_state.pt")
+        refused(resume(name), "training_state.pt", message)
+
+    _copy_checkpoint(run, tmp_path / "done")
+    for steps in (1, 2):  # at step 2 already: --steps 1 or 2 has nothing left to train
+        refused(resume("done", steps), f"--steps: the run in {tmp_path / 'done'} is already at step 2")
+
+
+def resolve_state(run):
+    from vihe.checkpoint import resolve_checkpoint
+
+    return resolve_checkpoint(run) / "training_state.pt"
+
+
+def _reshaped(optimizer_state: dict) -> dict:
+    """The optimizer state with its first moment tensor replaced by one of another shape."""
+    import copy
+
+    import torch
+
+    state = copy.deepcopy(optimizer_state)
+    first = next(iter(state["state"].values()))
+    key = next(k for k, v in first.items() if torch.is_tensor(v) and v.ndim > 0)
+    first[key] = torch.zeros(3, 3, 3)
+    return state
+
+
+def test_a_checkpoint_folder_left_half_written_is_removed_on_the_next_start(trained_run, tmp_path, capsys):
+    run, cache, episodes = trained_run
+    _copy_checkpoint(run, tmp_path / "killed")
+    partial = tmp_path / "killed" / "checkpoints" / ".step_0000003.x1y2"  # what a kill during a save leaves
+    partial.mkdir()
+    (partial / "model.safetensors").write_bytes(b"half")
+    argv = ["train", "--data", str(episodes / "episode0"), "--cache", str(cache), "--steps", "3"]
+    assert main([*argv, "--out", str(tmp_path / "killed"), "--resume", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert not partial.exists()
+    assert (tmp_path / "killed" / "latest").read_text().strip() == "step_0000003"

@@ -167,3 +167,46 @@ def test_a_bare_cuda_device_under_torchrun_is_the_process_own_gpu():
     assert pick_device("cuda:0", DistInfo(rank=3, world=4, local_rank=1)) == torch.device("cuda", 0)  # as asked
     assert pick_device("cuda", DistInfo()) == torch.device("cuda")  # one process: torch's current device
     assert pick_device("cpu", DistInfo(rank=1, world=2, local_rank=1)) == torch.device("cpu")
+
+
+def test_ctrl_c_says_where_training_stopped_and_how_to_resume(episode_dir, sample_cache, tmp_path):
+    """SIGINT to a `vihe train` subprocess after its first checkpoint: no traceback, exit 130, the last
+    saved step and the exact command that resumes the run."""
+    import shlex
+    import signal
+    import time
+
+    from tests.conftest import TINY
+    from vihe.cli import build_parser
+
+    out = tmp_path / "run"
+    argv = ["train", "--data", str(episode_dir), "--steps", "1000", "--out", str(out), "--cache", str(sample_cache)]
+    argv += ["--no-progress", "--device", "cpu", "--set", "training.save_every=1"]
+    for item in TINY:
+        argv += ["--set", item]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join(sys.path)}
+    child = subprocess.Popen(
+        [sys.executable, "-m", "vihe.cli", *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "latest").is_file() and child.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert child.poll() is None, child.communicate()
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=120)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    saved = (out / "latest").read_text().strip()
+    step = int(saved.rsplit("_", 1)[-1])
+    assert f"interrupted; the last checkpoint is step {step} ({out / 'checkpoints' / saved})" in err
+    command = err.strip().splitlines()[-1].strip()
+    words = shlex.split(command)
+    assert words[:2] == ["vihe", "train"]
+    resumed = build_parser().parse_args(words[1:])
+    assert resumed.resume and resumed.out == str(out) and resumed.steps == 1000
+    assert resumed.data == [str(episode_dir)] and resumed.cache == str(sample_cache) and resumed.device == "cpu"
+    assert resumed.set == ["training.save_every=1", *TINY]
