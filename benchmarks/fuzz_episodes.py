@@ -28,7 +28,7 @@ from hypothesis import strategies as st
 
 from vihe.data.native import EPISODE_FILE, NativeEpisode
 from vihe.data.observation import CameraObservation
-from vihe.data.recording import EpisodeWriter
+from vihe.data.recording import PER_FRAME, EpisodeWriter
 from vihe.errors import EpisodeFormatError
 from vihe.geometry.cameras import PinholeCamera
 
@@ -66,13 +66,13 @@ def read_episode(folder: Path) -> None:
 
 
 _KEY = re.compile(r"episode\.json: (\S+): ")
-_KNOWN = {"camera_params", "frames", "intrinsics", "extrinsics", "near", "far", "height", "width"}
+_KNOWN = {"intrinsics", "extrinsics", "near", "far", "height", "width", *PER_FRAME, "ignore_collisions"}
 
 
 def _group(key: str) -> str:
     """A key path as a count's label: indices, frame numbers and camera names (any other key) dropped."""
     parts = [p for p in re.split(r"[.\[\]]+", key) if p]
-    known = [p for p in parts[1:] if not p.isdigit() and (p in _KNOWN or parts[0] == "frames")]
+    known = [p for p in parts[1:] if p in _KNOWN]
     return ".".join([parts[0], *known]) if parts else key
 
 
