@@ -38,3 +38,26 @@ def test_mutated_episode_files_are_read_or_refused_by_key(tmp_path_factory):
     # The mutations reach the reader's every layer: valid files, the decoder, the schema, the semantic checks.
     assert seen.get("valid", 0) > 0 and seen.get("not valid JSON", 0) > 0
     assert any(k.startswith("frames.") for k in seen) and any(k.startswith("camera_params") for k in seen)
+
+
+def test_the_schema_fast_path_accepts_and_refuses_exactly_what_the_whole_file_does(tmp_path_factory):
+    """The schema is checked on a cut-down view of the file (one frame of each per-frame list, each
+    distinct camera entry once): on mutated files it must agree with checking the whole file."""
+    from vihe.data.episode_schema import _schema_view, _validator
+
+    episode = write_tiny_episode(tmp_path_factory.mktemp("view") / "episode0", frames=5)
+    base = json.loads((episode / EPISODE_FILE).read_text())
+
+    @settings(max_examples=300, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck))
+    @given(data=mutated_episode(base))
+    def check(data: bytes) -> None:
+        try:
+            meta = json.loads(data)
+        except (ValueError, RecursionError):
+            return
+        if isinstance(meta, dict):
+            whole = [list(e.absolute_path) for e in _validator().iter_errors(meta)]
+            cut = [list(e.absolute_path) for e in _validator().iter_errors(_schema_view(meta))]
+            assert bool(whole) == bool(cut) and all(path in whole for path in cut)
+
+    check()

@@ -178,17 +178,70 @@ def _expected(error) -> str:
     return error.message[:200]
 
 
+def _is_number(value) -> bool:
+    return type(value) is float or type(value) is int  # JSON numbers; bool is not one
+
+
+def _numbers(values) -> bool:
+    """``values`` is a list of numbers."""
+    return type(values) is list and all(map(_is_number, values))
+
+
+def _numeric_rows(rows) -> bool:
+    """``rows`` is a non-empty list of equally long lists of numbers."""
+    if type(rows) is not list or not rows or type(rows[0]) is not list:
+        return False
+    width = len(rows[0])
+    return all(type(row) is list and len(row) == width and _numbers(row) for row in rows)
+
+
+def _schema_view(meta: dict) -> dict:
+    """What the schema is checked on: ``meta``, with the bulk cut down to what decides the
+    answer (the schema checks one frame of 1000 in microseconds instead of 1000 in a second).
+
+    A per-frame list of numbers, or of equally long lists of numbers, is valid exactly when its
+    first entry is (its item schema constrains only type and length), so only that is kept; every
+    per-frame length is checked by :func:`validate_episode_meta` on the whole file. A camera entry
+    whose matrices are numeric is checked with zeros of their shape (the schema constrains no matrix
+    value), once per distinct entry, at its first place (where an error about it is reported)."""
+    view = dict(meta)
+    frames = meta.get("frames")
+    if isinstance(frames, dict):
+        view["frames"] = {k: v[:1] if _numbers(v) or _numeric_rows(v) else v for k, v in frames.items()}
+    params = meta.get("camera_params")
+    if isinstance(params, dict):
+        seen: set[str] = set()
+        view["camera_params"] = {}
+        for t, by_camera in params.items():
+            if not isinstance(by_camera, dict):
+                view["camera_params"][t] = by_camera
+                continue
+            kept = {}
+            for name, entry in by_camera.items():
+                if isinstance(entry, dict):
+                    entry = dict(entry)
+                    for key in ("intrinsics", "extrinsics"):
+                        if _numeric_rows(entry.get(key)):
+                            entry[key] = [[0] * len(entry[key][0]) for _ in entry[key]]
+                key = repr(entry)
+                if key not in seen:
+                    seen.add(key)
+                    kept[name] = entry
+            view["camera_params"][t] = kept
+    return view
+
+
 def _non_finite(meta) -> tuple | None:
     """The key path of the first NaN or infinite number in ``meta``, walked without recursion."""
     stack = [((), meta)]
     while stack:
         path, value = stack.pop()
-        if isinstance(value, float) and not math.isfinite(value):
+        if type(value) is float and not math.isfinite(value):
             return path
         if isinstance(value, dict):
-            stack.extend(((*path, k), v) for k, v in value.items())
-        elif isinstance(value, list):
-            stack.extend(((*path, i), v) for i, v in enumerate(value))
+            stack.extend(reversed([((*path, k), v) for k, v in value.items()]))
+        elif isinstance(value, list) and not (_numbers(value) and all(map(math.isfinite, value))):
+            stack.extend(reversed([((*path, i), v) for i, v in enumerate(value)]))
     return None
 
 
@@ -198,7 +251,7 @@ def validate_episode_meta(meta, where) -> None:
     naming the first key path that breaks one."""
     from jsonschema.exceptions import best_match
 
-    error = best_match(_validator().iter_errors(meta))
+    error = best_match(_validator().iter_errors(_schema_view(meta) if isinstance(meta, dict) else meta))
     if error is not None:
         path = list(error.absolute_path)
         if error.validator == "propertyNames":
