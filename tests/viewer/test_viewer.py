@@ -199,3 +199,119 @@ def test_bad_input_is_a_clear_error(episode_dir, checkpoint, tmp_path, capsys):
     assert "frame 9999" in capsys.readouterr().err
     assert main(["view", str(episode_dir), "--checkpoint", "ws://127.0.0.1:1", "--html", str(tmp_path / "z.html")]) == 2
     assert "VIHE policy" in capsys.readouterr().err
+
+
+# Each string a hostile episode could carry, marked so that an element made from it can be told
+# from the page's own: scripts (inline, in an <object>'s document, a javascript: link), a
+# refresh that navigates away, requests to another host (an image, markdown's image), a style,
+# markdown links and autolinks, entities, code, a table's pipes, a heading after a newline.
+MARK = "vihe-xss"
+HOSTILE_INSTRUCTION = " ".join(
+    (
+        f'<script>alert("{MARK} script")</script>',
+        f'<object name="{MARK}" data="data:text/html,<script>parent.alert(1)</script>"></object>',
+        f'<meta name="{MARK}" http-equiv="refresh" content="0;url=http://127.0.0.2:9/{MARK}">',
+        f'<img src="http://127.0.0.2:9/{MARK}.png">',
+        f"<style>/*{MARK}*/ p {{ color: red !important }}</style>",
+        f'<a href="javascript:alert(1)">{MARK} anchor</a>',
+        f"[{MARK} link](javascript:alert(1)) ![{MARK}](http://127.0.0.2:9/md.png) <https://127.0.0.2/{MARK}>",
+        f"www.{MARK}.example https://{MARK}.example/x {MARK}@example.com",
+        f"&lt;b&gt;{MARK}&lt;/b&gt; &amp; &#60;i&#62; `{MARK}` ``x`` a | b | c **bold** _it_ ~~gone~~",
+        "\n# heading\n| a | b |\n|---|---|\n",
+        "long" * 500,
+    )
+)
+# A folder name holds no "/": browsers read a backslash in an http URL as one, and a <style>
+# needs no end tag.
+HOSTILE_FOLDER = f'[{MARK}](x:y) <img src="http:\\\\127.0.0.2:9\\{MARK}.png"> <style>* {{color: red}} .{MARK} {{}}'
+_DANGEROUS = (
+    "script style object embed iframe frame img picture source video audio meta link base a form input button svg"
+)
+# Every element the page gets (a MutationObserver from before viser's client runs) of a kind that
+# can run, load, navigate or restyle, when it came from a hostile string: reported to the test as
+# it appears, so a page that navigates away still tells.
+_WATCH_JS = f"""
+const dangerous = new Set({_DANGEROUS.split()!r});
+new MutationObserver((records) => {{
+  for (const record of records) for (const node of record.addedNodes) {{
+    if (node.nodeType !== 1) continue;
+    for (const el of [node, ...node.querySelectorAll("*")])
+      if (dangerous.has(el.localName) && el.outerHTML.toLowerCase().includes("{MARK}"))
+        window.__viheHostile(el.outerHTML.slice(0, 200));
+  }}
+}}).observe(document, {{ childList: true, subtree: true }});
+"""
+
+
+def _hostile_episode(source_dir, root):
+    """A native episode from the RLBench one's first frames, its images at frame 0 (front camera),
+    named ``HOSTILE_FOLDER`` and instructed ``HOSTILE_INSTRUCTION``."""
+    from vihe.data.recording import EpisodeWriter
+    from vihe.data.rlbench import RLBenchEpisode
+
+    source = RLBenchEpisode(source_dir)
+    views = source.observation(0, cameras=("front",)).cameras
+    path = root / HOSTILE_FOLDER
+    with EpisodeWriter(path, task="open_drawer", instructions=[HOSTILE_INSTRUCTION]) as writer:
+        for t, state in enumerate(source.states[:12]):
+            writer.add_frame(state.gripper_pose, state.gripper_open, views if t == 0 else None, keyframe=t in (5, 11))
+    return path
+
+
+def test_hostile_episode_text_shows_literally_in_the_live_viewer(episode_dir, tmp_path):
+    """One page load of the live viewer on an episode whose instruction and folder name are HTML
+    and markdown injections: nothing runs, loads, navigates or restyles; the text reads as given."""
+    _browser_or_skip()
+    from playwright.sync_api import Error as PlaywrightError
+    from playwright.sync_api import sync_playwright
+
+    from vihe.data.episodes import open_episode
+    from vihe.ports import free_port
+    from vihe.viewer.app import LiveViewer
+    from vihe.viewer.browser import CHROMIUM_ARGS
+    from vihe.viewer.scene import SceneBuilder
+
+    episode = open_episode(_hostile_episode(episode_dir, tmp_path))
+    assert episode.path.name == HOSTILE_FOLDER
+    viewer = LiveViewer(SceneBuilder(episode), "127.0.0.1", free_port())
+    own = f"127.0.0.1:{viewer.port}"
+    dialogs, navigations, outside, hostile = [], [], [], []
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=find_chromium(), args=list(CHROMIUM_ARGS))
+            try:
+                page = browser.new_page()
+                page.expose_function("__viheHostile", hostile.append)
+                page.add_init_script(_WATCH_JS)
+                page.on("dialog", lambda dialog: (dialogs.append(dialog.message), dialog.dismiss()))
+
+                def only_own_host(route) -> None:
+                    url = route.request.url
+                    if route.request.is_navigation_request() and route.request.frame == page.main_frame:
+                        navigations.append(url)  # a new document in the tab: the page going away
+                    if url.startswith(("data:", "blob:")) or url.split("/")[2] == own:
+                        route.continue_()
+                    else:
+                        outside.append(url)
+                        route.abort()
+
+                page.route("**/*", only_own_host)
+                page.goto(f"http://{own}", wait_until="load", timeout=60_000)
+                try:
+                    summary = page.wait_for_function(
+                        "() => [...document.querySelectorAll('p')].map((p) => p.textContent)"
+                        ".find((text) => text.startsWith('frame 0 of'))",
+                        timeout=60_000,
+                    ).json_value()
+                except PlaywrightError as exc:  # the page went away: the assertions below say why
+                    summary = f"(no summary: {exc.message})"
+                page.wait_for_timeout(1500)  # time for a refresh, a frame's script or an image to act
+                url = page.url
+            finally:
+                browser.close()
+    finally:
+        viewer.close()
+    assert dialogs == [] and outside == [] and hostile == [], (dialogs, outside, hostile)
+    assert navigations == [f"http://{own}/"] and url == f"http://{own}/", (navigations, url)
+    expected = f"frame 0 of {HOSTILE_FOLDER}, decision 0: {HOSTILE_INSTRUCTION!r}"
+    assert summary.replace("\u2060", "") == expected  # less the invisible autolink breaker

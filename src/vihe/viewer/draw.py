@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from vihe.geometry.se3 import matrix_to_quat, xyzw_to_wxyz
+from vihe.viewer.markdown import escape_markdown_html
 from vihe.viewer.scene import EpisodeView, FrameView, StageView
 
 STAGE_COLORS = ((255, 140, 0), (220, 0, 220), (0, 190, 255))  # stage 0, 1, 2
@@ -96,7 +97,9 @@ def draw_frame(
         visible=show_cloud,
     )
     add_gripper(scene, "/frame/gripper", frame.gripper_pose, (30, 30, 30))
-    lines = [f"**frame {frame.frame}** of {view.path.name}, decision {frame.step}: {view.instruction!r}"]
+    # The folder name and the instruction are the episode's: escaped, so they show as written.
+    folder, instruction = escape_markdown_html(view.path.name), escape_markdown_html(repr(view.instruction))
+    lines = [f"**frame {frame.frame}** of {folder}, decision {frame.step}: {instruction}"]
     if frame.target_pose is not None:
         add_gripper(scene, "/frame/target", frame.target_pose, RECORDED_COLOR, thickness=0.006)
         lines.append(f"green: the recorded keyframe {frame.target_keyframe} this decision is to reach")
