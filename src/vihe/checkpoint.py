@@ -124,14 +124,20 @@ def load_training_state(checkpoint: Path) -> dict:
 
 
 def load_weights(path: str | Path) -> dict:
-    """The tensors of a ``model.safetensors`` file; a truncated or corrupt file is a clear error."""
+    """The tensors of a ``model.safetensors`` file; a truncated or corrupt file, or one holding a
+    NaN or infinite value (a policy with one answers NaN actions), is a clear error."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     try:
-        return load_file(str(path))
+        state = load_file(str(path))
     except (SafetensorError, OSError) as exc:
         raise VIHEError(f"{path}: not a readable safetensors file ({exc})") from exc
+    for name, tensor in state.items():
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            bad = int((~torch.isfinite(tensor)).sum())
+            raise VIHEError(f"{path}: tensor {name} holds {bad} non-finite value(s) (NaN or inf); refused")
+    return state
 
 
 def available_pretrained(root: Path = PRETRAINED_DIR) -> list[str]:

@@ -11,12 +11,22 @@ from vihe.errors import VIHEError
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     import asyncio
+    import math
 
     from vihe.policies.factory import make_policy
-    from vihe.serving.server import PolicyServer, SafetyLimits
+    from vihe.serving.server import LOOPBACK, PolicyServer, SafetyLimits
 
+    # every argument is checked before the model loads (seconds, and a wrong port would fail only then)
+    if not 0 <= args.port <= 65535:
+        raise VIHEError(f"--port: expected 0 to 65535 (0: any free port), got {args.port}")
+    if not (math.isfinite(args.max_message_mb) and args.max_message_mb > 0):
+        raise VIHEError(f"--max-message-mb: expected a finite number > 0, got {args.max_message_mb}")
+    if args.max_translation is not None and not math.isfinite(args.max_translation):
+        raise VIHEError(f"--max-translation: expected finite metres > 0, got {args.max_translation}")
     token = read_token(args.token_file)
     safety = SafetyLimits(args.on_outside, args.max_translation)
+    if args.host not in LOOPBACK and not token:
+        raise VIHEError(f"--host {args.host}: serving beyond this machine needs a token (--token-file)")
     policy = make_policy(args.policy, device=args.device)
     server = PolicyServer(policy, str(args.policy), args.host, args.port, token, args.max_message_mb, safety)
 

@@ -8,7 +8,8 @@
   projection, as RVT uses them. ``D = 512``. Needs the optional ``clip`` extra (open_clip).
 
 Both are frozen. :class:`EmbeddingCache` memoises them per instruction string, so training runs
-the encoder once per distinct instruction.
+the encoder once per distinct instruction; it is bounded (least recently used dropped beyond
+:data:`CACHE_MAX_ENTRIES` instructions or :data:`CACHE_MAX_BYTES`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import torch
@@ -139,31 +141,57 @@ def _shared_encoder(encoder: str, max_tokens: int, clip_weights: str | None) -> 
     raise ConfigError(f"language.encoder: expected 'minilm' or 'clip', got {encoder!r}")
 
 
+CACHE_MAX_ENTRIES = 4096
+"""The most instructions an :class:`EmbeddingCache` keeps (RLBench's 18 tasks have about 1,000)."""
+CACHE_MAX_BYTES = 512 * 2**20
+"""The most bytes (embeddings and texts) an :class:`EmbeddingCache` keeps: 512 MiB, about 4,400
+MiniLM embeddings of 77 tokens (118 KiB each)."""
+
+
 class EmbeddingCache:
     """Per-instruction memo of an encoder's output; the encoder is built on first use.
 
     ``get(texts) -> (B, L, D)``. Thread-safe. ``factory`` builds the encoder lazily so that a run
-    whose instructions are all cached (``preload``) never loads the model.
+    whose instructions are all cached (``preload``) never loads the model. Bounded: the least
+    recently used instructions are dropped beyond ``max_entries`` instructions or ``max_bytes``
+    (embeddings plus texts), so a server shown ever new instructions keeps its memory.
     """
 
-    def __init__(self, factory, dim: int, max_tokens: int) -> None:
+    def __init__(
+        self, factory, dim: int, max_tokens: int, max_entries: int = CACHE_MAX_ENTRIES, max_bytes: int = CACHE_MAX_BYTES
+    ) -> None:
+        if max_entries < 1 or max_bytes < 1:
+            raise ConfigError(
+                f"EmbeddingCache: expected max_entries and max_bytes >= 1, got {max_entries}, {max_bytes}"
+            )
         self._factory = factory
         self._encoder: TextEncoder | None = None
-        self._store: dict[str, Tensor] = {}
+        self._store: OrderedDict[str, Tensor] = OrderedDict()  # oldest use first
         self._lock = threading.Lock()
         self.dim, self.max_tokens = dim, max_tokens
+        self.max_entries, self.max_bytes = max_entries, max_bytes
+        self.nbytes = 0  # what the kept embeddings and texts take
         self.encoder_calls = 0
 
     @staticmethod
     def key(text: str) -> str:
         return hashlib.sha1(text.encode()).hexdigest()
 
+    @staticmethod
+    def _size(text: str, embedding: Tensor) -> int:
+        return embedding.numel() * embedding.element_size() + len(text.encode())
+
     def __len__(self) -> int:
         return len(self._store)
 
     def get(self, texts: list[str]) -> Tensor:
         with self._lock:
-            missing = sorted({t for t in texts if t not in self._store})
+            found = {}
+            for text in texts:
+                if text in self._store:
+                    self._store.move_to_end(text)
+                    found[text] = self._store[text]
+            missing = sorted({t for t in texts if t not in found})
             if missing:
                 if self._encoder is None:
                     self._encoder = self._factory()
@@ -174,5 +202,14 @@ class EmbeddingCache:
                         f"language encoder returned {tuple(out.shape)}, expected (B, {self.max_tokens}, {self.dim})"
                     )
                 for text, emb in zip(missing, out):
-                    self._store[text] = emb.clone()
-            return torch.stack([self._store[t] for t in texts])
+                    found[text] = self._store[text] = emb.clone()
+                    self.nbytes += self._size(text, found[text])
+                self._evict()
+            return torch.stack([found[t] for t in texts])
+
+    def _evict(self) -> None:
+        """Drop the least recently used until within both bounds (a batch larger than them is
+        answered in full, then kept in part)."""
+        while self._store and (len(self._store) > self.max_entries or self.nbytes > self.max_bytes):
+            text, emb = self._store.popitem(last=False)
+            self.nbytes -= self._size(text, emb)

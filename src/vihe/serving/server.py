@@ -18,9 +18,17 @@ from http import HTTPStatus
 
 import numpy as np
 
-from vihe.errors import ConfigError
-from vihe.serving.codec import CodecError, packb, unpackb
-from vihe.serving.protocol import Limits, ProtocolError, error_reply, metadata, parse_request
+from vihe.errors import ConfigError, VIHEError
+from vihe.serving.codec import CodecError, packb, quote, unpackb
+from vihe.serving.protocol import (
+    UNIT_TOLERANCE,
+    Limits,
+    ProtocolError,
+    error_reply,
+    metadata,
+    parse_request,
+    reply_id,
+)
 
 logger = logging.getLogger(__name__)
 LOOPBACK = {"127.0.0.1", "::1", "localhost"}
@@ -45,6 +53,20 @@ class SafetyLimits:
             raise ConfigError(
                 f"max_translation: expected metres > 0, got {self.max_translation}", param="max_translation"
             )
+
+
+def check_answer(position: np.ndarray, quaternion: np.ndarray, stage_poses: np.ndarray) -> None:
+    """Refuse (an ``action`` :class:`ProtocolError`) a policy answer a robot must not act on: a
+    non-finite position, quaternion or stage pose, or a quaternion not of unit length."""
+    if not (np.isfinite(position).all() and np.isfinite(quaternion).all() and np.isfinite(stage_poses).all()):
+        raise ProtocolError(
+            f"action: the policy's answer is not finite (position {quote(position.tolist())}, "
+            f"quaternion {quote(quaternion.tolist())}); refused",
+            "action",
+        )
+    norm = float(np.linalg.norm(quaternion))
+    if abs(norm - 1.0) > UNIT_TOLERANCE:
+        raise ProtocolError(f"action: the policy's quaternion has norm {norm:.6f}, not 1; refused", "action")
 
 
 def bearer_token(headers) -> str | None:
@@ -98,43 +120,73 @@ class PolicyServer:
         return None
 
     # ------------------------------------------------------------------ one decision
+    def reply(self, frame) -> dict:
+        """The reply to one frame: an action, or an error naming the field (every
+        :class:`~vihe.errors.VIHEError` becomes one). Anything else raised is a bug, left to the caller."""
+        request_id = None
+        try:
+            if isinstance(frame, str):
+                raise CodecError("expected a binary frame of msgpack, got a text frame")
+            message = unpackb(frame)
+            request_id = reply_id(message)
+            return self.infer(message)
+        except VIHEError as exc:
+            return error_reply(str(exc), request_id, exc.param or "request")
+
     def infer(self, message) -> dict:
-        """Answer one decoded message (in the worker thread); raises :class:`ProtocolError`."""
+        """Answer one decoded message (in the worker thread); raises :class:`ProtocolError`.
+
+        The answer is checked before it leaves: finite, a unit quaternion, inside the workspace
+        (clamped or refused) and within ``max_translation``; otherwise an ``action`` error."""
         t0 = time.perf_counter()
         request = parse_request(message, self.config.workspace, self.config.data.cameras, self.limits)
         t1 = time.perf_counter()
         prediction = self.policy.predict(request.observation, request.instruction, step=request.step)
         infer_ms = (time.perf_counter() - t1) * 1000
         action = prediction.action
+        quaternion = np.asarray(action.quaternion, dtype=np.float64)
+        stage_poses = np.stack(prediction.stage_poses).astype(np.float64)
+        check_answer(np.asarray(action.position, dtype=np.float64), quaternion, stage_poses)
         position, clamped = self.safe_position(action.position, request.observation.gripper_pose[:3])
         return {
             "type": "action",
             "id": request.id,
             "position": position,
-            "quaternion": np.asarray(action.quaternion, dtype=np.float64),
+            "quaternion": quaternion,
             "gripper_open": bool(action.gripper_open),
             "collision_avoidance": bool(action.collision_avoidance),
-            "stage_poses": np.stack(prediction.stage_poses).astype(np.float64),
+            "stage_poses": stage_poses,
             "clamped": clamped,
             "timing": {"infer_ms": round(infer_ms, 3), "total_ms": round((time.perf_counter() - t0) * 1000, 3)},
         }
 
     def safe_position(self, position: np.ndarray, current: np.ndarray) -> tuple[np.ndarray, bool]:
         """``position`` within the workspace (clamped, or refused with ``on_outside="refuse"``) and
-        within ``max_translation`` of ``current``; and whether it was changed."""
+        within ``max_translation`` of ``current``; and whether it was changed. A non-finite
+        ``position`` is refused (``np.clip`` would pass its NaN through), and so is a bounded step
+        from a ``current`` so far outside the workspace that it cannot reach it."""
         bounds = np.asarray(self.config.workspace, dtype=np.float64)
         position = np.asarray(position, dtype=np.float64)
+        if not np.isfinite(position).all():
+            raise ProtocolError(f"action: the predicted position {quote(position.tolist())} is not finite", "action")
         inside = np.clip(position, bounds[:3], bounds[3:])
-        clamped = not np.allclose(inside, position, atol=0, rtol=0)
+        clamped = not np.array_equal(inside, position)
         if clamped and self.safety.on_outside == "refuse":
             raise ProtocolError(
-                f"the predicted position {np.round(position, 4).tolist()} lies outside the workspace "
-                f"{bounds.tolist()} (this server refuses such actions: on_outside=refuse)"
+                f"action: the predicted position {np.round(position, 4).tolist()} lies outside the workspace "
+                f"{bounds.tolist()} (this server refuses such actions: on_outside=refuse)",
+                "action",
             )
         step = inside - current
         limit = self.safety.max_translation
         if limit is not None and np.linalg.norm(step) > limit:
             inside, clamped = current + step * (limit / np.linalg.norm(step)), True
+            if not ((inside >= bounds[:3] - 1e-9) & (inside <= bounds[3:] + 1e-9)).all():  # rounding
+                raise ProtocolError(
+                    f"gripper_pose: the gripper at {quote(np.round(current, 4).tolist())} is more than "
+                    f"max_translation {limit:g} m from the workspace {bounds.tolist()}; no action inside it is allowed",
+                    "gripper_pose",
+                )
         return inside, clamped
 
     # ------------------------------------------------------------------ one connection
@@ -150,23 +202,17 @@ class PolicyServer:
         await websocket.send(self.metadata)
         loop = asyncio.get_running_loop()
         async for frame in websocket:
-            request_id = None
-            try:
-                if isinstance(frame, str):
-                    raise CodecError("expected a binary frame of msgpack, got a text frame")
-                message = unpackb(frame)
-                if isinstance(message, dict):
-                    request_id = message.get("id")
-                    if isinstance(request_id, (dict, list, np.ndarray)):
-                        request_id = None  # ids are scalars; do not echo anything else back
-                reply = await loop.run_in_executor(self._executor, self.infer, message)
-            except (CodecError, ProtocolError) as exc:
-                reply = error_reply(str(exc), request_id)
-            except Exception as exc:  # one bad request never ends the server
-                logger.exception("inference failed")
-                reply = error_reply(f"inference failed: {type(exc).__name__}: {exc}", request_id)
+            reply = await loop.run_in_executor(self._executor, self._reply_logged, frame)
             self.served += 1
             await websocket.send(packb(reply))
+
+    def _reply_logged(self, frame) -> dict:
+        """:meth:`reply`; a bug on the way is logged and answered (one bad request never ends the server)."""
+        try:
+            return self.reply(frame)
+        except Exception as exc:
+            logger.exception("inference failed")
+            return error_reply(f"inference failed: {type(exc).__name__}: {quote(str(exc))}", None, "request")
 
     async def serve(self, ready: asyncio.Event | None = None, stop: asyncio.Event | None = None) -> None:
         """Serve until ``stop`` is set (or forever); ``ready`` is set once the port is bound."""
