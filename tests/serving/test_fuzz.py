@@ -8,14 +8,11 @@ from __future__ import annotations
 from collections import Counter
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-pytest.importorskip("hypothesis")
-
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-
-from vihe.serving.server import PolicyServer  # noqa: E402
-from vihe.testing.requests import check_reply, frames, mutated_requests, tiny_policy, valid_request  # noqa: E402
+from vihe.serving.server import PolicyServer
+from vihe.testing.requests import check_reply, frames, mutated_requests, tiny_policy, valid_request
 
 FUZZ = settings(
     max_examples=150,

@@ -109,7 +109,8 @@ values = st.recursive(
     lambda inner: st.one_of(st.lists(inner, max_size=6), st.dictionaries(st.text(max_size=12), inner, max_size=5)),
     max_leaves=12,
 )
-"""Any value a decoded message may hold: scalars (special ones too), small arrays of many dtypes, nested maps and lists."""
+"""Any value a decoded message may hold: scalars (special ones too), small arrays of many dtypes,
+nested maps and lists."""
 
 
 def _transforms(value):
