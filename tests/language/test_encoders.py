@@ -66,3 +66,25 @@ def test_loading_minilm_prints_nothing_and_leaves_the_progress_bar_setting_as_it
         assert out == "" and err == ""  # no "Loading weights" bar
         assert hf_logging.is_progress_bar_enabled() is enabled
     hf_logging.enable_progress_bar()
+
+
+def test_embedding_cache_is_bounded_by_count_and_bytes_least_recently_used_first():
+    """It kept every instruction forever: a server shown ever new ones grew without bound."""
+    encoder = build_encoder("minilm", 8)
+    size = 8 * 384 * 4  # one embedding's bytes
+    by_count = EmbeddingCache(lambda: encoder, 384, 8, max_entries=4)
+    texts = [f"move the block {i} times" for i in range(12)]
+    for i in range(0, 12, 3):
+        assert by_count.get(texts[i : i + 3]).shape == (3, 8, 384)  # a batch is answered in full
+        by_count.get([texts[0]])  # kept in use: never the one dropped
+        assert len(by_count) <= 4
+    calls = by_count.encoder_calls
+    by_count.get([texts[0], texts[11]])
+    assert by_count.encoder_calls == calls  # the most recently used were kept
+    by_count.get([texts[1]])
+    assert by_count.encoder_calls == calls + 1  # an old one was dropped, and is encoded again
+    by_bytes = EmbeddingCache(lambda: encoder, 384, 8, max_bytes=2 * size + 200)
+    by_bytes.get(texts)
+    assert len(by_bytes) == 2 and by_bytes.nbytes <= 2 * size + 200
+    with pytest.raises(ConfigError, match="max_entries"):
+        EmbeddingCache(lambda: encoder, 384, 8, max_entries=0)

@@ -263,3 +263,165 @@ def test_a_restarted_server_loses_nothing_and_the_client_reconnects(policy, obse
     with ServerThread(PolicyServer(policy, "pretrained", port=port, token=TOKEN)):
         np.testing.assert_allclose(client.infer(*observation, 0).position, local.action.position, atol=1e-5)
     client.close()
+
+
+# ---------------------------------------------------------------------------------- hardening (issue 40)
+def _ask(server, message) -> dict:
+    """One frame (bytes, or a map to encode) over a fresh connection; its decoded reply."""
+    with connect(server.url, additional_headers={"Authorization": f"Bearer {TOKEN}"}, max_size=None) as ws:
+        ws.recv(timeout=30)
+        ws.send(message if isinstance(message, bytes) else packb(message))
+        return unpackb(ws.recv(timeout=60))
+
+
+def _hostile_requests(observation):
+    """Requests the server once answered with a NaN action, a traceback, or by accepting them;
+    each with the field its error must name and a part of the message."""
+    good = _request(observation)
+    camera = good["cameras"]["front"]
+    singular = np.array([[100.0, 0, 64], [100.0, 100.0, 64], [0, 0, 1]])  # positive focal lengths, det 0
+    reflection = camera["extrinsics"].copy()
+    reflection[:3, 0] *= -1  # det -1: orthonormal, but a mirror
+    return [
+        ({**good, "finger_positions": np.array([1e39, 0.04])}, "finger_positions", "finite values (in float32"),
+        ({**good, "gripper_pose": np.array([1e39, 0, 0.3, 0, 0, 0, 1.0])}, "gripper_pose", "finite values"),
+        ({**good, "step": 2**63}, "step", "< 2**31"),
+        ({**good, "step": 2**31}, "step", "< 2**31"),
+        ({**good, "step": 1.5}, "step", "expected an integer"),
+        ({**good, "instruction": "x" * 1001}, "instruction", "1001 characters; at most 1000"),
+        (
+            {**good, "cameras": {**good["cameras"], "front": {**camera, "intrinsics": singular}}},
+            "cameras.front.intrinsics",
+            "[[fx, s, cx], [0, fy, cy], [0, 0, 1]]",
+        ),
+        (
+            {**good, "cameras": {**good["cameras"], "front": {**camera, "extrinsics": reflection}}},
+            "cameras.front.extrinsics",
+            "reflection",
+        ),
+    ]
+
+
+def test_hostile_values_get_a_field_error_and_no_traceback(server, observation, caplog):
+    """Each of these once reached the policy (a NaN action marked clamped, or an accepted mirror),
+    or raised inside the server (OverflowError, LinAlgError: a traceback in its log)."""
+    caplog.set_level("ERROR", logger="vihe.serving.server")
+    for message, field, expected in _hostile_requests(observation):
+        reply = _ask(server, message)
+        assert reply["type"] == "error" and reply["field"] == field and expected in reply["error"], (field, reply)
+        assert reply["error"].startswith(field), reply
+    frame = packb({**_request(observation), "instruction": "PLACEHOLDER"})  # msgpack packs no 1000-level list
+    nested = frame.replace(b"\xabPLACEHOLDER", b"\x91" * 1000 + b"\xc0")  # its repr recursed too deep
+    reply = _ask(server, nested)
+    assert reply["type"] == "error" and reply["field"] == "instruction" and len(packb(reply)) < 4096, reply
+    deeper = frame.replace(b"\xabPLACEHOLDER", b"\x91" * 5000 + b"\xc0")  # beyond msgpack's stack
+    assert _ask(server, deeper)["field"] == "frame"
+    assert not [r for r in caplog.records if r.levelname == "ERROR"], [r.getMessage() for r in caplog.records]
+
+
+def test_replies_never_amplify_their_request(server, observation):
+    """A 4 MB bad value once came back as a 16.8 MB error; a 100k-key id was echoed in the action."""
+    good = _request(observation)
+    huge = "x" * (4 * 2**20)
+    for message in (
+        {**good, "gripper_open": huge},
+        {**good, "type": huge},
+        {**good, "step": [1] * 2**20},
+        {**good, huge: 1},
+        {**good, "cameras": {huge: good["cameras"]["front"]}},
+        {"x": {"__ndarray__": True, "data": b"", "dtype": huge, "shape": [0]}},
+    ):
+        frame = packb(message)
+        assert len(frame) > 2**20
+        reply = _ask(server, frame)
+        assert reply["type"] == "error" and len(packb(reply)) < 4096, len(packb(reply))
+        assert "..." in reply["error"] or "characters" in reply["error"], reply["error"][:300]
+    for bad_id in ({str(i): i for i in range(100_000)}, list(range(10)), np.zeros(3), "i" * 257):
+        reply = _ask(server, {**good, "id": bad_id})
+        assert reply["type"] == "error" and reply["field"] == "id" and reply["id"] is None, reply
+        assert len(packb(reply)) < 4096
+
+
+def test_non_finite_answers_never_leave_and_the_limits_are_nan_safe(policy):
+    """``np.clip`` and the ``max_translation`` step passed a NaN position through (marked clamped)."""
+    from vihe.serving.server import check_answer
+
+    current = np.array([0.0, 0.0, 0.2])
+    nan = np.array([np.nan, 0.0, 0.2])
+    for safety in (SafetyLimits(), SafetyLimits("refuse"), SafetyLimits(max_translation=0.05)):
+        with pytest.raises(ValueError, match="^action: the predicted position .* is not finite"):
+            PolicyServer(policy, "x", safety=safety).safe_position(nan, current)
+    unit, poses = np.array([0.0, 0.0, 0.0, 1.0]), np.zeros((3, 7))
+    check_answer(current, unit, poses)  # a finite, unit answer passes
+    for position, quaternion, stages in (
+        (nan, unit, poses),
+        (current, np.full(4, np.nan), poses),
+        (current, unit * 2, poses),
+        (current, unit, np.full((3, 7), np.inf)),
+    ):
+        with pytest.raises(ValueError, match="^action: the policy's"):
+            check_answer(position, quaternion, stages)
+    # A bounded step from a gripper far outside the workspace cannot reach it: refused, not sent outside.
+    short = PolicyServer(policy, "x", safety=SafetyLimits(max_translation=0.05))
+    with pytest.raises(ValueError, match="^gripper_pose: the gripper at .* more than max_translation"):
+        short.safe_position(np.array([0.1, 0.0, 0.2]), np.array([50.0, 0.0, 0.2]))
+
+
+def test_a_checkpoint_with_nan_weights_is_refused_by_predict_and_serve(tmp_path, capsys):
+    """It loaded, and ``predict`` answered NaN with exit 0."""
+    from vihe.cli import main
+    from vihe.errors import VIHEError
+    from vihe.policies.vihe.policy import VIHEPolicy
+    from vihe.testing.requests import tiny_policy
+
+    broken = tiny_policy()
+    name, tensor = next((n, t) for n, t in broken.state_dict().items() if t.is_floating_point() and t.numel() > 1)
+    tensor.view(-1)[1] = float("nan")
+    broken.save_pretrained(tmp_path)
+    with pytest.raises(VIHEError, match=rf"model\.safetensors: tensor {name} holds 1 non-finite value"):
+        VIHEPolicy.from_pretrained(tmp_path)
+    episode = str(FIXTURE)
+    assert (
+        main(["predict", "--checkpoint", str(tmp_path), episode, "--frame", "0", "--out", str(tmp_path / "p.png")]) == 2
+    )
+    assert f"tensor {name} holds 1 non-finite" in capsys.readouterr().err
+    taken = socket.socket()  # were the checkpoint accepted, the taken port would end the command (not hang)
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    try:
+        assert main(["serve", "--policy", str(tmp_path), "--port", str(taken.getsockname()[1])]) == 2
+    finally:
+        taken.close()
+    assert f"tensor {name} holds 1 non-finite" in capsys.readouterr().err
+
+
+def test_serve_arguments_are_checked_before_the_model_loads(capsys):
+    from vihe.cli import main
+
+    for flag, value, expected in (
+        ("--port", "99999", "--port: expected 0 to 65535"),
+        ("--max-message-mb", "nan", "--max-message-mb: expected a finite number > 0"),
+        ("--max-translation", "inf", "--max-translation: expected finite metres > 0"),
+    ):
+        # a policy that does not exist: the argument error comes first, before any loading
+        assert main(["serve", "--policy", "/nonexistent/run", flag, value]) == 2
+        assert expected in capsys.readouterr().err
+
+
+def test_many_distinct_instructions_do_not_grow_the_served_cache(observation):
+    """The embedding cache kept every instruction forever (120 distinct 1 MB ones: +227 MB)."""
+    from vihe.language.encoders import EmbeddingCache, build_encoder
+    from vihe.testing.requests import tiny_policy, valid_request
+
+    policy = tiny_policy()
+    lang = policy.config.language
+    policy.language = EmbeddingCache(
+        lambda: build_encoder(lang.encoder, lang.max_tokens), lang.embedding_dim, lang.max_tokens, 3
+    )
+    server = PolicyServer(policy, "tiny")
+    request = valid_request(policy.config.workspace)
+    for i in range(8):
+        reply = server.reply(packb({**request, "instruction": f"instruction number {i} " + "y" * 900}))
+        assert reply["type"] == "action", reply
+        assert len(policy.language) <= 3
+    assert policy.language.nbytes <= 3 * (8 * lang.embedding_dim * 4 + 1000)
