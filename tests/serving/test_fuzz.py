@@ -12,10 +12,17 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from vihe.serving.server import PolicyServer
-from vihe.testing.requests import check_reply, frames, mutated_requests, tiny_policy, valid_request
+from vihe.testing.requests import (
+    check_reply,
+    frames,
+    mutated_requests,
+    numeric_mutations,
+    tiny_policy,
+    valid_request,
+)
 
 FUZZ = settings(
-    max_examples=150,
+    max_examples=120,
     deadline=None,
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
@@ -45,7 +52,7 @@ def test_any_frame_gets_a_safe_action_or_a_small_error_naming_a_field(fuzz_serve
     OUTCOMES[check_reply(fuzz_server.reply(frame), workspace)] += 1
 
 
-@settings(FUZZ, max_examples=60)
+@settings(FUZZ, max_examples=50)
 @given(data=st.data())
 def test_mutated_requests_through_the_checks(fuzz_server, data):
     """Only mutated maps (no raw bytes): more of them reach the policy and the answer checks."""
@@ -53,6 +60,18 @@ def test_mutated_requests_through_the_checks(fuzz_server, data):
 
     workspace = fuzz_server.config.workspace
     request = data.draw(mutated_requests(workspace), label="request")
+    OUTCOMES[check_reply(fuzz_server.reply(packb(request)), workspace)] += 1
+
+
+@settings(FUZZ, max_examples=60)
+@given(data=st.data())
+def test_special_numbers_never_give_a_non_finite_action(fuzz_server, data):
+    """One or two numbers of a valid request made NaN, inf, 1e39 (infinite in float32), ...:
+    refused with a field error, or answered with a finite action (the bug: a NaN action)."""
+    from vihe.serving.codec import packb
+
+    workspace = fuzz_server.config.workspace
+    request = data.draw(numeric_mutations(workspace), label="request")
     OUTCOMES[check_reply(fuzz_server.reply(packb(request)), workspace)] += 1
 
 

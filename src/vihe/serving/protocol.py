@@ -154,7 +154,9 @@ def _check_extrinsics(T: np.ndarray, field: str) -> None:
     if not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
         raise ProtocolError(f"{field}: expected a finite camera-to-world transform with last row 0 0 0 1", field)
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=ROTATION_TOLERANCE, rtol=0):
+    with np.errstate(over="ignore", invalid="ignore"):  # a 1e300 entry overflows R R^T: not orthonormal
+        orthonormal = np.allclose(R @ R.T, np.eye(3), atol=ROTATION_TOLERANCE, rtol=0)
+    if not orthonormal:
         raise ProtocolError(f"{field}: the rotation part is not orthonormal (tolerance {ROTATION_TOLERANCE:g})", field)
     if np.linalg.det(R) < 0:
         raise ProtocolError(

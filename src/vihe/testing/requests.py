@@ -87,7 +87,21 @@ def valid_request(workspace, form: str = "points", seed: int = 0) -> dict:
 
 
 # ---------------------------------------------------------------------------------- values
-SPECIAL_FLOATS = [float("nan"), float("inf"), -float("inf"), 1e39, -1e39, 3.4e38, 1e-45, 0.0, -1.0, 1e300]
+SPECIAL_FLOATS = [
+    float("nan"),
+    float("inf"),
+    -float("inf"),
+    1e39,
+    -1e39,
+    3.5e38,
+    -3.5e38,
+    3.4e38,
+    1e-45,
+    0.0,
+    -1.0,
+    1e300,
+]
+"""NaN, infinities, values finite in float64 but infinite in float32 (1e39, 3.5e38), the float32 edge, ..."""
 SPECIAL_INTS = [-1, 0, 2**31 - 1, 2**31, 2**63 - 1, 2**63, 2**64 - 1, -(2**63)]
 DTYPES = ["<f4", "<f8", "<f2", "|u1", "<i8", "<u2", "|b1", "<i4"]
 
@@ -153,6 +167,7 @@ def _with_element(array: np.ndarray, index: int, number: float) -> np.ndarray:
     return out
 
 
+NUMERIC_FIELDS = ("gripper_pose", "finger_positions", "points")
 CAMERA_CHANGES = {
     "singular intrinsics": lambda c: {**c, "intrinsics": np.zeros((3, 3))},
     "negative focal lengths": lambda c: {**c, "intrinsics": -c["intrinsics"]},
@@ -170,8 +185,14 @@ def mutated_requests(draw, workspace) -> dict:
     form = draw(st.sampled_from(["points", "cameras"]))
     request = valid_request(workspace, form, seed=draw(st.integers(0, 3)))
     for _ in range(draw(st.integers(0, 3))):
-        kind = draw(st.sampled_from(["change", "change", "drop", "add", "camera", "camera name"]))
-        if kind == "change":
+        kind = draw(st.sampled_from(["change", "change", "number", "number", "drop", "add", "camera", "camera name"]))
+        if kind == "number":  # one value of a numeric field made special: NaN, inf, 1e39 (inf in float32), ...
+            numeric = sorted(k for k in NUMERIC_FIELDS if isinstance(request.get(k), np.ndarray) and request[k].size)
+            if numeric:
+                key = draw(st.sampled_from(numeric))
+                index = draw(st.integers(0, request[key].size - 1))
+                request[key] = _with_element(request[key], index, draw(st.sampled_from(SPECIAL_FLOATS)))
+        elif kind == "change":
             key = draw(st.sampled_from(sorted(REQUEST_FIELDS)))
             request[key] = draw(_transforms(request.get(key)))
         elif kind == "drop" and request:
@@ -189,6 +210,26 @@ def mutated_requests(draw, workspace) -> dict:
         elif kind == "camera name" and isinstance(request.get("cameras"), dict) and request["cameras"]:
             name = draw(st.one_of(st.text(max_size=100), st.integers(-(2**63), 2**63 - 1), st.just("x" * 5000)))
             request["cameras"] = {name: next(iter(request["cameras"].values()))}
+    return request
+
+
+@st.composite
+def numeric_mutations(draw, workspace) -> dict:
+    """A valid request with one or two numbers made special (:data:`SPECIAL_FLOATS`), in the
+    gripper pose, the fingers, the points or a camera's depth, intrinsics or extrinsics: the
+    inputs that once gave NaN actions."""
+    form = draw(st.sampled_from(["points", "cameras"]))
+    request = valid_request(workspace, form, seed=draw(st.integers(0, 3)))
+    for _ in range(draw(st.integers(1, 2))):
+        if form == "cameras" and draw(st.booleans()):
+            camera = request["cameras"]["front"]
+            key = draw(st.sampled_from(["depth", "intrinsics", "extrinsics"]))
+            index = draw(st.integers(0, camera[key].size - 1))
+            camera[key] = _with_element(camera[key], index, draw(st.sampled_from(SPECIAL_FLOATS)))
+            continue
+        key = draw(st.sampled_from([k for k in NUMERIC_FIELDS if k in request]))
+        index = draw(st.integers(0, request[key].size - 1))
+        request[key] = _with_element(request[key], index, draw(st.sampled_from(SPECIAL_FLOATS)))
     return request
 
 
