@@ -398,13 +398,19 @@ def test_a_checkpoint_with_nan_weights_is_refused_by_predict_and_serve(tmp_path,
 def test_serve_arguments_are_checked_before_the_model_loads(capsys):
     from vihe.cli import main
 
+    def exit_code(argv):  # an argument's type check exits through argparse (exit 2), the others return 2
+        try:
+            return main(argv)
+        except SystemExit as stop:
+            return stop.code
+
     for flag, value, expected in (
-        ("--port", "99999", "--port: expected 0 to 65535"),
+        ("--port", "99999", "--port: expected a port from 0 to 65535"),
         ("--max-message-mb", "nan", "--max-message-mb: expected a finite number > 0"),
         ("--max-translation", "inf", "--max-translation: expected finite metres > 0"),
     ):
         # a policy that does not exist: the argument error comes first, before any loading
-        assert main(["serve", "--policy", "/nonexistent/run", flag, value]) == 2
+        assert exit_code(["serve", "--policy", "/nonexistent/run", flag, value]) == 2
         assert expected in capsys.readouterr().err
 
 
