@@ -11,9 +11,9 @@ import json
 
 from hypothesis import HealthCheck, given, settings
 
-from benchmarks.fuzz_episodes import mutated_episode, verdict, write_tiny_episode
 from vihe.cli import main
 from vihe.data.native import EPISODE_FILE
+from vihe.testing.episodes import mutated_episode, verdict, write_tiny_episode
 
 
 def test_mutated_episode_files_are_read_or_refused_by_key(tmp_path_factory):

@@ -8,7 +8,6 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks.fuzz_episodes import write_tiny_episode
 from vihe.cli import main
 from vihe.data.episodes import open_episode
 from vihe.data.native import EPISODE_FILE, NativeEpisode
@@ -16,6 +15,7 @@ from vihe.data.observation import CameraObservation
 from vihe.data.recording import EpisodeWriter
 from vihe.errors import EpisodeFormatError
 from vihe.geometry.cameras import PinholeCamera
+from vihe.testing.episodes import write_tiny_episode
 
 
 @pytest.fixture()
