@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from vihe.testing import TINY_POLICY
+
 REPO = Path(__file__).resolve().parents[1]
 
 # Importing ManiSkill (an install can be broken: numpy 2 under mplib) and creating a renderer
@@ -74,20 +76,7 @@ def episode_dir(rlbench_data: Path) -> Path:
 
 
 TINY = [
-    "rig.image_size=32",
-    "network.patch_size=8",
-    "network.dim=48",
-    "network.depth=2",
-    "network.heads=2",
-    "network.head_dim=24",
-    "network.stem_channels=8",
-    "network.proprio_channels=8",
-    "network.feature_channels=8",
-    "network.head_hidden=32",
-    "network.ff_mult=2",
-    "network.dropout=0.0",
-    "language.max_tokens=8",
-    "data.max_points=4096",
+    *TINY_POLICY,
     "training.batch_size=2",
     "training.warmup_steps=2",
     "training.log_every=1",

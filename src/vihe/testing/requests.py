@@ -16,27 +16,10 @@ from hypothesis.extra import numpy as hnp
 
 from vihe.serving.codec import packb
 from vihe.serving.protocol import CAMERA_FIELDS, REQUEST_FIELDS, UNIT_TOLERANCE
+from vihe.testing import TINY_POLICY
 
 MAX_ERROR_REPLY_BYTES = 4096
 """An error reply's encoded size stays below this, whatever the request carried."""
-
-TINY_POLICY = [
-    "rig.image_size=32",
-    "network.patch_size=8",
-    "network.dim=48",
-    "network.depth=2",
-    "network.heads=2",
-    "network.head_dim=24",
-    "network.stem_channels=8",
-    "network.proprio_channels=8",
-    "network.feature_channels=8",
-    "network.head_hidden=32",
-    "network.ff_mult=2",
-    "network.dropout=0.0",
-    "language.max_tokens=8",
-    "data.max_points=4096",
-]
-"""Overrides of ``cpu-small`` for a small, randomly initialised policy that answers in a fraction of a second."""
 
 
 def tiny_policy(seed: int = 0):
