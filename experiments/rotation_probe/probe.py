@@ -1,0 +1,365 @@
+"""The rotation-reading probe: learning curves of held-out rotation error per stage on scenes whose
+only difficulty is orientation (:mod:`.scenes`), for VIHE head designs and two plain reference learners.
+
+Every training sample is a fresh scene (scene ``i`` of step ``k`` is drawn from a generator seeded by
+``(seed, k)``), so "samples seen" is the x axis and nothing is seen twice. At every
+``--eval-every`` samples the model answers the same held-out scenes (drawn from another seed):
+
+* ``chained``: as it acts, each in-hand rig at the previous stage's prediction. Per stage: median,
+  mean and 90th percentile of the rotation error (geodesic, degrees), per axis of the target's
+  frame, translation error, and the share within 2.5 degrees and 3 mm.
+* ``at_perturbed_truth``: each in-hand rig at the ground truth turned and shifted as training
+  places it (the design's own ``augmentation.in_hand_*``, a fixed generator): does the relative
+  head read its rig's turn? Beside it the error of answering "no correction" (the turn itself).
+
+Designs (``--design``): ``vihe:<name>`` trains a ``cpu-small`` VIHE through :meth:`VIHEPolicy.forward`
+with the overrides of :data:`DESIGNS` (plus ``--set``), at the ``cpu-small`` optimisation settings;
+``reference:stage0`` is a small CNN reading the five stage-0 renders and regressing the absolute
+rotation as 6D (Zhou et al.), ``reference:inhand`` the same on the stage-1 renders at the perturbed
+truth, regressing the rig's turn; both see the same renders and samples as VIHE does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import torch
+from torch import nn
+
+from benchmarks.common import write_json
+from experiments.rotation_probe.scenes import WORKSPACE, SceneSpec, draw_batch
+from vihe.data.augment import in_hand_rig_placement
+from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_angle
+from vihe.policies.vihe.configuration import load_config
+from vihe.policies.vihe.modeling import stage_input
+from vihe.policies.vihe.policy import VIHEPolicy
+from vihe.rendering.rasterizer import rasterize
+from vihe.rendering.rigs import Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
+from vihe.training.config import TRAINING_PRESETS
+from vihe.training.loop import step_generator
+from vihe.training.optim import autocast_for, build_optimizer, build_scheduler
+
+Tensor = torch.Tensor
+
+DESIGNS: dict[str, list[str]] = {
+    "preset": [],
+}
+"""VIHE designs by name: ``--set`` overrides of ``cpu-small`` (the ManiSkill workspace is set for all)."""
+
+EVAL_SEED = 99_991
+LANGUAGE_SEED = 7
+
+
+def language_tokens(config, batch: int) -> Tensor:
+    """One fixed instruction embedding for every scene (the probe has one task). ``-> (B, L, D)``."""
+    g = torch.Generator().manual_seed(LANGUAGE_SEED)
+    tokens = torch.randn(1, config.language.max_tokens, config.language.embedding_dim, generator=g) * 0.1
+    return tokens.expand(batch, -1, -1)
+
+
+def proprio(batch: int) -> Tensor:
+    """Gripper open, fingers apart, the first decision. ``-> (B, 4)``."""
+    return torch.tensor([[1.0, 0.04, 0.04, 1.0]]).expand(batch, 4)
+
+
+def make_policy(overrides: list[str]) -> VIHEPolicy:
+    config = load_config("cpu-small", [f"workspace={list(WORKSPACE)}", *overrides])
+    return VIHEPolicy(config, language=None)
+
+
+# ----------------------------------------------------------------------------------- metrics
+def pose_errors(pred: Tensor, truth: Tensor) -> dict[str, Tensor]:
+    """Per scene: rotation error (degrees), its extrinsic xyz Euler components in the target's frame
+    (degrees, absolute), translation error (cm). ``(B, 7) x 2``."""
+    Rp, Rt = pose_to_matrix(pred.double())[:, :3, :3], pose_to_matrix(truth.double())[:, :3, :3]
+    return {
+        "rotation_deg": torch.rad2deg(rotation_angle(Rp, Rt)).float(),
+        "axes_deg": torch.rad2deg(matrix_to_euler(Rt.transpose(-1, -2) @ Rp)).abs().float(),
+        "translation_cm": ((pred[:, :3] - truth[:, :3]).norm(dim=-1) * 100).float(),
+    }
+
+
+def summarise(errors: dict[str, Tensor]) -> dict:
+    rot, trans = errors["rotation_deg"], errors["translation_cm"]
+    return {
+        "rotation_median_deg": round(float(rot.median()), 3),
+        "rotation_mean_deg": round(float(rot.mean()), 3),
+        "rotation_p90_deg": round(float(rot.quantile(0.9)), 3),
+        "axes_median_deg": [round(float(a), 3) for a in errors["axes_deg"].median(0).values],
+        "translation_median_cm": round(float(trans.median()), 3),
+        "within_2.5deg_3mm": round(float(((rot <= 2.5) & (trans <= 0.3)).float().mean()), 3),
+    }
+
+
+def cat_errors(parts: list[dict]) -> dict[str, Tensor]:
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+# --------------------------------------------------------------------------------------- VIHE
+def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
+    """Both evaluation modes (module docstring) on the held-out ``scenes`` (batches)."""
+    policy.eval()
+    stages = policy.config.num_stages
+    chained, perturbed, no_correction = ([[] for _ in range(stages)] for _ in range(3))
+    with torch.no_grad():
+        for i, b in enumerate(scenes):
+            B = b["pose"].shape[0]
+            lang = language_tokens(policy.config, B)
+            results = policy.act(b["points"], b["colors"], b["valid"], proprio(B), lang)
+            for s, r in enumerate(results):
+                chained[s].append(pose_errors(r.pose, b["pose"]))
+            place = policy.in_hand_rig_pose(b["pose"], torch.Generator().manual_seed(EVAL_SEED + i))
+            rigs = {}
+
+            def at_truth(stage, _prev, place=place, rigs=rigs):
+                rigs[stage] = place(stage, _prev)
+                return rigs[stage]
+
+            results = policy.run_stages(
+                b["points"], b["colors"], b["valid"], policy.proprio_input(proprio(B), None), lang, stages, at_truth
+            )
+            for s, r in enumerate(results):
+                perturbed[s].append(pose_errors(r.pose, b["pose"]))
+                if s:
+                    no_correction[s].append(pose_errors(rigs[s], b["pose"]))
+    policy.train()
+    out = {"chained": {}, "at_perturbed_truth": {}}
+    for s in range(stages):
+        out["chained"][f"stage{s}"] = summarise(cat_errors(chained[s]))
+        if s:
+            entry = summarise(cat_errors(perturbed[s]))
+            entry["no_correction_rotation_median_deg"] = summarise(cat_errors(no_correction[s]))["rotation_median_deg"]
+            out["at_perturbed_truth"][f"stage{s}"] = entry
+    return out
+
+
+def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log) -> dict:
+    torch.manual_seed(args.seed)
+    policy = make_policy(design + args.set)
+    settings = TRAINING_PRESETS["cpu-small"]
+    steps = math.ceil(args.samples / settings.batch_size)
+    optimizer = build_optimizer(policy.parameters(), settings)
+    scheduler = build_scheduler(optimizer, settings, steps)
+    autocast = autocast_for(settings.precision, torch.device("cpu"))
+    curve, losses, start = [], [], time.time()
+    policy.train()
+    for step in range(steps):
+        g = step_generator(args.seed, step)
+        b = draw_batch(spec, g, settings.batch_size)
+        B = b["pose"].shape[0]
+        batch = {
+            "points": b["points"],
+            "colors": b["colors"],
+            "valid": b["valid"],
+            "proprio": proprio(B),
+            "language": language_tokens(policy.config, B),
+            "pose": b["pose"],
+            "open": torch.zeros(B, dtype=torch.long),
+            "collision": torch.ones(B, dtype=torch.long),
+        }
+        with autocast:
+            loss, info = policy(batch, generator=g)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), settings.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        losses.append({k: float(v) for k, v in info.items() if k.endswith("rotation") or k == "loss"})
+        seen = (step + 1) * settings.batch_size
+        if seen % args.eval_every < settings.batch_size or step == steps - 1:
+            window = losses[-100:]
+            mean_loss = {k: round(sum(w[k] for w in window) / len(window), 4) for k in window[0]}
+            point = {"samples": seen, "seconds": round(time.time() - start, 1), "train_loss_last_100": mean_loss}
+            point.update(evaluate_vihe(policy, scenes))
+            curve.append(point)
+            log(point)
+        if args.max_minutes and time.time() - start > args.max_minutes * 60:
+            log(f"stopped at {seen} samples: --max-minutes {args.max_minutes}")
+            break
+    return {"config_overrides": design + args.set, "optimisation": "cpu-small preset", "curve": curve}
+
+
+# --------------------------------------------------------------------------------- references
+def render_inputs(config, b: dict, stage: int, rig_pose: Tensor | None) -> Tensor:
+    """The network input of one stage's five views, as VIHE renders it. ``-> (B, 5, 10, S, S)``."""
+    ws, S, B = Workspace(tuple(config.workspace)), config.rig.image_size, b["pose"].shape[0]
+    if stage == 0:
+        cams = workspace_rig(ws, S, B)
+        T = make_transform(torch.eye(3).expand(B, 3, 3), torch.tensor(ws.center).expand(B, 3))
+        half = ws.half_size
+    else:
+        T = in_hand_frame(rig_pose, config.rig.rotate_with_gripper, config.rig.in_hand_frame)
+        half = stage_half_size(ws, stage, config.rig.zoom)
+        cams = cube_rig(T, half, S, config.rig.in_hand_placement)
+    render = rasterize(b["points"], b["colors"], cams, valid=b["valid"], splat_radius=config.rig.splat_radius)
+    return stage_input(render.images, render.mask, torch.linalg.inv(T), torch.full((B,), half), cams.far)
+
+
+def rotation_from_6d(x: Tensor) -> Tensor:
+    """Gram-Schmidt of two 3-vectors into a rotation (columns). ``(B, 6) -> (B, 3, 3)``."""
+    a = nn.functional.normalize(x[:, :3], dim=-1)
+    b = nn.functional.normalize(x[:, 3:] - (a * x[:, 3:]).sum(-1, keepdim=True) * a, dim=-1)
+    return torch.stack((a, b, torch.linalg.cross(a, b)), -1)
+
+
+class ReferenceCNN(nn.Module):
+    """Five views through one small CNN (stride 2 three times, the layout kept by flattening),
+    concatenated, an MLP to a 6D rotation. ``(B, 5, 10, S, S) -> (B, 3, 3)``."""
+
+    def __init__(self, image_size: int, width: int = 32) -> None:
+        super().__init__()
+        self.encoder = nn.Sequential(
+            nn.Conv2d(10, width, 5, 2, 2),
+            nn.GELU(),
+            nn.Conv2d(width, 2 * width, 3, 2, 1),
+            nn.GELU(),
+            nn.Conv2d(2 * width, 2 * width, 3, 2, 1),
+            nn.GELU(),
+        )
+        side = math.ceil(image_size / 8)
+        self.mlp = nn.Sequential(nn.Linear(5 * 2 * width * side * side, 256), nn.GELU(), nn.Linear(256, 6))
+        with torch.no_grad():  # start at the identity
+            self.mlp[-1].bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0]))
+
+    def forward(self, x: Tensor) -> Tensor:
+        B = x.shape[0]
+        return rotation_from_6d(self.mlp(self.encoder(x.flatten(0, 1)).reshape(B, -1)))
+
+
+def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) -> dict:
+    torch.manual_seed(args.seed)
+    config = make_policy(args.set).config
+    model = ReferenceCNN(config.rig.image_size)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.reference_lr)
+    batch_size = TRAINING_PRESETS["cpu-small"].batch_size
+    steps = math.ceil(args.samples / batch_size)
+    aug = config.augmentation
+
+    def inputs_and_target(b: dict, g: torch.Generator) -> tuple[Tensor, Tensor]:
+        R_gt = pose_to_matrix(b["pose"])[:, :3, :3]
+        if which == "stage0":
+            return render_inputs(config, b, 0, None), R_gt
+        place = in_hand_rig_placement(
+            b["pose"],
+            g,
+            enabled=True,
+            translation=tuple(aug.in_hand_translation),
+            rotation_deg=tuple(aug.in_hand_rotation_deg),
+            distribution=aug.in_hand_rotation_distribution,
+            frame=aug.in_hand_rotation_frame,
+        )
+        rig = place(1, None)
+        relative = pose_to_matrix(rig)[:, :3, :3].transpose(-1, -2) @ R_gt
+        return render_inputs(config, b, 1, rig), relative
+
+    def evaluate() -> dict:
+        model.eval()
+        errs = []
+        with torch.no_grad():
+            for i, b in enumerate(scenes):
+                x, target = inputs_and_target(b, torch.Generator().manual_seed(EVAL_SEED + i))
+                errs.append(torch.rad2deg(rotation_angle(model(x).double(), target.double())).float())
+        model.train()
+        err = torch.cat(errs)
+        return {
+            "rotation_median_deg": round(float(err.median()), 3),
+            "rotation_mean_deg": round(float(err.mean()), 3),
+            "rotation_p90_deg": round(float(err.quantile(0.9)), 3),
+        }
+
+    curve, losses, start = [], [], time.time()
+    for step in range(steps):
+        g = step_generator(args.seed, step)
+        b = draw_batch(spec, g, batch_size)
+        x, target = inputs_and_target(b, g)
+        loss = ((model(x) - target) ** 2).sum((-1, -2)).mean()  # chordal: smooth, as 6D regressors train
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss))
+        seen = (step + 1) * batch_size
+        if seen % args.eval_every < batch_size or step == steps - 1:
+            point = {
+                "samples": seen,
+                "seconds": round(time.time() - start, 1),
+                "train_loss_last_100": round(sum(losses[-100:]) / len(losses[-100:]), 4),
+                "held_out": evaluate(),
+            }
+            curve.append(point)
+            log(point)
+        if args.max_minutes and time.time() - start > args.max_minutes * 60:
+            log(f"stopped at {seen} samples: --max-minutes {args.max_minutes}")
+            break
+    target = "the absolute rotation from stage 0's renders" if which == "stage0" else "the stage-1 rig's turn"
+    return {"regresses": target, "lr": args.reference_lr, "optimiser": "AdamW", "curve": curve}
+
+
+# -------------------------------------------------------------------------------------- main
+def scene_blind_error(spec: SceneSpec, scenes: list[dict]) -> float:
+    """Median rotation error of one fixed answer (the chordal mean of 512 training targets)."""
+    b = draw_batch(spec, torch.Generator().manual_seed(12345), 512)
+    M = pose_to_matrix(b["pose"])[:, :3, :3].double().mean(0)
+    U, _, Vh = torch.linalg.svd(M)
+    mean = U @ torch.diag(torch.tensor([1.0, 1.0, float(torch.det(U @ Vh))], dtype=torch.float64)) @ Vh
+    truth = torch.cat([pose_to_matrix(s["pose"])[:, :3, :3] for s in scenes]).double()
+    return round(float(torch.rad2deg(rotation_angle(mean.expand_as(truth), truth)).median()), 2)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--design", required=True, help="vihe:<name> (" + ", ".join(DESIGNS) + "), reference:stage0, reference:inhand")
+    parser.add_argument("--set", action="append", default=[], help="more config overrides (key=value)")
+    parser.add_argument("--samples", type=int, default=8000)
+    parser.add_argument("--eval-every", type=int, default=2000)
+    parser.add_argument("--eval-scenes", type=int, default=96)
+    parser.add_argument("--yaw-deg", type=float, default=60.0)
+    parser.add_argument("--tilt-deg", type=float, default=10.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--reference-lr", type=float, default=1e-3)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--max-minutes", type=float, default=None)
+    parser.add_argument("--json", required=True)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    kind, _, name = args.design.partition(":")
+    if kind == "vihe" and name not in DESIGNS or kind == "reference" and name not in ("stage0", "inhand"):
+        parser.error(f"--design {args.design!r}: expected vihe:<{'|'.join(DESIGNS)}>, reference:stage0 or reference:inhand")
+    if kind not in ("vihe", "reference"):
+        parser.error(f"--design {args.design!r}: expected vihe:<name> or reference:<stage0|inhand>")
+    spec = SceneSpec(yaw_deg=args.yaw_deg, tilt_deg=args.tilt_deg)
+    g = torch.Generator().manual_seed(EVAL_SEED)
+    scenes = [draw_batch(spec, g, 16) for _ in range(math.ceil(args.eval_scenes / 16))]
+
+    def log(point) -> None:
+        print(point if isinstance(point, str) else {k: point[k] for k in ("samples", "seconds")}, flush=True)
+        if not isinstance(point, str):
+            for mode in ("chained", "at_perturbed_truth", "held_out"):
+                if mode in point:
+                    print(f"  {mode}: {point[mode]}", flush=True)
+
+    start = time.time()
+    if kind == "vihe":
+        result = train_vihe(args, DESIGNS[name], spec, scenes, log)
+    else:
+        result = train_reference(args, name, spec, scenes, log)
+    write_json(
+        args.json,
+        {
+            "design": args.design,
+            "scenes": {"yaw_deg": spec.yaw_deg, "tilt_deg": spec.tilt_deg, "kinds": list(spec.kinds)},
+            "samples": args.samples,
+            "eval_scenes": sum(s["pose"].shape[0] for s in scenes),
+            "seed": args.seed,
+            "threads": torch.get_num_threads(),
+            "scene_blind_rotation_median_deg": scene_blind_error(spec, scenes),
+            "minutes": round((time.time() - start) / 60, 2),
+            **result,
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
