@@ -1,5 +1,6 @@
 """Training-time augmentations, batched: PerAct's SE(3) scene perturbation, RVT's colour noise,
-and VIHE's perturbed in-hand rig placement (:func:`in_hand_rig_placement`).
+and VIHE's perturbed in-hand rig placement (:func:`in_hand_rig_placement`), optionally mixed
+with the policy's own predictions (:func:`own_prediction_placement`).
 
 The SE(3) perturbation draws, per sample, a translation ``t`` (uniform per axis up to
 ``max_translation``) and extrinsic xyz Euler angles (uniform up to ``max_rotation_deg``), and
@@ -115,3 +116,21 @@ def in_hand_rig_placement(
         return matrix_to_pose(make_transform(R, gt_pose[:, :3].float() + shift))
 
     return place
+
+
+def own_prediction_placement(place, probability: float, generator: torch.Generator | None):
+    """Mix a training placement ``place`` (``(stage, previous result) -> (B, 7)``, e.g.
+    :func:`in_hand_rig_placement`) with the policy's own predictions: per sample, with
+    ``probability`` the rig goes at the previous stage's decoded ``pose`` ``(B, 7)`` instead. The
+    draws come from ``generator`` after ``place``'s own (which always draws, so the perturbations
+    do not depend on the coin). Returns ``(stage, previous result) -> (B, 7)``."""
+
+    def place_or_own(stage: int, previous) -> Tensor:
+        placed = place(stage, previous)
+        own = previous.pose
+        if own is None:
+            raise ValueError("placing rigs at the policy's own predictions needs the previous stage's decoded pose")
+        take = torch.rand(placed.shape[0], generator=generator) < probability
+        return torch.where(take.to(placed.device)[:, None], own.to(placed.dtype), placed)
+
+    return place_or_own

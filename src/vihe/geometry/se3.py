@@ -402,3 +402,27 @@ def transform_points(T: Tensor, points: Tensor) -> Tensor:
     _last_two("transform", T, 4, 4)
     _last_dim("points", points, 3)
     return points @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+
+
+def rotation_6d_to_matrix(x: Tensor) -> Tensor:
+    """Zhou et al. (2019)'s continuous 6D rotation: two 3-vectors ``x = (a1, a2)`` made
+    orthonormal by Gram-Schmidt; they are the matrix's first two columns, the third is their cross
+    product. ``(1, 0, 0, 0, 1, 0)`` is the identity. ``(..., 6) -> (..., 3, 3)``."""
+    x = as_tensor(x)
+    _last_dim("rotation_6d", x, 6)
+    b1 = torch.nn.functional.normalize(x[..., :3], dim=-1, eps=1e-6)
+    a2 = x[..., 3:]
+    b2 = torch.nn.functional.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1, eps=1e-6)
+    return torch.stack((b1, b2, torch.linalg.cross(b1, b2, dim=-1)), -1)
+
+
+def geodesic_angle(R_a: Tensor, R_b: Tensor) -> Tensor:
+    """Geodesic angle in radians between rotation matrices, differentiable everywhere:
+    ``atan2(sin, cos)`` of the relative rotation ``A = R_a^T R_b`` with ``sin`` the norm of the
+    axis vector of ``(A - A^T) / 2`` and ``cos = (tr A - 1) / 2``. :func:`rotation_angle`'s
+    ``acos`` has an infinite slope at 0 (and loses precision near it); here the gradient at
+    ``R_a == R_b`` is finite (0) and small angles keep their digits. ``(..., 3, 3) x2 -> (...)``."""
+    A = as_tensor(R_a).transpose(-1, -2) @ as_tensor(R_b)
+    axis = torch.stack((A[..., 2, 1] - A[..., 1, 2], A[..., 0, 2] - A[..., 2, 0], A[..., 1, 0] - A[..., 0, 1]), -1)
+    cos = (A.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return torch.atan2(torch.linalg.vector_norm(axis, dim=-1) / 2, cos)

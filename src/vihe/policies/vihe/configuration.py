@@ -183,6 +183,20 @@ class ActionConfig:
             class, and the next stage goes on from there). A refinement can only be as fine as
             its classes: with 5-degree classes the relative heads learn "no correction" for every
             stage-0 error under 2.5 degrees per axis.
+        refinement_rotation_head: what a relative stage's rotation is read from: ``classes``, its
+            rotation classes (RVT, VIHE; decoded as ``refinement_rotation_decoding`` says), or
+            ``continuous``, an extra output of its head, a 6D rotation (Zhou et al. 2019: two
+            3-vectors made orthonormal) that is the correction to its rig's rotation, starts at
+            "no correction" and is trained on the geodesic angle (radians) to the true correction,
+            times ``continuous_rotation_loss_weight``. Its answer is as fine as the head can make it,
+            not a class width. The classes keep their loss (they still train the shared layers and
+            stay readable as a coarse answer) but no longer decide; stage 0 and absolute stages are
+            unchanged. Needs ``relative_refinement``.
+        continuous_rotation_loss_weight: the weight of that geodesic loss (> 0). At 1 a stage's
+            loss is its error in radians (1 degree = 0.017), next to the class cross-entropies of
+            a few nats: the angle's slope is 1 per radian at every error, down to zero, where a
+            squared Frobenius distance (``8 sin^2(angle / 2)``) would fade out on the small
+            errors a refinement is for.
         translation_decoding: ``argmax``, the best candidate of the grid (RVT, VIHE; as fine as a
             pixel), or ``local_mean``, then the expected sub-pixel position of each view's
             heatmap around it, averaged over the views (:func:`~vihe.policies.vihe.heads.refine_candidate`).
@@ -211,6 +225,8 @@ class ActionConfig:
     relative_refinement: bool = True
     refinement_rotation_decoding: Literal["mean", "argmax"] = "mean"
     refinement_rotation_span_deg: tuple[float, ...] = (360.0, 360.0)
+    refinement_rotation_head: Literal["classes", "continuous"] = "classes"
+    continuous_rotation_loss_weight: float = 1.0
     translation_decoding: Literal["argmax", "local_mean"] = "argmax"
     rotation_feature_weights: Literal["heatmap", "location"] = "heatmap"
     rotation_label_sigma_deg: float = 0.0
@@ -239,6 +255,21 @@ class ActionConfig:
             raise ConfigError(
                 f"action.rotation_label_sigma_deg: expected >= 0 (0: one-hot), got {self.rotation_label_sigma_deg}"
             )
+        if self.refinement_rotation_head not in ("classes", "continuous"):
+            raise ConfigError(
+                "action.refinement_rotation_head: expected 'classes' or 'continuous', got "
+                f"{self.refinement_rotation_head!r}"
+            )
+        if self.refinement_rotation_head == "continuous" and not self.relative_refinement:
+            raise ConfigError(
+                "action.refinement_rotation_head: 'continuous' is a correction to the rig's rotation and needs "
+                "action.relative_refinement=true"
+            )
+        if not 0 < self.continuous_rotation_loss_weight < float("inf"):
+            raise ConfigError(
+                f"action.continuous_rotation_loss_weight: expected a finite weight > 0, "
+                f"got {self.continuous_rotation_loss_weight}"
+            )
         if self.refinement_rotation_decoding not in ("mean", "argmax"):
             raise ConfigError(
                 "action.refinement_rotation_decoding: expected 'mean' or 'argmax', got "
@@ -264,6 +295,12 @@ class AugmentationConfig:
             limit, clipped at the limit, so the most likely rig offset is none: a relative head
             that cannot (yet) read the offset from its views answers "no correction" instead of an
             arbitrary one (with ``uniform`` every offset in the range is equally likely).
+        in_hand_own_prediction: per sample and in-hand stage, the probability (0 .. 1) that its rig
+            is placed at the previous stage's own decoded pose (detached) instead of the perturbed
+            ground truth: acting attaches every rig at the previous prediction, so the stages
+            also train on the offsets the policy itself makes. Costs decoding every stage in
+            training. A sample whose target then lies outside a stage's cube trains that stage
+            on rotation, gripper and collision only (no view sees the target: no heatmap loss).
         scene_pivot: the point the scene rotation turns about: ``action`` (the target gripper
             position, as PerAct and RVT) or ``workspace`` (the workspace centre).
         scene_recrop: after the scene transform, points outside the workspace are dropped.
@@ -286,6 +323,7 @@ class AugmentationConfig:
     in_hand_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 45.0)
     in_hand_rotation_frame: Literal["gripper", "world"] = "gripper"
     in_hand_rotation_distribution: Literal["normal", "uniform"] = "normal"
+    in_hand_own_prediction: float = 0.0
     time_jitter: int = 0
 
     def __post_init__(self) -> None:
@@ -303,6 +341,10 @@ class AugmentationConfig:
             )
         if not 0.0 <= self.color_noise <= 1.0:
             raise ConfigError(f"augmentation.color_noise: expected 0 .. 1, got {self.color_noise}")
+        if not 0.0 <= self.in_hand_own_prediction <= 1.0:
+            raise ConfigError(
+                f"augmentation.in_hand_own_prediction: expected a probability 0 .. 1, got {self.in_hand_own_prediction}"
+            )
         if self.time_jitter < 0:
             raise ConfigError(f"augmentation.time_jitter: expected >= 0 decisions, got {self.time_jitter}")
 
@@ -396,6 +438,11 @@ class VIHEConfig:
             return 360.0
         return float(self.action.refinement_rotation_span_deg[stage - 1])
 
+    def continuous_rotation(self, stage: int) -> bool:
+        """Whether ``stage`` reads its rotation from its head's 6D output
+        (``action.refinement_rotation_head=continuous``, relative stages only)."""
+        return stage > 0 and self.action.relative_refinement and self.action.refinement_rotation_head == "continuous"
+
     def replace(self, **changes) -> VIHEConfig:
         return dataclasses.replace(self, **changes)
 
@@ -454,7 +501,8 @@ version 2: before ``action.refinement_rotation_decoding`` (they decoded with the
 version 3: the optimisation settings (``training``) were saved inside the policy's config.
 Keys added since with a default that is the old behaviour (``network.gripper_pose_input``,
 ``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``,
-``type``) need no new version."""
+``type``, ``action.refinement_rotation_head``, ``action.continuous_rotation_loss_weight``,
+``augmentation.in_hand_own_prediction``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

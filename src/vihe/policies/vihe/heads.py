@@ -183,6 +183,10 @@ class ActionHead(nn.Module):
     VIHE) the heatmap is only a weighting here: the rotation and gripper losses do not pull the
     translation logits towards wherever their features happen to be useful. Explicit ``weights``
     (:func:`location_weights`, ``action.rotation_feature_weights=location``) replace the heatmap's.
+    With ``residual_rotation`` (a relative stage under ``action.refinement_rotation_head=continuous``)
+    a linear layer on the MLP's last hidden layer also gives a 6D rotation
+    (:func:`~vihe.geometry.se3.rotation_6d_to_matrix`): the correction to the stage's reference,
+    zero weights and the identity's bias so a new head starts at "no correction".
     """
 
     def __init__(
@@ -194,6 +198,7 @@ class ActionHead(nn.Module):
         n_bins: int,
         detach_weights: bool = True,
         input_norm: str = "none",
+        residual_rotation: bool = False,
     ) -> None:
         super().__init__()
         self.n_bins = n_bins
@@ -213,22 +218,37 @@ class ActionHead(nn.Module):
             nn.GELU(),
             nn.Linear(hidden, 3 * n_bins + 4),
         )
+        self.residual_rotation: nn.Linear | None = None
+        if residual_rotation:
+            self.residual_rotation = nn.Linear(hidden, 6)
+            nn.init.zeros_(self.residual_rotation.weight)
+            with torch.no_grad():
+                self.residual_rotation.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
 
     def forward(
         self, heatmap: Tensor, features: Tensor, pooled: Tensor, weights: Tensor | None = None
     ) -> dict[str, Tensor]:
         """``heatmap (B, V, H, W), features (B, V, F, H, W), pooled (B, dim)``; ``weights (B, V, H*W)``
-        (each view's rows sum to 1, or 0 where the view does not see the location) or None."""
+        (each view's rows sum to 1, or 0 where the view does not see the location) or None.
+        Adds ``rotation_6d (B, 6)`` with ``residual_rotation``."""
         x = self.pooled_inputs(heatmap, features, pooled, weights)
         if self.input_norm is not None:
             x = self.input_norm(x.float()).to(x.dtype)
-        out = self.mlp(x).float()
+        residual = None
+        if self.residual_rotation is None:
+            out = self.mlp(x).float()
+        else:
+            hidden = self.mlp[:-1](x)
+            out, residual = self.mlp[-1](hidden).float(), self.residual_rotation(hidden).float()
         nb = self.n_bins
-        return {
+        logits = {
             "rotation": out[:, : 3 * nb].view(-1, 3, nb),
             "open": out[:, 3 * nb : 3 * nb + 2],
             "collision": out[:, 3 * nb + 2 :],
         }
+        if residual is not None:
+            logits["rotation_6d"] = residual
+        return logits
 
     def pooled_inputs(self, heatmap: Tensor, features: Tensor, pooled: Tensor, weights: Tensor | None = None) -> Tensor:
         """What the MLP reads (arguments as :meth:`forward`): per view the weighted and the

@@ -8,7 +8,15 @@ from __future__ import annotations
 import torch
 
 from vihe.errors import ShapeError
-from vihe.geometry.se3 import GIMBAL_SNAP_DEG, matrix_to_euler, pose_to_matrix, span_bins, span_bins_soft
+from vihe.geometry.se3 import (
+    GIMBAL_SNAP_DEG,
+    geodesic_angle,
+    matrix_to_euler,
+    pose_to_matrix,
+    rotation_6d_to_matrix,
+    span_bins,
+    span_bins_soft,
+)
 from vihe.policies.vihe.configuration import VIHEConfig
 from vihe.policies.vihe.heads import classification_losses, heatmap_loss, heatmap_targets
 
@@ -19,7 +27,9 @@ def stage_targets(config: VIHEConfig, result, gt_pose: Tensor) -> dict[str, Tens
     """Training targets of one stage (a ``StageResult``) for ground truth ``gt_pose`` ``(B, 7)``:
     translation heatmaps ``(B, V, H*W)``, which views see the target ``(B, V)``, and rotation
     bins ``(B, 3)`` relative to the stage's reference, with their soft version ``(B, 3, n_bins)``
-    under ``rotation_soft`` when ``action.rotation_label_sigma_deg > 0``. Float32 even under autocast."""
+    under ``rotation_soft`` when ``action.rotation_label_sigma_deg > 0``, and the true correction
+    ``(B, 3, 3)`` under ``relative_rotation`` at stages with a continuous rotation head. Float32
+    even under autocast."""
     with torch.no_grad(), torch.autocast(gt_pose.device.type, enabled=False):
         gt_pose = gt_pose.float()
         uv, depth = result.cameras.project(gt_pose[:, None, :3])
@@ -39,18 +49,32 @@ def stage_targets(config: VIHEConfig, result, gt_pose: Tensor) -> dict[str, Tens
         if action.rotation_label_sigma_deg > 0:
             soft = span_bins_soft(euler, n_bins, span, action.rotation_label_sigma_deg)
             targets["rotation_soft"] = soft.to(gt_pose.device)
+        if config.continuous_rotation(result.stage):
+            targets["relative_rotation"] = relative
         return targets
+
+
+def residual_rotation_loss(rotation_6d: Tensor, target: Tensor) -> Tensor:
+    """Geodesic angle (radians) between a head's 6D correction ``(B, 6)`` and the true
+    correction ``(B, 3, 3)``, in float32 even under autocast. ``-> (B,)``."""
+    with torch.autocast(rotation_6d.device.type, enabled=False):
+        return geodesic_angle(rotation_6d_to_matrix(rotation_6d.float()), target.float())
 
 
 def stage_losses(
     config: VIHEConfig, result, gt_pose: Tensor, gt_open: Tensor, gt_collision: Tensor
 ) -> dict[str, Tensor]:
-    """Per-sample losses of one stage, each ``(B,)``: translation, rotation, open, collision."""
+    """Per-sample losses of one stage, each ``(B,)``: translation, rotation, open, collision, and
+    ``rotation_residual`` (the weighted :func:`residual_rotation_loss`) at stages with a
+    continuous rotation head. A sample no view sees the target of has no translation loss (0)."""
     targets = stage_targets(config, result, gt_pose)
     losses = classification_losses(
         result.logits, targets["rotation"], gt_open, gt_collision, targets.get("rotation_soft")
     )
     losses["translation"] = heatmap_loss(result.heatmap, targets["heatmap"], targets["visible"])
+    if "relative_rotation" in targets:
+        angle = residual_rotation_loss(result.logits["rotation_6d"], targets["relative_rotation"])
+        losses["rotation_residual"] = config.action.continuous_rotation_loss_weight * angle
     return losses
 
 

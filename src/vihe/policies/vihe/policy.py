@@ -21,7 +21,7 @@ from torch import nn
 
 from vihe.checkpoint import load_weights, resolve_checkpoint, resolve_policy_path
 from vihe.config import save_json
-from vihe.data.augment import in_hand_rig_placement
+from vihe.data.augment import in_hand_rig_placement, own_prediction_placement
 from vihe.data.observation import Observation
 from vihe.errors import VIHEError
 from vihe.geometry.cameras import OrthographicCameras
@@ -30,6 +30,7 @@ from vihe.geometry.se3 import (
     make_transform,
     matrix_to_pose,
     pose_to_matrix,
+    rotation_6d_to_matrix,
     span_bins_mean,
     span_bins_to_euler,
 )
@@ -105,8 +106,9 @@ class VIHEPolicy(nn.Module):
                 nb,
                 net.detach_heatmap_weights,
                 net.head_input_norm,
+                residual_rotation=config.continuous_rotation(stage),
             )
-            for _ in range(config.num_stages)
+            for stage in range(config.num_stages)
         )
         lang = config.language
         self.language = language or EmbeddingCache(
@@ -270,8 +272,15 @@ class VIHEPolicy(nn.Module):
         T = result.T_world_rig
         if position is None:
             position = self.decode_position(result.stage, result.heatmap, T, result.half_size)
-        R = result.R_reference @ euler_to_matrix(self.stage_rotation(result)).to(T.device)
+        R = result.R_reference @ self.stage_correction(result).to(T.device)
         return matrix_to_pose(make_transform(R, position))
+
+    def stage_correction(self, result: StageResult) -> Tensor:
+        """A stage's rotation relative to its ``R_reference``, ``(B, 3, 3)``: its head's 6D output
+        at stages with a continuous rotation head, else its classes (:meth:`stage_rotation`)."""
+        if self.config.continuous_rotation(result.stage):
+            return rotation_6d_to_matrix(result.logits["rotation_6d"].float())
+        return euler_to_matrix(self.stage_rotation(result))
 
     def stage_rotation(self, result: StageResult) -> Tensor:
         """A stage's rotation classes as extrinsic xyz Euler angles ``(B, 3)`` (radians) relative to
@@ -292,9 +301,12 @@ class VIHEPolicy(nn.Module):
 
     def in_hand_rig_pose(self, gt_pose: Tensor, generator: torch.Generator | None) -> Callable:
         """Training placement: ground truth plus a random SE(3) perturbation per stage
-        (:func:`vihe.data.augment.in_hand_rig_placement` with this config's settings)."""
+        (:func:`vihe.data.augment.in_hand_rig_placement` with this config's settings); with
+        ``augmentation.in_hand_own_prediction`` some samples' rigs at the previous stage's decoded
+        pose instead (:func:`vihe.data.augment.own_prediction_placement`; the previous
+        ``StageResult`` must carry its ``pose``: :meth:`forward` decodes every stage then)."""
         aug = self.config.augmentation
-        return in_hand_rig_placement(
+        place = in_hand_rig_placement(
             gt_pose,
             generator,
             enabled=aug.in_hand,
@@ -303,6 +315,9 @@ class VIHEPolicy(nn.Module):
             distribution=aug.in_hand_rotation_distribution,
             frame=aug.in_hand_rotation_frame,
         )
+        if aug.in_hand_own_prediction <= 0:
+            return place
+        return own_prediction_placement(place, aug.in_hand_own_prediction, generator)
 
     def stage_targets(self, result: StageResult, gt_pose: Tensor) -> dict[str, Tensor]:
         """Training targets of one stage (:func:`vihe.policies.vihe.losses.stage_targets`)."""
@@ -328,7 +343,7 @@ class VIHEPolicy(nn.Module):
             language,
             self.config.num_stages,
             self.in_hand_rig_pose(batch["pose"], generator),
-            predict=False,
+            predict=self.config.augmentation.in_hand_own_prediction > 0,  # rigs at own predictions need them
             target_position=batch["pose"][:, :3],
         )
         total, info = 0.0, {}
