@@ -305,3 +305,24 @@ def test_switch_config_validation_and_saved_configs_without_them(tiny_config):
     del saved["augmentation"]["in_hand_own_prediction"]
     loaded = from_dict(VIHEConfig, migrate_saved_config(saved))
     assert loaded == tiny_config
+
+
+def test_resume_with_both_switches_continues_to_the_same_result(tiny_run_config, episode_dir, sample_cache, tmp_path):
+    """The own-prediction draws come from the step's generator: an interrupted and resumed run
+    ends with the same weights as a straight one."""
+    from safetensors.torch import load_file
+
+    from vihe.checkpoint import resolve_checkpoint
+    from vihe.training.loop import train
+
+    cfg = tiny_run_config.override(
+        ["training.save_every=0", "training.val_every=0", "augmentation.in_hand_own_prediction=0.5", *CONTINUOUS]
+    )
+    common = {"cache_dir": sample_cache, "progress": False}
+    train(cfg, [episode_dir], tmp_path / "straight", 3, **common)
+    assert train(cfg, [episode_dir], tmp_path / "resumed", 3, max_minutes=0.0, **common).steps == 1
+    train(cfg, [episode_dir], tmp_path / "resumed", 3, resume=True, **common)
+    a, b = (load_file(str(resolve_checkpoint(tmp_path / run) / "model.safetensors")) for run in ("straight", "resumed"))
+    assert a.keys() == b.keys() and "heads.1.residual_rotation.weight" in a
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=0, rtol=0, msg=k)
