@@ -203,6 +203,23 @@ class ActionConfig:
             by up to ``augmentation.scene_rotation_deg``), turns those answers back and acts on
             the consensus of all of them (:mod:`vihe.policies.vihe.ensemble`): a decision costs
             one more batched pass over ``len(test_time_yaws_deg)`` scenes.
+        rotation_head: how every stage's head predicts the three Euler angles: ``independent``
+            (RVT, VIHE), three class distributions side by side, or ``autoregressive`` (RVT-2),
+            x first, then y given the x class, then z given the x and y classes
+            (:class:`~vihe.policies.vihe.autoregressive.AutoregressiveRotation`). Training
+            conditions y and z on the ground-truth classes (shifted by
+            ``rotation_conditioning_jitter``); acting on the argmax of the axes before, so a
+            stage's Euler angles are the argmax of x, of y given it, of z given both. Where
+            ``refinement_rotation_decoding=mean`` decodes a relative stage, each axis's mean is
+            taken of its distribution given the argmax classes of the axes before it. The three
+            angles of one rotation are not independent (near y = +-90 degrees only x +- z is
+            defined), which independent classes cannot express.
+        rotation_conditioning_jitter: ``autoregressive`` training only: the x and y classes
+            that condition the later axes are the ground truth's shifted by a whole number of
+            classes drawn uniformly from ``[-jitter, jitter]`` per sample and axis (round the
+            circle for a full 360-degree span, held at the edge class for a narrower one), so the
+            head learns to follow an acting-time class that is off by a few (0 = the exact
+            ground truth).
     """
 
     rotation_resolution_deg: float = 5.0
@@ -215,6 +232,8 @@ class ActionConfig:
     rotation_feature_weights: Literal["heatmap", "location"] = "heatmap"
     rotation_label_sigma_deg: float = 0.0
     test_time_yaws_deg: tuple[float, ...] = ()
+    rotation_head: Literal["independent", "autoregressive"] = "independent"
+    rotation_conditioning_jitter: int = 2
 
     def __post_init__(self) -> None:
         from vihe.policies.vihe.ensemble import check_yaws
@@ -243,6 +262,14 @@ class ActionConfig:
             raise ConfigError(
                 "action.refinement_rotation_decoding: expected 'mean' or 'argmax', got "
                 f"{self.refinement_rotation_decoding!r}"
+            )
+        if self.rotation_head not in ("independent", "autoregressive"):
+            raise ConfigError(
+                f"action.rotation_head: expected 'independent' or 'autoregressive', got {self.rotation_head!r}"
+            )
+        if self.rotation_conditioning_jitter < 0:
+            raise ConfigError(
+                f"action.rotation_conditioning_jitter: expected >= 0 classes, got {self.rotation_conditioning_jitter}"
             )
 
 
@@ -454,7 +481,7 @@ version 2: before ``action.refinement_rotation_decoding`` (they decoded with the
 version 3: the optimisation settings (``training``) were saved inside the policy's config.
 Keys added since with a default that is the old behaviour (``network.gripper_pose_input``,
 ``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``,
-``type``) need no new version."""
+``action.rotation_head``, ``action.rotation_conditioning_jitter``, ``type``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from vihe.policies.vihe.autoregressive import AutoregressiveRotation
 from vihe.rendering.rigs import cube_rig
 
 Tensor = torch.Tensor
@@ -183,6 +184,10 @@ class ActionHead(nn.Module):
     VIHE) the heatmap is only a weighting here: the rotation and gripper losses do not pull the
     translation logits towards wherever their features happen to be useful. Explicit ``weights``
     (:func:`location_weights`, ``action.rotation_feature_weights=location``) replace the heatmap's.
+    With ``rotation_head="autoregressive"`` (``action.rotation_head``) the MLP's last layer gives
+    only the x rotation logits (and open, collision) and
+    :class:`~vihe.policies.vihe.autoregressive.AutoregressiveRotation` the y and z logits from its
+    last hidden layer and the classes of the axes before.
     """
 
     def __init__(
@@ -194,6 +199,7 @@ class ActionHead(nn.Module):
         n_bins: int,
         detach_weights: bool = True,
         input_norm: str = "none",
+        rotation_head: str = "independent",
     ) -> None:
         super().__init__()
         self.n_bins = n_bins
@@ -206,24 +212,42 @@ class ActionHead(nn.Module):
             self.input_norm = nn.BatchNorm1d(width)
         elif input_norm == "running":
             self.input_norm = RunningStandardize(width)
+        autoregressive = rotation_head == "autoregressive"
         self.mlp = nn.Sequential(
             nn.Linear(width, hidden),
             nn.GELU(),
             nn.Linear(hidden, hidden),
             nn.GELU(),
-            nn.Linear(hidden, 3 * n_bins + 4),
+            nn.Linear(hidden, (1 if autoregressive else 3) * n_bins + 4),
         )
+        self.conditioned_rotation = AutoregressiveRotation(hidden, n_bins) if autoregressive else None
 
     def forward(
-        self, heatmap: Tensor, features: Tensor, pooled: Tensor, weights: Tensor | None = None
+        self,
+        heatmap: Tensor,
+        features: Tensor,
+        pooled: Tensor,
+        weights: Tensor | None = None,
+        rotation_condition: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """``heatmap (B, V, H, W), features (B, V, F, H, W), pooled (B, dim)``; ``weights (B, V, H*W)``
-        (each view's rows sum to 1, or 0 where the view does not see the location) or None."""
+        (each view's rows sum to 1, or 0 where the view does not see the location) or None;
+        ``rotation_condition (B, 2)`` int64: the x and y classes the autoregressive head's y and z
+        logits are conditioned on (training), None: the argmax of the axes before (acting; the
+        independent head ignores it). ``-> {"rotation": (B, 3, n_bins), "open": (B, 2), "collision": (B, 2)}``."""
         x = self.pooled_inputs(heatmap, features, pooled, weights)
         if self.input_norm is not None:
             x = self.input_norm(x.float()).to(x.dtype)
-        out = self.mlp(x).float()
         nb = self.n_bins
+        if self.conditioned_rotation is not None:
+            h = self.mlp[:-1](x)
+            out = self.mlp[-1](h).float()
+            return {
+                "rotation": self.conditioned_rotation(h, out[:, :nb], rotation_condition),
+                "open": out[:, nb : nb + 2],
+                "collision": out[:, nb + 2 :],
+            }
+        out = self.mlp(x).float()
         return {
             "rotation": out[:, : 3 * nb].view(-1, 3, nb),
             "open": out[:, 3 * nb : 3 * nb + 2],

@@ -15,6 +15,23 @@ from vihe.policies.vihe.heads import classification_losses, heatmap_loss, heatma
 Tensor = torch.Tensor
 
 
+def relative_euler(R_reference: Tensor, gt_pose: Tensor) -> Tensor:
+    """The rotation of ``gt_pose (B, 7)`` relative to ``R_reference (B, 3, 3)`` as extrinsic xyz
+    Euler angles ``(B, 3)`` float64, radians (what a stage's rotation classes discretise)."""
+    R_gt = pose_to_matrix(gt_pose.float())[:, :3, :3]
+    return matrix_to_euler((R_reference.transpose(-1, -2) @ R_gt).double(), GIMBAL_SNAP_DEG)
+
+
+def rotation_classes(config: VIHEConfig, stage: int, R_reference: Tensor, gt_pose: Tensor) -> Tensor:
+    """The rotation classes ``(B, 3)`` int64 of ground truth ``gt_pose (B, 7)`` at ``stage`` with
+    reference ``R_reference (B, 3, 3)``: :func:`stage_targets`' ``rotation``, known before the stage's
+    head runs (the autoregressive head is conditioned on them in training)."""
+    with torch.no_grad(), torch.autocast(gt_pose.device.type, enabled=False):
+        n_bins = round(360.0 / config.action.rotation_resolution_deg)
+        euler = relative_euler(R_reference, gt_pose)
+        return span_bins(euler, n_bins, config.rotation_span_deg(stage)).to(gt_pose.device)
+
+
 def stage_targets(config: VIHEConfig, result, gt_pose: Tensor) -> dict[str, Tensor]:
     """Training targets of one stage (a ``StageResult``) for ground truth ``gt_pose`` ``(B, 7)``:
     translation heatmaps ``(B, V, H*W)``, which views see the target ``(B, V)``, and rotation
@@ -26,10 +43,8 @@ def stage_targets(config: VIHEConfig, result, gt_pose: Tensor) -> dict[str, Tens
         visible = result.cameras.in_view(uv, depth)[..., 0]
         action = config.action
         heatmaps = heatmap_targets(uv[:, :, 0], config.rig.image_size, action.heatmap_sigma, action.heatmap_truncate)
-        R_gt = pose_to_matrix(gt_pose)[:, :3, :3]
-        relative = result.R_reference.transpose(-1, -2) @ R_gt
         n_bins = round(360.0 / action.rotation_resolution_deg)
-        euler = matrix_to_euler(relative.double(), GIMBAL_SNAP_DEG)
+        euler = relative_euler(result.R_reference, gt_pose)
         span = config.rotation_span_deg(result.stage)
         targets = {
             "heatmap": heatmaps,

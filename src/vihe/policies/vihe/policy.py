@@ -3,7 +3,8 @@
 ``VIHEPolicy.forward(batch) -> (loss, info)`` trains; ``select_action`` / ``predict`` act. Both
 go through :meth:`VIHEPolicy.run_stages`, which differs between them only in where each in-hand
 rig is placed: at the ground truth plus a random perturbation (training,
-:func:`vihe.data.augment.in_hand_rig_placement`) or at the previous stage's prediction (acting).
+:func:`vihe.data.augment.in_hand_rig_placement`) or at the previous stage's prediction (acting),
+and, for the autoregressive rotation head, which classes its later axes are conditioned on.
 Around it: observation -> inputs and outputs -> action in ``processor_vihe``, the targets and
 losses in ``losses``, the network in ``modeling``, the heads in ``heads``. The file is longer
 than the others because the stage loop and the per-stage geometry it needs read best together.
@@ -36,6 +37,7 @@ from vihe.geometry.se3 import (
 from vihe.language.encoders import EmbeddingCache, build_encoder
 from vihe.policies.base import Action
 from vihe.policies.registry import register_policy
+from vihe.policies.vihe.autoregressive import jittered_classes
 from vihe.policies.vihe.configuration import VIHEConfig, load_saved_config
 from vihe.policies.vihe.ensemble import consensus, turn_poses, yaw_transforms
 from vihe.policies.vihe.heads import (
@@ -45,7 +47,7 @@ from vihe.policies.vihe.heads import (
     location_weights,
     refine_candidate,
 )
-from vihe.policies.vihe.losses import check_batch, stage_losses, stage_targets
+from vihe.policies.vihe.losses import check_batch, rotation_classes, stage_losses, stage_targets
 from vihe.policies.vihe.modeling import StageCache, VIHENetwork, patch_positions, rig_pose_features, stage_input
 from vihe.policies.vihe.processor_vihe import PROPRIO_TIME, Consensus, ModelInputs, Prediction, VIHEProcessor
 from vihe.rendering.rasterizer import Render, rasterize
@@ -105,6 +107,7 @@ class VIHEPolicy(nn.Module):
                 nb,
                 net.detach_heatmap_weights,
                 net.head_input_norm,
+                config.action.rotation_head,
             )
             for _ in range(config.num_stages)
         )
@@ -174,6 +177,7 @@ class VIHEPolicy(nn.Module):
         predict: bool = True,
         on_lap: Callable[[str], None] | None = None,
         target_position: Tensor | None = None,
+        rotation_condition: Callable[[int, Tensor], Tensor] | None = None,
     ) -> list[StageResult]:
         """Run stages ``0 .. num_stages - 1``.
 
@@ -186,6 +190,9 @@ class VIHEPolicy(nn.Module):
             target_position: ``(B, 3)`` the ground-truth position (training), where the heads pool
                 their features under ``action.rotation_feature_weights=location``; acting pools
                 them at each stage's decoded position instead.
+            rotation_condition: ``(stage, R_reference (B, 3, 3)) -> (B, 2)`` int64, the x and y
+                classes the autoregressive rotation head conditions on in training
+                (:meth:`rotation_conditioning`); None: on its own argmax (acting).
             on_lap: called with ``"render"``, ``"network"`` and ``"head"`` as each part of a stage
                 ends (benchmarks time the parts with it; the loop itself keeps no clock).
         """
@@ -241,9 +248,14 @@ class VIHEPolicy(nn.Module):
                         where = decoded = self.decode_position(stage, out["heatmap"].float(), T_world_rig, half)
                     action = cfg.action
                     weights = location_weights(cameras, where, action.heatmap_sigma, action.heatmap_truncate)
-            logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"], weights)
             with full_precision(points.device):
                 R_ref = self.reference_rotation(stage, rig_pose, B)
+            condition = None
+            if rotation_condition is not None:
+                with torch.no_grad(), full_precision(points.device):
+                    condition = rotation_condition(stage, R_ref)
+            logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"], weights, condition)
+            with full_precision(points.device):
                 result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
                 if predict:
                     result.pose = self.stage_pose(result, decoded)
@@ -277,7 +289,9 @@ class VIHEPolicy(nn.Module):
         """A stage's rotation classes as extrinsic xyz Euler angles ``(B, 3)`` (radians) relative to
         its ``R_reference``: the argmax at stage 0 (and for absolute stages), the circular mean of
         the class distribution for relative stages unless ``action.refinement_rotation_decoding``
-        says ``argmax``."""
+        says ``argmax``. With ``action.rotation_head=autoregressive`` the logits of y and z are
+        already those given the argmax of the axes before (the head decodes in order), so the
+        argmax here is that sequential decoding and the mean is each axis's given those classes."""
         action = self.config.action
         logits = result.logits["rotation"]
         relative = result.stage > 0 and action.relative_refinement
@@ -303,6 +317,26 @@ class VIHEPolicy(nn.Module):
             distribution=aug.in_hand_rotation_distribution,
             frame=aug.in_hand_rotation_frame,
         )
+
+    def rotation_conditioning(
+        self, gt_pose: Tensor, generator: torch.Generator | None
+    ) -> Callable[[int, Tensor], Tensor] | None:
+        """Training's ``rotation_condition`` for :meth:`run_stages` under
+        ``action.rotation_head=autoregressive`` (None for the independent head): at each stage the
+        ground truth ``gt_pose (B, 7)``'s x and y classes relative to the stage's reference (its
+        rotation targets), shifted by up to ``action.rotation_conditioning_jitter`` classes drawn
+        with ``generator`` (:func:`~vihe.policies.vihe.autoregressive.jittered_classes`)."""
+        action = self.config.action
+        if action.rotation_head != "autoregressive":
+            return None
+        n_bins = round(360.0 / action.rotation_resolution_deg)
+
+        def condition(stage: int, R_reference: Tensor) -> Tensor:
+            classes = rotation_classes(self.config, stage, R_reference, gt_pose)[:, :2]
+            wrap = self.config.rotation_span_deg(stage) >= 360.0
+            return jittered_classes(classes, action.rotation_conditioning_jitter, n_bins, wrap, generator)
+
+        return condition
 
     def stage_targets(self, result: StageResult, gt_pose: Tensor) -> dict[str, Tensor]:
         """Training targets of one stage (:func:`vihe.policies.vihe.losses.stage_targets`)."""
@@ -330,6 +364,7 @@ class VIHEPolicy(nn.Module):
             self.in_hand_rig_pose(batch["pose"], generator),
             predict=False,
             target_position=batch["pose"][:, :3],
+            rotation_condition=self.rotation_conditioning(batch["pose"], generator),
         )
         total, info = 0.0, {}
         for result in results:
