@@ -196,6 +196,7 @@ def test_the_jitter_comes_from_the_training_generator(tiny_config):
     """In-hand placement off, the jitter is the generator's only use: equal generators give
     bit-equal losses, other seeds other losses; without jitter the seed does not matter."""
     b = _fake_batch(tiny_config)
+    calls = iter(range(100, 200))
 
     def loss(jitter, seed):
         cfg = apply_overrides(
@@ -204,7 +205,7 @@ def test_the_jitter_comes_from_the_training_generator(tiny_config):
         )
         torch.manual_seed(0)
         policy = VIHEPolicy(cfg)
-        torch.manual_seed(seed + 100)  # the global generator must not matter
+        torch.manual_seed(next(calls))  # the global generator is in another state at every call
         return policy(b, generator=torch.Generator().manual_seed(seed))[0].item()
 
     assert loss(2, 0) == loss(2, 0)
