@@ -59,6 +59,23 @@ def test_resume_continues_to_the_same_result(tiny_run_config, episode_dir, sampl
         )
 
 
+def test_resume_with_the_autoregressive_rotation_head_continues_to_the_same_result(
+    tiny_run_config, episode_dir, sample_cache, tmp_path
+):
+    """The conditioning jitter is drawn from the step's generator: one the policy kept of its own
+    (not in the checkpoint) would draw other shifts after the resume."""
+    cfg = tiny_run_config.override(
+        ["training.save_every=0", "training.val_every=0", "action.rotation_head=autoregressive"]
+    )
+    train(cfg, [episode_dir], tmp_path / "straight", 3, cache_dir=sample_cache, progress=False)
+    train(cfg, [episode_dir], tmp_path / "resumed", 3, cache_dir=sample_cache, progress=False, max_minutes=0.0)
+    train(cfg, [episode_dir], tmp_path / "resumed", 3, resume=True, cache_dir=sample_cache, progress=False)
+    a, b = _weights(tmp_path / "straight"), _weights(tmp_path / "resumed")
+    assert any("conditioned_rotation" in k for k in a)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=0, rtol=0, msg=k)
+
+
 def test_tensorboard_events_and_validation(tiny_run_config, episode_dir, sample_cache, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
