@@ -45,6 +45,20 @@ Tensor = torch.Tensor
 
 DESIGNS: dict[str, list[str]] = {
     "preset": [],
+    # the in-hand rigs turned about all three axes in training, not about the fingers only
+    "all_axes": ["augmentation.in_hand_rotation_deg=[15,15,45]"],
+    # a continuous 6D correction at the relative stages (geodesic loss)
+    "continuous": ["action.refinement_rotation_head=continuous"],
+    "continuous_all_axes": [
+        "action.refinement_rotation_head=continuous",
+        "augmentation.in_hand_rotation_deg=[15,15,45]",
+    ],
+    # half the in-hand rigs at the policy's own previous answer
+    "own_prediction": ["augmentation.in_hand_own_prediction=0.5"],
+    # the relative stages' 72 classes over +-7.5 degrees (0.21 degrees apart), rigs turned within it
+    "fine_classes": ["action.refinement_rotation_span_deg=[15,15]", "augmentation.in_hand_rotation_deg=[7.5,7.5,7.5]"],
+    # the heads pool features at the (true / decoded) position, not under the heatmap
+    "location": ["action.rotation_feature_weights=location"],
 }
 """VIHE designs by name: ``--set`` overrides of ``cpu-small`` (the ManiSkill workspace is set for all)."""
 
@@ -309,7 +323,9 @@ def scene_blind_error(spec: SceneSpec, scenes: list[dict]) -> float:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--design", required=True, help="vihe:<name> (" + ", ".join(DESIGNS) + "), reference:stage0, reference:inhand")
+    parser.add_argument(
+        "--design", required=True, help=f"vihe:<{'|'.join(DESIGNS)}>, reference:stage0 or reference:inhand"
+    )
     parser.add_argument("--set", action="append", default=[], help="more config overrides (key=value)")
     parser.add_argument("--samples", type=int, default=8000)
     parser.add_argument("--eval-every", type=int, default=2000)
@@ -325,10 +341,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     kind, _, name = args.design.partition(":")
-    if kind == "vihe" and name not in DESIGNS or kind == "reference" and name not in ("stage0", "inhand"):
-        parser.error(f"--design {args.design!r}: expected vihe:<{'|'.join(DESIGNS)}>, reference:stage0 or reference:inhand")
-    if kind not in ("vihe", "reference"):
-        parser.error(f"--design {args.design!r}: expected vihe:<name> or reference:<stage0|inhand>")
+    known = kind == "vihe" and name in DESIGNS or kind == "reference" and name in ("stage0", "inhand")
+    if not known:
+        choices = f"vihe:<{'|'.join(DESIGNS)}>, reference:stage0 or reference:inhand"
+        parser.error(f"--design {args.design!r}: expected {choices}")
     spec = SceneSpec(yaw_deg=args.yaw_deg, tilt_deg=args.tilt_deg)
     g = torch.Generator().manual_seed(EVAL_SEED)
     scenes = [draw_batch(spec, g, 16) for _ in range(math.ceil(args.eval_scenes / 16))]

@@ -118,7 +118,7 @@ def draw_scene(spec: SceneSpec, generator: torch.Generator) -> dict:
     """One scene: ``points (N, 3)``, ``colors (N, 3)``, the target ``pose (7,)`` (xyz + xyzw quaternion),
     the object's ``T_world_object (4, 4)`` and its ``kind``."""
     kind = spec.kinds[int(torch.randint(len(spec.kinds), (1,), generator=generator))]
-    cloud, colors, normals, bottom = object_cloud(kind, generator, spec.object_points_per_cm2)
+    cloud, colors, normals, _ = object_cloud(kind, generator, spec.object_points_per_cm2)
     limits = torch.tensor([spec.tilt_deg, spec.tilt_deg, spec.yaw_deg]) * math.pi / 180
     euler = (torch.rand(3, generator=generator) * 2 - 1) * limits
     R = euler_to_matrix(euler[None])[0]

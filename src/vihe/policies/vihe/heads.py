@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from vihe.policies.vihe.autoregressive import AutoregressiveRotation
 from vihe.rendering.rigs import cube_rig
 
 Tensor = torch.Tensor
@@ -187,6 +188,10 @@ class ActionHead(nn.Module):
     a linear layer on the MLP's last hidden layer also gives a 6D rotation
     (:func:`~vihe.geometry.se3.rotation_6d_to_matrix`): the correction to the stage's reference,
     zero weights and the identity's bias so a new head starts at "no correction".
+    With ``rotation_head="autoregressive"`` (``action.rotation_head``) the MLP's last layer gives
+    only the x rotation logits (and open, collision) and
+    :class:`~vihe.policies.vihe.autoregressive.AutoregressiveRotation` the y and z logits from its
+    last hidden layer and the classes of the axes before.
     """
 
     def __init__(
@@ -199,6 +204,7 @@ class ActionHead(nn.Module):
         detach_weights: bool = True,
         input_norm: str = "none",
         residual_rotation: bool = False,
+        rotation_head: str = "independent",
     ) -> None:
         super().__init__()
         self.n_bins = n_bins
@@ -211,12 +217,13 @@ class ActionHead(nn.Module):
             self.input_norm = nn.BatchNorm1d(width)
         elif input_norm == "running":
             self.input_norm = RunningStandardize(width)
+        autoregressive = rotation_head == "autoregressive"
         self.mlp = nn.Sequential(
             nn.Linear(width, hidden),
             nn.GELU(),
             nn.Linear(hidden, hidden),
             nn.GELU(),
-            nn.Linear(hidden, 3 * n_bins + 4),
+            nn.Linear(hidden, (1 if autoregressive else 3) * n_bins + 4),
         )
         self.residual_rotation: nn.Linear | None = None
         if residual_rotation:
@@ -224,28 +231,46 @@ class ActionHead(nn.Module):
             nn.init.zeros_(self.residual_rotation.weight)
             with torch.no_grad():
                 self.residual_rotation.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
+        self.conditioned_rotation = AutoregressiveRotation(hidden, n_bins) if autoregressive else None
 
     def forward(
-        self, heatmap: Tensor, features: Tensor, pooled: Tensor, weights: Tensor | None = None
+        self,
+        heatmap: Tensor,
+        features: Tensor,
+        pooled: Tensor,
+        weights: Tensor | None = None,
+        rotation_condition: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """``heatmap (B, V, H, W), features (B, V, F, H, W), pooled (B, dim)``; ``weights (B, V, H*W)``
-        (each view's rows sum to 1, or 0 where the view does not see the location) or None.
-        Adds ``rotation_6d (B, 6)`` with ``residual_rotation``."""
+        (each view's rows sum to 1, or 0 where the view does not see the location) or None;
+        ``rotation_condition (B, 2)`` int64: the x and y classes the autoregressive head's y and z
+        logits are conditioned on (training), None: the argmax of the axes before (acting; the
+        independent head ignores it). ``-> {"rotation": (B, 3, n_bins), "open": (B, 2), "collision": (B, 2)}``
+        plus ``rotation_6d (B, 6)`` with ``residual_rotation``."""
         x = self.pooled_inputs(heatmap, features, pooled, weights)
         if self.input_norm is not None:
             x = self.input_norm(x.float()).to(x.dtype)
+        nb = self.n_bins
         residual = None
-        if self.residual_rotation is None:
+        if self.residual_rotation is None and self.conditioned_rotation is None:
             out = self.mlp(x).float()
         else:
             hidden = self.mlp[:-1](x)
-            out, residual = self.mlp[-1](hidden).float(), self.residual_rotation(hidden).float()
-        nb = self.n_bins
-        logits = {
-            "rotation": out[:, : 3 * nb].view(-1, 3, nb),
-            "open": out[:, 3 * nb : 3 * nb + 2],
-            "collision": out[:, 3 * nb + 2 :],
-        }
+            out = self.mlp[-1](hidden).float()
+            if self.residual_rotation is not None:
+                residual = self.residual_rotation(hidden).float()
+        if self.conditioned_rotation is not None:
+            logits = {
+                "rotation": self.conditioned_rotation(hidden, out[:, :nb], rotation_condition),
+                "open": out[:, nb : nb + 2],
+                "collision": out[:, nb + 2 :],
+            }
+        else:
+            logits = {
+                "rotation": out[:, : 3 * nb].view(-1, 3, nb),
+                "open": out[:, 3 * nb : 3 * nb + 2],
+                "collision": out[:, 3 * nb + 2 :],
+            }
         if residual is not None:
             logits["rotation_6d"] = residual
         return logits
