@@ -136,6 +136,7 @@ def draw_scene(spec: SceneSpec, generator: torch.Generator) -> dict:
     table_colors = torch.tensor([0.55, 0.45, 0.35]) + torch.rand(spec.table_points, 3, generator=generator) * 0.08
     # Hidden under the object: table points in a 4 mm cell of the object's footprint.
     cell = 0.004
+
     def cells(xy: Tensor) -> Tensor:
         ij = torch.floor(xy / cell).long()
         return ij[:, 0] * 100_003 + ij[:, 1]
