@@ -31,7 +31,7 @@ from torch import nn
 from benchmarks.common import write_json
 from experiments.rotation_probe.scenes import WORKSPACE, SceneSpec, draw_batch
 from vihe.data.augment import in_hand_rig_placement
-from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_angle
+from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_6d_to_matrix, rotation_angle
 from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.modeling import stage_input
 from vihe.policies.vihe.policy import VIHEPolicy
@@ -98,11 +98,12 @@ def pose_errors(pred: Tensor, truth: Tensor) -> dict[str, Tensor]:
 def summarise(errors: dict[str, Tensor]) -> dict:
     rot, trans = errors["rotation_deg"], errors["translation_cm"]
     return {
-        "rotation_median_deg": round(float(rot.median()), 3),
+        "rotation_median_deg": round(float(rot.quantile(0.5)), 3),
         "rotation_mean_deg": round(float(rot.mean()), 3),
         "rotation_p90_deg": round(float(rot.quantile(0.9)), 3),
-        "axes_median_deg": [round(float(a), 3) for a in errors["axes_deg"].median(0).values],
-        "translation_median_cm": round(float(trans.median()), 3),
+        "axes_median_deg": [round(float(a), 3) for a in errors["axes_deg"].quantile(0.5, dim=0)],
+        "axes_p90_deg": [round(float(a), 3) for a in errors["axes_deg"].quantile(0.9, dim=0)],
+        "translation_median_cm": round(float(trans.quantile(0.5)), 3),
         "within_2.5deg_3mm": round(float(((rot <= 2.5) & (trans <= 0.3)).float().mean()), 3),
     }
 
@@ -211,13 +212,6 @@ def render_inputs(config, b: dict, stage: int, rig_pose: Tensor | None) -> Tenso
     return stage_input(render.images, render.mask, torch.linalg.inv(T), torch.full((B,), half), cams.far)
 
 
-def rotation_from_6d(x: Tensor) -> Tensor:
-    """Gram-Schmidt of two 3-vectors into a rotation (columns). ``(B, 6) -> (B, 3, 3)``."""
-    a = nn.functional.normalize(x[:, :3], dim=-1)
-    b = nn.functional.normalize(x[:, 3:] - (a * x[:, 3:]).sum(-1, keepdim=True) * a, dim=-1)
-    return torch.stack((a, b, torch.linalg.cross(a, b)), -1)
-
-
 class ReferenceCNN(nn.Module):
     """Five views through one small CNN (stride 2 three times, the layout kept by flattening),
     concatenated, an MLP to a 6D rotation. ``(B, 5, 10, S, S) -> (B, 3, 3)``."""
@@ -239,7 +233,7 @@ class ReferenceCNN(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         B = x.shape[0]
-        return rotation_from_6d(self.mlp(self.encoder(x.flatten(0, 1)).reshape(B, -1)))
+        return rotation_6d_to_matrix(self.mlp(self.encoder(x.flatten(0, 1)).reshape(B, -1)))
 
 
 def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) -> dict:
@@ -278,7 +272,7 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
         model.train()
         err = torch.cat(errs)
         return {
-            "rotation_median_deg": round(float(err.median()), 3),
+            "rotation_median_deg": round(float(err.quantile(0.5)), 3),
             "rotation_mean_deg": round(float(err.mean()), 3),
             "rotation_p90_deg": round(float(err.quantile(0.9)), 3),
         }

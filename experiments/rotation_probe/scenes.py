@@ -134,14 +134,12 @@ def draw_scene(spec: SceneSpec, generator: torch.Generator) -> dict:
         [0.25, 0.3, 0.0]
     )
     table_colors = torch.tensor([0.55, 0.45, 0.35]) + torch.rand(spec.table_points, 3, generator=generator) * 0.08
-    # Hidden under the object: table points in a 4 mm cell of the object's footprint.
-    cell = 0.004
-
-    def cells(xy: Tensor) -> Tensor:
-        ij = torch.floor(xy / cell).long()
-        return ij[:, 0] * 100_003 + ij[:, 1]
-
-    under = torch.isin(cells(table[:, :2]), cells(world[:, :2]))
+    # Hidden under the object: table points inside a part's footprint, in the object's frame.
+    local = (table - t) @ R  # R^T (p - t), row-wise
+    under = torch.zeros(len(table), dtype=torch.bool)
+    for center, half, _ in _OBJECTS[kind]:
+        c, h = torch.tensor(center), torch.tensor(half)
+        under |= ((local[:, :2] - c[:2]).abs() <= h[:2]).all(-1)
     table, table_colors = table[~under], table_colors[~under]
     points = torch.cat((world, table))
     points = points + torch.randn(points.shape, generator=generator) * spec.depth_noise

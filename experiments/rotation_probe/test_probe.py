@@ -1,0 +1,71 @@
+"""The probe's scenes and metrics: what they claim to draw and to measure."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from experiments.rotation_probe.probe import pose_errors, scene_blind_error, summarise
+from experiments.rotation_probe.scenes import WORKSPACE, SceneSpec, draw_batch, draw_scene, grasp_in_object
+from vihe.geometry.se3 import euler_to_matrix, make_transform, matrix_to_pose, pose_to_matrix
+
+
+def test_the_target_is_the_fixed_grasp_in_the_objects_frame():
+    for seed in range(6):
+        scene = draw_scene(SceneSpec(), torch.Generator().manual_seed(seed))
+        expected = scene["T_world_object"] @ grasp_in_object(scene["kind"])
+        assert torch.allclose(pose_to_matrix(scene["pose"][None])[0], expected.float(), atol=1e-5)
+        # the fingers point down onto the object (the gripper's z about -z of the world, within the tilt)
+        z = pose_to_matrix(scene["pose"][None])[0, :3, 2]
+        assert z[2] < -math.cos(math.radians(15))
+
+
+def test_orientations_span_the_declared_ranges_and_scenes_are_reproducible():
+    spec = SceneSpec(yaw_deg=60, tilt_deg=10)
+    b = [draw_scene(spec, torch.Generator().manual_seed(s)) for s in range(200)]
+    R = torch.stack([s["T_world_object"][:3, :3] for s in b])
+    yaw = torch.rad2deg(torch.atan2(R[:, 1, 0], R[:, 0, 0]))
+    assert yaw.abs().max() <= 60.5 and yaw.max() > 50 and yaw.min() < -50
+    tilt = torch.rad2deg(torch.acos(R[:, 2, 2].clamp(-1, 1)))
+    assert tilt.max() <= 10 * math.sqrt(2) + 0.5 and tilt.max() > 5
+    again = draw_scene(spec, torch.Generator().manual_seed(3))
+    assert torch.equal(again["points"], b[3]["points"]) and torch.equal(again["pose"], b[3]["pose"])
+    assert {s["kind"] for s in b} == set(spec.kinds)
+
+
+def test_clouds_rest_on_the_table_inside_the_workspace_without_their_bottoms():
+    batch = draw_batch(SceneSpec(depth_noise=0.0), torch.Generator().manual_seed(0), 8)
+    lo, hi = torch.tensor(WORKSPACE[:3]), torch.tensor(WORKSPACE[3:])
+    pts = batch["points"][batch["valid"]]
+    assert ((pts >= lo) & (pts <= hi)).all()
+    assert pts[:, 2].min() > -1e-6  # nothing below the table top
+    assert ((batch["pose"][:, :3] >= lo) & (batch["pose"][:, :3] <= hi)).all()
+    # an upright box's bottom face (z = 0 exactly under it) is not sampled: only table points lie at z = 0
+    scene = draw_scene(SceneSpec(kinds=("box",), tilt_deg=0.0, depth_noise=0.0), torch.Generator().manual_seed(1))
+    T_obj_world = torch.linalg.inv(scene["T_world_object"]).float()
+    local = scene["points"] @ T_obj_world[:3, :3].T + T_obj_world[:3, 3]
+    on_box = (local.abs() <= torch.tensor([0.0505, 0.0305, 0.0205])).all(-1)
+    low = local[on_box & (local[:, 2] < -0.0195)]  # at the box's bottom: only its side faces' lower rims
+    assert on_box.sum() > 100 and len(low) > 0
+    assert ((low[:, 0].abs() > 0.0499) | (low[:, 1].abs() > 0.0299)).all()
+
+
+def test_pose_errors_read_a_known_turn_and_shift():
+    truth = matrix_to_pose(make_transform(torch.eye(3).expand(2, 3, 3), torch.zeros(2, 3)))
+    turned = euler_to_matrix(torch.tensor([[0.0, 0.0, math.radians(10)], [math.radians(3), 0.0, 0.0]]))
+    pred = matrix_to_pose(make_transform(turned, torch.tensor([[0.003, 0.0, 0.0], [0.0, 0.02, 0.0]])))
+    e = pose_errors(pred, truth)
+    assert torch.allclose(e["rotation_deg"], torch.tensor([10.0, 3.0]), atol=1e-3)
+    assert torch.allclose(e["axes_deg"], torch.tensor([[0.0, 0.0, 10.0], [3.0, 0.0, 0.0]]), atol=1e-3)
+    assert torch.allclose(e["translation_cm"], torch.tensor([0.3, 2.0]), atol=1e-4)
+    s = summarise(e)
+    assert s["within_2.5deg_3mm"] == 0.0 and s["rotation_median_deg"] == 6.5
+
+
+def test_a_scene_blind_answer_errs_by_the_spread_of_the_targets():
+    narrow, wide = SceneSpec(yaw_deg=5, tilt_deg=0), SceneSpec(yaw_deg=60, tilt_deg=10)
+    scenes = [draw_batch(narrow, torch.Generator().manual_seed(9), 32)]
+    assert scene_blind_error(narrow, scenes) < 3.0
+    scenes = [draw_batch(wide, torch.Generator().manual_seed(9), 32)]
+    assert 20 < scene_blind_error(wide, scenes) < 40  # uniform yaw over +-60: median |yaw| 30
