@@ -67,6 +67,10 @@ def test_offline_metrics_from_known_errors(episode_dir, tmp_path):
         5.0, abs=1e-2
     )
     assert s0["within_1cm_10deg"] == 0.0 and s1["within_1cm_10deg"] == 1.0
+    assert s0["within_3mm_2.5deg"] == 0.0 and s1["within_3mm_2.5deg"] == 0.0  # 5 mm off at stage 1
+    # the offsets turn about the gripper's own z (the fingers): all of the error is on that axis
+    assert s0["rot_err_axes_deg_median"] == pytest.approx([0.0, 0.0, 20.0], abs=1e-3)
+    assert s1["rot_err_axes_deg_p90"] == pytest.approx([0.0, 0.0, 5.0], abs=1e-3)
     assert s0["open_acc"] == 1.0 and s0["collision_acc"] == 0.0 and s1["collision_acc"] == 1.0
     table = format_report(report)
     assert "| stage0 | 2.000 |" in table and "3 keyframe samples" in table

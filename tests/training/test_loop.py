@@ -88,6 +88,7 @@ def test_tensorboard_events_and_validation(tiny_run_config, episode_dir, sample_
     tags = set(events.Tags()["scalars"])
     assert {"train/loss", "train/lr", "train/stage2/translation", "val/stage2/trans_err_cm_mean"} <= tags
     assert [e.step for e in events.Scalars("val/stage0/within_1cm_10deg")] == [2, 3]
+    assert [e.step for e in events.Scalars("val/stage0/rot_err_axes_deg_median/z")] == [2, 3]
     assert set(summary.validation) == {"samples", "stage0", "stage1", "stage2"}
     assert (tmp_path / "run" / "train_summary.json").is_file()
 

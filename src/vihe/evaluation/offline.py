@@ -2,8 +2,11 @@
 
 Every keyframe sample (frame 0 and every keyframe but the last, to the next keyframe) is run
 through the acting path (each in-hand rig at the previous stage's prediction). Per stage ``s``:
-translation error (cm, mean and median), rotation error (degrees, geodesic), gripper-open and
-collision accuracy, and the fraction of samples within 1 cm and 10 degrees. With
+translation error (cm, mean and median), rotation error (degrees, geodesic; and per axis of the
+recorded gripper frame, median and 90th percentile of the absolute extrinsic xyz Euler angles of
+the error rotation, where z turns about the fingers), gripper-open and collision accuracy, and
+the fractions of samples within 1 cm and 10 degrees and within 3 mm and 2.5 degrees (insertion's
+tolerances). With
 ``action.test_time_yaws_deg`` the report also has ``ensemble``: the same figures for the consensus
 of the last stage's answer and the turned scenes' answers, which is what the policy acts on.
 """
@@ -15,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from vihe.data.samples import SampleDataset
-from vihe.geometry.se3 import quat_angle
+from vihe.geometry.se3 import matrix_to_euler, quat_angle, quat_to_matrix
 
 
 @torch.no_grad()
@@ -27,10 +30,10 @@ def evaluate_offline(
     policy.eval()
     n_stages = num_stages or policy.config.num_stages
     device = policy.device
-    errs = {s: {"t": [], "r": [], "open": [], "coll": []} for s in range(n_stages)}
+    errs = {s: {"t": [], "r": [], "axes": [], "open": [], "coll": []} for s in range(n_stages)}
     ensemble = bool(policy.config.action.test_time_yaws_deg)
     if ensemble:
-        errs["ensemble"] = {"t": [], "r": [], "open": [], "coll": []}
+        errs["ensemble"] = {"t": [], "r": [], "axes": [], "open": [], "coll": []}
     order = range(0, len(dataset), batch_size)
     for start in tqdm(order, desc="offline eval", unit="batch", disable=not progress, leave=False):
         batch = dataset.batch(range(start, min(len(dataset), start + batch_size)), random_instruction=False)
@@ -52,12 +55,14 @@ def evaluate_offline(
             e = errs[key]
             e["t"].append(((pose[:, :3] - gt[:, :3]).norm(dim=-1) * 100).cpu())
             e["r"].append(torch.rad2deg(quat_angle(pose[:, 3:].double(), gt[:, 3:].double())).float().cpu())
+            error = quat_to_matrix(gt[:, 3:].double()).transpose(-1, -2) @ quat_to_matrix(pose[:, 3:].double())
+            e["axes"].append(torch.rad2deg(matrix_to_euler(error)).abs().float().cpu())
             e["open"].append((open_.cpu() == batch["open"]).float())
             e["coll"].append((collision.cpu() == batch["collision"]).float())
     policy.train(was_training)
     report = {"samples": len(dataset)}
     for s, e in errs.items():
-        t, r = torch.cat(e["t"]).numpy(), torch.cat(e["r"]).numpy()
+        t, r, axes = torch.cat(e["t"]).numpy(), torch.cat(e["r"]).numpy(), torch.cat(e["axes"]).numpy()
         report[s if s == "ensemble" else f"stage{s}"] = {
             "trans_err_cm_mean": float(np.mean(t)),
             "trans_err_cm_median": float(np.median(t)),
@@ -65,7 +70,10 @@ def evaluate_offline(
             "rot_err_deg_median": float(np.median(r)),
             "open_acc": float(torch.cat(e["open"]).mean()),
             "collision_acc": float(torch.cat(e["coll"]).mean()),
+            "rot_err_axes_deg_median": [float(v) for v in np.median(axes, 0)],
+            "rot_err_axes_deg_p90": [float(v) for v in np.percentile(axes, 90, 0)],
             "within_1cm_10deg": float(np.mean((t <= 1.0) & (r <= 10.0))),
+            "within_3mm_2.5deg": float(np.mean((t <= 0.3) & (r <= 2.5))),
         }
     return report
 

@@ -329,7 +329,11 @@ def train(
             for stage, values in validation.items():
                 if isinstance(values, dict):
                     for k, v in values.items():
-                        writer.add_scalar(f"val/{stage}/{k}", v, done)
+                        if isinstance(v, list):  # per axis: one scalar each
+                            for axis, value in zip("xyz", v):
+                                writer.add_scalar(f"val/{stage}/{k}/{axis}", value, done)
+                        else:
+                            writer.add_scalar(f"val/{stage}/{k}", v, done)
             model.train()
         if info.main and ((tc.save_every and done % tc.save_every == 0) or final):
             save_checkpoint(
