@@ -86,6 +86,11 @@ class NetworkConfig:
             heatmap logit and features come from its own stem features and its token's
             per-pixel expansion (``benchmarks/train_throughput.py``); it learns less, per step
             and at equal compute (``experiments/training_speed``).
+        rotation_reader: what the rotation/gripper/collision MLPs read of the decoder features:
+            ``pooled`` only their heatmap-weighted and max-pooled values per view (the layout of
+            a view is lost, so an in-plane turn of the object is hard to see), ``conv`` also a
+            small strided CNN over every view's feature map, flattened with its layout kept
+            (about ``5 * 64 * (image_size / 8)^2 * head_hidden`` more parameters per stage).
     """
 
     stem_channels: int = 64
@@ -112,6 +117,7 @@ class NetworkConfig:
     head_input_norm: Literal["none", "batch", "running"] = "none"
     time_input: bool = True
     conv_kernel: int = 3
+    rotation_reader: Literal["pooled", "conv"] = "pooled"
 
     @property
     def uses_learned_positions(self) -> bool:
@@ -133,6 +139,8 @@ class NetworkConfig:
             raise ConfigError(f"network.conv_kernel: expected an odd positive size (1, 3, ...), got {self.conv_kernel}")
         if self.head_input_norm not in ("none", "batch", "running"):
             raise ConfigError(f"network.head_input_norm: expected none, batch or running, got {self.head_input_norm!r}")
+        if self.rotation_reader not in ("pooled", "conv"):
+            raise ConfigError(f"network.rotation_reader: expected pooled or conv, got {self.rotation_reader!r}")
 
 
 @dataclass(frozen=True)
@@ -529,7 +537,7 @@ version 3: the optimisation settings (``training``) were saved inside the policy
 Keys added since with a default that is the old behaviour (``network.gripper_pose_input``,
 ``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``,
 ``type``, ``action.refinement_rotation_head``, ``action.continuous_rotation_loss_weight``,
-``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``)
+``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``, ``network.rotation_reader``)
 need no new version."""
 
 LEGACY_BEHAVIOUR = {

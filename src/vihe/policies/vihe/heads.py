@@ -176,6 +176,35 @@ class RunningStandardize(nn.Module):
         return (x - self.mean) * torch.rsqrt(self.var + self.eps)
 
 
+class LayoutReader(nn.Module):
+    """Reads the decoder features of every view with their spatial layout kept (``network.rotation_reader=conv``):
+    one small CNN shared by the views (three strided convolutions, ``F -> 32 -> 64 -> 64`` channels,
+    each halving the side), flattened, the views concatenated, then a linear layer and a GELU.
+    Max and heatmap pooling keep only a multiset of feature values per view, so an in-plane turn
+    of the object in a view barely moves them; the flattened map keeps where each feature is.
+    ``features (B, V, F, S, S) -> (B, hidden)``; channels-last features are fine."""
+
+    def __init__(self, views: int, feature_channels: int, image_size: int, hidden: int) -> None:
+        super().__init__()
+        self.cnn = nn.Sequential(
+            nn.Conv2d(feature_channels, 32, 5, stride=2, padding=2),
+            nn.GELU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(64, 64, 3, stride=2, padding=1),
+            nn.GELU(),
+        )
+        side = image_size
+        for _ in range(3):  # each convolution above maps a side s to ceil(s / 2)
+            side = (side + 1) // 2
+        self.project = nn.Sequential(nn.Linear(views * 64 * side * side, hidden), nn.GELU())
+
+    def forward(self, features: Tensor) -> Tensor:
+        B, V = features.shape[:2]
+        maps = self.cnn(features.flatten(0, 1))  # (B V, 64, ceil(S/8), ceil(S/8))
+        return self.project(maps.reshape(B, -1))
+
+
 class ActionHead(nn.Module):
     """Rotation (3 x n_bins), gripper open (2) and collision (2) logits of one stage.
 
@@ -192,6 +221,9 @@ class ActionHead(nn.Module):
     only the x rotation logits (and open, collision) and
     :class:`~vihe.policies.vihe.autoregressive.AutoregressiveRotation` the y and z logits from its
     last hidden layer and the classes of the axes before.
+    With ``rotation_reader="conv"`` (``network.rotation_reader``) a :class:`LayoutReader` of the
+    features (it needs ``image_size``) adds ``hidden`` inputs to the MLP, after the pooled inputs
+    (and after ``input_norm``, which standardises the pooled inputs only).
     """
 
     def __init__(
@@ -205,6 +237,8 @@ class ActionHead(nn.Module):
         input_norm: str = "none",
         residual_rotation: bool = False,
         rotation_head: str = "independent",
+        rotation_reader: str = "pooled",
+        image_size: int | None = None,
     ) -> None:
         super().__init__()
         self.n_bins = n_bins
@@ -217,9 +251,14 @@ class ActionHead(nn.Module):
             self.input_norm = nn.BatchNorm1d(width)
         elif input_norm == "running":
             self.input_norm = RunningStandardize(width)
+        self.reader: LayoutReader | None = None
+        if rotation_reader == "conv":
+            if image_size is None:
+                raise ValueError("the conv rotation reader needs the image size")
+            self.reader = LayoutReader(views, feature_channels, image_size, hidden)
         autoregressive = rotation_head == "autoregressive"
         self.mlp = nn.Sequential(
-            nn.Linear(width, hidden),
+            nn.Linear(width + (hidden if self.reader is not None else 0), hidden),
             nn.GELU(),
             nn.Linear(hidden, hidden),
             nn.GELU(),
@@ -250,6 +289,8 @@ class ActionHead(nn.Module):
         x = self.pooled_inputs(heatmap, features, pooled, weights)
         if self.input_norm is not None:
             x = self.input_norm(x.float()).to(x.dtype)
+        if self.reader is not None:
+            x = torch.cat((x, self.reader(features).to(x.dtype)), -1)
         nb = self.n_bins
         residual = None
         if self.residual_rotation is None and self.conditioned_rotation is None:

@@ -110,6 +110,8 @@ class VIHEPolicy(nn.Module):
                 net.head_input_norm,
                 residual_rotation=config.continuous_rotation(stage),
                 rotation_head=config.action.rotation_head,
+                rotation_reader=net.rotation_reader,
+                image_size=config.rig.image_size,
             )
             for stage in range(config.num_stages)
         )
