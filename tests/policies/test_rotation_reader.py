@@ -77,7 +77,9 @@ def test_an_in_plane_turn_the_pooled_inputs_cannot_see_the_reader_can():
 def test_the_mlp_reads_the_pooled_inputs_then_the_reading_and_the_features_get_its_gradient(input_norm):
     torch.manual_seed(0)
     V, Fc, dim, hidden = 5, 4, 8, 16
-    head = ActionHead(V, Fc, dim, hidden=hidden, n_bins=12, input_norm=input_norm, rotation_reader="conv", image_size=12)
+    head = ActionHead(
+        V, Fc, dim, hidden=hidden, n_bins=12, input_norm=input_norm, rotation_reader="conv", image_size=12
+    )
     width = V * 2 * Fc + dim
     assert head.mlp[0].in_features == width + hidden
     heatmap, features, pooled = _head_inputs()

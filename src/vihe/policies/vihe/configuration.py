@@ -537,8 +537,8 @@ version 3: the optimisation settings (``training``) were saved inside the policy
 Keys added since with a default that is the old behaviour (``network.gripper_pose_input``,
 ``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``,
 ``type``, ``action.refinement_rotation_head``, ``action.continuous_rotation_loss_weight``,
-``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``, ``network.rotation_reader``)
-need no new version."""
+``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``,
+``network.rotation_reader``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

@@ -200,7 +200,7 @@ class LayoutReader(nn.Module):
         self.project = nn.Sequential(nn.Linear(views * 64 * side * side, hidden), nn.GELU())
 
     def forward(self, features: Tensor) -> Tensor:
-        B, V = features.shape[:2]
+        B = features.shape[0]
         maps = self.cnn(features.flatten(0, 1))  # (B V, 64, ceil(S/8), ceil(S/8))
         return self.project(maps.reshape(B, -1))
 
