@@ -90,7 +90,7 @@ class NetworkConfig:
             ``pooled`` only their heatmap-weighted and max-pooled values per view (the layout of
             a view is lost, so an in-plane turn of the object is hard to see), ``conv`` also a
             small strided CNN over every view's feature map, flattened with its layout kept
-            (about ``5 * 64 * (image_size / 8)^2 * head_hidden`` more parameters per stage).
+            (about ``5 * 64 * ceil(image_size / 8)^2 * head_hidden`` more parameters per stage).
     """
 
     stem_channels: int = 64
