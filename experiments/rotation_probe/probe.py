@@ -59,6 +59,15 @@ DESIGNS: dict[str, list[str]] = {
     "fine_classes": ["action.refinement_rotation_span_deg=[15,15]", "augmentation.in_hand_rotation_deg=[7.5,7.5,7.5]"],
     # the heads pool features at the (true / decoded) position, not under the heatmap
     "location": ["action.rotation_feature_weights=location"],
+    # RVT-2's rotation head: features at the position, x -> y -> z classes with jittered conditioning
+    "rvt2_head": ["action.rotation_feature_weights=location", "action.rotation_head=autoregressive"],
+    # a small CNN over each view's decoder features (the layout kept) beside the pooled inputs
+    "conv_reader": ["network.rotation_reader=conv"],
+    "conv_reader_continuous_all_axes": [
+        "network.rotation_reader=conv",
+        "action.refinement_rotation_head=continuous",
+        "augmentation.in_hand_rotation_deg=[15,15,45]",
+    ],
 }
 """VIHE designs by name: ``--set`` overrides of ``cpu-small`` (the ManiSkill workspace is set for all)."""
 
