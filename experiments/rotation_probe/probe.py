@@ -15,8 +15,10 @@ Every training sample is a fresh scene (scene ``i`` of step ``k`` is drawn from 
 Designs (``--design``): ``vihe:<name>`` trains a ``cpu-small`` VIHE through :meth:`VIHEPolicy.forward`
 with the overrides of :data:`DESIGNS` (plus ``--set``), at the ``cpu-small`` optimisation settings;
 ``reference:stage0`` is a small CNN reading the five stage-0 renders and regressing the absolute
-rotation as 6D (Zhou et al.), ``reference:inhand`` the same on the stage-1 renders at the perturbed
-truth, regressing the rig's turn; both see the same renders and samples as VIHE does.
+rotation as 6D (Zhou et al.), ``reference:stage1`` / ``stage2`` the same on that stage's renders at
+the perturbed truth, regressing the rig's turn; ``..._crop`` reads only a window of each view
+centred on the target (what a head pooling at the position could see). They see the same
+renders and samples as VIHE does.
 """
 
 from __future__ import annotations
@@ -70,6 +72,9 @@ DESIGNS: dict[str, list[str]] = {
     ],
 }
 """VIHE designs by name: ``--set`` overrides of ``cpu-small`` (the ManiSkill workspace is set for all)."""
+
+REFERENCES = ("stage0", "stage1", "stage2", "stage0_crop", "stage1_crop", "stage2_crop")
+"""Reference learners: the stage whose renders a plain CNN reads, whole or in windows at the target."""
 
 EVAL_SEED = 99_991
 LANGUAGE_SEED = 7
@@ -206,8 +211,9 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
 
 
 # --------------------------------------------------------------------------------- references
-def render_inputs(config, b: dict, stage: int, rig_pose: Tensor | None) -> Tensor:
-    """The network input of one stage's five views, as VIHE renders it. ``-> (B, 5, 10, S, S)``."""
+def render_inputs(config, b: dict, stage: int, rig_pose: Tensor | None):
+    """The network input of one stage's five views, as VIHE renders it, and the cameras.
+    ``-> (B, 5, 10, S, S), OrthographicCameras``."""
     ws, S, B = Workspace(tuple(config.workspace)), config.rig.image_size, b["pose"].shape[0]
     if stage == 0:
         cams = workspace_rig(ws, S, B)
@@ -218,7 +224,29 @@ def render_inputs(config, b: dict, stage: int, rig_pose: Tensor | None) -> Tenso
         half = stage_half_size(ws, stage, config.rig.zoom)
         cams = cube_rig(T, half, S, config.rig.in_hand_placement)
     render = rasterize(b["points"], b["colors"], cams, valid=b["valid"], splat_radius=config.rig.splat_radius)
-    return stage_input(render.images, render.mask, torch.linalg.inv(T), torch.full((B,), half), cams.far)
+    return stage_input(render.images, render.mask, torch.linalg.inv(T), torch.full((B,), half), cams.far), cams
+
+
+CROP = 24
+"""Pixels per side of ``reference:<stage>_crop``'s window around the target in each view."""
+
+
+def crop_at_target(x: Tensor, cams, position: Tensor) -> Tensor:
+    """Each view's ``CROP``-pixel window centred on the target's projection (zeros outside the image
+    and in the views that do not see it): what a head pooling at the position could read.
+    ``x (B, V, C, S, S), position (B, 3) -> (B, V, C, CROP, CROP)``."""
+    B, V, _, S, _ = x.shape
+    uv, depth = cams.project(position[:, None].float())
+    seen = cams.in_view(uv, depth)[..., 0]  # (B, V)
+    centre = uv[:, :, 0].round().long()  # (B, V, 2) column, row
+    padded = torch.nn.functional.pad(x, (CROP, CROP, CROP, CROP))
+    offsets = torch.arange(CROP) - CROP // 2 + CROP
+    cols = (centre[..., 0:1] + offsets).clamp(0, S + 2 * CROP - 1)  # (B, V, CROP)
+    rows = (centre[..., 1:2] + offsets).clamp(0, S + 2 * CROP - 1)
+    b = torch.arange(B)[:, None, None, None]
+    v = torch.arange(V)[None, :, None, None]
+    window = padded.permute(0, 1, 3, 4, 2)[b, v, rows[..., :, None], cols[..., None, :]]  # (B, V, CROP, CROP, C)
+    return window.permute(0, 1, 4, 2, 3) * seen[..., None, None, None].float()
 
 
 class ReferenceCNN(nn.Module):
@@ -248,7 +276,9 @@ class ReferenceCNN(nn.Module):
 def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) -> dict:
     torch.manual_seed(args.seed)
     config = make_policy(args.set).config
-    model = ReferenceCNN(config.rig.image_size)
+    stage, _, crop = which.partition("_")
+    stage = int(stage.removeprefix("stage"))
+    model = ReferenceCNN(CROP if crop else config.rig.image_size)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.reference_lr)
     batch_size = TRAINING_PRESETS["cpu-small"].batch_size
     steps = math.ceil(args.samples / batch_size)
@@ -256,20 +286,25 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
 
     def inputs_and_target(b: dict, g: torch.Generator) -> tuple[Tensor, Tensor]:
         R_gt = pose_to_matrix(b["pose"])[:, :3, :3]
-        if which == "stage0":
-            return render_inputs(config, b, 0, None), R_gt
-        place = in_hand_rig_placement(
-            b["pose"],
-            g,
-            enabled=True,
-            translation=tuple(aug.in_hand_translation),
-            rotation_deg=tuple(aug.in_hand_rotation_deg),
-            distribution=aug.in_hand_rotation_distribution,
-            frame=aug.in_hand_rotation_frame,
-        )
-        rig = place(1, None)
-        relative = pose_to_matrix(rig)[:, :3, :3].transpose(-1, -2) @ R_gt
-        return render_inputs(config, b, 1, rig), relative
+        if stage == 0:
+            x, cams = render_inputs(config, b, 0, None)
+            target = R_gt
+        else:  # the stage's rig at the ground truth perturbed as training perturbs it; its turn
+            place = in_hand_rig_placement(
+                b["pose"],
+                g,
+                enabled=True,
+                translation=tuple(aug.in_hand_translation),
+                rotation_deg=tuple(aug.in_hand_rotation_deg),
+                distribution=aug.in_hand_rotation_distribution,
+                frame=aug.in_hand_rotation_frame,
+            )
+            rig = place(stage, None)
+            x, cams = render_inputs(config, b, stage, rig)
+            target = pose_to_matrix(rig)[:, :3, :3].transpose(-1, -2) @ R_gt
+        if crop:
+            x = crop_at_target(x, cams, b["pose"][:, :3])
+        return x, target
 
     def evaluate() -> dict:
         model.eval()
@@ -295,7 +330,7 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         seen = (step + 1) * batch_size
         if seen % args.eval_every < batch_size or step == steps - 1:
             point = {
@@ -309,7 +344,8 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
         if args.max_minutes and time.time() - start > args.max_minutes * 60:
             log(f"stopped at {seen} samples: --max-minutes {args.max_minutes}")
             break
-    target = "the absolute rotation from stage 0's renders" if which == "stage0" else "the stage-1 rig's turn"
+    target = "the absolute rotation" if stage == 0 else f"the stage-{stage} rig's turn"
+    target += f" from stage {stage}'s renders" + (f", {CROP}-pixel windows at the target" if crop else "")
     return {"regresses": target, "lr": args.reference_lr, "optimiser": "AdamW", "curve": curve}
 
 
@@ -327,7 +363,7 @@ def scene_blind_error(spec: SceneSpec, scenes: list[dict]) -> float:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "--design", required=True, help=f"vihe:<{'|'.join(DESIGNS)}>, reference:stage0 or reference:inhand"
+        "--design", required=True, help=f"vihe:<{'|'.join(DESIGNS)}> or reference:<{'|'.join(REFERENCES)}>"
     )
     parser.add_argument("--set", action="append", default=[], help="more config overrides (key=value)")
     parser.add_argument("--samples", type=int, default=8000)
@@ -344,9 +380,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     kind, _, name = args.design.partition(":")
-    known = kind == "vihe" and name in DESIGNS or kind == "reference" and name in ("stage0", "inhand")
+    known = kind == "vihe" and name in DESIGNS or kind == "reference" and name in REFERENCES
     if not known:
-        choices = f"vihe:<{'|'.join(DESIGNS)}>, reference:stage0 or reference:inhand"
+        choices = f"vihe:<{'|'.join(DESIGNS)}> or reference:<{'|'.join(REFERENCES)}>"
         parser.error(f"--design {args.design!r}: expected {choices}")
     spec = SceneSpec(yaw_deg=args.yaw_deg, tilt_deg=args.tilt_deg)
     g = torch.Generator().manual_seed(EVAL_SEED)

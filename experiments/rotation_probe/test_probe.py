@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from experiments.rotation_probe.probe import pose_errors, scene_blind_error, summarise
+from experiments.rotation_probe.probe import CROP, crop_at_target, pose_errors, scene_blind_error, summarise
 from experiments.rotation_probe.scenes import WORKSPACE, SceneSpec, draw_batch, draw_scene, grasp_in_object
 from vihe.geometry.se3 import euler_to_matrix, make_transform, matrix_to_pose, pose_to_matrix
 
@@ -69,3 +69,22 @@ def test_a_scene_blind_answer_errs_by_the_spread_of_the_targets():
     assert scene_blind_error(narrow, scenes) < 3.0
     scenes = [draw_batch(wide, torch.Generator().manual_seed(9), 32)]
     assert 20 < scene_blind_error(wide, scenes) < 40  # uniform yaw over +-60: median |yaw| 30
+
+
+def test_the_crop_is_centred_on_the_targets_pixel_in_every_view_that_sees_it():
+    from vihe.rendering.rigs import Workspace, workspace_rig
+
+    cams = workspace_rig(Workspace(WORKSPACE), 48, 2)
+    position = torch.tensor([[0.05, 0.0, 0.45], [0.5, 0.45, 0.9]])  # the centre; a corner
+    uv, _ = cams.project(position[:, None])
+    x = torch.zeros(2, 5, 1, 48, 48)
+    for b in range(2):
+        for v in range(5):
+            u, w = uv[b, v, 0].round().long().clamp(0, 47)
+            x[b, v, 0, w, u] = 1.0 + v  # a mark at the target's pixel, its value naming the view
+    window = crop_at_target(x, cams, position)
+    assert window.shape == (2, 5, 1, CROP, CROP)
+    for b in range(2):
+        for v in range(5):
+            assert window[b, v, 0, CROP // 2, CROP // 2] == 1.0 + v
+            assert window[b, v].sum() == 1.0 + v  # nothing else of the view, no other view's mark
