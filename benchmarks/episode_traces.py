@@ -1,6 +1,7 @@
 """How closed-loop episodes fail, from the per-decision traces (``keyposes``) of an evaluation.
 
     .venv/bin/python -m benchmarks.episode_traces RESULT.json [--evaluation step_5800] [--demos DIR] [--json OUT]
+    .venv/bin/python -m benchmarks.episode_traces RESULT.json --expert DIR   # where failures leave the expert
     .venv/bin/python -m benchmarks.episode_traces REPORT.json --split   # traces out of a sim eval report
 
 ``RESULT.json`` is a ``vihe sim eval --json`` report or a ``benchmarks/recipe.py`` result (pick
@@ -14,6 +15,15 @@ the scene no longer changes its answer), how many had a move fail (IK or plannin
 policy repeats itself, how far the decision after the first grasp turns the gripper (over every
 episode), which of the task's own flags (``is_grasped``, ``is_obj_placed``, ...)
 were ever true, and the task's distances and angles at the end and at their best.
+
+``--expert DIR`` (``vihe sim generate --out DIR`` demonstrations: ``DIR/<task>/episodes/episode<seed>``)
+compares each failed episode with the expert demonstration of its task and seed, decision k with
+the expert's k-th keyframe: the first decision whose position is more than 2 cm or orientation more
+than 10 degrees from it, or whose gripper state differs, is where the policy departs from the
+expert. Per task: the episodes compared, the median first departure, how many departed on
+position / rotation / gripper (an episode counts under each that tripped), how many never
+departed within the shorter of the two, and the failed episodes without a demonstration of their
+seed; per episode (JSON ``departures``): the decision, its errors, the causes and both lengths.
 """
 
 from __future__ import annotations
@@ -29,6 +39,9 @@ REPO = Path(__file__).resolve().parents[1]
 from benchmarks.common import markdown_table, write_json
 
 SAME_MM, SAME_DEG = 10.0, 5.0
+DEPART_CM, DEPART_DEG = 2.0, 10.0
+"""A decision departs from the expert's keyframe beyond these (or with the other gripper state):
+well past the keypose prediction's usual error, well inside the distances that decide a task."""
 
 
 def turn_deg(a: dict, b: dict) -> float:
@@ -164,19 +177,85 @@ def has_traces(evaluation: dict) -> bool:
     return any(r.get("keyposes") for t in evaluation.get("tasks", {}).values() for r in t.get("records", []))
 
 
+def expert_trace(path: Path) -> list[dict]:
+    """A native demonstration's keyframes as decisions (``pose``, ``open``), in the order of its
+    ``keyframes``; ``path`` is its ``episode.json``."""
+    try:
+        episode = json.loads(path.read_text())
+        frames = episode["frames"]
+        return [
+            {"pose": frames["gripper_pose"][k], "open": frames["gripper_open"][k] > 0.5} for k in episode["keyframes"]
+        ]
+    except (json.JSONDecodeError, KeyError, IndexError, TypeError) as exc:
+        raise SystemExit(f"{path}: not a native episode with keyframes ({type(exc).__name__}: {exc})") from None
+
+
 def demo_turns(root: Path, task: str) -> list[float]:
     """The same turn after the first grasp in the expert demonstrations of ``task`` under
     ``root`` (``benchmarks/recipe.py``'s demos: native episodes with their keyframes)."""
     turns = []
     for path in sorted((root / task / "episodes").glob("*/episode.json")):
-        episode = json.loads(path.read_text())
-        frames = episode["frames"]
-        trace = [
-            {"pose": frames["gripper_pose"][k], "open": frames["gripper_open"][k] > 0.5} for k in episode["keyframes"]
-        ]
-        if (t := turn_after_grasp(trace)) is not None:
+        if (t := turn_after_grasp(expert_trace(path))) is not None:
             turns.append(t)
     return turns
+
+
+def first_departure(trace: list[dict], expert: list[dict]) -> dict:
+    """Where a policy's decisions first leave the expert's keyframes: decision k against keyframe k,
+    over the shorter of the two. ``decision``: 1-based, or ``"none"``; ``causes``: which of
+    ``position`` (> ``DEPART_CM``), ``rotation`` (> ``DEPART_DEG``), ``gripper`` tripped there;
+    ``position_cm``/``rotation_deg``: the errors there; without a departure ``ends`` says whether
+    the policy stopped short of the expert's keyframes, went on past them, or matched their count."""
+    lengths = {"expert_keyframes": len(expert), "policy_decisions": len(trace)}
+    for k, (decision, keyframe) in enumerate(zip(trace, expert, strict=False)):
+        position_cm = float(np.linalg.norm(np.subtract(decision["pose"][:3], keyframe["pose"][:3]))) * 100
+        rotation_deg = turn_deg(decision, keyframe)
+        causes = [
+            cause
+            for cause, tripped in (
+                ("position", position_cm > DEPART_CM),
+                ("rotation", rotation_deg > DEPART_DEG),
+                ("gripper", bool(decision["open"]) != bool(keyframe["open"])),
+            )
+            if tripped
+        ]
+        if causes:
+            return {
+                "decision": k + 1,
+                "causes": causes,
+                "position_cm": round(position_cm, 2),
+                "rotation_deg": round(rotation_deg, 2),
+                **lengths,
+            }
+    if len(trace) < len(expert):
+        ends = "policy stopped short"
+    elif len(trace) > len(expert):
+        ends = "policy went on past the expert's keyframes"
+    else:
+        ends = "as many decisions as keyframes"
+    return {"decision": "none", "causes": [], "position_cm": None, "rotation_deg": None, "ends": ends, **lengths}
+
+
+def expert_departures(root: Path, task: str, entry: dict) -> dict:
+    """The :func:`first_departure` of each failed episode of ``task`` that has an expert
+    demonstration of its seed under ``root``, as summary columns and per episode (``departures``)."""
+    failed = [r for r in entry["records"] if not r.get("success") and r.get("keyposes")]
+    departures, missing = [], 0
+    for r in failed:
+        path = root / task / "episodes" / f"episode{r['seed']}" / "episode.json"
+        if not path.is_file():
+            missing += 1
+            continue
+        departures.append({"seed": r["seed"], **first_departure(r["keyposes"], expert_trace(path))})
+    at = [d["decision"] for d in departures if d["decision"] != "none"]
+    return {
+        "compared with expert": len(departures),
+        "no expert demo": missing,
+        "first departure (median)": float(np.median(at)) if at else "-",
+        **{f"departs on {c}": sum(c in d["causes"] for d in departures) for c in ("position", "rotation", "gripper")},
+        "never departs": len(departures) - len(at),
+        "departures": departures,
+    }
 
 
 def main() -> None:
@@ -184,6 +263,7 @@ def main() -> None:
     parser.add_argument("result", type=Path)
     parser.add_argument("--evaluation", help="recipe results: the evaluation key (default: the latest step)")
     parser.add_argument("--demos", type=Path, help="also the turn after the grasp in these demonstrations")
+    parser.add_argument("--expert", type=Path, help="where failed episodes first depart from these demonstrations")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--split", action="store_true", help="move a sim eval report's traces beside it, gzipped")
     args = parser.parse_args()
@@ -193,6 +273,8 @@ def main() -> None:
         report = json.loads(args.result.read_text())
     except json.JSONDecodeError as exc:
         raise SystemExit(f"{args.result}: not JSON ({exc})") from None
+    if args.expert is not None and not args.expert.is_dir():
+        raise SystemExit(f"--expert {args.expert}: no such directory (vihe sim generate --out DIR)")
     key, evaluation = evaluation_of(report, args.evaluation)
     if args.split:
         if key is not None:
@@ -210,7 +292,10 @@ def main() -> None:
         for row, task in zip(rows, tasks, strict=True):
             turns = demo_turns(args.demos, task)
             row["experts' turn after grasp, deg (median)"] = round(float(np.median(turns)), 1) if turns else "-"
-    print(markdown_table(rows, list(rows[0])))
+    if args.expert:
+        for row, (task, entry) in zip(rows, tasks.items(), strict=True):
+            row.update(expert_departures(args.expert, task, entry))
+    print(markdown_table(rows, [c for c in rows[0] if c != "departures"]))
     if args.json:
         write_json(args.json, {"source": str(args.result), "evaluation": key, "tasks": rows})
 
