@@ -40,8 +40,8 @@ from benchmarks.common import markdown_table, write_json
 
 SAME_MM, SAME_DEG = 10.0, 5.0
 DEPART_CM, DEPART_DEG = 2.0, 10.0
-"""A decision departs from the expert's keyframe beyond these (or with the other gripper state):
-well past the keypose prediction's usual error, well inside the distances that decide a task."""
+"""Beyond these (or with the other gripper state) a decision departs from the expert's keyframe:
+twice the tolerances within which two decisions are the same keypose (``SAME_MM``, ``SAME_DEG``)."""
 
 
 def turn_deg(a: dict, b: dict) -> float:
