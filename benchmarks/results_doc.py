@@ -34,6 +34,7 @@ from benchmarks.results_sections.offline import (
     offline_section,
     refinement_rows_section,
 )
+from benchmarks.results_sections.precision import insertion_keyframes_section, rotation_probe_section
 
 
 def main() -> None:
@@ -67,6 +68,8 @@ def main() -> None:
         *offline_curve_section(out.parent),
         *refinement_rows_section(),
         *rig_turn_section(),
+        *insertion_keyframes_section(),
+        *rotation_probe_section(out.parent),
         *oracle_precision_section(),
         *decoding_section(),
         *latency_section(),

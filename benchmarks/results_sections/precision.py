@@ -1,0 +1,137 @@
+"""Precision: per-stage errors on unseen insertion keyframes, and the rotation-reading probe's
+learning curves (``experiments/rotation_probe``), read from their result files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from benchmarks.common import markdown_table
+from benchmarks.results_sections.common import load, result_paths
+
+
+def insertion_keyframes_section() -> list[str]:
+    """``experiments/insertion_precision/insertion_keyframes.py``: every stage of each policy on the
+    keyframes of insertion demonstrations it was not trained on."""
+    r = load("insertion_keyframes_offline.json")
+    if r is None:
+        return []
+    rows = []
+    for policy, tasks in r["policies"].items():
+        for task, report in tasks.items():
+            for stage in sorted(k for k in report if k.startswith("stage")) + [k for k in report if k == "ensemble"]:
+                s = report[stage]
+                rows.append(
+                    {
+                        "policy": f"`{policy}`",
+                        "task": task.removesuffix("-v1"),
+                        "stage": stage,
+                        "rotation mean / median (deg)": f"{s['rot_err_deg_mean']:.1f} / {s['rot_err_deg_median']:.1f}",
+                        "per axis x / y / z, median (p90)": " / ".join(
+                            f"{m:.1f} ({q:.1f})"
+                            for m, q in zip(s["rot_err_axes_deg_median"], s["rot_err_axes_deg_p90"], strict=True)
+                        ),
+                        "translation median (cm)": f"{s['trans_err_cm_median']:.2f}",
+                        "within 3 mm and 2.5°": f"{s['within_3mm_2.5deg']:.2f}",
+                        "samples": report["samples"],
+                    }
+                )
+    return [
+        "## Per-stage errors on unseen insertion keyframes (`experiments/insertion_precision/insertion_keyframes.py`)",
+        "",
+        (
+            f"Keyframes of freshly generated demonstrations ({', '.join(Path(d).name for d in r['data'])}), "
+            "each stage as the policy acts (its in-hand rigs at the previous stage's answer); `ensemble` is the "
+            "consensus over turned scenes the shipped policies act on. Per axis: the error rotation's extrinsic "
+            "xyz angles in the recorded gripper frame (z turns about the fingers)."
+        ),
+        "",
+        markdown_table(rows, list(rows[0])),
+        "",
+    ]
+
+
+def probe_rows() -> list[dict]:
+    return [json.loads(p.read_text()) for p in result_paths("probe_*.json")]
+
+
+def rotation_probe_section(out_dir: Path) -> list[str]:
+    """``experiments/rotation_probe``: held-out rotation error per stage against samples seen, per
+    head design, beside plain CNNs reading the same renders."""
+    runs = probe_rows()
+    if not runs:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = []
+    fig, (acting, reading) = plt.subplots(1, 2, figsize=(11, 4))
+    for run in runs:
+        curve, last = run["curve"], run["curve"][-1]
+        x = [p["samples"] for p in curve]
+        if "chained" in last:
+            c, p = last["chained"], last["at_perturbed_truth"]
+            rot = [c[f"stage{s}"]["rotation_median_deg"] for s in range(3)]
+            rows.append(
+                {
+                    "design": run["design"],
+                    "samples": last["samples"],
+                    "stage 0 / 1 / 2 rotation median (deg)": " / ".join(f"{v:.1f}" for v in rot),
+                    "stage 2 / stage 0": f"{rot[2] / rot[0]:.2f}",
+                    "stage 2 translation median (cm)": f"{c['stage2']['translation_median_cm']:.2f}",
+                    "rig at perturbed truth: stage 1 / 2 (no correction)": " / ".join(
+                        f"{p[s]['rotation_median_deg']:.1f} ({p[s]['no_correction_rotation_median_deg']:.1f})"
+                        for s in ("stage1", "stage2")
+                    ),
+                }
+            )
+            stage2 = [q["chained"]["stage2"]["rotation_median_deg"] for q in curve]
+            (line,) = acting.plot(x, stage2, label=run["design"])
+            reading.plot(
+                x,
+                [q["at_perturbed_truth"]["stage2"]["rotation_median_deg"] for q in curve],
+                color=line.get_color(),
+                label=run["design"],
+            )
+        else:
+            h = last["held_out"]
+            rows.append(
+                {
+                    "design": f"{run['design']}: {run['regresses']}",
+                    "samples": last["samples"],
+                    "stage 0 / 1 / 2 rotation median (deg)": f"{h['rotation_median_deg']:.1f}",
+                    "stage 2 / stage 0": "-",
+                    "stage 2 translation median (cm)": "-",
+                    "rig at perturbed truth: stage 1 / 2 (no correction)": "-",
+                }
+            )
+            axis = acting if run["design"].endswith("stage0") else reading
+            axis.plot(x, [q["held_out"]["rotation_median_deg"] for q in curve], "--", label=run["design"])
+    acting.axhline(runs[0]["scene_blind_rotation_median_deg"], color="grey", lw=0.8, label="scene-blind answer")
+    acting.set(xlabel="training samples", ylabel="median rotation error (deg)", title="acting: stage 2 (chained)")
+    reading.set(xlabel="training samples", title="in-hand rig at the perturbed truth: its turn read")
+    for axis in (acting, reading):
+        axis.set_ylim(bottom=0)
+        axis.legend(fontsize=7)
+    fig.tight_layout()
+    png = out_dir / "rotation_probe.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    spec = runs[0]["scenes"]
+    return [
+        "## The rotation-reading probe (`experiments/rotation_probe`)",
+        "",
+        (
+            f"Synthetic scenes of one asymmetric object ({', '.join(spec['kinds'])}) at yaw ±{spec['yaw_deg']:.0f}°, "
+            f"roll and pitch ±{spec['tilt_deg']:.0f}°; the target a fixed grasp in the object's frame; every training "
+            f"sample a fresh scene; {runs[0]['eval_scenes']} held-out scenes. A scene-blind answer errs "
+            f"{runs[0]['scene_blind_rotation_median_deg']:.1f}° (median)."
+        ),
+        "",
+        f"![rotation error against samples]({png.name})",
+        "",
+        markdown_table(rows, list(rows[0])),
+        "",
+    ]
