@@ -90,7 +90,15 @@ class NetworkConfig:
             ``pooled`` only their heatmap-weighted and max-pooled values per view (the layout of
             a view is lost, so an in-plane turn of the object is hard to see), ``conv`` also a
             small strided CNN over every view's feature map, flattened with its layout kept
-            (about ``5 * 64 * ceil(image_size / 8)^2 * head_hidden`` more parameters per stage).
+            (about ``5 * 64 * ceil(image_size / 8)^2 * head_hidden`` more parameters per stage),
+            ``window`` the same CNN over a ``rotation_window``-pixel window of every view centred on
+            the stage's position (the ground truth in training, the decoded one when acting, as
+            ``action.rotation_feature_weights=location`` pools there), reading the view's input
+            channels and decoder features: what an in-plane turn looks like close to the target,
+            wherever the target lies in the view (``experiments/rotation_probe``: a CNN on such
+            windows reads an in-hand rig's turn to under 2 degrees within 8000 samples, one on the
+            whole views not at all).
+        rotation_window: pixels per side of the ``window`` reader's windows (at most the image size).
     """
 
     stem_channels: int = 64
@@ -117,7 +125,8 @@ class NetworkConfig:
     head_input_norm: Literal["none", "batch", "running"] = "none"
     time_input: bool = True
     conv_kernel: int = 3
-    rotation_reader: Literal["pooled", "conv"] = "pooled"
+    rotation_reader: Literal["pooled", "conv", "window"] = "pooled"
+    rotation_window: int = 24
 
     @property
     def uses_learned_positions(self) -> bool:
@@ -139,8 +148,12 @@ class NetworkConfig:
             raise ConfigError(f"network.conv_kernel: expected an odd positive size (1, 3, ...), got {self.conv_kernel}")
         if self.head_input_norm not in ("none", "batch", "running"):
             raise ConfigError(f"network.head_input_norm: expected none, batch or running, got {self.head_input_norm!r}")
-        if self.rotation_reader not in ("pooled", "conv"):
-            raise ConfigError(f"network.rotation_reader: expected pooled or conv, got {self.rotation_reader!r}")
+        if self.rotation_reader not in ("pooled", "conv", "window"):
+            raise ConfigError(
+                f"network.rotation_reader: expected pooled, conv or window, got {self.rotation_reader!r}"
+            )
+        if self.rotation_window < 1:
+            raise ConfigError(f"network.rotation_window: expected >= 1 pixel, got {self.rotation_window}")
 
 
 @dataclass(frozen=True)
@@ -456,6 +469,11 @@ class VIHEConfig:
             raise ConfigError(
                 f"network.patch_size: {self.network.patch_size} does not divide rig.image_size {self.rig.image_size}"
             )
+        if self.network.rotation_reader == "window" and self.network.rotation_window > self.rig.image_size:
+            raise ConfigError(
+                f"network.rotation_window: {self.network.rotation_window} pixels exceed rig.image_size "
+                f"{self.rig.image_size}"
+            )
         if self.num_stages > 1 and len(self.augmentation.in_hand_translation) < self.num_stages - 1:
             raise ConfigError(
                 f"augmentation.in_hand_translation: expected one value per in-hand stage ({self.num_stages - 1})"
@@ -538,7 +556,7 @@ Keys added since with a default that is the old behaviour (``network.gripper_pos
 ``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``,
 ``type``, ``action.refinement_rotation_head``, ``action.continuous_rotation_loss_weight``,
 ``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``,
-``network.rotation_reader``) need no new version."""
+``network.rotation_reader``, ``network.rotation_window``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

@@ -205,6 +205,24 @@ class LayoutReader(nn.Module):
         return self.project(maps.reshape(B, -1))
 
 
+def crop_windows(images: Tensor, uv: Tensor, seen: Tensor, size: int) -> Tensor:
+    """Each view's ``size``-pixel window centred on the pixel nearest ``uv`` (zeros beyond the
+    image, and the whole window zero in views where ``seen`` is False); differentiable in
+    ``images``. ``images (B, V, C, S, S)``, ``uv (B, V, 2)`` continuous (column, row),
+    ``seen (B, V)`` bool ``-> (B, V, C, size, size)``."""
+    B, V, _, S, _ = images.shape
+    centre = uv.round().long().clamp(-size, S + size)  # far off the image: an all-zero window
+    offsets = torch.arange(size, device=images.device) - size // 2
+    cols, rows = centre[..., 0:1] + offsets, centre[..., 1:2] + offsets  # (B, V, size)
+    inside = ((rows >= 0) & (rows < S))[..., :, None] & ((cols >= 0) & (cols < S))[..., None, :]
+    b = torch.arange(B, device=images.device)[:, None, None, None]
+    v = torch.arange(V, device=images.device)[None, :, None, None]
+    pixels = images.permute(0, 1, 3, 4, 2)  # (B, V, S, S, C)
+    window = pixels[b, v, rows.clamp(0, S - 1)[..., :, None], cols.clamp(0, S - 1)[..., None, :]]
+    keep = (inside & seen[..., None, None]).to(images.dtype)[..., None]
+    return (window * keep).permute(0, 1, 4, 2, 3)
+
+
 class ActionHead(nn.Module):
     """Rotation (3 x n_bins), gripper open (2) and collision (2) logits of one stage.
 
@@ -223,7 +241,9 @@ class ActionHead(nn.Module):
     last hidden layer and the classes of the axes before.
     With ``rotation_reader="conv"`` (``network.rotation_reader``) a :class:`LayoutReader` of the
     features (it needs ``image_size``) adds ``hidden`` inputs to the MLP, after the pooled inputs
-    (and after ``input_norm``, which standardises the pooled inputs only).
+    (and after ``input_norm``, which standardises the pooled inputs only); with ``"window"`` the
+    reader reads ``window_channels``-channel windows of ``window_size`` pixels instead
+    (:func:`crop_windows`, given to :meth:`forward`).
     """
 
     def __init__(
@@ -239,6 +259,8 @@ class ActionHead(nn.Module):
         rotation_head: str = "independent",
         rotation_reader: str = "pooled",
         image_size: int | None = None,
+        window_size: int = 24,
+        window_channels: int = 0,
     ) -> None:
         super().__init__()
         self.n_bins = n_bins
@@ -256,6 +278,9 @@ class ActionHead(nn.Module):
             if image_size is None:
                 raise ValueError("the conv rotation reader needs the image size")
             self.reader = LayoutReader(views, feature_channels, image_size, hidden)
+        elif rotation_reader == "window":
+            self.reader = LayoutReader(views, window_channels, window_size, hidden)
+        self.reads_window = rotation_reader == "window"
         autoregressive = rotation_head == "autoregressive"
         self.mlp = nn.Sequential(
             nn.Linear(width + (hidden if self.reader is not None else 0), hidden),
@@ -279,18 +304,23 @@ class ActionHead(nn.Module):
         pooled: Tensor,
         weights: Tensor | None = None,
         rotation_condition: Tensor | None = None,
+        window: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """``heatmap (B, V, H, W), features (B, V, F, H, W), pooled (B, dim)``; ``weights (B, V, H*W)``
         (each view's rows sum to 1, or 0 where the view does not see the location) or None;
         ``rotation_condition (B, 2)`` int64: the x and y classes the autoregressive head's y and z
         logits are conditioned on (training), None: the argmax of the axes before (acting; the
         independent head ignores it). ``-> {"rotation": (B, 3, n_bins), "open": (B, 2), "collision": (B, 2)}``
-        plus ``rotation_6d (B, 6)`` with ``residual_rotation``."""
+        plus ``rotation_6d (B, 6)`` with ``residual_rotation``. ``window (B, V, C, w, w)``: what the
+        ``window`` reader reads (:func:`crop_windows`), required with it."""
         x = self.pooled_inputs(heatmap, features, pooled, weights)
         if self.input_norm is not None:
             x = self.input_norm(x.float()).to(x.dtype)
         if self.reader is not None:
-            x = torch.cat((x, self.reader(features).to(x.dtype)), -1)
+            if self.reads_window and window is None:
+                raise ValueError("the window rotation reader needs its windows")
+            read = self.reader(window.to(features.dtype) if self.reads_window else features)
+            x = torch.cat((x, read.to(x.dtype)), -1)
         nb = self.n_bins
         residual = None
         if self.residual_rotation is None and self.conditioned_rotation is None:

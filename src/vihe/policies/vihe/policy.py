@@ -45,11 +45,19 @@ from vihe.policies.vihe.heads import (
     ActionHead,
     best_candidate_index,
     candidate_grid,
+    crop_windows,
     location_weights,
     refine_candidate,
 )
 from vihe.policies.vihe.losses import check_batch, rotation_classes, stage_losses, stage_targets
-from vihe.policies.vihe.modeling import StageCache, VIHENetwork, patch_positions, rig_pose_features, stage_input
+from vihe.policies.vihe.modeling import (
+    INPUT_CHANNELS,
+    StageCache,
+    VIHENetwork,
+    patch_positions,
+    rig_pose_features,
+    stage_input,
+)
 from vihe.policies.vihe.processor_vihe import PROPRIO_TIME, Consensus, ModelInputs, Prediction, VIHEProcessor
 from vihe.rendering.rasterizer import Render, rasterize
 from vihe.rendering.rigs import VIEW_NAMES, Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
@@ -112,6 +120,8 @@ class VIHEPolicy(nn.Module):
                 rotation_head=config.action.rotation_head,
                 rotation_reader=net.rotation_reader,
                 image_size=config.rig.image_size,
+                window_size=net.rotation_window,
+                window_channels=INPUT_CHANNELS + net.feature_channels,
             )
             for stage in range(config.num_stages)
         )
@@ -192,8 +202,8 @@ class VIHEPolicy(nn.Module):
                 (>= 1) is attached: the prediction when acting, a perturbed ground truth in training.
             predict: compute each stage's pose (argmax); training can skip it.
             target_position: ``(B, 3)`` the ground-truth position (training), where the heads pool
-                their features under ``action.rotation_feature_weights=location``; acting pools
-                them at each stage's decoded position instead.
+                their features under ``action.rotation_feature_weights=location`` and where the
+                ``window`` rotation reader reads; acting uses each stage's decoded position instead.
             rotation_condition: ``(stage, R_reference (B, 3, 3)) -> (B, 2)`` int64, the x and y
                 classes the autoregressive rotation head conditions on in training
                 (:meth:`rotation_conditioning`); None: on its own argmax (acting).
@@ -244,21 +254,31 @@ class VIHEPolicy(nn.Module):
             rig = rig_pose_features(T_world_rig, center, self.workspace.half_size) if stage > 0 else None
             out = self.network.forward_stage(stage, inputs, positions, proprio, cache, language, rig)
             lap("network")
-            weights, decoded = None, None
-            if cfg.action.rotation_feature_weights == "location":
+            weights, decoded, window = None, None, None
+            at_location = cfg.action.rotation_feature_weights == "location"
+            reads_window = cfg.network.rotation_reader == "window"
+            if at_location or reads_window:
                 with torch.no_grad(), full_precision(points.device):
                     where = target_position
                     if where is None:
                         where = decoded = self.decode_position(stage, out["heatmap"].float(), T_world_rig, half)
                     action = cfg.action
-                    weights = location_weights(cameras, where, action.heatmap_sigma, action.heatmap_truncate)
+                    if at_location:
+                        weights = location_weights(cameras, where, action.heatmap_sigma, action.heatmap_truncate)
+                    uv, depth = cameras.project(where[:, None].float())
+                    seen = cameras.in_view(uv, depth)[..., 0]  # (B, V)
+            if reads_window:
+                # The views' input channels and decoder features around the position: the
+                # features carry the gradient, the renders what the object looks like there.
+                source = torch.cat((inputs.to(out["features"].dtype), out["features"]), 2)
+                window = crop_windows(source, uv[:, :, 0], seen, cfg.network.rotation_window)
             with full_precision(points.device):
                 R_ref = self.reference_rotation(stage, rig_pose, B)
             condition = None
             if rotation_condition is not None:
                 with torch.no_grad(), full_precision(points.device):
                     condition = rotation_condition(stage, R_ref)
-            logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"], weights, condition)
+            logits = self.heads[stage](out["heatmap"], out["features"], out["pooled"], weights, condition, window)
             with full_precision(points.device):
                 result = StageResult(stage, cameras, render, T_world_rig, half, R_ref, out["heatmap"].float(), logits)
                 if predict:

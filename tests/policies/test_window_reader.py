@@ -1,0 +1,115 @@
+"""The window rotation reader (``network.rotation_reader=window``): each view's input channels and
+decoder features in a window centred on the stage's position, through the layout-keeping CNN."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from vihe.errors import ConfigError
+from vihe.policies.vihe.configuration import load_config
+from vihe.policies.vihe.heads import crop_windows
+from vihe.policies.vihe.policy import VIHEPolicy
+from vihe.testing import TINY_POLICY
+
+from .test_policy import _fake_batch
+
+WINDOW = ["network.rotation_reader=window", "network.rotation_window=12"]
+
+
+def test_a_window_is_centred_on_its_pixel_and_zero_beyond_the_image_and_in_unseen_views():
+    S, size = 10, 4
+    images = torch.arange(2 * 2 * 1 * S * S, dtype=torch.float32).view(2, 2, 1, S, S) + 1  # every pixel its own value
+    uv = torch.tensor([[[5.2, 3.8], [0.0, 0.0]], [[9.4, 9.6], [4.0, 4.0]]])  # (column, row)
+    seen = torch.tensor([[True, True], [True, False]])
+    w = crop_windows(images, uv, seen, size)
+    assert w.shape == (2, 2, 1, size, size)
+    # window rows/columns are centre + (-2, -1, 0, 1): centre (column 5, row 4)
+    torch.testing.assert_close(w[0, 0, 0], images[0, 0, 0, 2:6, 3:7])
+    # at the corner pixel (0, 0): only the lower-right 2 x 2 lies on the image
+    expected = torch.zeros(size, size)
+    expected[2:, 2:] = images[0, 1, 0, 0:2, 0:2]
+    torch.testing.assert_close(w[0, 1, 0], expected)
+    # centre (9, 10) rounds past the last row: rows 8, 9 exist, columns 7..9 exist
+    expected = torch.zeros(size, size)
+    expected[:2, :3] = images[1, 0, 0, 8:10, 7:10]
+    torch.testing.assert_close(w[1, 0, 0], expected)
+    assert (w[1, 1] == 0).all()  # a view that does not see the position reads nothing
+
+
+def test_the_window_passes_gradient_to_the_pixels_it_shows_only():
+    images = torch.randn(1, 1, 3, 8, 8, requires_grad=True)
+    w = crop_windows(images, torch.tensor([[[2.0, 5.0]]]), torch.tensor([[True]]), 3)
+    w.sum().backward()
+    grad = images.grad[0, 0, 0]
+    assert grad[4:7, 1:4].eq(1).all() and grad.sum() == 9
+
+
+def _window_policy(extra=()):
+    torch.manual_seed(0)
+    return VIHEPolicy(load_config("cpu-small", [*TINY_POLICY, *WINDOW, *extra]))
+
+
+def test_training_reads_windows_at_the_true_position_and_acting_at_the_decoded_one():
+    policy = _window_policy()
+    batch = _fake_batch(policy.config)
+    captured = []
+    hooks = [h.reader.register_forward_hook(lambda m, args, out: captured.append(args[0])) for h in policy.heads]
+    loss, _ = policy(batch, generator=torch.Generator().manual_seed(1))
+    assert torch.isfinite(loss)
+    S, c = policy.config.rig.image_size, policy.config.network.rotation_window // 2
+    # channels 8 and 9 of the network input are each pixel's column and row, linspace(-1, 1)
+    # (vihe.policies.vihe.modeling.stage_input): the window's centre element tells its pixel.
+    results = policy.run_stages(
+        batch["points"],
+        batch["colors"],
+        batch["valid"],
+        batch["proprio"],
+        batch["language"],
+        1,
+        None,
+        predict=False,
+        target_position=batch["pose"][:, :3],
+    )
+    uv, depth = results[0].cameras.project(batch["pose"][:, None, :3])
+    seen = results[0].cameras.in_view(uv, depth)[..., 0]
+    window = captured[-1].view(2, 5, -1, 2 * c, 2 * c)  # stage 0 of run_stages above
+    centre = window[:, :, 8:10, c, c].float()
+    expected = uv[:, :, 0].round().clamp(0, S - 1) * 2 / (S - 1) - 1
+    assert seen.any()
+    torch.testing.assert_close(centre[seen], expected[seen], atol=1e-5, rtol=0)
+    # acting: at the stage's decoded position
+    captured.clear()
+    policy.eval()
+    acted = policy.act(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
+    uv, depth = acted[0].cameras.project(acted[0].pose[:, None, :3])
+    seen = acted[0].cameras.in_view(uv, depth)[..., 0]
+    centre = captured[0].view(2, 5, -1, 2 * c, 2 * c)[:, :, 8:10, c, c].float()
+    expected = uv[:, :, 0].round().clamp(0, S - 1) * 2 / (S - 1) - 1
+    torch.testing.assert_close(centre[seen], expected[seen], atol=1e-5, rtol=0)
+    for h in hooks:
+        h.remove()
+
+
+def test_a_tiny_window_policy_trains_and_its_readers_learn():
+    policy = _window_policy(["action.refinement_rotation_head=continuous"])
+    batch = _fake_batch(policy.config)
+    loss, _ = policy(batch, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    for stage, head in enumerate(policy.heads):
+        grads = [p.grad for p in head.reader.parameters()]
+        assert all(g is not None and torch.isfinite(g).all() for g in grads), stage
+        assert any(g.abs().sum() > 0 for g in grads), stage
+    # the decoder features reach the loss through the windows too
+    assert policy.network.decoder.refine[-1].weight.grad.abs().sum() > 0
+
+
+def test_window_settings_are_checked():
+    with pytest.raises(ConfigError, match="rotation_window"):
+        load_config("cpu-small", [*TINY_POLICY, "network.rotation_reader=window", "network.rotation_window=64"])
+    with pytest.raises(ConfigError, match="rotation_window"):
+        load_config("cpu-small", ["network.rotation_window=0"])
+    with pytest.raises(ConfigError, match="rotation_reader"):
+        load_config("cpu-small", ["network.rotation_reader=crop"])
+    default = VIHEPolicy(load_config("cpu-small", TINY_POLICY))
+    assert not any("reader" in k for k in default.state_dict())
