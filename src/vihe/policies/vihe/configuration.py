@@ -149,9 +149,7 @@ class NetworkConfig:
         if self.head_input_norm not in ("none", "batch", "running"):
             raise ConfigError(f"network.head_input_norm: expected none, batch or running, got {self.head_input_norm!r}")
         if self.rotation_reader not in ("pooled", "conv", "window"):
-            raise ConfigError(
-                f"network.rotation_reader: expected pooled, conv or window, got {self.rotation_reader!r}"
-            )
+            raise ConfigError(f"network.rotation_reader: expected pooled, conv or window, got {self.rotation_reader!r}")
         if self.rotation_window < 1:
             raise ConfigError(f"network.rotation_window: expected >= 1 pixel, got {self.rotation_window}")
 
