@@ -65,6 +65,9 @@ DESIGNS: dict[str, list[str]] = {
     "rvt2_head": ["action.rotation_feature_weights=location", "action.rotation_head=autoregressive"],
     # a small CNN over each view's decoder features (the layout kept) beside the pooled inputs
     "conv_reader": ["network.rotation_reader=conv"],
+    # the same CNN over 24-pixel windows of each view (renders and features) at the stage's position
+    "window": ["network.rotation_reader=window"],
+    "window_continuous": ["network.rotation_reader=window", "action.refinement_rotation_head=continuous"],
     "conv_reader_continuous_all_axes": [
         "network.rotation_reader=conv",
         "action.refinement_rotation_head=continuous",
