@@ -24,6 +24,7 @@ renders and samples as VIHE does.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 
@@ -210,7 +211,18 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
         if args.max_minutes and time.time() - start > args.max_minutes * 60:
             log(f"stopped at {seen} samples: --max-minutes {args.max_minutes}")
             break
-    return {"config_overrides": design + args.set, "optimisation": "cpu-small preset", "curve": curve}
+    # The same weights acting with sub-pixel translation decoding (how much of the position error
+    # is the candidate grid's).
+    trained = policy.config
+    policy.config = trained.replace(action=dataclasses.replace(trained.action, translation_decoding="local_mean"))
+    local_mean = evaluate_vihe(policy, scenes)["chained"]
+    policy.config = trained
+    return {
+        "config_overrides": design + args.set,
+        "optimisation": "cpu-small preset",
+        "curve": curve,
+        "final_with_local_mean_decoding": local_mean,
+    }
 
 
 # --------------------------------------------------------------------------------- references
