@@ -10,14 +10,10 @@ from benchmarks.common import markdown_table
 from benchmarks.results_sections.common import load, result_paths
 
 
-def insertion_keyframes_section() -> list[str]:
-    """``experiments/insertion_precision/insertion_keyframes.py``: every stage of each policy on the
-    keyframes of insertion demonstrations it was not trained on."""
-    r = load("insertion_keyframes_offline.json")
-    if r is None:
-        return []
+def insertion_keyframes_rows(result: dict) -> list[dict]:
+    """One row per policy, task and stage of an ``insertion_keyframes.py`` result."""
     rows = []
-    for policy, tasks in r["policies"].items():
+    for policy, tasks in result["policies"].items():
         for task, report in tasks.items():
             for stage in sorted(k for k in report if k.startswith("stage")) + [k for k in report if k == "ensemble"]:
                 s = report[stage]
@@ -36,6 +32,16 @@ def insertion_keyframes_section() -> list[str]:
                         "samples": report["samples"],
                     }
                 )
+    return rows
+
+
+def insertion_keyframes_section() -> list[str]:
+    """``experiments/insertion_precision/insertion_keyframes.py``: every stage of each policy on the
+    keyframes of insertion demonstrations it was not trained on."""
+    r = load("insertion_keyframes_offline.json")
+    if r is None:
+        return []
+    rows = insertion_keyframes_rows(r)
     return [
         "## Per-stage errors on unseen insertion keyframes (`experiments/insertion_precision/insertion_keyframes.py`)",
         "",

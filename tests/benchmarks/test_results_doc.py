@@ -189,3 +189,25 @@ def test_the_rig_turn_section_has_a_row_per_probed_policy(monkeypatch):
         in table[0]
     )
     assert table[1].endswith("| - |")
+
+
+def test_insertion_keyframe_rows_name_every_stage_and_axis():
+    from benchmarks.results_sections.precision import insertion_keyframes_rows
+
+    def stage(rot, axes):
+        return {
+            "rot_err_deg_mean": rot,
+            "rot_err_deg_median": rot - 1,
+            "rot_err_axes_deg_median": axes,
+            "rot_err_axes_deg_p90": [2 * a for a in axes],
+            "trans_err_cm_median": 1.234,
+            "within_3mm_2.5deg": 0.25,
+        }
+
+    report = {"samples": 7, "stage1": stage(8.0, [0.1, 0.2, 5.0]), "stage0": stage(9.0, [0.1, 0.2, 6.0])}
+    report["ensemble"] = stage(6.0, [0.1, 0.2, 4.0])
+    rows = insertion_keyframes_rows({"policies": {"pretrained": {"PlugCharger-v1": report}}})
+    assert [r["stage"] for r in rows] == ["stage0", "stage1", "ensemble"]  # stages in order, the consensus last
+    assert rows[0]["rotation mean / median (deg)"] == "9.0 / 8.0"
+    assert rows[0]["per axis x / y / z, median (p90)"] == "0.1 (0.2) / 0.2 (0.4) / 6.0 (12.0)"
+    assert rows[1]["task"] == "PlugCharger" and rows[1]["samples"] == 7 and rows[1]["within 3 mm and 2.5°"] == "0.25"
