@@ -6,6 +6,7 @@ import argparse
 import os
 
 from vihe.cli.args import add_device, add_set, add_tasks, add_token_file, read_token
+from vihe.sim.variations import INSTRUCTION_MODES
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
@@ -48,6 +49,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         oracle_frame=args.oracle_frame,
         token=read_token(args.token_file),
         workers=args.workers,
+        instructions=args.instructions,
     )
     print(format_table(report))
     if args.json:
@@ -55,6 +57,37 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
         write_json(args.json, report)
         print(f"wrote {args.json}")
+    return 0
+
+
+def task_listing() -> dict[str, dict]:
+    """Every task of the suite: ``{task: {"variations": [instruction, ...], "paraphrases": [[...], ...],
+    "held_out": [[...], ...]}}``, one entry per variation in variation order (a seed's variation
+    is ``seed % len(variations)``)."""
+    from vihe.sim.maniskill import SUITE
+
+    return {
+        task: {
+            "variations": [v.instruction for v in spec.task_variations],
+            "paraphrases": [list(v.paraphrases) for v in spec.task_variations],
+            "held_out": [list(v.held_out) for v in spec.task_variations],
+        }
+        for task, spec in SUITE.items()
+    }
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    listing = task_listing()
+    if args.json:
+        import json
+
+        print(json.dumps(listing, indent=1))
+        return 0
+    for task, entry in listing.items():
+        count = len(entry["variations"])
+        print(f"{task} ({count} variation{'s' if count > 1 else ''})")
+        for i, instruction in enumerate(entry["variations"]):
+            print(f"  {i}: {instruction}")
     return 0
 
 
@@ -71,6 +104,9 @@ def add_sim_commands(sub) -> None:
     g.add_argument("--frame-stride", type=int, default=10, help="images every n-th frame besides the keyframes")
     g.add_argument("--json", help="also write the summary as JSON")
     g.set_defaults(func=_cmd_generate)
+    t = simsub.add_parser("tasks", help="the tasks of the suite, their variations and instructions")
+    t.add_argument("--json", action="store_true", help="print JSON: per task its variations' instructions")
+    t.set_defaults(func=_cmd_tasks)
     e = simsub.add_parser("eval", help="closed-loop success per task: the oracle or a trained policy")
     e.add_argument(
         "--policy",
@@ -94,6 +130,13 @@ def add_sim_commands(sub) -> None:
         default="object",
         help="the oracle's held-object keyframes: 'object' (default) puts the object where the "
         "expert had it, 'tcp' replays the expert's TCP poses verbatim",
+    )
+    e.add_argument(
+        "--instructions",
+        choices=INSTRUCTION_MODES,
+        default="own",
+        help="what each episode is told: 'own' (default) its variation's instruction, 'shuffled' another "
+        "variation's of the same task, 'paraphrase' a held-out wording of its own (tasks with variations only)",
     )
     add_set(e, help="policy config override for acting, e.g. inference_stages=1 (repeatable)")
     add_token_file(e, "with --policy ws://...: a file holding the server's token")

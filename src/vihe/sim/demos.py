@@ -30,6 +30,10 @@ EXPERTS = {
     "StackPyramid-v1": "solveStackPyramid",
     "PegInsertionSide-v1": "solvePegInsertionSide",
     "PlugCharger-v1": "solvePlugCharger",
+    # vihe's colour tasks point the attributes these solutions read at the chosen cube(s).
+    "PickColorCube-v1": "solvePickCube",
+    "PushColorCube-v1": "solvePushCube",
+    "StackColorCube-v1": "solveStackCube",
 }
 
 MANISKILL_STOPPING_DELTA = 0.02

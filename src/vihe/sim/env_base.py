@@ -16,6 +16,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 from vihe.data.observation import Observation
+from vihe.errors import ConfigError
 from vihe.policies.base import Action, EpisodeContext
 
 
@@ -52,6 +53,21 @@ class EnvBase(ABC):
     @abstractmethod
     def instruction(self) -> str:
         """The language instruction of the episode."""
+
+    @classmethod
+    def check_instructions(cls, task: str, mode: str) -> None:
+        """Raise :class:`~vihe.errors.ConfigError` unless the episodes of ``task`` can be given
+        instructions ``mode`` (:data:`vihe.sim.variations.INSTRUCTION_MODES`). An env without
+        variations has its own instruction only."""
+        if mode != "own":
+            raise ConfigError(
+                f"instructions {mode}: {task} has no variations; only 'own' applies", param="instructions"
+            )
+
+    def episode_instruction(self, mode: str = "own") -> str:
+        """The instruction the episode just reset is given under ``mode`` (:meth:`check_instructions`
+        said it applies); ``own`` is :attr:`instruction`."""
+        return self.instruction
 
     @abstractmethod
     def reset(self, seed: int, observe: bool = True) -> None:

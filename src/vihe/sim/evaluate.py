@@ -44,14 +44,26 @@ def evaluate(
     oracle_frame: str = "object",
     token: str | None = None,
     workers: int = 1,
+    instructions: str = "own",
 ) -> dict:
     """``policy``: a name :func:`~vihe.policies.factory.make_policy` resolves (``oracle``, a run or
     checkpoint folder, ``pretrained[:name]``) or a policy object (then ``workers`` must be 1).
     ``overrides``: config changes for acting (e.g. ``inference_stages=1``); ``oracle_frame``: one
     of :data:`ORACLE_FRAMES`; ``token``: a policy server's (``policy="ws://..."``); ``workers``:
-    processes running episodes at once, each loading its own copy of the policy. Returns
+    processes running episodes at once, each loading its own copy of the policy; ``instructions``:
+    what each episode is told (:class:`EnvRunner`'s, ``own`` by default). Returns
     :meth:`EnvRunner.run`'s report, with the settings it ran under."""
-    runner = EnvRunner(tasks, episodes, seed, image_size, max_keyframe_steps, video_dir, progress, workers=workers)
+    runner = EnvRunner(
+        tasks,
+        episodes,
+        seed,
+        image_size,
+        max_keyframe_steps,
+        video_dir,
+        progress,
+        workers=workers,
+        instructions=instructions,
+    )
     if isinstance(policy, str):
         name = policy
         build = PolicyByName(policy, device, tuple(overrides or ()), oracle_frame, token)

@@ -33,11 +33,22 @@ def _load_attempts(out: Path, task: str) -> dict[str, dict]:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
+def episode_language(task: str, seed: int) -> tuple[int, tuple[str, ...]]:
+    """What the demonstration of ``task`` at ``seed`` records about language: its variation number
+    and its training instructions (the variation's instruction first, then its paraphrases; never
+    the held-out ones)."""
+    from vihe.sim.maniskill import task_spec
+
+    spec = task_spec(task)
+    variation = spec.variation_of(seed)
+    return variation, spec.task_variations[variation].training_instructions
+
+
 def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions) -> dict:
     """Run the expert for ``seed``; on success write the episode. Returns the attempt record."""
     from vihe.data.recording import write_episode
     from vihe.sim.demos import MANISKILL_STOPPING_DELTA, demonstration_keyframes, record_expert, render_frame
-    from vihe.sim.maniskill import SCENE_SETTINGS, task_spec
+    from vihe.sim.maniskill import SCENE_SETTINGS
 
     t0 = time.perf_counter()
     trajectory = record_expert(env, task, seed)
@@ -62,12 +73,13 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
         "joint_velocities": trajectory.joint_velocities,
         "ignore_collisions": labels,
     }
-    spec = task_spec(task)
+    variation, instructions = episode_language(task, seed)
     write_episode(
         out / task / "episodes" / f"episode{seed}",
         task=task,
         seed=seed,
-        instructions=list(spec.instructions),
+        variation=variation,
+        instructions=list(instructions),
         frames=frames,
         keyframes=keyframes,
         observations=observations,

@@ -21,6 +21,7 @@ from vihe.data.observation import CameraObservation, Observation
 from vihe.errors import ConfigError, VIHEError
 from vihe.geometry.cameras import PinholeCamera
 from vihe.geometry.se3 import wxyz_to_xyzw
+from vihe.sim.variations import PICK_COLOR_CUBE, PUSH_COLOR_CUBE, STACK_COLOR_CUBE, Variation, variation_of_seed
 
 # (eye, target) of the fixed cameras in the ManiSkill table frame (table top at z = 0, robot base
 # at x = -0.615 facing +x): like RLBench's front, left/right shoulder and overhead cameras.
@@ -53,15 +54,35 @@ class TaskSpec:
     replays while one is held; ``goal``: the env attribute of the task's goal marker, if it has
     one (shown to the cameras); ``closing_command``: the gripper command the expert closes with
     (-1 fully; LiftPegUpright's -0.6 holds the peg loosely enough to swing upright).
+
+    ``instructions``: the wordings of a task with one variation (the first is its instruction);
+    ``variations``: a task's variations instead (:class:`~vihe.sim.variations.Variation`), the
+    episode's drawn from its seed. :attr:`task_variations` gives either as variations.
     """
 
     env_id: str
-    instructions: tuple[str, ...]
+    instructions: tuple[str, ...] = ()
     direct_move: str = "cartesian"
     joint_speed: float = 0.9
     held_objects: tuple[str, ...] = ()
     goal: str | None = None
     closing_command: float = -1.0
+    variations: tuple[Variation, ...] = ()
+
+    def __post_init__(self) -> None:
+        if bool(self.instructions) == bool(self.variations):
+            raise ConfigError(f"task {self.env_id}: give either instructions or variations, not both nor neither")
+
+    @property
+    def task_variations(self) -> tuple[Variation, ...]:
+        """The task's variations; a task with plain ``instructions`` has one, with no held-out wordings."""
+        if self.variations:
+            return self.variations
+        return (Variation(self.instructions[0], tuple(self.instructions[1:])),)
+
+    def variation_of(self, seed: int) -> int:
+        """The variation number of the episode of ``seed`` (0 for a task with one)."""
+        return variation_of_seed(seed, len(self.task_variations))
 
 
 TASKS = {
@@ -109,6 +130,19 @@ TASKS = {
 drawing tasks (DrawTriangle, DrawSVG) are left out: their solutions trace a continuous stroke,
 which keyframes between stops cannot describe."""
 
+COLOR_TASKS = {
+    "PickColorCube-v1": TaskSpec(
+        "PickColorCube-v1", variations=PICK_COLOR_CUBE, held_objects=("cube",), goal="goal_site"
+    ),
+    "PushColorCube-v1": TaskSpec("PushColorCube-v1", variations=PUSH_COLOR_CUBE, goal="goal_region"),
+    "StackColorCube-v1": TaskSpec("StackColorCube-v1", variations=STACK_COLOR_CUBE, held_objects=("cubeA",)),
+}
+"""vihe's own tasks (:mod:`vihe.sim.color_tasks`): four cubes of four colours, the instruction
+names the one to act on; variations per seed."""
+
+SUITE = {**TASKS, **COLOR_TASKS}
+"""Every task :func:`make_env` builds: :data:`TASKS` (the shipped policies' suite), then :data:`COLOR_TASKS`."""
+
 
 @contextmanager
 def sensors_off(env):
@@ -126,9 +160,9 @@ def sensors_off(env):
 
 
 def task_spec(name: str) -> TaskSpec:
-    if name not in TASKS:
-        raise ConfigError(f"unknown task {name!r}; available: {', '.join(TASKS)}")
-    return TASKS[name]
+    if name not in SUITE:
+        raise ConfigError(f"unknown task {name!r}; available: {', '.join(SUITE)}")
+    return SUITE[name]
 
 
 KNOWN_HARMLESS_LOGS = (
@@ -166,6 +200,8 @@ def _import_maniskill():
         import gymnasium  # noqa: F401
         import mani_skill.envs  # noqa: F401  (registers the tasks)
         from mani_skill.utils.logging_utils import logger
+
+        import vihe.sim.color_tasks  # noqa: F401  (registers vihe's)
     except ImportError as exc:
         raise VIHEError(
             "simulation needs the sim extra: pip install 'vihe[sim]' (then scripts/fetch_vulkan.sh)"

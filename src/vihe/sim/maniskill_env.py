@@ -12,6 +12,7 @@ from vihe.data.observation import Observation
 from vihe.policies.base import Action, EpisodeContext
 from vihe.sim.env_base import EnvBase, MoveResult
 from vihe.sim.maniskill import make_env, sensors_off, task_spec, to_observation
+from vihe.sim.variations import check_instruction_mode, episode_instruction
 
 VIDEO_SIZE = 256
 """Side of the render camera's frames in episode videos (pixels)."""
@@ -85,14 +86,32 @@ class ManiSkillEnv(EnvBase):
         self.recorder = VideoRecorder(self.env) if video else None
         self.executor.on_step = self.recorder  # frames only while the executor moves the arm
         self._rebuilt_for: int | None = None  # the seed whose episode started with a rebuilt scene
+        self._seed: int | None = None  # the episode's
 
     @classmethod
     def check_task(cls, task: str) -> None:
         task_spec(task)
 
+    @classmethod
+    def check_instructions(cls, task: str, mode: str) -> None:
+        check_instruction_mode(task_spec(task).task_variations, mode, task)
+
+    @property
+    def variation(self) -> int:
+        """The variation number of the episode (a function of its seed, see :mod:`vihe.sim.variations`)."""
+        return self.spec.variation_of(self._episode_seed())
+
     @property
     def instruction(self) -> str:
-        return self.spec.instructions[0]
+        return self.spec.task_variations[self.variation].instruction
+
+    def episode_instruction(self, mode: str = "own") -> str:
+        return episode_instruction(self.spec.task_variations, self._episode_seed(), mode)
+
+    def _episode_seed(self) -> int:
+        if self._seed is None:
+            raise RuntimeError(f"{self.task}: no episode yet (reset(seed) first)")
+        return self._seed
 
     def reset(self, seed: int, observe: bool = True) -> None:
         # An episode starts from a rebuilt scene (once: a privileged policy's episode_context
@@ -103,7 +122,7 @@ class ManiSkillEnv(EnvBase):
         options = {} if self._rebuilt_for == seed else {"reconfigure": True}
         with nullcontext() if observe else sensors_off(self.env):
             self.env.reset(seed=seed, options=options)
-        self._rebuilt_for = None
+        self._rebuilt_for, self._seed = None, seed
         self.executor.reset()
 
     def observe(self) -> Observation:

@@ -34,6 +34,7 @@ import numpy as np
 
 from vihe.errors import ConfigError
 from vihe.policies.base import Policy, PrivilegedPolicy
+from vihe.sim.variations import INSTRUCTION_MODES
 
 MAX_KEYFRAME_STEPS = 25
 
@@ -66,6 +67,9 @@ class EnvRunner:
         workers: processes running episodes at once (1: all in this process).
         env_class: the :class:`~vihe.sim.env_base.EnvBase` adapter (default: ManiSkill's), built
             as ``env_class(task, image_size=..., video=...)`` once per task and process.
+        instructions: what each episode is told (:data:`vihe.sim.variations.INSTRUCTION_MODES`):
+            ``own`` its variation's instruction; ``shuffled`` another variation's; ``paraphrase``
+            a held-out wording of its own. The latter two need tasks with variations.
     """
 
     def __init__(
@@ -80,6 +84,7 @@ class EnvRunner:
         *,
         workers: int = 1,
         env_class: type | None = None,
+        instructions: str = "own",
     ) -> None:
         if env_class is None:
             from vihe.sim.maniskill_env import ManiSkillEnv
@@ -91,8 +96,15 @@ class EnvRunner:
             )
         if workers < 1:
             raise ConfigError(f"workers: expected >= 1, got {workers}", param="workers")
+        if instructions not in INSTRUCTION_MODES:
+            raise ConfigError(
+                f"instructions: expected one of {', '.join(INSTRUCTION_MODES)}, got {instructions!r}",
+                param="instructions",
+            )
         for task in tasks:
             env_class.check_task(task)  # unknown names fail before any simulator starts
+            env_class.check_instructions(task, instructions)
+        self.instructions = instructions
         self.tasks, self.episodes, self.seed = list(tasks), episodes, seed
         self.image_size, self.max_keyframe_steps = image_size, max_keyframe_steps
         self.video_dir, self.progress = video_dir, progress
@@ -121,6 +133,7 @@ class EnvRunner:
             "policy": name or policy_name,
             "seed": self.seed,
             "max_keyframe_steps": self.max_keyframe_steps,
+            "instructions": self.instructions,
             "tasks": {task: task_entry(records.get(task, [])) for task in self.tasks},
         }
         report["mean"] = float(np.mean([t["success"] for t in report["tasks"].values()])) if report["tasks"] else 0.0
@@ -177,7 +190,8 @@ class EnvRunner:
                 return record  # nothing to score on this seed; it does not count
         env.reset(seed, observe=observes)
         ask(policy.reset)
-        instruction = env.instruction
+        instruction = env.episode_instruction(self.instructions)
+        record["instruction"] = instruction
         t0 = time.perf_counter()
         moves, success, ended = [], False, False
         record["keyposes"] = trace = []  # one entry per decision, filled as it goes (a crash keeps them)
