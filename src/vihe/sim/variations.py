@@ -114,7 +114,7 @@ PICK_COLOR_CUBE = _color_variations(
 )
 PUSH_COLOR_CUBE = _color_variations(
     "push the {} cube to the target",
-    ("slide the {} cube onto the target region", "push the {} block onto the red and white target"),
+    ("slide the {} cube onto the target region", "push the {} block onto the striped target"),
     ("nudge the {} cube forward until it sits on the target", "shove the {} block over to the target"),
 )
 STACK_COLOR_CUBE = tuple(
