@@ -1,0 +1,144 @@
+"""vihe's colour tasks in ManiSkill: the seed's variation decides which cube the task's attributes
+(and so its success check and its expert) point at, the layout is the one drawn for the seed, and
+success moves with the chosen cube only. One env per task (each test ~10 s, mostly building it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vihe.sim.variations import CUBE_COLORS, episode_instruction, sample_layout
+
+
+def _env(task):
+    from vihe.sim.maniskill_env import ManiSkillEnv
+
+    return ManiSkillEnv(task, image_size=32)
+
+
+def _p(actor) -> np.ndarray:
+    return actor.pose.p[0].cpu().numpy()
+
+
+def _move(actor, p) -> None:
+    import torch
+    from mani_skill.utils.structs.pose import Pose
+
+    actor.set_pose(Pose.create_from_pq(p=torch.tensor(np.asarray(p, dtype=np.float32)[None])))
+
+
+def _success(base) -> bool:
+    return bool(base.evaluate()["success"].item())
+
+
+def _check_scene(env, seed: int, colors: tuple[str, ...]) -> None:
+    """The episode of ``seed`` has its variation, names ``colors`` and shows the seed's layout."""
+    base = env.env.unwrapped
+    variation = env.spec.task_variations[seed % len(env.spec.task_variations)]
+    assert base.variation == env.variation == seed % len(env.spec.task_variations)
+    assert variation.colors == colors and env.instruction == variation.instruction
+    layout = sample_layout(env.task, variation, seed)
+    for cube, p in zip(base.cubes.values(), layout.cubes):
+        np.testing.assert_allclose(_p(cube), p, atol=1e-5)
+    assert [c.name for c in base.cubes.values()] == [f"{c}_cube" for c in CUBE_COLORS]
+
+
+@pytest.mark.needs_sim
+def test_pick_color_cube_succeeds_with_the_named_cube_at_the_target_only():
+    env = _env("PickColorCube-v1")
+    try:
+        env.reset(2, observe=False)
+        base = env.env.unwrapped
+        _check_scene(env, 2, ("yellow",))
+        assert base.cube is base.cubes["yellow"]
+        goal = _p(base.goal_site)
+        assert not _success(base)
+        for color in ("red", "blue", "purple"):  # a distractor at the target is no success
+            start = _p(base.cubes[color])
+            _move(base.cubes[color], goal)
+            assert not _success(base), color
+            _move(base.cubes[color], start)
+        _move(base.cubes["yellow"], goal)
+        assert _success(base)
+    finally:
+        env.close()
+
+
+@pytest.mark.needs_sim
+def test_push_color_cube_succeeds_with_the_named_cube_on_the_target_and_shuffles_instructions():
+    from vihe.sim.runner import EnvRunner
+
+    env = _env("PushColorCube-v1")
+    try:
+        env.reset(1, observe=False)
+        base = env.env.unwrapped
+        _check_scene(env, 1, ("blue",))
+        assert base.obj is base.cubes["blue"]
+        goal = _p(base.goal_region) + (0, 0, 0.02)
+        np.testing.assert_allclose(goal[:2], _p(base.obj)[:2] + (0.2, 0), atol=1e-5)  # in front of the named cube
+        for color in ("red", "yellow", "purple"):
+            start = _p(base.cubes[color])
+            _move(base.cubes[color], goal)
+            assert not _success(base), color
+            _move(base.cubes[color], start)
+        _move(base.obj, goal)
+        assert _success(base)
+
+        # The runner tells a policy another variation's instruction under shuffled.
+        heard = []
+        record = {}
+        EnvRunner(["PushColorCube-v1"], 1, progress=False, instructions="shuffled").run_episode(
+            env, Listener(heard), 5, record
+        )
+        assert heard == [record["instruction"]] == [episode_instruction(env.spec.task_variations, 5, "shuffled")]
+        assert "blue" not in record["instruction"] and env.instruction == "push the blue cube to the target"
+    finally:
+        env.close()
+
+
+class Listener:
+    """A policy that notes its instruction and does nothing."""
+
+    def __init__(self, heard: list) -> None:
+        self.heard = heard
+
+    def reset(self):
+        pass
+
+    def select_action(self, observation, instruction):
+        self.heard.append(instruction)
+        return None
+
+
+@pytest.mark.needs_sim
+def test_stack_color_cube_needs_the_named_cube_on_the_named_cube_and_records_its_variation(tmp_path):
+    from vihe.data.episodes import open_episode
+    from vihe.sim.generate import GenerateOptions, generate_one
+
+    env = _env("StackColorCube-v1")
+    try:
+        env.reset(6, observe=False)  # variation 6: yellow on red
+        base = env.env.unwrapped
+        _check_scene(env, 6, ("yellow", "red"))
+        assert (base.cubeA, base.cubeB) == (base.cubes["yellow"], base.cubes["red"])
+        on = np.array([0, 0, 0.04])
+        top = _p(base.cubes["red"]) + on
+        _move(base.cubes["blue"], top)  # another cube on the named base
+        assert not _success(base)
+        _move(base.cubes["blue"], _p(base.cubes["blue"]) + (0, 0.5, 0))
+        _move(base.cubes["yellow"], _p(base.cubes["purple"]) + on)  # the named cube on another base
+        assert not _success(base)
+        _move(base.cubes["yellow"], top)
+        assert _success(base)
+
+        # A demonstration of seed 1 (red on yellow) records variation 1 and its training wordings.
+        attempt = generate_one(env.env, "StackColorCube-v1", 1, tmp_path, GenerateOptions(image_size=32))
+        assert attempt["success"]
+        assert (base.cubeA.name, base.cubeB.name) == ("red_cube", "yellow_cube")  # what the expert stacked
+        episode = open_episode(tmp_path / "StackColorCube-v1" / "episodes" / "episode1")
+        assert episode.variation == 1
+        assert episode.instructions == list(env.spec.task_variations[1].training_instructions)
+        assert episode.instructions[0] == "stack the red cube on top of the yellow cube"
+    finally:
+        env.close()
