@@ -107,8 +107,8 @@ class Listener:
         pass
 
     def select_action(self, observation, instruction):
+        """Answers None: nothing to do, the episode ends."""
         self.heard.append(instruction)
-        return None
 
 
 @pytest.mark.needs_sim

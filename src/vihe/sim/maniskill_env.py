@@ -57,7 +57,7 @@ class ManiSkillEnv(EnvBase):
     made by the keypose executor with the task's settings (:class:`~vihe.sim.maniskill.TaskSpec`).
 
     Args:
-        task: a name of :data:`vihe.sim.maniskill.TASKS`.
+        task: a name of :data:`vihe.sim.maniskill.SUITE`.
         image_size: the observation cameras' resolution.
         video: record the executor's moves (:meth:`save_video`).
     """

@@ -59,7 +59,7 @@ class EnvRunner:
     """Closed-loop success of a policy on simulated tasks.
 
     Args:
-        tasks: task names (for ManiSkill, :data:`vihe.sim.maniskill.TASKS`).
+        tasks: task names (for ManiSkill, :data:`vihe.sim.maniskill.SUITE`).
         episodes: seeds per task, ``seed .. seed + episodes - 1``.
         image_size: the observation cameras' resolution.
         max_keyframe_steps: decisions per episode before it times out.
