@@ -181,3 +181,13 @@ def test_sim_eval_refuses_an_instruction_mode_a_task_cannot_take(capsys):
         main(["sim", "eval", "--policy", "oracle", "--tasks", "PickColorCube-v1", "--instructions", "mine"])
     assert caught.value.code == 2
     assert "invalid choice: 'mine'" in capsys.readouterr().err
+
+
+def test_every_task_of_the_suite_has_an_expert_and_a_task_spec_takes_one_kind_of_wording():
+    from vihe.sim.demos import EXPERTS
+    from vihe.sim.maniskill import TaskSpec
+
+    assert set(EXPERTS) == set(SUITE)
+    for wording in ({}, {"instructions": ("a",), "variations": COLOR_TASKS["PushColorCube-v1"].variations}):
+        with pytest.raises(ConfigError, match="give either instructions or variations"):
+            TaskSpec("X-v1", **wording)
