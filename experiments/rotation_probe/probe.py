@@ -403,8 +403,13 @@ def main(argv: list[str] | None = None) -> None:
     g = torch.Generator().manual_seed(EVAL_SEED)
     scenes = [draw_batch(spec, g, 16) for _ in range(math.ceil(args.eval_scenes / 16))]
 
+    partial: list[dict] = []
+
     def log(point) -> None:
         print(point if isinstance(point, str) else {k: point[k] for k in ("samples", "seconds")}, flush=True)
+        if not isinstance(point, str):  # the curve so far, in case the run is stopped
+            partial.append(point)
+            write_json(args.json, {"design": args.design, "partial": True, "curve": partial})
         if not isinstance(point, str):
             for mode in ("chained", "at_perturbed_truth", "held_out"):
                 if mode in point:
