@@ -58,7 +58,9 @@ def insertion_keyframes_section() -> list[str]:
 
 
 def probe_rows() -> list[dict]:
-    return [json.loads(p.read_text()) for p in result_paths("probe_*.json")]
+    """Finished probe runs (a stopped run's file holds its curve so far, marked ``partial``)."""
+    runs = [json.loads(p.read_text()) for p in result_paths("probe_*.json")]
+    return [r for r in runs if not r.get("partial")]
 
 
 def rotation_probe_section(out_dir: Path) -> list[str]:

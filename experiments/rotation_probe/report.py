@@ -13,7 +13,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def load_rows(folder: Path = RESULTS) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(folder.glob("probe_*.json"))]
+    """Finished runs (a stopped run's file holds its curve so far, marked ``partial``)."""
+    rows = [json.loads(p.read_text()) for p in sorted(folder.glob("probe_*.json"))]
+    return [r for r in rows if not r.get("partial")]
 
 
 def table(rows: list[dict]) -> str:
