@@ -107,7 +107,7 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
             h = last["held_out"]
             rows.append(
                 {
-                    "design": f"{run['design']}: {run['regresses']}",
+                    "design": f"{run['design']}: {run['regresses']} ({run.get('optimiser', 'AdamW 0.001')})",
                     "samples": last["samples"],
                     "stage 0 / 1 / 2 rotation median (deg)": f"{h['rotation_median_deg']:.1f}",
                     "stage 2 / stage 0": "-",
@@ -116,7 +116,8 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                 }
             )
             axis = acting if run["design"].endswith("stage0") else reading
-            axis.plot(x, [q["held_out"]["rotation_median_deg"] for q in curve], "--", label=run["design"])
+            label = run["design"] + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "")
+            axis.plot(x, [q["held_out"]["rotation_median_deg"] for q in curve], "--", label=label)
     acting.axhline(runs[0]["scene_blind_rotation_median_deg"], color="grey", lw=0.8, label="scene-blind answer")
     acting.set(xlabel="training samples", ylabel="median rotation error (deg)", title="acting: stage 2 (chained)")
     reading.set(xlabel="training samples", title="in-hand rig at the perturbed truth: its turn read")

@@ -294,9 +294,15 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
     stage, _, crop = which.partition("_")
     stage = int(stage.removeprefix("stage"))
     model = ReferenceCNN(CROP if crop else config.rig.image_size)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=args.reference_lr)
-    batch_size = TRAINING_PRESETS["cpu-small"].batch_size
+    settings = TRAINING_PRESETS["cpu-small"]
+    batch_size = settings.batch_size
     steps = math.ceil(args.samples / batch_size)
+    scheduler = None
+    if args.reference_optimizer == "lamb":  # VIHE's optimisation: LAMB, warm-up and cosine, clipping
+        optimizer = build_optimizer(model.parameters(), settings)
+        scheduler = build_scheduler(optimizer, settings, steps)
+    else:
+        optimizer = torch.optim.AdamW(model.parameters(), lr=args.reference_lr)
     aug = config.augmentation
 
     def inputs_and_target(b: dict, g: torch.Generator) -> tuple[Tensor, Tensor]:
@@ -344,7 +350,11 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
         loss = ((model(x) - target) ** 2).sum((-1, -2)).mean()  # chordal: smooth, as 6D regressors train
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if scheduler is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
         optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
         losses.append(float(loss.detach()))
         seen = (step + 1) * batch_size
         if seen % args.eval_every < batch_size or step == steps - 1:
@@ -361,7 +371,8 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
             break
     target = "the absolute rotation" if stage == 0 else f"the stage-{stage} rig's turn"
     target += f" from stage {stage}'s renders" + (f", {CROP}-pixel windows at the target" if crop else "")
-    return {"regresses": target, "lr": args.reference_lr, "optimiser": "AdamW", "curve": curve}
+    optimiser = "cpu-small's LAMB schedule" if scheduler is not None else f"AdamW {args.reference_lr}"
+    return {"regresses": target, "optimiser": optimiser, "curve": curve}
 
 
 # -------------------------------------------------------------------------------------- main
@@ -388,6 +399,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tilt-deg", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--reference-lr", type=float, default=1e-3)
+    parser.add_argument("--reference-optimizer", choices=("adamw", "lamb"), default="adamw")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--max-minutes", type=float, default=None)
     parser.add_argument("--json", required=True)

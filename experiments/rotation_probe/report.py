@@ -43,7 +43,8 @@ def table(rows: list[dict]) -> str:
         else:
             h = last["held_out"]
             lines.append(
-                f"| {row['design']} ({row['regresses']}) | {last['samples']} | {row['minutes']:.0f} | "
+                f"| {row['design']} ({row['regresses']}; {row.get('optimiser', 'AdamW 0.001')}) | {last['samples']} | "
+                f"{row['minutes']:.0f} | "
                 f"{h['rotation_median_deg']:.1f} | | | |"
             )
     return "\n".join(lines)
