@@ -6,6 +6,7 @@ import argparse
 import os
 
 from vihe.cli.args import add_device, add_set, add_tasks, add_token_file, read_token
+from vihe.sim.perturb import FACTORS
 from vihe.sim.variations import INSTRUCTION_MODES
 
 
@@ -50,6 +51,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         token=read_token(args.token_file),
         workers=args.workers,
         instructions=args.instructions,
+        perturb=args.perturb or (),
     )
     print(format_table(report))
     if args.json:
@@ -137,6 +139,11 @@ def add_sim_commands(sub) -> None:
         default="own",
         help="what each episode is told: 'own' (default) its variation's instruction, 'shuffled' another "
         "variation's of the same task, 'paraphrase' a held-out wording of its own (tasks with variations only)",
+    )
+    e.add_argument(
+        "--perturb",
+        help="perturb every episode, COLOSSEUM's factors: FACTOR[:LEVEL][,...] of "
+        f"{', '.join(FACTORS)} (depth_noise:light|mid|heavy), or 'all'; values drawn from each seed",
     )
     add_set(e, help="policy config override for acting, e.g. inference_stages=1 (repeatable)")
     add_token_file(e, "with --policy ws://...: a file holding the server's token")

@@ -64,6 +64,22 @@ class EnvBase(ABC):
                 f"instructions {mode}: {task} has no variations; only 'own' applies", param="instructions"
             )
 
+    @classmethod
+    def check_perturbations(cls, task: str, perturbations: tuple) -> None:
+        """Raise :class:`~vihe.errors.ConfigError` unless the episodes of ``task`` can be perturbed by
+        ``perturbations`` (:class:`vihe.sim.perturb.Perturbation`); an env without cameras or a scene takes none."""
+        if perturbations:
+            names = ", ".join(str(p) for p in perturbations)
+            raise ConfigError(f"perturb {names}: {cls.__name__} has no perturbations", param="perturb")
+
+    def set_perturbations(self, perturbations: tuple) -> None:
+        """Perturb every episode from now on (:meth:`check_perturbations` said they apply)."""
+        self.check_perturbations(self.task, perturbations)
+
+    def perturbation_record(self) -> dict:
+        """The perturbation values of the episode just reset, JSON-ready (``{}``: none)."""
+        return {}
+
     def episode_instruction(self, mode: str = "own") -> str:
         """The instruction the episode just reset is given under ``mode`` (:meth:`check_instructions`
         said it applies); ``own`` is :attr:`instruction`."""

@@ -45,13 +45,15 @@ def evaluate(
     token: str | None = None,
     workers: int = 1,
     instructions: str = "own",
+    perturb: str | tuple = (),
 ) -> dict:
     """``policy``: a name :func:`~vihe.policies.factory.make_policy` resolves (``oracle``, a run or
     checkpoint folder, ``pretrained[:name]``) or a policy object (then ``workers`` must be 1).
     ``overrides``: config changes for acting (e.g. ``inference_stages=1``); ``oracle_frame``: one
     of :data:`ORACLE_FRAMES`; ``token``: a policy server's (``policy="ws://..."``); ``workers``:
     processes running episodes at once, each loading its own copy of the policy; ``instructions``:
-    what each episode is told (:class:`EnvRunner`'s, ``own`` by default). Returns
+    what each episode is told (:class:`EnvRunner`'s, ``own`` by default); ``perturb``: what every
+    episode perturbs (``"camera_pose,depth_noise:heavy"``, ``"all"``; :mod:`vihe.sim.perturb`). Returns
     :meth:`EnvRunner.run`'s report, with the settings it ran under."""
     runner = EnvRunner(
         tasks,
@@ -63,6 +65,7 @@ def evaluate(
         progress,
         workers=workers,
         instructions=instructions,
+        perturb=perturb,
     )
     if isinstance(policy, str):
         name = policy

@@ -55,6 +55,11 @@ class TaskSpec:
     one (shown to the cameras); ``closing_command``: the gripper command the expert closes with
     (-1 fully; LiftPegUpright's -0.6 holds the peg loosely enough to swing upright).
 
+    ``manipulated``: the env attributes of the objects the task moves, where the gripper holds
+    none of ``held_objects`` (PushCube's cube; default: ``held_objects``); ``receiver``: the env
+    attribute of the object that receives them, where it is not ``goal`` (StackCube's bottom
+    cube). Both are what ``--perturb object_color`` / ``receiver_color`` / ``physics`` change.
+
     ``instructions``: the wordings of a task with one variation (the first is its instruction);
     ``variations``: a task's variations instead (:class:`~vihe.sim.variations.Variation`), the
     episode's drawn from its seed. :attr:`task_variations` gives either as variations.
@@ -68,6 +73,8 @@ class TaskSpec:
     goal: str | None = None
     closing_command: float = -1.0
     variations: tuple[Variation, ...] = ()
+    manipulated: tuple[str, ...] = ()
+    receiver: str | None = None
 
     def __post_init__(self) -> None:
         if bool(self.instructions) == bool(self.variations):
@@ -79,6 +86,16 @@ class TaskSpec:
         if self.variations:
             return self.variations
         return (Variation(self.instructions[0], tuple(self.instructions[1:])),)
+
+    @property
+    def manipulated_objects(self) -> tuple[str, ...]:
+        """The env attributes of the objects the task moves (:attr:`manipulated`, else :attr:`held_objects`)."""
+        return self.manipulated or self.held_objects
+
+    @property
+    def receiver_object(self) -> str | None:
+        """The env attribute of the receiving object or goal (:attr:`receiver`, else :attr:`goal`), if any."""
+        return self.receiver or self.goal
 
     def variation_of(self, seed: int) -> int:
         """The variation number of the episode of ``seed`` (0 for a task with one)."""
@@ -92,9 +109,15 @@ TASKS = {
         held_objects=("cube",),
         goal="goal_site",
     ),
-    "StackCube-v1": TaskSpec("StackCube-v1", ("stack the red cube on top of the green cube",), held_objects=("cubeA",)),
-    "PushCube-v1": TaskSpec("PushCube-v1", ("push the cube to the target region",), goal="goal_region"),
-    "PullCube-v1": TaskSpec("PullCube-v1", ("pull the blue cube back onto the target region",), goal="goal_region"),
+    "StackCube-v1": TaskSpec(
+        "StackCube-v1", ("stack the red cube on top of the green cube",), held_objects=("cubeA",), receiver="cubeB"
+    ),
+    "PushCube-v1": TaskSpec(
+        "PushCube-v1", ("push the cube to the target region",), goal="goal_region", manipulated=("obj",)
+    ),
+    "PullCube-v1": TaskSpec(
+        "PullCube-v1", ("pull the blue cube back onto the target region",), goal="goal_region", manipulated=("obj",)
+    ),
     "PullCubeTool-v1": TaskSpec(
         "PullCubeTool-v1",
         ("use the red L-shaped tool to pull the blue cube towards the robot",),
@@ -106,17 +129,25 @@ TASKS = {
         ("lift the peg and stand it upright on the table",),
         joint_speed=0.75,
         closing_command=-0.6,
+        manipulated=("peg",),
     ),
     # The sphere turns freely in the fingers, so its pose says nothing about where the hand
     # should be: the oracle replays PlaceSphere's TCP poses as recorded.
-    "PlaceSphere-v1": TaskSpec("PlaceSphere-v1", ("place the blue ball into the bin",), goal="bin"),
+    "PlaceSphere-v1": TaskSpec(
+        "PlaceSphere-v1", ("place the blue ball into the bin",), goal="bin", manipulated=("obj",)
+    ),
     "StackPyramid-v1": TaskSpec(
         "StackPyramid-v1",
         ("stack the cubes into a pyramid: the red cube beside the green one, the blue cube on top of both",),
         held_objects=("cubeA", "cubeC"),
+        receiver="cubeB",
     ),
     "PegInsertionSide-v1": TaskSpec(
-        "PegInsertionSide-v1", ("insert the peg into the hole in the box",), joint_speed=0.75, held_objects=("peg",)
+        "PegInsertionSide-v1",
+        ("insert the peg into the hole in the box",),
+        joint_speed=0.75,
+        held_objects=("peg",),
+        receiver="box",
     ),
     "PlugCharger-v1": TaskSpec(
         "PlugCharger-v1",
@@ -124,6 +155,7 @@ TASKS = {
         direct_move="joint",
         joint_speed=0.5,
         held_objects=("charger",),
+        receiver="receptacle",
     ),
 }
 """Every keyframe-style Panda task ManiSkill 3.0.1 has a motion-planning solution for. Its two
@@ -216,12 +248,16 @@ def make_env(
     """A ManiSkill env of ``task`` with our camera rig (4 fixed cameras + the wrist camera), its goal
     markers visible to every camera (ManiSkill hides PickCube's from the sensors).
 
+    The scene is built with the perturbation the env's ``vihe_perturbation`` holds at that moment
+    (:mod:`vihe.sim.perturb_maniskill`; ``None`` by default: the task as ManiSkill has it).
+
     ``lowpoly_robot`` draws the arm with its collision meshes (:mod:`vihe.sim.assets`), about 10x
     faster to render in software, in this env only (ManiSkill's classes are left as they are).
     """
     _import_maniskill()
     from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
 
+    from vihe.sim import perturb_maniskill
     from vihe.sim.assets import lowpoly_panda_wristcam
 
     agent_cls = lowpoly_panda_wristcam() if lowpoly_robot else PandaWristCam
@@ -233,10 +269,13 @@ def make_env(
     base = REGISTERED_ENVS[spec.env_id].cls
 
     def sensors(self):  # replaces the task's own cameras by the rig above (fov 1 rad)
-        return [
-            CameraConfig(name, sapien_utils.look_at(eye=eye, target=target), image_size, image_size, 1.0, 0.01, 10.0)
-            for name, (eye, target) in FIXED_CAMERAS.items()
-        ]
+        configs = []
+        for name, (eye, target) in FIXED_CAMERAS.items():
+            pose = sapien_utils.look_at(eye=eye, target=target)
+            if self.vihe_perturbation is not None and self.vihe_perturbation.camera_pose is not None:
+                pose = perturb_maniskill.moved_camera_pose(pose, *self.vihe_perturbation.camera_pose[name])
+            configs.append(CameraConfig(name, pose, image_size, image_size, 1.0, 0.01, 10.0))
+        return configs
 
     def load_scene(self, options):
         base._load_scene(self, options)
@@ -245,6 +284,13 @@ def make_env(
         # policy must see it. Only visuals change: the markers have no collision, the success
         # rule reads poses.
         self._hidden_objects = []
+        if self.vihe_perturbation is not None:
+            perturb_maniskill.apply_to_scene(self, self.vihe_perturbation, spec)
+
+    def load_lighting(self, options):
+        base._load_lighting(self, options)
+        if self.vihe_perturbation is not None:
+            perturb_maniskill.apply_to_lights(self, self.vihe_perturbation)
 
     def load_agent(self, options, *args, **kwargs):
         # The tasks compare robot_uids with "panda_wristcam" (initial poses, supported robots), so
@@ -255,7 +301,15 @@ def make_env(
         finally:
             self.robot_uids = uids
 
-    hooks = {"_default_sensor_configs": property(sensors), "_load_scene": load_scene, "_load_agent": load_agent}
+    hooks = {
+        "_default_sensor_configs": property(sensors),
+        "_load_scene": load_scene,
+        "_load_lighting": load_lighting,
+        "_load_agent": load_agent,
+        # The episode's perturbation (vihe.sim.perturb.EpisodePerturbation) the next scene build
+        # makes, set by ManiSkillEnv before a reconfiguring reset; None: the task as it is.
+        "vihe_perturbation": None,
+    }
     cls = type(f"VIHE{base.__name__}", (base,), hooks)
     return cls(
         obs_mode="rgbd",

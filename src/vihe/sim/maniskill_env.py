@@ -11,7 +11,9 @@ import numpy as np
 from vihe.data.observation import Observation
 from vihe.policies.base import Action, EpisodeContext
 from vihe.sim.env_base import EnvBase, MoveResult
-from vihe.sim.maniskill import make_env, sensors_off, task_spec, to_observation
+from vihe.sim.maniskill import FIXED_CAMERAS, make_env, sensors_off, task_spec, to_observation
+from vihe.sim.perturb import EpisodePerturbation, Perturbation, draw_episode
+from vihe.sim.perturb_maniskill import check_task_perturbations, place_distractors
 from vihe.sim.variations import check_instruction_mode, episode_instruction
 
 VIDEO_SIZE = 256
@@ -60,6 +62,8 @@ class ManiSkillEnv(EnvBase):
         task: a name of :data:`vihe.sim.maniskill.SUITE`.
         image_size: the observation cameras' resolution.
         video: record the executor's moves (:meth:`save_video`).
+        perturbations: what every episode perturbs (:mod:`vihe.sim.perturb`), its values drawn
+            from the episode's seed; none by default.
     """
 
     rollout_exceptions = (RuntimeError,)
@@ -70,7 +74,9 @@ class ManiSkillEnv(EnvBase):
     at the start of an episode) fail the same way. A policy's own ``RuntimeError`` (a torch
     error) is not one of these: the runner never guards a plain policy's calls with them."""
 
-    def __init__(self, task: str, image_size: int = 128, video: bool = False) -> None:
+    def __init__(
+        self, task: str, image_size: int = 128, video: bool = False, perturbations: tuple[Perturbation, ...] = ()
+    ) -> None:
         from vihe.sim.executor import KeyposeExecutor
 
         self.task, self.spec = task, task_spec(task)
@@ -87,6 +93,9 @@ class ManiSkillEnv(EnvBase):
         self.executor.on_step = self.recorder  # frames only while the executor moves the arm
         self._rebuilt_for: int | None = None  # the seed whose episode started with a rebuilt scene
         self._seed: int | None = None  # the episode's
+        self.perturbations: tuple[Perturbation, ...] = ()
+        self.perturbation: EpisodePerturbation | None = None  # the episode's drawn values
+        self.set_perturbations(perturbations)
 
     @classmethod
     def check_task(cls, task: str) -> None:
@@ -95,6 +104,26 @@ class ManiSkillEnv(EnvBase):
     @classmethod
     def check_instructions(cls, task: str, mode: str) -> None:
         check_instruction_mode(task_spec(task).task_variations, mode, task)
+
+    @classmethod
+    def check_perturbations(cls, task: str, perturbations: tuple[Perturbation, ...]) -> None:
+        check_task_perturbations(task, task_spec(task), tuple(perturbations))
+
+    def set_perturbations(self, perturbations: tuple[Perturbation, ...]) -> None:
+        self.check_perturbations(self.task, perturbations)
+        self.perturbations = tuple(perturbations)
+
+    def perturbation_record(self) -> dict:
+        return self.perturbation.record() if self.perturbation is not None else {}
+
+    def _build_perturbed(self, seed: int) -> None:
+        """Draw the perturbation of the episode of ``seed``; the next reconfiguring reset builds it."""
+        self.perturbation = draw_episode(self.perturbations, seed, tuple(FIXED_CAMERAS)) if self.perturbations else None
+        self.env.unwrapped.vihe_perturbation = self.perturbation
+
+    def _after_reset(self) -> None:
+        if self.perturbation is not None and self.perturbation.distractors is not None:
+            place_distractors(self.env, self.perturbation)
 
     @property
     def variation(self) -> int:
@@ -120,14 +149,21 @@ class ManiSkillEnv(EnvBase):
         # episodes run before it. Rebuilt, an episode depends on its seed only, and worker
         # processes give the serial records.
         options = {} if self._rebuilt_for == seed else {"reconfigure": True}
+        if options:
+            self._build_perturbed(seed)
         with nullcontext() if observe else sensors_off(self.env):
             self.env.reset(seed=seed, options=options)
+        self._after_reset()
         self._rebuilt_for, self._seed = None, seed
         self.executor.reset()
 
     def observe(self) -> Observation:
         obs = self.env.unwrapped.get_obs(unflattened=True)
-        return to_observation(obs, self.env, self.executor.gripper > 0)
+        observation = to_observation(obs, self.env, self.executor.gripper > 0)
+        if self.perturbation is not None and self.perturbation.depth_noise is not None:
+            for view in observation.cameras.values():
+                view.depth = self.perturbation.noisy_depth(view.depth)
+        return observation
 
     def execute(self, action: Action) -> MoveResult:
         with sensors_off(self.env):  # no rendering while the arm moves
@@ -144,8 +180,10 @@ class ManiSkillEnv(EnvBase):
         return self.executor.task_metrics()
 
     def episode_context(self, seed: int) -> EpisodeContext:
+        self._build_perturbed(seed)
         with sensors_off(self.env):  # the episode starts here, from a rebuilt scene (see reset)
             self.env.reset(seed=seed, options={"reconfigure": True})
+        self._after_reset()  # the expert sees the distractors too
         self._rebuilt_for = seed
         # The oracle runs ManiSkill's expert on the gym env and reads the executor's gripper.
         return EpisodeContext(self.env, self.executor, self.task, seed)

@@ -34,6 +34,7 @@ import numpy as np
 
 from vihe.errors import ConfigError
 from vihe.policies.base import Policy, PrivilegedPolicy
+from vihe.sim.perturb import parse_perturbations
 from vihe.sim.variations import INSTRUCTION_MODES
 
 MAX_KEYFRAME_STEPS = 25
@@ -70,6 +71,9 @@ class EnvRunner:
         instructions: what each episode is told (:data:`vihe.sim.variations.INSTRUCTION_MODES`):
             ``own`` its variation's instruction; ``shuffled`` another variation's; ``paraphrase``
             a held-out wording of its own. The latter two need tasks with variations.
+        perturb: what every episode perturbs (:func:`vihe.sim.perturb.parse_perturbations`'s
+            text or its result), drawn from each episode's seed; each record's ``perturbation``
+            holds the values applied.
     """
 
     def __init__(
@@ -85,6 +89,7 @@ class EnvRunner:
         workers: int = 1,
         env_class: type | None = None,
         instructions: str = "own",
+        perturb: str | tuple = (),
     ) -> None:
         if env_class is None:
             from vihe.sim.maniskill_env import ManiSkillEnv
@@ -101,9 +106,12 @@ class EnvRunner:
                 f"instructions: expected one of {', '.join(INSTRUCTION_MODES)}, got {instructions!r}",
                 param="instructions",
             )
+        perturbations = perturb if isinstance(perturb, tuple) else parse_perturbations(perturb)
         for task in tasks:
             env_class.check_task(task)  # unknown names fail before any simulator starts
             env_class.check_instructions(task, instructions)
+            env_class.check_perturbations(task, perturbations)
+        self.perturbations = perturbations
         self.instructions = instructions
         self.tasks, self.episodes, self.seed = list(tasks), episodes, seed
         self.image_size, self.max_keyframe_steps = image_size, max_keyframe_steps
@@ -134,6 +142,7 @@ class EnvRunner:
             "seed": self.seed,
             "max_keyframe_steps": self.max_keyframe_steps,
             "instructions": self.instructions,
+            "perturb": [str(p) for p in self.perturbations],
             "tasks": {task: task_entry(records.get(task, [])) for task in self.tasks},
         }
         report["mean"] = float(np.mean([t["success"] for t in report["tasks"].values()])) if report["tasks"] else 0.0
@@ -153,6 +162,8 @@ class EnvRunner:
             if link is not None and link.stop.is_set():
                 break
             env = self.env_class(task, image_size=self.image_size, video=bool(self.video_dir))
+            if self.perturbations:
+                env.set_perturbations(self.perturbations)
             try:
                 for s in tqdm(seeds, desc=f"eval {task}", unit="episode", disable=not self.progress):
                     if link is not None and link.stop.is_set():
@@ -189,6 +200,8 @@ class EnvRunner:
             if record.get("expert_success") is False:
                 return record  # nothing to score on this seed; it does not count
         env.reset(seed, observe=observes)
+        if self.perturbations:
+            record["perturbation"] = env.perturbation_record()
         ask(policy.reset)
         instruction = env.episode_instruction(self.instructions)
         record["instruction"] = instruction
