@@ -69,7 +69,6 @@ def set_color(actor, rgb) -> None:
                 material = part.material
                 material.base_color = [*map(float, rgb), 1.0]
                 material.base_color_texture = None
-                material.diffuse_texture = None
 
 
 def scale_physics(actor, mass_scale: float, friction_scale: float) -> None:
