@@ -117,6 +117,7 @@ def test_colors_lights_and_physics_change_what_they_name_and_nothing_else(env):
     np.testing.assert_allclose(front.depth, plain.cameras["front"].depth, equal_nan=True)
     for n, p in poses.items():
         np.testing.assert_array_equal(_p(getattr(base, n)), p)
+
     # the table's pixels have the drawn hue (no longer the wood's)
     def table_pixels(view):
         return view.rgb[np.abs(view.camera.depth_to_world(view.depth)[..., 2]) < 0.01].astype(float)
@@ -168,3 +169,49 @@ def test_depth_noise_on_the_observation_hits_the_fraction_of_valid_pixels(env):
     assert not np.array_equal(second.cameras["front"].depth, noisy.cameras["front"].depth, equal_nan=True)
     again = _episode(env, "depth_noise:heavy")
     np.testing.assert_array_equal(again.cameras["front"].depth, noisy.cameras["front"].depth)
+
+
+class LooksOnce:
+    """A policy that keeps the observations it is shown and has nothing to do."""
+
+    def __init__(self) -> None:
+        self.seen = []
+
+    def reset(self):
+        pass
+
+    def select_action(self, observation, instruction):
+        self.seen.append(observation)
+
+
+@pytest.mark.needs_sim
+def test_the_runner_records_each_episodes_values_and_a_rerun_repeats_them():
+    import copy
+    import json
+
+    from vihe.sim.maniskill import FIXED_CAMERAS
+    from vihe.sim.perturb import draw_episode
+    from vihe.sim.runner import EnvRunner
+
+    runs = []
+    for _ in range(2):
+        policy = LooksOnce()
+        report = EnvRunner(["StackCube-v1"], 2, seed=SEED, image_size=64, progress=False, perturb="all").run(policy)
+        runs.append((report, policy.seen))
+    (report, seen), (again, seen_again) = runs
+    json.dumps(report, allow_nan=False)  # JSON-ready as written
+    assert report["perturb"][:2] == ["camera_pose", "depth_noise:mid"] and len(report["perturb"]) == 8
+    records = report["tasks"]["StackCube-v1"]["records"]
+    for record in records:
+        expected = draw_episode(parse_perturbations("all"), record["seed"], tuple(FIXED_CAMERAS)).record()
+        got = copy.deepcopy(record["perturbation"])
+        for d, e in zip(got["distractors"], expected["distractors"], strict=True):  # placed in the scene only
+            assert len(d.pop("position")) == 3 and e.pop("position") is None
+        assert got == expected
+    assert records[0]["perturbation"] != records[1]["perturbation"]
+    assert [r["perturbation"] for r in again["tasks"]["StackCube-v1"]["records"]] == [
+        r["perturbation"] for r in records
+    ]
+    for a, b in zip(seen, seen_again, strict=True):  # the same images and noisy depths
+        np.testing.assert_array_equal(a.cameras["front"].rgb, b.cameras["front"].rgb)
+        np.testing.assert_array_equal(a.cameras["front"].depth, b.cameras["front"].depth)
