@@ -144,7 +144,21 @@ def test_the_runner_refuses_perturbations_before_anything_runs():
         EnvRunner(["PickColorCube-v1"], 1, perturb="object_color")
     with pytest.raises(ConfigError, match="PullCubeTool-v1 has no receiving object"):
         EnvRunner(["PullCubeTool-v1"], 1, perturb="receiver_color")
-    assert EnvRunner(["PointReach-v0"], 1, env_class=PointReachEnv).perturbations == ()
+    assert EnvRunner(["PointReach-v0"], 1, env_class=PointReachEnv).task_perturbations == {"PointReach-v0": ()}
+    with pytest.raises(ConfigError, match="PointReach-v0 takes none"):
+        EnvRunner(["PointReach-v0"], 1, env_class=PointReachEnv, perturb="all")
+
+
+def test_all_is_every_factor_each_task_can_take():
+    from vihe.sim.runner import EnvRunner
+
+    runner = EnvRunner(["StackCube-v1", "PullCubeTool-v1", "PickColorCube-v1"], 1, perturb="all")
+    factors = {task: [p.factor for p in ps] for task, ps in runner.task_perturbations.items()}
+    assert factors["StackCube-v1"] == list(FACTORS)
+    assert factors["PullCubeTool-v1"] == [f for f in FACTORS if f != "receiver_color"]
+    assert factors["PickColorCube-v1"] == [
+        "camera_pose", "depth_noise", "table_color", "light", "distractors"
+    ]  # fmt: skip
 
 
 def test_cli_bad_perturb_exits_2_naming_the_factor(capsys):

@@ -73,7 +73,8 @@ class EnvRunner:
             a held-out wording of its own. The latter two need tasks with variations.
         perturb: what every episode perturbs (:func:`vihe.sim.perturb.parse_perturbations`'s
             text or its result), drawn from each episode's seed; each record's ``perturbation``
-            holds the values applied.
+            holds the values applied. ``"all"`` is every factor a task can take (a task without a
+            receiving object gets no ``receiver_color``); factors named one by one must all apply.
     """
 
     def __init__(
@@ -107,10 +108,15 @@ class EnvRunner:
                 param="instructions",
             )
         perturbations = perturb if isinstance(perturb, tuple) else parse_perturbations(perturb)
+        self.task_perturbations: dict[str, tuple] = {}
         for task in tasks:
             env_class.check_task(task)  # unknown names fail before any simulator starts
             env_class.check_instructions(task, instructions)
-            env_class.check_perturbations(task, perturbations)
+            if perturb == "all":
+                self.task_perturbations[task] = _applicable(env_class, task, perturbations)
+            else:
+                env_class.check_perturbations(task, perturbations)
+                self.task_perturbations[task] = perturbations
         self.perturbations = perturbations
         self.instructions = instructions
         self.tasks, self.episodes, self.seed = list(tasks), episodes, seed
@@ -162,8 +168,8 @@ class EnvRunner:
             if link is not None and link.stop.is_set():
                 break
             env = self.env_class(task, image_size=self.image_size, video=bool(self.video_dir))
-            if self.perturbations:
-                env.set_perturbations(self.perturbations)
+            if self.task_perturbations[task]:
+                env.set_perturbations(self.task_perturbations[task])
             try:
                 for s in tqdm(seeds, desc=f"eval {task}", unit="episode", disable=not self.progress):
                     if link is not None and link.stop.is_set():
@@ -200,7 +206,7 @@ class EnvRunner:
             if record.get("expert_success") is False:
                 return record  # nothing to score on this seed; it does not count
         env.reset(seed, observe=observes)
-        if self.perturbations:
+        if self.task_perturbations.get(env.task):
             record["perturbation"] = env.perturbation_record()
         ask(policy.reset)
         instruction = env.episode_instruction(self.instructions)
@@ -266,6 +272,20 @@ class EnvRunner:
         for task_records in records.values():
             task_records.sort(key=lambda r: r["seed"])
         return names[0], records
+
+
+def _applicable(env_class, task: str, perturbations: tuple) -> tuple:
+    """Those of ``perturbations`` the env's ``task`` can take (an error if none)."""
+    kept = []
+    for p in perturbations:
+        try:
+            env_class.check_perturbations(task, (p,))
+        except ConfigError:
+            continue
+        kept.append(p)
+    if not kept:
+        raise ConfigError(f"perturb all: {task} takes none of the perturbations", param="perturb")
+    return tuple(kept)
 
 
 class _WorkerLink:
