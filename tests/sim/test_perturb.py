@@ -157,7 +157,7 @@ def test_all_is_every_factor_each_task_can_take():
     assert factors["StackCube-v1"] == list(FACTORS)
     assert factors["PullCubeTool-v1"] == [f for f in FACTORS if f != "receiver_color"]
     assert factors["PickColorCube-v1"] == [
-        "camera_pose", "depth_noise", "table_color", "light", "distractors"
+        "camera_pose", "depth_noise", "table_color", "light"
     ]  # fmt: skip
 
 

@@ -25,14 +25,16 @@ MARKER_HALF_EXTENT_M = 0.1
 PushCube's target has radius 0.1)."""
 SCENE_ACTORS = ("table-workspace", "ground")
 """Actors of the table scene itself, which distractors stand on, not beside."""
-TASK_OBJECT_FACTORS = ("object_color", "receiver_color", "physics")
+TASK_OBJECT_FACTORS = ("object_color", "receiver_color", "physics", "distractors")
+"""Factors a colour task (its instruction names the cube by colour) cannot take: the named cube's
+colour, and which cube it is, are the task; a distractor cube of a like colour would be a second
+cube the instruction names."""
 
 
 def check_task_perturbations(task: str, spec, perturbations: tuple[Perturbation, ...]) -> None:
     """Raise :class:`ConfigError` for a factor ``task`` (its :class:`~vihe.sim.maniskill.TaskSpec`) cannot take."""
     factors = {p.factor for p in perturbations}
     if spec.variations and factors & set(TASK_OBJECT_FACTORS):
-        # The instruction names the cube by its colour, and which cube it is is drawn per episode.
         bad = ", ".join(sorted(factors & set(TASK_OBJECT_FACTORS)))
         raise ConfigError(
             f"perturb {bad}: {task}'s instruction names its cube by colour; not applicable", param="perturb"

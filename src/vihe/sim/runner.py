@@ -201,12 +201,15 @@ class EnvRunner:
         # A privileged policy reads the simulator: what it raises may be the simulator's. A plain
         # one's every exception is its own (_ask), whatever its type.
         ask = (lambda call, *args: call(*args)) if privileged else _ask
+        perturbed = bool(self.task_perturbations.get(env.task))
         if privileged:
             record.update(policy.begin_episode(env.episode_context(seed)))
+            if perturbed:  # the scene the expert ran in
+                record["perturbation"] = env.perturbation_record()
             if record.get("expert_success") is False:
                 return record  # nothing to score on this seed; it does not count
         env.reset(seed, observe=observes)
-        if self.task_perturbations.get(env.task):
+        if perturbed:
             record["perturbation"] = env.perturbation_record()
         ask(policy.reset)
         instruction = env.episode_instruction(self.instructions)
