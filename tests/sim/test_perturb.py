@@ -152,7 +152,7 @@ def test_the_runner_refuses_perturbations_before_anything_runs():
 def test_all_is_every_factor_each_task_can_take():
     from vihe.sim.runner import EnvRunner
 
-    runner = EnvRunner(["StackCube-v1", "PullCubeTool-v1", "PickColorCube-v1"], 1, perturb="all")
+    runner = EnvRunner(["StackCube-v1", "PullCubeTool-v1", "PickColorCube-v1"], 1, perturb=" all,")
     factors = {task: [p.factor for p in ps] for task, ps in runner.task_perturbations.items()}
     assert factors["StackCube-v1"] == list(FACTORS)
     assert factors["PullCubeTool-v1"] == [f for f in FACTORS if f != "receiver_color"]

@@ -215,3 +215,18 @@ def test_the_runner_records_each_episodes_values_and_a_rerun_repeats_them():
     for a, b in zip(seen, seen_again, strict=True):  # the same images and noisy depths
         np.testing.assert_array_equal(a.cameras["front"].rgb, b.cameras["front"].rgb)
         np.testing.assert_array_equal(a.cameras["front"].depth, b.cameras["front"].depth)
+
+
+@pytest.mark.needs_sim
+def test_the_oracle_runs_its_expert_in_the_perturbed_scene_and_records_it(env):
+    from vihe.sim.evaluate import PolicyByName
+    from vihe.sim.runner import EnvRunner
+
+    runner = EnvRunner(["StackCube-v1"], 1, seed=SEED, progress=False, perturb="all")
+    env.set_perturbations(runner.task_perturbations["StackCube-v1"])
+    record = runner.run_episode(env, PolicyByName("oracle")(), SEED, {"seed": SEED})
+    assert record["expert_success"] and record["success"]
+    assert set(record["perturbation"]) == {p.factor for p in parse_perturbations("all")}
+    # the episode kept the scene the expert ran in: its distractors where they were placed
+    positions = [d["position"] for d in record["perturbation"]["distractors"]]
+    assert positions == [pytest.approx(list(_p(a)), abs=0.01) for a in env.env.unwrapped.vihe_distractors]

@@ -115,6 +115,14 @@ def parse_perturbations(text: str | Sequence[str] | None) -> tuple[Perturbation,
     return tuple(sorted(parsed, key=lambda p: FACTORS.index(p.factor)))
 
 
+def names_all(text: str | Sequence[str] | None) -> bool:
+    """Whether ``text`` (as :func:`parse_perturbations` reads it) is ``all``."""
+    if text is None:
+        return False
+    items = [s.strip() for part in ([text] if isinstance(text, str) else text) for s in part.split(",")]
+    return [s for s in items if s] == ["all"]
+
+
 def factor_rng(seed: int, factor: str) -> np.random.Generator:
     """The generator of ``factor``'s values in the episode of ``seed`` (its own stream)."""
     return np.random.default_rng([int(seed), PERTURB_STREAM, FACTORS.index(factor)])

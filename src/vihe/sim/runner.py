@@ -26,7 +26,7 @@ import copy
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
@@ -34,7 +34,7 @@ import numpy as np
 
 from vihe.errors import ConfigError
 from vihe.policies.base import Policy, PrivilegedPolicy
-from vihe.sim.perturb import parse_perturbations
+from vihe.sim.perturb import Perturbation, names_all, parse_perturbations
 from vihe.sim.variations import INSTRUCTION_MODES
 
 MAX_KEYFRAME_STEPS = 25
@@ -90,7 +90,7 @@ class EnvRunner:
         workers: int = 1,
         env_class: type | None = None,
         instructions: str = "own",
-        perturb: str | tuple = (),
+        perturb: str | Sequence[str] | tuple[Perturbation, ...] = (),
     ) -> None:
         if env_class is None:
             from vihe.sim.maniskill_env import ManiSkillEnv
@@ -107,12 +107,13 @@ class EnvRunner:
                 f"instructions: expected one of {', '.join(INSTRUCTION_MODES)}, got {instructions!r}",
                 param="instructions",
             )
-        perturbations = perturb if isinstance(perturb, tuple) else parse_perturbations(perturb)
+        parsed = not isinstance(perturb, str) and all(isinstance(p, Perturbation) for p in perturb)
+        perturbations = tuple(perturb) if parsed else parse_perturbations(perturb)
         self.task_perturbations: dict[str, tuple] = {}
         for task in tasks:
             env_class.check_task(task)  # unknown names fail before any simulator starts
             env_class.check_instructions(task, instructions)
-            if perturb == "all":
+            if names_all(perturb):
                 self.task_perturbations[task] = _applicable(env_class, task, perturbations)
             else:
                 env_class.check_perturbations(task, perturbations)
