@@ -169,7 +169,7 @@ class EnvRunner:
             if link is not None and link.stop.is_set():
                 break
             env = self.env_class(task, image_size=self.image_size, video=bool(self.video_dir))
-            if self.task_perturbations[task]:
+            if self.task_perturbations.get(task):
                 env.set_perturbations(self.task_perturbations[task])
             try:
                 for s in tqdm(seeds, desc=f"eval {task}", unit="episode", disable=not self.progress):
