@@ -105,7 +105,7 @@ def test_drawn_values_stay_in_their_ranges():
         assert 0.5 <= scale <= 1.5 and all(0.5 <= s <= 1.5 for s in d.physics)
         assert 1 <= len(d.distractors) <= 2
         assert all(x.shape in ("cube", "sphere") and 0.015 <= x.size <= 0.025 for x in d.distractors)
-        assert d.depth_noise == (0.5, 0.1)
+        assert d.depth_noise == (0.5, 0.1) and 0.75 <= d.object_size <= 1.25
     counts = {len(draw_episode(parse_perturbations("distractors"), s, CAMERAS).distractors) for s in range(50)}
     assert counts == {1, 2}
 
@@ -154,8 +154,13 @@ def test_all_is_every_factor_each_task_can_take():
 
     runner = EnvRunner(["StackCube-v1", "PullCubeTool-v1", "PickColorCube-v1"], 1, perturb=" all,")
     factors = {task: [p.factor for p in ps] for task, ps in runner.task_perturbations.items()}
-    assert factors["StackCube-v1"] == list(FACTORS)
-    assert factors["PullCubeTool-v1"] == [f for f in FACTORS if f != "receiver_color"]
+    assert factors["StackCube-v1"] == [f for f in FACTORS if f != "object_size"]
+    assert factors["PullCubeTool-v1"] == [f for f in FACTORS if f not in ("receiver_color", "object_size")]
+    assert [p.factor for p in EnvRunner(["PushCube-v1"], 1, perturb="all").task_perturbations["PushCube-v1"]] == list(
+        FACTORS
+    )
+    with pytest.raises(ConfigError, match="object_size: applies to PickCube-v1, PushCube-v1, PullCube-v1 only"):
+        EnvRunner(["StackCube-v1"], 1, perturb="object_size")
     assert factors["PickColorCube-v1"] == [
         "camera_pose", "depth_noise", "table_color", "light"
     ]  # fmt: skip

@@ -200,10 +200,11 @@ def test_the_runner_records_each_episodes_values_and_a_rerun_repeats_them():
         runs.append((report, policy.seen))
     (report, seen), (again, seen_again) = runs
     json.dumps(report, allow_nan=False)  # JSON-ready as written
-    assert report["perturb"][:2] == ["camera_pose", "depth_noise:mid"] and len(report["perturb"]) == 8
+    assert report["perturb"] == [str(p) for p in parse_perturbations("all")]  # what was asked for
+    applied = parse_perturbations("all")[:-1]  # StackCube takes every factor but object_size
     records = report["tasks"]["StackCube-v1"]["records"]
     for record in records:
-        expected = draw_episode(parse_perturbations("all"), record["seed"], tuple(FIXED_CAMERAS)).record()
+        expected = draw_episode(applied, record["seed"], tuple(FIXED_CAMERAS)).record()
         got = copy.deepcopy(record["perturbation"])
         for d, e in zip(got["distractors"], expected["distractors"], strict=True):  # placed in the scene only
             assert len(d.pop("position")) == 3 and e.pop("position") is None
@@ -226,7 +227,36 @@ def test_the_oracle_runs_its_expert_in_the_perturbed_scene_and_records_it(env):
     env.set_perturbations(runner.task_perturbations["StackCube-v1"])
     record = runner.run_episode(env, PolicyByName("oracle")(), SEED, {"seed": SEED})
     assert record["expert_success"] and record["success"]
-    assert set(record["perturbation"]) == {p.factor for p in parse_perturbations("all")}
+    assert set(record["perturbation"]) == {p.factor for p in parse_perturbations("all")} - {"object_size"}
     # the episode kept the scene the expert ran in: its distractors where they were placed
     positions = [d["position"] for d in record["perturbation"]["distractors"]]
     assert positions == [pytest.approx(list(_p(a)), abs=0.01) for a in env.env.unwrapped.vihe_distractors]
+
+
+@pytest.mark.needs_sim
+def test_object_size_scales_the_cube_the_task_rests_and_scores_and_a_plain_episode_restores_it():
+    import sapien
+
+    from vihe.sim.maniskill_env import ManiSkillEnv
+
+    env = ManiSkillEnv("PushCube-v1", image_size=64)
+    try:
+
+        def half_size():
+            base = env.env.unwrapped
+            body = base.obj._objs[0].find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
+            box = np.asarray(body.compute_global_aabb_tight())
+            return (box[1, 2] - box[0, 2]) / 2, _p(base.obj)[2], base.cube_half_size
+
+        _episode(env, None)
+        plain = half_size()
+        assert plain == pytest.approx((0.02, 0.02, 0.02), abs=1e-4)
+        _episode(env, "object_size")
+        scale = env.perturbation.object_size
+        assert env.perturbation_record() == {"object_size": {"scale": round(scale, 5)}} and abs(scale - 1) > 0.01
+        # the collision box, where it rests and what the success rule reads: all the scaled size
+        assert half_size() == pytest.approx((0.02 * scale,) * 3, abs=1e-4)
+        _episode(env, None)
+        assert half_size() == pytest.approx(plain, abs=1e-6)
+    finally:
+        env.close()

@@ -278,6 +278,7 @@ def make_env(
         return configs
 
     def load_scene(self, options):
+        perturb_maniskill.size_cube(self)
         base._load_scene(self, options)
         # ManiSkill hides some goal markers (PickCube's green target) from the sensor cameras and
         # shows them only in its human render; the instruction names the goal, so a vision-only

@@ -22,6 +22,8 @@ Factors (ranges as COLOSSEUM's configs, where it has the factor):
   [0.015, 0.025] m; colour uniform in [0, 1]^3) resting on free table space, clear of every task object.
 - ``physics``: the manipulated objects' mass scaled by a factor uniform in [0.5, 1.5] and their
   static and dynamic friction by another, uniform in [0.5, 1.5].
+- ``object_size``: the task's cube scaled by a factor uniform in [0.75, 1.25] (the tasks whose one
+  cube's size the task itself reads everywhere: :data:`vihe.sim.perturb_maniskill.SIZE_TASKS`).
 """
 
 from __future__ import annotations
@@ -42,8 +44,10 @@ FACTORS = (
     "light",
     "distractors",
     "physics",
+    "object_size",
 )
-"""The known factors, in the order ``all`` applies them (a factor's RNG stream is its index here)."""
+"""The known factors, in the order ``all`` applies them (a factor's RNG stream is its index here,
+so a new factor goes last)."""
 
 PERTURB_STREAM = 0x0C0105
 """Second word of every perturbation generator's seed: keeps them apart from any other use of the episode seed."""
@@ -61,6 +65,7 @@ LIGHT_OFFSET = (0.0, 0.5)
 LIGHT_SCALE = (0.5, 1.5)
 DISTRACTOR_SIZE_M = (0.015, 0.025)
 PHYSICS_SCALE = (0.5, 1.5)
+SIZE_SCALE = (0.75, 1.25)
 
 
 @dataclass(frozen=True)
@@ -179,7 +184,8 @@ class EpisodePerturbation:
 
     ``camera_pose``: per camera name ``(position offset (3,), xyz Euler angles (3,))``;
     ``depth_noise``: ``(fraction, sigma)``; colours: RGB in [0, 1]; ``light``: ``(ambient offset
-    (3,), directional offset (3,), scale)``; ``physics``: ``(mass scale, friction scale)``.
+    (3,), directional offset (3,), scale)``; ``physics``: ``(mass scale, friction scale)``;
+    ``object_size``: the cube's scale.
     ``depth_rng`` draws the noise of each observation in turn; ``distractor_positions`` are filled
     in where the env placed the distractors (xyz, world; ``None``: no free spot, left off the table).
     """
@@ -193,6 +199,7 @@ class EpisodePerturbation:
     light: tuple[np.ndarray, np.ndarray, float] | None = None
     distractors: tuple[Distractor, ...] | None = None
     physics: tuple[float, float] | None = None
+    object_size: float | None = None
     depth_rng: np.random.Generator | None = None
     distractor_positions: list[list[float] | None] = field(default_factory=list)
 
@@ -234,6 +241,8 @@ class EpisodePerturbation:
             ]
         if self.physics is not None:
             out["physics"] = {"mass_scale": _round(self.physics[0])[0], "friction_scale": _round(self.physics[1])[0]}
+        if self.object_size is not None:
+            out["object_size"] = {"scale": _round(self.object_size)[0]}
         return out
 
 
@@ -272,6 +281,8 @@ def draw_episode(perturbations: Sequence[Perturbation], seed: int, cameras: Sequ
             )
         elif p.factor == "physics":
             draw.physics = (float(rng.uniform(*PHYSICS_SCALE)), float(rng.uniform(*PHYSICS_SCALE)))
+        elif p.factor == "object_size":
+            draw.object_size = float(rng.uniform(*SIZE_SCALE))
     return draw
 
 

@@ -25,6 +25,11 @@ MARKER_HALF_EXTENT_M = 0.1
 PushCube's target has radius 0.1)."""
 SCENE_ACTORS = ("table-workspace", "ground")
 """Actors of the table scene itself, which distractors stand on, not beside."""
+SIZE_TASKS = ("PickCube-v1", "PushCube-v1", "PullCube-v1")
+"""The tasks ``object_size`` applies to: one cube whose half size is the task's ``cube_half_size``,
+which its placement and success rule read too (so a rescaled cube rests on the table and is scored
+as one). Elsewhere the size is fixed where the scene is built (StackCube, StackPyramid), the
+object is no cube, or the instruction names the cube (the colour tasks)."""
 TASK_OBJECT_FACTORS = ("object_color", "receiver_color", "physics", "distractors")
 """Factors a colour task (its instruction names the cube by colour) cannot take: the named cube's
 colour, and which cube it is, are the task; a distractor cube of a like colour would be a second
@@ -39,6 +44,8 @@ def check_task_perturbations(task: str, spec, perturbations: tuple[Perturbation,
         raise ConfigError(
             f"perturb {bad}: {task}'s instruction names its cube by colour; not applicable", param="perturb"
         )
+    if "object_size" in factors and task not in SIZE_TASKS:
+        raise ConfigError(f"perturb object_size: applies to {', '.join(SIZE_TASKS)} only, not {task}", param="perturb")
     if "receiver_color" in factors and spec.receiver_object is None:
         raise ConfigError(f"perturb receiver_color: {task} has no receiving object", param="perturb")
 
@@ -89,6 +96,19 @@ def scale_physics(actor, mass_scale: float, friction_scale: float) -> None:
             shape.physical_material = sapien.physx.PhysxMaterial(
                 m.static_friction * friction_scale, m.dynamic_friction * friction_scale, m.restitution
             )
+
+
+def size_cube(env) -> None:
+    """Set the task's ``cube_half_size`` for the scene about to be built (in ``_load_scene``, before
+    the task's own): its own value times the episode's ``object_size`` scale, or its own value again.
+    A task never resized is left as it is."""
+    draw = env.vihe_perturbation
+    scale = draw.object_size if draw is not None else None
+    if scale is None and not hasattr(env, "vihe_cube_half_size"):
+        return
+    if not hasattr(env, "vihe_cube_half_size"):
+        env.vihe_cube_half_size = env.cube_half_size  # the task's own, kept across rebuilds
+    env.cube_half_size = env.vihe_cube_half_size * (1.0 if scale is None else scale)
 
 
 def apply_to_scene(env, draw: EpisodePerturbation, spec) -> None:
