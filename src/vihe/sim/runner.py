@@ -26,7 +26,7 @@ import copy
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
@@ -34,6 +34,7 @@ import numpy as np
 
 from vihe.errors import ConfigError
 from vihe.policies.base import Policy, PrivilegedPolicy
+from vihe.sim.perturb import Perturbation, names_all, parse_perturbations
 from vihe.sim.variations import INSTRUCTION_MODES
 
 MAX_KEYFRAME_STEPS = 25
@@ -70,6 +71,10 @@ class EnvRunner:
         instructions: what each episode is told (:data:`vihe.sim.variations.INSTRUCTION_MODES`):
             ``own`` its variation's instruction; ``shuffled`` another variation's; ``paraphrase``
             a held-out wording of its own. The latter two need tasks with variations.
+        perturb: what every episode perturbs (:func:`vihe.sim.perturb.parse_perturbations`'s
+            text or its result), drawn from each episode's seed; each record's ``perturbation``
+            holds the values applied. ``"all"`` is every factor a task can take (a task without a
+            receiving object gets no ``receiver_color``); factors named one by one must all apply.
     """
 
     def __init__(
@@ -85,6 +90,7 @@ class EnvRunner:
         workers: int = 1,
         env_class: type | None = None,
         instructions: str = "own",
+        perturb: str | Sequence[str] | tuple[Perturbation, ...] = (),
     ) -> None:
         if env_class is None:
             from vihe.sim.maniskill_env import ManiSkillEnv
@@ -101,9 +107,18 @@ class EnvRunner:
                 f"instructions: expected one of {', '.join(INSTRUCTION_MODES)}, got {instructions!r}",
                 param="instructions",
             )
+        parsed = not isinstance(perturb, str) and all(isinstance(p, Perturbation) for p in perturb)
+        perturbations = tuple(perturb) if parsed else parse_perturbations(perturb)
+        self.task_perturbations: dict[str, tuple] = {}
         for task in tasks:
             env_class.check_task(task)  # unknown names fail before any simulator starts
             env_class.check_instructions(task, instructions)
+            if names_all(perturb):
+                self.task_perturbations[task] = _applicable(env_class, task, perturbations)
+            else:
+                env_class.check_perturbations(task, perturbations)
+                self.task_perturbations[task] = perturbations
+        self.perturbations = perturbations
         self.instructions = instructions
         self.tasks, self.episodes, self.seed = list(tasks), episodes, seed
         self.image_size, self.max_keyframe_steps = image_size, max_keyframe_steps
@@ -134,6 +149,7 @@ class EnvRunner:
             "seed": self.seed,
             "max_keyframe_steps": self.max_keyframe_steps,
             "instructions": self.instructions,
+            "perturb": [str(p) for p in self.perturbations],
             "tasks": {task: task_entry(records.get(task, [])) for task in self.tasks},
         }
         report["mean"] = float(np.mean([t["success"] for t in report["tasks"].values()])) if report["tasks"] else 0.0
@@ -153,6 +169,8 @@ class EnvRunner:
             if link is not None and link.stop.is_set():
                 break
             env = self.env_class(task, image_size=self.image_size, video=bool(self.video_dir))
+            if self.task_perturbations.get(task):
+                env.set_perturbations(self.task_perturbations[task])
             try:
                 for s in tqdm(seeds, desc=f"eval {task}", unit="episode", disable=not self.progress):
                     if link is not None and link.stop.is_set():
@@ -184,11 +202,16 @@ class EnvRunner:
         # A privileged policy reads the simulator: what it raises may be the simulator's. A plain
         # one's every exception is its own (_ask), whatever its type.
         ask = (lambda call, *args: call(*args)) if privileged else _ask
+        perturbed = bool(self.task_perturbations.get(env.task))
         if privileged:
             record.update(policy.begin_episode(env.episode_context(seed)))
+            if perturbed:  # the scene the expert ran in
+                record["perturbation"] = env.perturbation_record()
             if record.get("expert_success") is False:
                 return record  # nothing to score on this seed; it does not count
         env.reset(seed, observe=observes)
+        if perturbed:
+            record["perturbation"] = env.perturbation_record()
         ask(policy.reset)
         instruction = env.episode_instruction(self.instructions)
         record["instruction"] = instruction
@@ -253,6 +276,20 @@ class EnvRunner:
         for task_records in records.values():
             task_records.sort(key=lambda r: r["seed"])
         return names[0], records
+
+
+def _applicable(env_class, task: str, perturbations: tuple) -> tuple:
+    """Those of ``perturbations`` the env's ``task`` can take (an error if none)."""
+    kept = []
+    for p in perturbations:
+        try:
+            env_class.check_perturbations(task, (p,))
+        except ConfigError:
+            continue
+        kept.append(p)
+    if not kept:
+        raise ConfigError(f"perturb all: {task} takes none of the perturbations", param="perturb")
+    return tuple(kept)
 
 
 class _WorkerLink:
