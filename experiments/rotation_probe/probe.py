@@ -68,7 +68,8 @@ DESIGNS: dict[str, list[str]] = {
     "conv_reader": ["network.rotation_reader=conv"],
     # the same CNN over 24-pixel windows of each view (renders and features) at the stage's position
     "window": ["network.rotation_reader=window"],
-    "window_continuous": ["network.rotation_reader=window", "action.refinement_rotation_head=continuous"],
+    # ... and the relative stages' continuous correction read from the windows alone
+    "window_residual": ["network.rotation_reader=window", "action.refinement_rotation_head=continuous"],
     "conv_reader_continuous_all_axes": [
         "network.rotation_reader=conv",
         "action.refinement_rotation_head=continuous",

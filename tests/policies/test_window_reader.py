@@ -113,3 +113,14 @@ def test_window_settings_are_checked():
         load_config("cpu-small", ["network.rotation_reader=crop"])
     default = VIHEPolicy(load_config("cpu-small", TINY_POLICY))
     assert not any("reader" in k for k in default.state_dict())
+
+
+def test_with_windows_the_residual_correction_is_read_from_the_windows_alone():
+    policy = _window_policy(["action.refinement_rotation_head=continuous"])
+    head = policy.heads[1]
+    inputs = {}
+    head.residual_rotation.register_forward_hook(lambda m, args, out: inputs.update(x=args[0]))
+    head.reader.register_forward_hook(lambda m, args, out: inputs.update(read=out))
+    batch = _fake_batch(policy.config)
+    policy(batch, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(inputs["x"], inputs["read"])

@@ -243,7 +243,8 @@ class ActionHead(nn.Module):
     features (it needs ``image_size``) adds ``hidden`` inputs to the MLP, after the pooled inputs
     (and after ``input_norm``, which standardises the pooled inputs only); with ``"window"`` the
     reader reads ``window_channels``-channel windows of ``window_size`` pixels instead
-    (:func:`crop_windows`, given to :meth:`forward`).
+    (:func:`crop_windows`, given to :meth:`forward`), and a ``residual_rotation`` reads the
+    windows' reading alone.
     """
 
     def __init__(
@@ -329,7 +330,10 @@ class ActionHead(nn.Module):
             hidden = self.mlp[:-1](x)
             out = self.mlp[-1](hidden).float()
             if self.residual_rotation is not None:
-                residual = self.residual_rotation(hidden).float()
+                # With windows, the correction is read from them alone (as a plain CNN on the
+                # windows reads a rig's turn, ``experiments/rotation_probe``), not through the MLP
+                # the classes and the gripper share.
+                residual = self.residual_rotation(read if self.reads_window else hidden).float()
         if self.conditioned_rotation is not None:
             logits = {
                 "rotation": self.conditioned_rotation(hidden, out[:, :nb], rotation_condition),
