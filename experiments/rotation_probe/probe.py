@@ -68,6 +68,8 @@ DESIGNS: dict[str, list[str]] = {
     "conv_reader": ["network.rotation_reader=conv"],
     # the same CNN over 24-pixel windows of each view (renders and features) at the stage's position
     "window": ["network.rotation_reader=window"],
+    # ... with the in-hand rigs also turned about roll and pitch in training (stage 0 errs there too)
+    "window_all_axes": ["network.rotation_reader=window", "augmentation.in_hand_rotation_deg=[15,15,45]"],
     # ... and the relative stages' continuous correction read from the windows alone
     "window_residual": ["network.rotation_reader=window", "action.refinement_rotation_head=continuous"],
     "conv_reader_continuous_all_axes": [
