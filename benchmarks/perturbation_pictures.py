@@ -39,7 +39,7 @@ def main() -> None:
     from vihe.sim.maniskill_env import ManiSkillEnv
     from vihe.sim.perturb import FACTORS, parse_perturbations
 
-    env = ManiSkillEnv(args.task, image_size=256)
+    env = ManiSkillEnv(args.task, image_size=160)
     factors = []
     for factor in FACTORS:
         try:
@@ -50,7 +50,7 @@ def main() -> None:
     env.set_perturbations(())
     env.reset(args.seed)
     plain = env.observe().cameras[args.camera]
-    fig, axes = plt.subplots(len(factors), 2, figsize=(6, 3 * len(factors)))
+    fig, axes = plt.subplots(len(factors), 2, figsize=(4.4, 2.3 * len(factors)))
     for row, factor in zip(axes, factors, strict=True):
         env.set_perturbations(parse_perturbations(factor))
         env.reset(args.seed)
@@ -65,7 +65,7 @@ def main() -> None:
     fig.suptitle(f"{args.task}, seed {args.seed}, the {args.camera} camera", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.985))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=80)
+    fig.savefig(args.out, dpi=70)
     print(f"wrote {args.out}")
 
 
