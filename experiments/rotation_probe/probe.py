@@ -36,6 +36,7 @@ from experiments.rotation_probe.scenes import WORKSPACE, SceneSpec, draw_batch
 from vihe.data.augment import in_hand_rig_placement
 from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_6d_to_matrix, rotation_angle
 from vihe.policies.vihe.configuration import load_config
+from vihe.policies.vihe.heads import crop_windows
 from vihe.policies.vihe.modeling import stage_input
 from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.rendering.rasterizer import rasterize
@@ -251,20 +252,11 @@ CROP = 24
 
 def crop_at_target(x: Tensor, cams, position: Tensor) -> Tensor:
     """Each view's ``CROP``-pixel window centred on the target's projection (zeros outside the image
-    and in the views that do not see it): what a head pooling at the position could read.
+    and in the views that do not see it): what a head pooling at the position could read, cut as
+    the window reader cuts it (:func:`vihe.policies.vihe.heads.crop_windows`).
     ``x (B, V, C, S, S), position (B, 3) -> (B, V, C, CROP, CROP)``."""
-    B, V, _, S, _ = x.shape
     uv, depth = cams.project(position[:, None].float())
-    seen = cams.in_view(uv, depth)[..., 0]  # (B, V)
-    centre = uv[:, :, 0].round().long()  # (B, V, 2) column, row
-    padded = torch.nn.functional.pad(x, (CROP, CROP, CROP, CROP))
-    offsets = torch.arange(CROP) - CROP // 2 + CROP
-    cols = (centre[..., 0:1] + offsets).clamp(0, S + 2 * CROP - 1)  # (B, V, CROP)
-    rows = (centre[..., 1:2] + offsets).clamp(0, S + 2 * CROP - 1)
-    b = torch.arange(B)[:, None, None, None]
-    v = torch.arange(V)[None, :, None, None]
-    window = padded.permute(0, 1, 3, 4, 2)[b, v, rows[..., :, None], cols[..., None, :]]  # (B, V, CROP, CROP, C)
-    return window.permute(0, 1, 4, 2, 3) * seen[..., None, None, None].float()
+    return crop_windows(x, uv[:, :, 0], cams.in_view(uv, depth)[..., 0], CROP)
 
 
 class ReferenceCNN(nn.Module):
