@@ -12,7 +12,9 @@ from vihe.sim.perturb import (
     CAMERA_POSITION_M,
     DEPTH_NOISE_LEVELS,
     FACTORS,
+    TEXTURE_KINDS,
     Perturbation,
+    Texture,
     add_depth_noise,
     draw_episode,
     euler_xyz_to_matrix,
@@ -106,6 +108,9 @@ def test_drawn_values_stay_in_their_ranges():
         assert 1 <= len(d.distractors) <= 2
         assert all(x.shape in ("cube", "sphere") and 0.015 <= x.size <= 0.025 for x in d.distractors)
         assert d.depth_noise == (0.5, 0.1) and 0.75 <= d.object_size <= 1.25
+        for t in (d.table_texture, d.background):
+            assert t.kind in TEXTURE_KINDS and 2 <= t.cells <= 12 and 0 <= t.angle < np.pi
+            assert all(0 <= v <= 1 for c in t.colors for v in c)
     counts = {len(draw_episode(parse_perturbations("distractors"), s, CAMERAS).distractors) for s in range(50)}
     assert counts == {1, 2}
 
@@ -162,7 +167,7 @@ def test_all_is_every_factor_each_task_can_take():
     with pytest.raises(ConfigError, match="object_size: applies to PickCube-v1, PushCube-v1, PullCube-v1 only"):
         EnvRunner(["StackCube-v1"], 1, perturb="object_size")
     assert factors["PickColorCube-v1"] == [
-        "camera_pose", "depth_noise", "table_color", "light"
+        "camera_pose", "depth_noise", "table_color", "light", "table_texture", "background"
     ]  # fmt: skip
 
 
@@ -175,3 +180,54 @@ def test_cli_bad_perturb_exits_2_naming_the_factor(capsys):
     assert "unknown factor 'fog'" in err and "depth_noise" in err and "Traceback" not in err
     assert main([*argv, "--perturb", "depth_noise:extreme"]) == 2
     assert "known: light, mid, heavy" in capsys.readouterr().err
+
+
+BLACK, WHITE = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
+
+
+def test_checker_and_stripe_textures_alternate_their_two_colours_by_cell():
+    checker = Texture("checker", (BLACK, (1.0, 0.5, 0.0)), cells=4).image(64)
+    assert checker.shape == (64, 64, 3) and checker.dtype == np.uint8
+    # 16 px cells: (row 0, col 0) first colour, (row 0, col 16) second, (16, 16) first again
+    assert checker[0, 0].tolist() == [0, 0, 0] and checker[0, 16].tolist() == [255, 128, 0]
+    assert checker[16, 16].tolist() == [0, 0, 0] and checker[47, 20].tolist() == [255, 128, 0]
+    vertical = Texture("stripes", (BLACK, WHITE), cells=4, angle=0.0).image(64)
+    np.testing.assert_array_equal(vertical[0], vertical[63])  # stripes along the rows: every row the same
+    assert vertical[0, 15].tolist() == [0, 0, 0] and vertical[0, 16].tolist() == [255, 255, 255]
+    horizontal = Texture("stripes", (BLACK, WHITE), cells=4, angle=np.pi / 2).image(64)
+    np.testing.assert_array_equal(horizontal, vertical.transpose(1, 0, 2))
+
+
+def test_noise_texture_is_its_seeds_grid_interpolated_between_the_colours():
+    texture = Texture("noise", (BLACK, WHITE), cells=2, seed=7)
+    image = texture.image(4).astype(float) / 255  # pixel centres at 0.25, 0.75, 1.25, 1.75 cells
+    grid = np.random.default_rng(7).uniform(0, 1, (3, 3))
+
+    def bilinear(x, y):
+        x0, y0 = int(x), int(y)
+        fx, fy = x - x0, y - y0
+        return (
+            grid[y0, x0] * (1 - fx) * (1 - fy) + grid[y0, x0 + 1] * fx * (1 - fy)
+            + grid[y0 + 1, x0] * (1 - fx) * fy + grid[y0 + 1, x0 + 1] * fx * fy
+        )  # fmt: skip
+
+    for row, y in enumerate((0.25, 0.75, 1.25, 1.75)):
+        for col, x in enumerate((0.25, 0.75, 1.25, 1.75)):
+            assert image[row, col] == pytest.approx([bilinear(x, y)] * 3, abs=1 / 255)
+    np.testing.assert_array_equal(texture.image(4), Texture("noise", (BLACK, WHITE), 2, seed=7).image(4))
+    assert not np.array_equal(texture.image(4), Texture("noise", (BLACK, WHITE), 2, seed=8).image(4))
+
+
+def test_a_texture_record_says_everything_that_makes_its_image():
+    d = draw_episode(parse_perturbations("table_texture,background"), 11, CAMERAS)
+    record = d.record()
+    assert set(record) == {"table_texture", "background"}
+    for name in record:
+        r = record[name]
+        again = Texture(r["kind"], tuple(tuple(c) for c in r["colors"]), r["cells"], r["angle_rad"], r["seed"])
+        np.testing.assert_allclose(
+            again.image(32).astype(int), getattr(d, name).image(32).astype(int), atol=1
+        )  # the record rounds to 1e-5
+    assert d.table_texture != d.background  # each factor on its own stream
+    with pytest.raises(ConfigError, match="unknown kind 'waves'"):
+        Texture("waves", (BLACK, WHITE), 2).image(8)

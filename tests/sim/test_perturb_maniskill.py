@@ -133,6 +133,43 @@ def test_colors_lights_and_physics_change_what_they_name_and_nothing_else(env):
 
 
 @pytest.mark.needs_sim
+def test_table_texture_and_background_texture_the_table_and_the_floor_and_nothing_else(env):
+    import sapien
+
+    def world_z(view):
+        return view.camera.depth_to_world(view.depth)[..., 2]
+
+    def textures(actor):
+        body = actor._objs[0].find_component_by_type(sapien.render.RenderBodyComponent)
+        return [p.material for s in body.render_shapes for p in s.parts]
+
+    plain = _episode(env, None).cameras["left_shoulder"]
+    table, floor = np.abs(world_z(plain)) < 0.01, world_z(plain) < -0.5
+    assert table.sum() > 500 and floor.sum() > 100  # this camera sees both
+
+    def diff(view, mask):
+        return np.abs(view.rgb.astype(int) - plain.rgb)[mask].mean()
+
+    textured = _episode(env, "table_texture").cameras["left_shoulder"]
+    draw, record = env.perturbation.table_texture, env.perturbation_record()
+    assert set(record) == {"table_texture"} and record["table_texture"]["kind"] == draw.kind
+    materials = textures(env.env.unwrapped.scene.actors["table-workspace"])
+    assert all(m.base_color_texture is not None and m.normal_texture is None for m in materials)
+    assert diff(textured, table) > 10 and diff(textured, floor) < 1
+    np.testing.assert_allclose(textured.depth, plain.depth, equal_nan=True)  # the geometry is the plain one's
+
+    backdrop = _episode(env, "background").cameras["left_shoulder"]
+    assert set(env.perturbation_record()) == {"background"}
+    assert diff(backdrop, floor) > 10 and diff(backdrop, table) < 1
+    np.testing.assert_allclose(backdrop.depth, plain.depth, equal_nan=True)
+    # the texture is the drawn one: the floor's colours span its two colours' gap, not the grey grid's
+    c0, c1 = (np.asarray(c) * 255 for c in env.perturbation.background.colors)
+    seen = backdrop.rgb[floor].astype(float)
+    assert np.ptp(seen @ (c1 - c0), axis=0) > 0.3 * np.dot(c1 - c0, c1 - c0)
+    np.testing.assert_array_equal(_episode(env, None).cameras["left_shoulder"].rgb, plain.rgb)  # rebuilt plain
+
+
+@pytest.mark.needs_sim
 def test_distractors_rest_on_free_table_space_in_view_and_the_seed_decides_them(env):
     from vihe.data.pointcloud import fuse_point_cloud
     from vihe.sim.maniskill import FIXED_CAMERAS, WORKSPACE
@@ -201,7 +238,9 @@ def test_the_runner_records_each_episodes_values_and_a_rerun_repeats_them():
     (report, seen), (again, seen_again) = runs
     json.dumps(report, allow_nan=False)  # JSON-ready as written
     assert report["perturb"] == [str(p) for p in parse_perturbations("all")]  # what was asked for
-    applied = parse_perturbations("all")[:-1]  # StackCube takes every factor but object_size
+    applied = tuple(
+        p for p in parse_perturbations("all") if p.factor != "object_size"
+    )  # StackCube's cubes keep their size
     records = report["tasks"]["StackCube-v1"]["records"]
     for record in records:
         expected = draw_episode(applied, record["seed"], tuple(FIXED_CAMERAS)).record()

@@ -24,6 +24,11 @@ Factors (ranges as COLOSSEUM's configs, where it has the factor):
   static and dynamic friction by another, uniform in [0.5, 1.5].
 - ``object_size``: the task's cube scaled by a factor uniform in [0.75, 1.25] (the tasks whose one
   cube's size the task itself reads everywhere: :data:`vihe.sim.perturb_maniskill.SIZE_TASKS`).
+- ``table_texture``, ``background``: a procedural texture (:class:`Texture`: checker, stripes or
+  smooth noise between two colours uniform in [0, 1]^3, 2-12 cells across) on the table top, or on
+  the floor (the backdrop of ManiSkill's table scene; beyond it the views are empty). COLOSSEUM
+  draws its textures from a folder of images; vihe downloads nothing, so it makes them from the
+  seed. With ``table_color`` on too, the table's texture is tinted by that colour.
 """
 
 from __future__ import annotations
@@ -45,6 +50,8 @@ FACTORS = (
     "distractors",
     "physics",
     "object_size",
+    "table_texture",
+    "background",
 )
 """The known factors, in the order ``all`` applies them (a factor's RNG stream is its index here,
 so a new factor goes last)."""
@@ -66,6 +73,9 @@ LIGHT_SCALE = (0.5, 1.5)
 DISTRACTOR_SIZE_M = (0.015, 0.025)
 PHYSICS_SCALE = (0.5, 1.5)
 SIZE_SCALE = (0.75, 1.25)
+TEXTURE_KINDS = ("checker", "stripes", "noise")
+TEXTURE_CELLS = (2, 12)
+TEXTURE_PIXELS = 256
 
 
 @dataclass(frozen=True)
@@ -178,6 +188,65 @@ class Distractor:
     color: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class Texture:
+    """A procedural texture: ``kind`` of :data:`TEXTURE_KINDS` between ``colors`` (two RGB in [0, 1]),
+    ``cells`` periods (checks, stripes or noise cells) across the image; ``angle`` (rad) turns the
+    stripes; ``seed`` draws the noise's cell values. :meth:`image` makes it."""
+
+    kind: str
+    colors: tuple[tuple[float, float, float], tuple[float, float, float]]
+    cells: int
+    angle: float = 0.0
+    seed: int = 0
+
+    def image(self, pixels: int = TEXTURE_PIXELS) -> np.ndarray:
+        """``(pixels, pixels, 3)`` uint8 RGB: per pixel ``colors[0] * (1 - t) + colors[1] * t``, with
+        ``t`` the checker's parity, the stripe's parity, or the noise's bilinear value in [0, 1]."""
+        u = (np.arange(pixels) + 0.5) / pixels * self.cells  # cell coordinate of each pixel centre
+        x, y = np.meshgrid(u, u, indexing="xy")
+        if self.kind == "checker":
+            t = (np.floor(x) + np.floor(y)) % 2
+        elif self.kind == "stripes":
+            t = np.floor(x * np.cos(self.angle) + y * np.sin(self.angle)) % 2
+        elif self.kind == "noise":
+            grid = np.random.default_rng(self.seed).uniform(0.0, 1.0, (self.cells + 1, self.cells + 1))
+            x0 = np.minimum(np.floor(x).astype(int), self.cells - 1)  # the last pixel stays in the last cell
+            y0 = np.minimum(np.floor(y).astype(int), self.cells - 1)
+            fx, fy = x - x0, y - y0
+            t = (
+                grid[y0, x0] * (1 - fx) * (1 - fy)
+                + grid[y0, x0 + 1] * fx * (1 - fy)
+                + grid[y0 + 1, x0] * (1 - fx) * fy
+                + grid[y0 + 1, x0 + 1] * fx * fy
+            )
+        else:
+            raise ConfigError(f"texture: unknown kind {self.kind!r}; known: {', '.join(TEXTURE_KINDS)}")
+        c0, c1 = (np.asarray(c, dtype=np.float64) for c in self.colors)
+        rgb = c0 * (1 - t[..., None]) + c1 * t[..., None]
+        return np.round(np.clip(rgb, 0.0, 1.0) * 255).astype(np.uint8)
+
+    def record(self) -> dict:
+        return {
+            "kind": self.kind,
+            "colors": [_round(c) for c in self.colors],
+            "cells": self.cells,
+            "angle_rad": _round(self.angle)[0],
+            "seed": self.seed,
+        }
+
+
+def draw_texture(rng: np.random.Generator) -> Texture:
+    """A :class:`Texture` drawn from ``rng``: kind, two colours, cells, stripe angle, noise seed."""
+    return Texture(
+        str(rng.choice(TEXTURE_KINDS)),
+        tuple(tuple(float(v) for v in rng.uniform(0.0, 1.0, 3)) for _ in range(2)),
+        int(rng.integers(TEXTURE_CELLS[0], TEXTURE_CELLS[1] + 1)),
+        float(rng.uniform(0.0, np.pi)),
+        int(rng.integers(0, 2**31)),
+    )
+
+
 @dataclass
 class EpisodePerturbation:
     """One episode's drawn values of its perturbations (``None``: that factor is off).
@@ -185,7 +254,7 @@ class EpisodePerturbation:
     ``camera_pose``: per camera name ``(position offset (3,), xyz Euler angles (3,))``;
     ``depth_noise``: ``(fraction, sigma)``; colours: RGB in [0, 1]; ``light``: ``(ambient offset
     (3,), directional offset (3,), scale)``; ``physics``: ``(mass scale, friction scale)``;
-    ``object_size``: the cube's scale.
+    ``object_size``: the cube's scale; ``table_texture``, ``background``: a :class:`Texture`.
     ``depth_rng`` draws the noise of each observation in turn; ``distractor_positions`` are filled
     in where the env placed the distractors (xyz, world; ``None``: no free spot, left off the table).
     """
@@ -200,6 +269,8 @@ class EpisodePerturbation:
     distractors: tuple[Distractor, ...] | None = None
     physics: tuple[float, float] | None = None
     object_size: float | None = None
+    table_texture: Texture | None = None
+    background: Texture | None = None
     depth_rng: np.random.Generator | None = None
     distractor_positions: list[list[float] | None] = field(default_factory=list)
 
@@ -243,6 +314,9 @@ class EpisodePerturbation:
             out["physics"] = {"mass_scale": _round(self.physics[0])[0], "friction_scale": _round(self.physics[1])[0]}
         if self.object_size is not None:
             out["object_size"] = {"scale": _round(self.object_size)[0]}
+        for name in ("table_texture", "background"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name).record()
         return out
 
 
@@ -283,6 +357,8 @@ def draw_episode(perturbations: Sequence[Perturbation], seed: int, cameras: Sequ
             draw.physics = (float(rng.uniform(*PHYSICS_SCALE)), float(rng.uniform(*PHYSICS_SCALE)))
         elif p.factor == "object_size":
             draw.object_size = float(rng.uniform(*SIZE_SCALE))
+        elif p.factor in ("table_texture", "background"):
+            setattr(draw, p.factor, draw_texture(rng))
     return draw
 
 

@@ -67,17 +67,39 @@ def _entities(actor):
     return list(actor._objs)  # ManiSkill's Actor: one SAPIEN entity per sub-scene
 
 
+def _plain(material, rgb, texture) -> None:
+    """``material`` in colour ``rgb`` times ``texture`` (or none), without its own surface maps: the
+    table's wood grain lives in its normal and roughness maps as much as in its colour."""
+    material.base_color = [*map(float, rgb), 1.0]
+    material.base_color_texture = texture
+    material.normal_texture = None
+    material.roughness_texture = None
+    material.metallic_texture = None
+
+
 def set_color(actor, rgb) -> None:
-    """Every visual part of ``actor`` in the flat colour ``rgb`` (its textures dropped)."""
+    """Every visual part of ``actor`` in the flat colour ``rgb`` (its textures and surface maps dropped)."""
     import sapien
 
     for entity in _entities(actor):
         body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
         for shape in body.render_shapes if body is not None else ():
             for part in shape.parts:
-                material = part.material
-                material.base_color = [*map(float, rgb), 1.0]
-                material.base_color_texture = None
+                _plain(part.material, rgb, None)
+
+
+def set_texture(actor, image: np.ndarray, tint=(1.0, 1.0, 1.0)) -> None:
+    """Every visual part of ``actor`` textured with ``image`` ``(H, W, 3)`` uint8 RGB, times ``tint``
+    (its own colour and texture dropped; the mesh's own texture coordinates place it)."""
+    import sapien
+
+    rgba = np.concatenate([image, np.full((*image.shape[:2], 1), 255, np.uint8)], axis=-1)
+    texture = sapien.render.RenderTexture2D(np.ascontiguousarray(rgba), "R8G8B8A8Unorm", mipmap_levels=4, srgb=True)
+    for entity in _entities(actor):
+        body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
+        for shape in body.render_shapes if body is not None else ():
+            for part in shape.parts:
+                _plain(part.material, tint, texture)
 
 
 def scale_physics(actor, mass_scale: float, friction_scale: float) -> None:
@@ -116,6 +138,11 @@ def apply_to_scene(env, draw: EpisodePerturbation, spec) -> None:
     env, inside its ``_load_scene``); ``spec``: the task's :class:`~vihe.sim.maniskill.TaskSpec`."""
     if draw.table_color is not None:
         set_color(env.scene.actors["table-workspace"], draw.table_color)
+    if draw.table_texture is not None:
+        tint = draw.table_color if draw.table_color is not None else (1.0, 1.0, 1.0)
+        set_texture(env.scene.actors["table-workspace"], draw.table_texture.image(), tint)
+    if draw.background is not None:
+        set_texture(env.scene.actors["ground"], draw.background.image())
     if draw.object_color is not None:
         for name in spec.manipulated_objects:
             set_color(getattr(env, name), draw.object_color)

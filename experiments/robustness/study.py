@@ -1,0 +1,91 @@
+"""The perturbation study: the shipped VIHE and RVT under each ``--perturb`` factor, and under ``all``.
+
+Runs ``vihe sim eval`` once per (policy, condition), on the tasks of :data:`TASKS` that take the
+condition's factor, 25 seeds from :data:`SEED`, and writes each report to
+``results/<policy>_<condition>.json`` (a condition already there is skipped, so a stopped study goes
+on where it stopped). Conditions go in :data:`CONDITIONS` order, the two policies one after the
+other for each, so a partial study compares them on the same conditions.
+
+    .venv/bin/python -m experiments.robustness.study [--conditions none,camera_pose] [--policies vihe,rvt]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+from vihe.errors import ConfigError
+from vihe.sim.maniskill_env import ManiSkillEnv
+from vihe.sim.perturb import FACTORS, Perturbation
+
+RESULTS = Path(__file__).resolve().parent / "results"
+TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1", "PlaceSphere-v1")
+"""Chosen before any perturbed run: the four pick/push/place tasks both shipped policies solve
+(>= 0.72 unperturbed at seed 100000); between them they take every factor (receivers: StackCube's
+cube B, PushCube's goal, PlaceSphere's bin; ``object_size``: PickCube and PushCube)."""
+SEED = 300000
+"""First seed of every condition: seeds no policy or setting was chosen on."""
+EPISODES = 25
+MAX_KEYFRAME_STEPS = 15
+"""As the shipped policies' own evaluation (``benchmarks/results/shipped_eval_*.json``)."""
+CONDITIONS = ("none", *FACTORS, "all")
+POLICIES = {"vihe": "pretrained", "rvt": "pretrained:rvt"}
+
+
+def condition_tasks(condition: str) -> list[str]:
+    """The tasks of :data:`TASKS` that take ``condition`` (every task for ``none`` and ``all``)."""
+    if condition in ("none", "all"):
+        return list(TASKS)
+    kept = []
+    for task in TASKS:
+        try:
+            ManiSkillEnv.check_perturbations(task, (Perturbation(condition),))
+        except ConfigError:  # the task cannot take the factor
+            pass
+        else:
+            kept.append(task)
+    return kept
+
+
+def result_path(policy: str, condition: str) -> Path:
+    return RESULTS / f"{policy}_{condition}.json"
+
+
+def command(policy: str, condition: str, workers: int) -> list[str]:
+    cmd = [
+        str(Path(sys.executable).parent / "vihe"), "sim", "eval",
+        "--policy", POLICIES[policy],
+        "--tasks", ",".join(condition_tasks(condition)),
+        "--episodes", str(EPISODES), "--seed", str(SEED),
+        "--max-keyframe-steps", str(MAX_KEYFRAME_STEPS),
+        "--workers", str(workers),
+        "--json", str(result_path(policy, condition)),
+    ]  # fmt: skip
+    if condition != "none":
+        cmd += ["--perturb", condition]
+    return cmd
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--conditions", default=",".join(CONDITIONS))
+    parser.add_argument("--policies", default=",".join(POLICIES))
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args(argv)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    for condition in args.conditions.split(","):
+        for policy in args.policies.split(","):
+            out = result_path(policy, condition)
+            if out.exists():
+                print(f"{out.name}: there, skipped", flush=True)
+                continue
+            cmd = command(policy, condition, args.workers)
+            print("$", " ".join(cmd), flush=True)
+            subprocess.run(cmd, check=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
