@@ -35,6 +35,7 @@ from benchmarks.results_sections.offline import (
     refinement_rows_section,
 )
 from benchmarks.results_sections.precision import insertion_keyframes_section, rotation_probe_section
+from benchmarks.results_sections.robustness import robustness_section
 
 
 def main() -> None:
@@ -71,6 +72,7 @@ def main() -> None:
         *insertion_keyframes_section(),
         *rotation_probe_section(out.parent),
         *oracle_precision_section(),
+        *robustness_section(),
         *decoding_section(),
         *latency_section(),
         *ablation_section(recipes),

@@ -211,3 +211,30 @@ def test_insertion_keyframe_rows_name_every_stage_and_axis():
     assert rows[0]["rotation mean / median (deg)"] == "9.0 / 8.0"
     assert rows[0]["per axis x / y / z, median (p90)"] == "0.1 (0.2) / 0.2 (0.4) / 6.0 (12.0)"
     assert rows[1]["task"] == "PlugCharger" and rows[1]["samples"] == 7 and rows[1]["within 3 mm and 2.5°"] == "0.25"
+
+
+def _report(successes: dict[str, int], episodes: int = 25) -> dict:
+    return {"tasks": {t: {"success": k / episodes, "episodes": episodes} for t, k in successes.items()}}
+
+
+def test_robustness_rows_pool_the_tasks_a_factor_takes_and_drop_against_the_same_tasks():
+    from benchmarks.results_sections.robustness import per_task_rows, robustness_rows
+
+    reports = {
+        ("vihe", "none"): _report({"PickCube-v1": 25, "StackCube-v1": 20}),
+        ("rvt", "none"): _report({"PickCube-v1": 20, "StackCube-v1": 10}),
+        ("vihe", "object_size"): _report({"PickCube-v1": 20}),  # the one task it applies to
+        ("rvt", "object_size"): _report({"PickCube-v1": 20}),
+        ("vihe", "light"): _report({"PickCube-v1": 0, "StackCube-v1": 0}),  # RVT's not run: no row
+    }
+    rows = robustness_rows(reports)
+    assert [r["condition"] for r in rows] == ["unperturbed", "`object_size`"]
+    plain, size = rows
+    assert plain["tasks"] == "all 2" and plain["VIHE [95% CI]"].startswith("0.90 [0.79, 0.96]")
+    assert plain["VIHE - RVT"] == "+30 pts"
+    assert size["tasks"] == "PickCube"
+    assert size["VIHE drop (kept)"] == "+20 pts (0.80)"  # 25/25 -> 20/25 on PickCube, not 45/50
+    assert size["RVT drop (kept)"] == "+0 pts (1.00)" and size["VIHE - RVT"] == "+0 pts"
+    table = per_task_rows(reports)
+    assert table[0] == {"task": "PickCube", "none": "25 / 20", "object_size": "20 / 20"}
+    assert table[1] == {"task": "StackCube", "none": "20 / 10", "object_size": "-"}

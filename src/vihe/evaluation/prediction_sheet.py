@@ -51,13 +51,9 @@ class PredictionSheet:
 
 def prediction_sheet(policy, episode, frame: int, instruction: str | None = None, tile: int = 220) -> PredictionSheet:
     """Predict at ``frame`` of ``episode`` (either format) and draw the stages."""
-    import torch
-    from PIL import Image, ImageDraw
-
     from vihe.data.episodes import episode_keyframes
     from vihe.data.samples import decision_step
     from vihe.errors import VIHEError
-    from vihe.rendering.contact_sheet import contact_sheet
 
     if not 0 <= frame < episode.num_frames:
         raise VIHEError(f"frame {frame}: {episode.path} has frames 0..{episode.num_frames - 1}", param="frame")
@@ -65,9 +61,23 @@ def prediction_sheet(policy, episode, frame: int, instruction: str | None = None
     observation = episode.observation(frame, cameras=tuple(cfg.data.cameras))
     keyframes = episode_keyframes(episode, cfg.data.stopping_delta, cfg.data.stopped_buffer)
     step, next_keyframe = decision_step(keyframes, frame)
-    instruction = instruction or episode.instructions[0]
-    prediction = policy.predict(observation, instruction, step=step)
     target = None if next_keyframe is None else episode.states[next_keyframe].gripper_pose
+    return observation_sheet(
+        policy, observation, instruction or episode.instructions[0], step, target, f"frame {frame}", tile
+    )
+
+
+def observation_sheet(
+    policy, observation, instruction: str, step: int = 0, target=None, label: str = "", tile: int = 220
+) -> PredictionSheet:
+    """Predict on ``observation`` (a :class:`~vihe.data.observation.Observation`, e.g. a simulator's)
+    at decision ``step`` and draw the stages; ``target``: a ``(7,)`` gripper pose to mark, if any."""
+    import torch
+    from PIL import Image, ImageDraw
+
+    from vihe.rendering.contact_sheet import contact_sheet
+
+    prediction = policy.predict(observation, instruction, step=step)
 
     def to_px(uv, v, scale):
         return (uv[0, v, 0].cpu().numpy() + 0.5) * scale
@@ -100,7 +110,7 @@ def prediction_sheet(policy, episode, frame: int, instruction: str | None = None
         names.append(f"stage {result.stage}")
     a = prediction.action
     title = (
-        f"{instruction!r} frame {frame}: xyz {np.round(a.position, 3).tolist()} open={a.gripper_open} "
+        f"{instruction!r} {label}: xyz {np.round(a.position, 3).tolist()} open={a.gripper_open} "
         f"collision_avoidance={a.collision_avoidance} (green: prediction, blue cross: recorded keyframe)"
     )
     sheet = contact_sheet(rows, list(prediction.stages[0].cameras.names), names, title)

@@ -1,0 +1,103 @@
+"""Robustness: the shipped VIHE and RVT under each ``vihe sim eval --perturb`` factor and under
+``all`` (``experiments/robustness``), read from its result files ``<policy>_<condition>.json``."""
+
+from __future__ import annotations
+
+from benchmarks.common import markdown_table
+from benchmarks.results_sections.common import load, wilson
+from vihe.sim.perturb import FACTORS
+
+CONDITIONS = ("none", *FACTORS, "all")
+POLICIES = (("vihe", "VIHE"), ("rvt", "RVT"))
+
+
+def pooled(report: dict, tasks: list[str]) -> tuple[int, int]:
+    """``(successes, episodes)`` of ``report`` over ``tasks`` (every task the same number of seeds)."""
+    entries = [report["tasks"][t] for t in tasks]
+    return sum(round(e["success"] * e["episodes"]) for e in entries), sum(e["episodes"] for e in entries)
+
+
+def study_reports() -> dict[tuple[str, str], dict]:
+    """The study's reports there are, by ``(policy, condition)``."""
+    found = {(p, c): load(f"{p}_{c}.json") for p, _ in POLICIES for c in CONDITIONS}
+    return {key: r for key, r in found.items() if r is not None}
+
+
+def _both(reports: dict, condition: str) -> dict | None:
+    both = {p: reports.get((p, condition)) for p, _ in POLICIES}
+    return None if any(r is None for r in both.values()) else both
+
+
+def robustness_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
+    """Per condition both policies have run (``reports`` by ``(policy, condition)``): each policy's
+    pooled success with its 95% interval, and the drop from its unperturbed success on the same tasks."""
+    base = _both(reports, "none")
+    if base is None:
+        return []
+    rows = []
+    for condition in CONDITIONS:
+        reports_now = _both(reports, condition)
+        if reports_now is None:
+            continue
+        tasks = list(reports_now["vihe"]["tasks"])
+        row = {
+            "condition": f"`{condition}`" if condition != "none" else "unperturbed",
+            "tasks": f"all {len(tasks)}"
+            if len(tasks) == len(base["vihe"]["tasks"])
+            else ", ".join(t.removesuffix("-v1") for t in tasks),
+        }
+        rates = {}
+        for p, name in POLICIES:
+            k, n = pooled(reports_now[p], tasks)
+            k0, n0 = pooled(base[p], tasks)
+            lo, hi = wilson(k, n)
+            rates[p] = k / n
+            row[f"{name} [95% CI]"] = f"{k / n:.2f} [{lo:.2f}, {hi:.2f}]"
+            if condition != "none":
+                row[f"{name} drop (kept)"] = f"{100 * (k0 / n0 - k / n):+.0f} pts ({k / n / max(k0 / n0, 1e-9):.2f})"
+            else:
+                row[f"{name} drop (kept)"] = "-"
+        row["VIHE - RVT"] = f"{100 * (rates['vihe'] - rates['rvt']):+.0f} pts"
+        rows.append(row)
+    return rows
+
+
+def per_task_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
+    """Per task, each condition's successes ``VIHE / RVT`` (of the seeds run)."""
+    rows: dict[str, dict] = {}
+    for condition in CONDITIONS:
+        both = _both(reports, condition)
+        if both is None:
+            continue
+        for task in both["vihe"]["tasks"]:
+            row = rows.setdefault(task, {"task": task.removesuffix("-v1")})
+            row[condition] = " / ".join(str(pooled(both[p], [task])[0]) for p, _ in POLICIES)
+    columns = ["task", *(c for c in CONDITIONS if any(c in r for r in rows.values()))]
+    return [{c: r.get(c, "-") for c in columns} for r in rows.values()]
+
+
+def robustness_section() -> list[str]:
+    reports = study_reports()
+    rows = robustness_rows(reports)
+    if not rows:
+        return []
+    base = reports[("vihe", "none")]
+    per_task = per_task_rows(reports)
+    return [
+        "## Robustness: the shipped pair under COLOSSEUM's perturbations (`experiments/robustness`)",
+        "",
+        (
+            f"`vihe sim eval --perturb FACTOR`, {len(base['tasks'])} tasks chosen before any perturbed run "
+            f"({', '.join(t.removesuffix('-v1') for t in base['tasks'])}: both shipped policies solve them), "
+            f"25 seeds from {base['seed']} each, at most {base['max_keyframe_steps']} keyposes; success pooled over "
+            "the tasks that take the factor, the drop against the same tasks unperturbed (same seeds, same scenes). "
+            "Factors as in `docs/simulation.md`; `all` is every factor each task can take at once."
+        ),
+        "",
+        markdown_table(rows, list(rows[0])),
+        "",
+        "Successes per task (of 25), VIHE / RVT:",
+        "",
+        markdown_table(per_task, list(per_task[0])),
+        "",
+    ]
