@@ -322,3 +322,16 @@ def test_a_checkpoint_folder_left_half_written_is_removed_on_the_next_start(trai
     capsys.readouterr()
     assert not partial.exists()
     assert (tmp_path / "killed" / "latest").read_text().strip() == "step_0000003"
+
+
+def test_train_init_starts_from_a_run_and_refuses_with_resume_or_a_wrong_source(trained_run, tmp_path, capsys):
+    run, cache, episodes = trained_run
+    common = ["train", "--data", str(episodes / "episode0"), "--steps", "1", "--cache", str(cache), "--no-progress"]
+    assert main([*common, "--out", str(tmp_path / "tuned"), "--init", str(run), *_sets(TINY)]) == 0
+    assert json.loads((tmp_path / "tuned" / "init_from.json").read_text())["init_from"] == str(run)
+    capsys.readouterr()
+    assert main([*common, "--out", str(run), "--init", str(run), "--resume"]) == 2
+    assert "--init starts a new run" in capsys.readouterr().err
+    assert main([*common, "--out", str(tmp_path / "y"), "--init", "pretrained:nothing", *_sets(TINY)]) == 2
+    err = capsys.readouterr().err
+    assert "training.init_from: pretrained:nothing: no shipped policy named 'nothing'" in err and "Traceback" not in err

@@ -171,6 +171,30 @@ def load_weights(path: str | Path) -> dict:
     return state
 
 
+def load_matching(module: torch.nn.Module, weights: dict, source: str, reshaped: str = "error") -> dict:
+    """Copy into ``module`` the tensors of ``weights`` it has under the same name and shape
+    (``source`` names them in errors). Returns ``{"loaded", "fresh", "reshaped", "unused"}``, tensor
+    names: loaded from ``weights``; the module's own not in them, left as initialised; of the same
+    name and another shape, left as initialised (``reshaped="fresh"``; by default an error naming
+    them and both shapes); theirs the module has no place for."""
+    own = module.state_dict()
+    other = [k for k, v in own.items() if k in weights and weights[k].shape != v.shape]
+    if other and reshaped != "fresh":
+        shown = "; ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in other[:3])
+        raise VIHEError(
+            f"{source}: {len(other)} tensor(s) of another shape than this policy's ({shown}); start from "
+            "weights of the same architecture, or let them start fresh with training.init_reshaped=fresh"
+        )
+    loaded = [k for k in own if k in weights and k not in other]
+    module.load_state_dict({**own, **{k: weights[k] for k in loaded}})
+    return {
+        "loaded": loaded,
+        "fresh": [k for k in own if k not in weights],
+        "reshaped": other,
+        "unused": [k for k in weights if k not in own],
+    }
+
+
 def available_pretrained(root: Path = PRETRAINED_DIR) -> list[str]:
     """Names of the shipped policies (folders holding a config and weights)."""
     if not root.is_dir():

@@ -228,3 +228,73 @@ def test_ctrl_c_says_where_training_stopped_and_how_to_resume(episode_dir, sampl
     assert resumed.resume and resumed.out == str(out) and resumed.steps == 1000
     assert resumed.data == [str(episode_dir)] and resumed.cache == str(sample_cache) and resumed.device == "cpu"
     assert resumed.set == ["training.save_every=1", *TINY]
+
+
+def test_init_from_loads_the_shared_tensors_keeps_a_new_heads_fresh_and_records_it(
+    tiny_run_config, episode_dir, sample_cache, tmp_path
+):
+    from vihe.policies.vihe.policy import VIHEPolicy
+    from vihe.training.loop import initialise_from
+
+    cfg = tiny_run_config.override(["training.save_every=0", "training.val_every=0"])
+    train(cfg, [episode_dir], tmp_path / "source", 1, cache_dir=sample_cache, progress=False)
+    source = _weights(tmp_path / "source")
+
+    windowed = cfg.override(["network.rotation_reader=window"]).policy
+    torch.manual_seed(0)
+    policy = VIHEPolicy(windowed)
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    with pytest.raises(
+        VIHEError, match=r"tensor\(s\) of another shape .*heads.0.mlp.0.weight \(32, 128\) vs \(32, 160\)"
+    ):
+        initialise_from(policy, str(tmp_path / "source"))  # the window features widen the heads' input
+    report = initialise_from(policy, str(tmp_path / "source"), reshaped="fresh")
+    after = policy.state_dict()
+    assert report["fresh"] and set(report["fresh"]) == set(after) - set(source)  # the window reader's
+    assert report["reshaped"] == ["heads.0.mlp.0.weight", "heads.1.mlp.0.weight", "heads.2.mlp.0.weight"]
+    assert set(report["loaded"]) == (set(after) & set(source)) - set(report["reshaped"])
+    assert report["unused"] == [k for k in source if k not in after]
+    for k in report["loaded"]:
+        torch.testing.assert_close(after[k], source[k], atol=0, rtol=0, msg=k)
+    for k in report["fresh"] + report["reshaped"]:
+        torch.testing.assert_close(after[k], before[k], atol=0, rtol=0, msg=k)
+    assert len(report["sha256"]) == 64
+
+    # through train(): the run records it, and a resumed run keeps its own weights
+    run = train(
+        cfg.override(
+            [
+                "network.rotation_reader=window",
+                f"training.init_from={tmp_path / 'source'}",
+                "training.init_reshaped=fresh",
+            ]
+        ),
+        [episode_dir],
+        tmp_path / "tuned",
+        2,
+        cache_dir=sample_cache,
+        progress=False,
+    )
+    assert run.steps == 2
+    saved = json.loads((tmp_path / "tuned" / "init_from.json").read_text())
+    assert saved["init_from"] == str(tmp_path / "source") and saved["fresh"] == report["fresh"]
+
+
+def test_init_from_refuses_weights_of_another_shape_and_a_missing_source(
+    tiny_run_config, episode_dir, sample_cache, tmp_path
+):
+    cfg = tiny_run_config.override(["training.save_every=0", "training.val_every=0"])
+    train(cfg, [episode_dir], tmp_path / "source", 1, cache_dir=sample_cache, progress=False)
+    wider = cfg.override([f"training.init_from={tmp_path / 'source'}", f"network.dim={cfg.policy.network.dim * 2}"])
+    with pytest.raises(VIHEError, match=r"tensor\(s\) of another shape than this policy's .*init_reshaped=fresh"):
+        train(wider, [episode_dir], tmp_path / "wider", 1, cache_dir=sample_cache, progress=False)
+    with pytest.raises(VIHEError, match="training.init_from: .*no such run or checkpoint folder"):
+        train(
+            cfg.override([f"training.init_from={tmp_path / 'nowhere'}"]),
+            [episode_dir],
+            tmp_path / "x",
+            1,
+            cache_dir=sample_cache,
+            progress=False,
+        )
+    assert not (tmp_path / "x").exists()  # refused before anything was written

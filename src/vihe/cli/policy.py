@@ -25,6 +25,10 @@ from vihe.errors import VIHEError
 def _cmd_train(args: argparse.Namespace) -> int:
     from vihe.training.loop import train
 
+    if args.init is not None:
+        if args.resume:
+            raise VIHEError("--init starts a new run from other weights; --resume continues this one: give one")
+        args.set = [*args.set, f"training.init_from={args.init}"]
     if args.resume and args.config is None:
         from pathlib import Path
 
@@ -153,6 +157,12 @@ def add_policy_commands(sub) -> None:
     p.add_argument("--steps", type=int, required=True, help="optimisation steps (the schedule's length)")
     add_out(p, "run folder (checkpoints, TensorBoard events, summary)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    p.add_argument(
+        "--init",
+        metavar="POLICY",
+        help="start from these weights (pretrained[:name], a run or checkpoint folder) where they fit; "
+        "the same as --set training.init_from=POLICY",
+    )
     p.add_argument("--max-minutes", type=float, help="stop (and checkpoint) after this much wall time")
     add_cache(p, "preprocessing cache folder (default $VIHE_CACHE_DIR or ~/.cache/vihe/samples)")
     add_device(p)

@@ -34,6 +34,14 @@ class TrainingConfig:
             natively (CUDA with bf16, CPUs with AMX or AVX512-BF16), else fp32. On an AVX2-only CPU
             a bf16 matmul is emulated and ~400x slower than fp32 (``benchmarks/train_throughput.py``).
         val_every, save_every, log_every: steps between validation, checkpoints and log lines.
+        init_from: weights to start from instead of a random initialisation: ``pretrained``,
+            ``pretrained:<name>``, a run or a checkpoint folder (``vihe train --init``). Tensors the
+            policy shares with it (same name and shape) start from it, the others (a head a switch
+            adds) fresh; the optimiser and the schedule start fresh. The run folder's
+            ``init_from.json`` says what came from where.
+        init_reshaped: a tensor of ``init_from`` whose shape differs from the policy's (a head a
+            switch widens): ``error`` (default: most often the wrong architecture) or ``fresh``
+            (it starts as initialised, and ``init_from.json`` lists it).
     """
 
     batch_size: int = 3
@@ -48,6 +56,8 @@ class TrainingConfig:
     log_every: int = 10
     val_every: int = 500
     save_every: int = 500
+    init_from: str | None = None
+    init_reshaped: Literal["error", "fresh"] = "error"
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:

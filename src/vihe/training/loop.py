@@ -186,6 +186,45 @@ def update_policy(model, policy, batch: dict, optimizer, scheduler, autocast, gr
     return loss.detach(), metrics, grad_norm
 
 
+def initialise_from(policy: VIHEPolicy, name_or_path: str, reshaped: str = "error") -> dict:
+    """Load into ``policy`` the weights of ``name_or_path`` (``pretrained[:name]``, a run or a
+    checkpoint folder) it shares with them (:func:`vihe.checkpoint.load_matching`). Returns what
+    the run's ``init_from.json`` records: the source as given and resolved, its weights' SHA-256
+    (a shipped policy's name may later stand for other weights), and the tensor names loaded,
+    fresh, reshaped (``reshaped``: ``error`` or ``fresh``) and unused."""
+    import hashlib
+
+    from vihe.checkpoint import load_matching
+
+    path = _init_weights_path(name_or_path)
+    directory = path.parent
+    report = load_matching(policy, load_weights(path), f"training.init_from={name_or_path} ({path})", reshaped)
+    return {
+        "init_from": name_or_path,
+        "resolved": str(directory),
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        **report,
+    }
+
+
+def _init_weights_path(name_or_path: str) -> Path:
+    from vihe.checkpoint import resolve_policy_path
+
+    try:
+        directory = resolve_checkpoint(resolve_policy_path(name_or_path))
+    except VIHEError as exc:
+        raise VIHEError(f"training.init_from: {exc}", param="init_from") from exc
+    path = directory / "model.safetensors"
+    if not path.is_file():
+        raise VIHEError(f"training.init_from={name_or_path}: {directory} holds no model.safetensors", param="init_from")
+    return path
+
+
+def _module_names(names: list[str]) -> list[str]:
+    """The modules ``names`` (dotted tensor names) belong to, two levels deep, in order."""
+    return list(dict.fromkeys(".".join(n.split(".")[:2]) for n in names))
+
+
 def train(
     run_config: TrainConfig,
     data: list[str | Path],
@@ -233,6 +272,8 @@ def train(
         weights = load_weights(ckpt / "model.safetensors")  # read (and checked) before the data
     elif (out / "latest").exists():
         raise VIHEError(f"{out}: already holds a run; pass --resume to continue it or choose another --out")
+    elif tc.init_from:
+        _init_weights_path(tc.init_from)  # a wrong name fails before the data loads
 
     if info.main:
         for partial in remove_partial_checkpoints(out):
@@ -261,6 +302,18 @@ def train(
             policy.load_state_dict(weights)
         except RuntimeError as exc:  # missing, unexpected or reshaped tensors
             raise VIHEError(f"{ckpt / 'model.safetensors'}: does not fit the run's config ({str(exc)[:300]})") from exc
+    elif tc.init_from:
+        init_report = initialise_from(policy, tc.init_from, tc.init_reshaped)
+        if info.main:
+            out.mkdir(parents=True, exist_ok=True)
+            write_json(out / "init_from.json", init_report)
+            logger.info(
+                "started from %s: %d tensors loaded, %d fresh%s",
+                init_report["resolved"],
+                len(init_report["loaded"]),
+                len(fresh := init_report["fresh"] + init_report["reshaped"]),
+                f" ({', '.join(_module_names(fresh))})" if fresh else "",
+            )
     model = policy
     if info.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(
