@@ -30,7 +30,8 @@ def _both(reports: dict, condition: str) -> dict | None:
 
 def robustness_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
     """Per condition both policies have run (``reports`` by ``(policy, condition)``): each policy's
-    pooled success with its 95% interval, and the drop from its unperturbed success on the same tasks."""
+    pooled success with its 95% interval, and its change from its unperturbed success on the same tasks (negative: a drop), with
+    the fraction it keeps."""
     base = _both(reports, "none")
     if base is None:
         return []
@@ -54,9 +55,9 @@ def robustness_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
             rates[p] = k / n
             row[f"{name} [95% CI]"] = f"{k / n:.2f} [{lo:.2f}, {hi:.2f}]"
             if condition != "none":
-                row[f"{name} drop (kept)"] = f"{100 * (k0 / n0 - k / n):+.0f} pts ({k / n / max(k0 / n0, 1e-9):.2f})"
+                row[f"{name} change (kept)"] = f"{100 * (k / n - k0 / n0):+.0f} pts ({k / n / max(k0 / n0, 1e-9):.2f})"
             else:
-                row[f"{name} drop (kept)"] = "-"
+                row[f"{name} change (kept)"] = "-"
         row["VIHE - RVT"] = f"{100 * (rates['vihe'] - rates['rvt']):+.0f} pts"
         rows.append(row)
     return rows
@@ -90,7 +91,8 @@ def robustness_section() -> list[str]:
             f"`vihe sim eval --perturb FACTOR`, {len(base['tasks'])} tasks chosen before any perturbed run "
             f"({', '.join(t.removesuffix('-v1') for t in base['tasks'])}: both shipped policies solve them), "
             f"25 seeds from {base['seed']} each, at most {base['max_keyframe_steps']} keyposes; success pooled over "
-            "the tasks that take the factor, the drop against the same tasks unperturbed (same seeds, same scenes). "
+            "the tasks that take the factor; change: against the same tasks unperturbed (same seeds, same scenes), "
+            "kept: perturbed / unperturbed. "
             "Factors as in `docs/simulation.md`; `all` is every factor each task can take at once."
         ),
         "",

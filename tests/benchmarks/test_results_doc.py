@@ -233,8 +233,8 @@ def test_robustness_rows_pool_the_tasks_a_factor_takes_and_drop_against_the_same
     assert plain["tasks"] == "all 2" and plain["VIHE [95% CI]"].startswith("0.90 [0.79, 0.96]")
     assert plain["VIHE - RVT"] == "+30 pts"
     assert size["tasks"] == "PickCube"
-    assert size["VIHE drop (kept)"] == "+20 pts (0.80)"  # 25/25 -> 20/25 on PickCube, not 45/50
-    assert size["RVT drop (kept)"] == "+0 pts (1.00)" and size["VIHE - RVT"] == "+0 pts"
+    assert size["VIHE change (kept)"] == "-20 pts (0.80)"  # 25/25 -> 20/25 on PickCube, not 45/50
+    assert size["RVT change (kept)"] == "+0 pts (1.00)" and size["VIHE - RVT"] == "+0 pts"
     table = per_task_rows(reports)
     assert table[0] == {"task": "PickCube", "none": "25 / 20", "object_size": "20 / 20"}
     assert table[1] == {"task": "StackCube", "none": "20 / 10", "object_size": "-"}
