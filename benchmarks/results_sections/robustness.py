@@ -30,8 +30,8 @@ def _both(reports: dict, condition: str) -> dict | None:
 
 def robustness_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
     """Per condition both policies have run (``reports`` by ``(policy, condition)``): each policy's
-    pooled success with its 95% interval, and its change from its unperturbed success on the same tasks (negative: a drop), with
-    the fraction it keeps."""
+    pooled success with its 95% interval, and its change from its unperturbed success on the same
+    tasks (negative: a drop), with the fraction it keeps."""
     base = _both(reports, "none")
     if base is None:
         return []
