@@ -140,6 +140,41 @@ def test_generate_writes_resumable_episodes_the_trainer_reads(tmp_path):
     assert len(cached) >= 2 and all(len(cached.cloud(i)[0]) > 100 for i in range(len(cached)))
 
 
+@pytest.mark.needs_sim
+def test_generate_with_perturbations_records_them_and_the_depth_noise_is_in_the_episode(tmp_path):
+    import json
+
+    from vihe.data.episodes import find_episodes
+    from vihe.sim.generate import GenerateOptions, generate
+    from vihe.sim.maniskill import FIXED_CAMERAS
+    from vihe.sim.perturb import draw_episode, parse_perturbations
+
+    options = GenerateOptions(image_size=32, frame_stride=40)
+    perturb = "depth_noise:heavy,table_color,distractors"
+    generate(["PickCube-v1"], 1, tmp_path / "plain", seed=3, options=options, progress=False)
+    generate(["PickCube-v1"], 1, tmp_path / "perturbed", seed=3, options=options, progress=False, perturb=perturb)
+    (plain,), (perturbed,) = (find_episodes(tmp_path / n / "PickCube-v1") for n in ("plain", "perturbed"))
+    recorded = perturbed.meta["perturbation"]
+    expected = draw_episode(parse_perturbations(perturb), 3, tuple(FIXED_CAMERAS)).record()
+    assert [d.pop("position") is not None for d in recorded["distractors"]] == [True] * len(expected["distractors"])
+    for d in expected["distractors"]:
+        d.pop("position")
+    assert recorded == expected  # the seed's values, as drawn
+    attempts = json.loads((tmp_path / "perturbed" / "PickCube-v1" / "attempts.json").read_text())
+    assert attempts["3"]["perturbation"]["table_color"] == expected["table_color"]
+    assert "perturbation" not in plain.meta
+    # the same seed's frame 0: the arm and scene are the plain one's, the table's colour and the
+    # depth are not (80 % of the valid pixels noisy)
+    a, b = (e.observation(0, cameras=("front",)).cameras["front"] for e in (plain, perturbed))
+    assert np.abs(a.rgb.astype(int) - b.rgb).mean() > 5
+    valid = np.isfinite(a.depth) & np.isfinite(b.depth)
+    changed = np.abs(a.depth - b.depth)[valid] > 1e-4
+    assert 0.6 < changed.mean() < 0.9
+    np.testing.assert_allclose(plain.states[0].gripper_pose, perturbed.states[0].gripper_pose, atol=1e-6)
+    with pytest.raises(Exception, match="object_size: applies to"):
+        generate(["StackCube-v1"], 1, tmp_path / "x", options=options, progress=False, perturb="object_size")
+
+
 def test_collision_labels_follow_the_contact_moves_rule():
     from vihe.sim.demos import Trajectory, collision_labels
 

@@ -20,6 +20,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         seed=args.seed,
         workers=args.workers,
         options=GenerateOptions(image_size=args.image_size, frame_stride=args.frame_stride),
+        perturb=args.perturb,
     )
     print("| task | episodes | seeds tried | expert success | expert s | render ms/frame | s/episode |")
     print("|---|---|---|---|---|---|---|")
@@ -105,6 +106,11 @@ def add_sim_commands(sub) -> None:
     g.add_argument("--image-size", type=int, default=128)
     g.add_argument("--frame-stride", type=int, default=10, help="images every n-th frame besides the keyframes")
     g.add_argument("--json", help="also write the summary as JSON")
+    g.add_argument(
+        "--perturb",
+        help="demonstrations in perturbed scenes (domain randomisation), as sim eval's --perturb: "
+        "FACTOR[:LEVEL][,...] or 'all'; each seed draws its values, each episode records them",
+    )
     g.set_defaults(func=_cmd_generate)
     t = simsub.add_parser("tasks", help="the tasks of the suite, their variations and instructions")
     t.add_argument("--json", action="store_true", help="print JSON: per task its variations' instructions")

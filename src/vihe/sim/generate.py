@@ -3,6 +3,11 @@
 Layout: ``OUT/<task>/episodes/episode<seed>/`` (see :mod:`vihe.data.native`), plus
 ``OUT/<task>/attempts.json`` recording every seed tried and whether the expert succeeded, so a
 rerun continues where the last one stopped and never retries a failed seed.
+
+With perturbations (``--perturb``, :mod:`vihe.sim.perturb`: demonstrations in randomised scenes,
+for training a policy to ignore what they change) each seed's scene is built with the values its
+seed draws, the expert solves that scene, the recorded depth carries the noise, and the episode's
+``perturbation`` (and its attempt record) says what was applied.
 """
 
 from __future__ import annotations
@@ -44,8 +49,10 @@ def episode_language(task: str, seed: int) -> tuple[int, tuple[str, ...]]:
     return variation, spec.task_variations[variation].training_instructions
 
 
-def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions) -> dict:
-    """Run the expert for ``seed``; on success write the episode. Returns the attempt record."""
+def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions, perturbation=None) -> dict:
+    """Run the expert for ``seed``; on success write the episode. Returns the attempt record.
+    ``perturbation``: the :class:`~vihe.sim.perturb.EpisodePerturbation` the scene of ``env`` was
+    built with for this seed, if any (its depth noise goes on the rendered frames)."""
     from vihe.data.recording import write_episode
     from vihe.sim.demos import MANISKILL_STOPPING_DELTA, demonstration_keyframes, record_expert, render_frame
     from vihe.sim.maniskill import SCENE_SETTINGS
@@ -58,12 +65,18 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
         "expert_s": round(trajectory.seconds, 3),
         "frames": trajectory.num_frames,
     }
+    if perturbation is not None:
+        record["perturbation"] = perturbation.record()
     if not trajectory.success:
         return record
     keyframes, labels = demonstration_keyframes(trajectory)
     starts = sorted({s.frame for s in episode_samples(keyframes, trajectory.num_frames, options.frame_stride)})
     t1 = time.perf_counter()
     observations = {f: render_frame(env, trajectory, f) for f in starts}
+    if perturbation is not None and perturbation.depth_noise is not None:
+        for f in starts:  # in frame order: the noise stream draws the same at every run
+            for view in observations[f].cameras.values():
+                view.depth = perturbation.noisy_depth(view.depth)
     render_s = time.perf_counter() - t1
     frames = {
         "gripper_pose": trajectory.keyposes(keyframes),  # the commanded pose where contact blocked a keyframe
@@ -88,7 +101,8 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
             "collision_rule": "contact moves",
             "stopping_delta": MANISKILL_STOPPING_DELTA,
             "keyframe_rule": "arm stops + ends of planned moves",
-        },
+        }
+        | ({"perturbation": record["perturbation"]} if perturbation is not None else {}),
     )
     record.update(
         keyframes=keyframes,
@@ -99,11 +113,17 @@ def generate_one(env, task: str, seed: int, out: Path, options: GenerateOptions)
     return record
 
 
-def _worker(task: str, seeds: list[int], out: str, options: GenerateOptions, queue) -> None:
+def _worker(task: str, seeds: list[int], out: str, options: GenerateOptions, perturbations: tuple, queue) -> None:
     from vihe.sim.maniskill import make_env
 
     try:
-        env = make_env(task, image_size=options.image_size)
+        if perturbations:
+            from vihe.sim.maniskill_env import ManiSkillEnv
+
+            sim = ManiSkillEnv(task, image_size=options.image_size, perturbations=perturbations)
+            env = sim.env
+        else:  # as before perturbations existed: one scene, the expert's own resets
+            sim, env = None, make_env(task, image_size=options.image_size)
     except Exception as exc:  # noqa: BLE001 - report every seed as failed instead of hanging the parent
         for seed in seeds:
             queue.put({"seed": seed, "success": False, "error": f"environment: {type(exc).__name__}: {exc}"})
@@ -112,7 +132,11 @@ def _worker(task: str, seeds: list[int], out: str, options: GenerateOptions, que
     try:
         for seed in seeds:
             try:
-                queue.put(generate_one(env, task, seed, Path(out), options))
+                perturbation = None
+                if sim is not None:
+                    sim.episode_context(seed)  # the seed's perturbed scene, built; the expert solves it
+                    perturbation = sim.perturbation
+                queue.put(generate_one(env, task, seed, Path(out), options, perturbation))
             except Exception as exc:  # noqa: BLE001 - a crashing seed is recorded, never fatal to the run
                 queue.put({"seed": seed, "success": False, "error": f"{type(exc).__name__}: {exc}"})
     finally:
@@ -129,14 +153,19 @@ def generate(
     workers: int = 1,
     options: GenerateOptions | None = None,
     progress: bool = True,
+    perturb=None,
 ) -> dict:
-    """Write ``episodes`` successful demonstrations per task. ``-> {task: summary}``."""
+    """Write ``episodes`` successful demonstrations per task. ``-> {task: summary}``. ``perturb``:
+    ``--perturb``'s text (or perturbations): every demonstration in a scene perturbed by its seed."""
     from tqdm import tqdm
 
     from vihe.sim.maniskill import _import_maniskill, task_spec
+    from vihe.sim.maniskill_env import ManiSkillEnv
+    from vihe.sim.runner import task_perturbations
 
     for task in tasks:
         task_spec(task)  # unknown task names fail before anything runs
+    _, per_task = task_perturbations(ManiSkillEnv, tasks, perturb)
     _import_maniskill()  # a missing sim extra fails here, with the install hint
     options = options or GenerateOptions()
     out = Path(out)
@@ -163,7 +192,9 @@ def generate(
             ctx = mp.get_context("spawn")
             queue = ctx.Queue()
             chunks = [batch[i::workers] for i in range(workers) if batch[i::workers]]
-            procs = [ctx.Process(target=_worker, args=(task, c, str(out), options, queue)) for c in chunks]
+            procs = [
+                ctx.Process(target=_worker, args=(task, c, str(out), options, per_task[task], queue)) for c in chunks
+            ]
             for p in procs:
                 p.start()
             finished = 0

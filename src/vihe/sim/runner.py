@@ -107,18 +107,10 @@ class EnvRunner:
                 f"instructions: expected one of {', '.join(INSTRUCTION_MODES)}, got {instructions!r}",
                 param="instructions",
             )
-        parsed = not isinstance(perturb, str) and all(isinstance(p, Perturbation) for p in perturb)
-        perturbations = tuple(perturb) if parsed else parse_perturbations(perturb)
-        self.task_perturbations: dict[str, tuple] = {}
         for task in tasks:
             env_class.check_task(task)  # unknown names fail before any simulator starts
             env_class.check_instructions(task, instructions)
-            if names_all(perturb):
-                self.task_perturbations[task] = _applicable(env_class, task, perturbations)
-            else:
-                env_class.check_perturbations(task, perturbations)
-                self.task_perturbations[task] = perturbations
-        self.perturbations = perturbations
+        self.perturbations, self.task_perturbations = task_perturbations(env_class, tasks, perturb)
         self.instructions = instructions
         self.tasks, self.episodes, self.seed = list(tasks), episodes, seed
         self.image_size, self.max_keyframe_steps = image_size, max_keyframe_steps
@@ -276,6 +268,23 @@ class EnvRunner:
         for task_records in records.values():
             task_records.sort(key=lambda r: r["seed"])
         return names[0], records
+
+
+def task_perturbations(env_class, tasks, perturb) -> tuple[tuple, dict[str, tuple]]:
+    """``perturb`` (``--perturb``'s text, or perturbations) parsed, and per task of ``tasks`` the
+    perturbations its episodes get: with ``all``, those the task can take; factors named one by one
+    must all apply (a :class:`ConfigError` naming the task and factor otherwise)."""
+    perturb = () if perturb is None else perturb
+    parsed = not isinstance(perturb, str) and all(isinstance(p, Perturbation) for p in perturb)
+    perturbations = tuple(perturb) if parsed else parse_perturbations(perturb)
+    per_task: dict[str, tuple] = {}
+    for task in tasks:
+        if names_all(perturb):
+            per_task[task] = _applicable(env_class, task, perturbations)
+        else:
+            env_class.check_perturbations(task, perturbations)
+            per_task[task] = perturbations
+    return perturbations, per_task
 
 
 def _applicable(env_class, task: str, perturbations: tuple) -> tuple:
