@@ -93,6 +93,7 @@ def test_push_color_cube_succeeds_with_the_named_cube_on_the_target_and_shuffles
         )
         assert heard == [record["instruction"]] == [episode_instruction(env.spec.task_variations, 5, "shuffled")]
         assert "blue" not in record["instruction"] and env.instruction == "push the blue cube to the target"
+        assert record["variation"] == 5 % len(env.spec.task_variations) == env.variation  # the scene's, not the words'
     finally:
         env.close()
 

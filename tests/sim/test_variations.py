@@ -100,7 +100,7 @@ def test_the_runner_records_the_instruction_each_episode_is_given():
     for record in report["tasks"]["PointReach-v0"]["records"]:
         env = PointReachEnv()
         env.reset(record["seed"])
-        assert record["instruction"] == env.instruction
+        assert record["instruction"] == env.instruction and record["variation"] == 0  # a task with one
 
 
 class NoMove:

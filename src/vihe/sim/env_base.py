@@ -54,6 +54,11 @@ class EnvBase(ABC):
     def instruction(self) -> str:
         """The language instruction of the episode."""
 
+    @property
+    def variation(self) -> int:
+        """The variation number of the episode just reset (0: a task with one)."""
+        return 0
+
     @classmethod
     def check_instructions(cls, task: str, mode: str) -> None:
         """Raise :class:`~vihe.errors.ConfigError` unless the episodes of ``task`` can be given

@@ -206,7 +206,7 @@ class EnvRunner:
             record["perturbation"] = env.perturbation_record()
         ask(policy.reset)
         instruction = env.episode_instruction(self.instructions)
-        record["instruction"] = instruction
+        record["variation"], record["instruction"] = env.variation, instruction
         t0 = time.perf_counter()
         moves, success, ended = [], False, False
         record["keyposes"] = trace = []  # one entry per decision, filled as it goes (a crash keeps them)
