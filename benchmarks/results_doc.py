@@ -28,6 +28,7 @@ from benchmarks.results_sections.diagnostics import (
     rig_turn_section,
     traces_section,
 )
+from benchmarks.results_sections.language import language_section
 from benchmarks.results_sections.offline import (
     decoding_section,
     lr_sweep_section,
@@ -72,6 +73,7 @@ def main() -> None:
         *insertion_keyframes_section(),
         *rotation_probe_section(out.parent),
         *oracle_precision_section(),
+        *language_section(),
         *robustness_section(),
         *decoding_section(),
         *latency_section(),

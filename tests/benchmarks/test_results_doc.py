@@ -238,3 +238,37 @@ def test_robustness_rows_pool_the_tasks_a_factor_takes_and_drop_against_the_same
     table = per_task_rows(reports)
     assert table[0] == {"task": "PickCube", "none": "25 / 20", "object_size": "20 / 20"}
     assert table[1] == {"task": "StackCube", "none": "20 / 10", "object_size": "-"}
+
+
+def _language_report(task: str, successes: list[bool], variations: int = 4, instruction: str = "pick the {v}") -> dict:
+    records = [
+        {"seed": s, "variation": s % variations, "instruction": instruction.format(v=s % variations), "success": ok}
+        for s, ok in enumerate(successes)
+    ]
+    k = sum(successes)
+    return {"seed": 0, "tasks": {task: {"success": k / len(successes), "episodes": len(successes), "records": records}}}
+
+
+def test_language_rows_split_success_by_variation_and_set_the_counterpart_beside():
+    from benchmarks.results_sections.language import language_rows
+
+    task = "PickColorCube-v1"
+    own = [True] * 4 + [True, False, True, False]  # variation 1 and 3 fail once each
+    reports = {
+        ("vihe", "own"): _language_report(task, own),
+        ("rvt", "own"): _language_report(task, [False] * 8),
+        ("vihe", "shuffled"): _language_report(task, [False] * 6 + [True] * 2),
+        ("vihe", "counterpart"): {"tasks": {"PickCube-v1": {"success": 0.96, "episodes": 25}}},
+    }
+    summary, per_variation = language_rows(reports)
+    (row,) = summary
+    assert row["variations"] == 4 and row["VIHE own"].startswith("0.75 ") and row["VIHE shuffled"].startswith("0.25 ")
+    assert row["VIHE PickCube"] == "0.96" and "RVT shuffled" not in row and row["RVT own"].startswith("0.00 ")
+    assert [(r["variation"], r["VIHE [95% CI]"].split(" (")[-1]) for r in per_variation] == [
+        (0, "2/2)"),
+        (1, "1/2)"),
+        (2, "2/2)"),
+        (3, "1/2)"),
+    ]
+    assert per_variation[1]["instruction"] == "pick the 1" and per_variation[1]["RVT [95% CI]"].endswith("(0/2)")
+    assert language_rows({("vihe", "own"): reports[("vihe", "own")]}) == ([], [])  # RVT's not run: nothing yet

@@ -1,0 +1,71 @@
+"""The language study: does a policy follow the instruction where only the instruction decides?
+
+Runs ``vihe sim eval`` per (policy, condition) on the colour tasks (:data:`TASKS`), 25 seeds from
+:data:`SEED`: ``own`` (each episode told its variation's instruction), ``shuffled`` (another
+variation's: success must fall to what ignoring language gets), ``paraphrase`` (a held-out wording
+of its own), and ``counterpart``: the single-object task each colour task is made from, on the same
+seeds (the bar the language tasks are held to). Reports go to
+``results/language_<policy>_<condition>.json``; a condition already there is skipped.
+
+    .venv/bin/python -m experiments.language_grounding.study [--policies vihe,rvt] [--conditions own,shuffled]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+TASKS = {"PickColorCube-v1": "PickCube-v1", "PushColorCube-v1": "PushCube-v1", "StackColorCube-v1": "StackCube-v1"}
+"""Each colour task and its single-object counterpart."""
+SEED = 400000
+"""First seed of every condition: seeds no policy or setting was chosen on."""
+EPISODES = 25
+MAX_KEYFRAME_STEPS = 15
+CONDITIONS = ("own", "shuffled", "paraphrase", "counterpart")
+POLICIES = {"vihe": "pretrained", "rvt": "pretrained:rvt"}
+
+
+def result_path(policy: str, condition: str) -> Path:
+    return RESULTS / f"language_{policy}_{condition}.json"
+
+
+def command(policy: str, condition: str, workers: int, policy_path: str | None = None) -> list[str]:
+    tasks = list(TASKS.values()) if condition == "counterpart" else list(TASKS)
+    cmd = [
+        str(Path(sys.executable).parent / "vihe"), "sim", "eval",
+        "--policy", policy_path or POLICIES[policy],
+        "--tasks", ",".join(tasks),
+        "--episodes", str(EPISODES), "--seed", str(SEED),
+        "--max-keyframe-steps", str(MAX_KEYFRAME_STEPS),
+        "--workers", str(workers),
+        "--json", str(result_path(policy, condition)),
+    ]  # fmt: skip
+    if condition != "counterpart":
+        cmd += ["--instructions", condition]
+    return cmd
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--conditions", default=",".join(CONDITIONS))
+    parser.add_argument("--policies", default=",".join(POLICIES))
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args(argv)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    for condition in args.conditions.split(","):
+        for policy in args.policies.split(","):
+            out = result_path(policy, condition)
+            if out.exists():
+                print(f"{out.name}: there, skipped", flush=True)
+                continue
+            cmd = command(policy, condition, args.workers)
+            print("$", " ".join(cmd), flush=True)
+            subprocess.run(cmd, check=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,22 @@
+"""The language study's protocol: tasks, counterparts and the commands it runs."""
+
+from __future__ import annotations
+
+from experiments.language_grounding.study import TASKS, command
+from vihe.cli import build_parser
+from vihe.sim.maniskill import COLOR_TASKS
+from vihe.sim.maniskill import TASKS as SHIPPED_TASKS
+
+
+def test_every_colour_task_is_studied_beside_a_shipped_single_object_task():
+    assert set(TASKS) == set(COLOR_TASKS) and set(TASKS.values()) <= set(SHIPPED_TASKS)
+
+
+def test_the_commands_are_valid_vihe_sim_evals():
+    for condition in ("own", "shuffled", "paraphrase", "counterpart"):
+        args = build_parser().parse_args(command("rvt", condition, workers=2)[1:])
+        assert args.policy == "pretrained:rvt" and args.seed == 400000 and args.episodes == 25
+        if condition == "counterpart":
+            assert args.tasks == list(TASKS.values()) and args.instructions == "own"
+        else:
+            assert args.tasks == list(TASKS) and args.instructions == condition
