@@ -12,6 +12,7 @@ from vihe.sim.perturb import (
     CAMERA_POSITION_M,
     DEPTH_NOISE_LEVELS,
     FACTORS,
+    STRIPE_DIRECTIONS,
     TEXTURE_KINDS,
     Perturbation,
     Texture,
@@ -109,7 +110,9 @@ def test_drawn_values_stay_in_their_ranges():
         assert all(x.shape in ("cube", "sphere") and 0.015 <= x.size <= 0.025 for x in d.distractors)
         assert d.depth_noise == (0.5, 0.1) and 0.75 <= d.object_size <= 1.25
         for t in (d.table_texture, d.background):
-            assert t.kind in TEXTURE_KINDS and 2 <= t.cells <= 12 and 0 <= t.angle < np.pi
+            assert (
+                t.kind in TEXTURE_KINDS and 2 <= t.cells <= 12 and t.cells % 2 == 0 and t.direction in STRIPE_DIRECTIONS
+            )
             assert all(0 <= v <= 1 for c in t.colors for v in c)
     counts = {len(draw_episode(parse_perturbations("distractors"), s, CAMERAS).distractors) for s in range(50)}
     assert counts == {1, 2}
@@ -191,17 +194,35 @@ def test_checker_and_stripe_textures_alternate_their_two_colours_by_cell():
     # 16 px cells: (row 0, col 0) first colour, (row 0, col 16) second, (16, 16) first again
     assert checker[0, 0].tolist() == [0, 0, 0] and checker[0, 16].tolist() == [255, 128, 0]
     assert checker[16, 16].tolist() == [0, 0, 0] and checker[47, 20].tolist() == [255, 128, 0]
-    vertical = Texture("stripes", (BLACK, WHITE), cells=4, angle=0.0).image(64)
+    vertical = Texture("stripes", (BLACK, WHITE), cells=4, direction=(1, 0)).image(64)
     np.testing.assert_array_equal(vertical[0], vertical[63])  # stripes along the rows: every row the same
     assert vertical[0, 15].tolist() == [0, 0, 0] and vertical[0, 16].tolist() == [255, 255, 255]
-    horizontal = Texture("stripes", (BLACK, WHITE), cells=4, angle=np.pi / 2).image(64)
+    horizontal = Texture("stripes", (BLACK, WHITE), cells=4, direction=(0, 1)).image(64)
     np.testing.assert_array_equal(horizontal, vertical.transpose(1, 0, 2))
+    diagonal = Texture("stripes", (BLACK, WHITE), cells=4, direction=(1, 1)).image(64)
+    assert diagonal[0, 14].tolist() == [0, 0, 0] and diagonal[1, 15].tolist() == [255, 255, 255]  # x + y crosses 1 cell
+    assert diagonal[8, 8].tolist() == [255, 255, 255]  # (0.53 + 0.53) cells: the second stripe
+
+
+def test_every_drawn_texture_tiles_without_a_seam():
+    rng = np.random.default_rng(0)
+    for kind in TEXTURE_KINDS:
+        for direction in STRIPE_DIRECTIONS:
+            texture = Texture(kind, ((0.1, 0.2, 0.3), (0.9, 0.8, 0.7)), 6, direction, int(rng.integers(99)))
+            image = texture.image(60).astype(int)  # 10 px cells
+            if kind != "noise":  # periodic: the same pattern over twice the cells is the tile repeated
+                twice = Texture(kind, texture.colors, 12, direction, texture.seed).image(120).astype(int)
+                np.testing.assert_array_equal(twice, np.tile(image, (2, 2, 1)))
+            else:  # smooth across the edges: a step over the seam is like a step inside
+                inside = max(np.abs(np.diff(image, axis=0)).max(), np.abs(np.diff(image, axis=1)).max())
+                assert np.abs(image[0] - image[-1]).max() <= 2 * inside
+                assert np.abs(image[:, 0] - image[:, -1]).max() <= 2 * inside
 
 
 def test_noise_texture_is_its_seeds_grid_interpolated_between_the_colours():
     texture = Texture("noise", (BLACK, WHITE), cells=2, seed=7)
     image = texture.image(4).astype(float) / 255  # pixel centres at 0.25, 0.75, 1.25, 1.75 cells
-    grid = np.random.default_rng(7).uniform(0, 1, (3, 3))
+    grid = np.pad(np.random.default_rng(7).uniform(0, 1, (2, 2)), ((0, 1), (0, 1)), mode="wrap")
 
     def bilinear(x, y):
         x0, y0 = int(x), int(y)
@@ -224,7 +245,7 @@ def test_a_texture_record_says_everything_that_makes_its_image():
     assert set(record) == {"table_texture", "background"}
     for name in record:
         r = record[name]
-        again = Texture(r["kind"], tuple(tuple(c) for c in r["colors"]), r["cells"], r["angle_rad"], r["seed"])
+        again = Texture(r["kind"], tuple(tuple(c) for c in r["colors"]), r["cells"], tuple(r["direction"]), r["seed"])
         np.testing.assert_allclose(
             again.image(32).astype(int), getattr(d, name).image(32).astype(int), atol=1
         )  # the record rounds to 1e-5

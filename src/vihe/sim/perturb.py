@@ -24,8 +24,9 @@ Factors (ranges as COLOSSEUM's configs, where it has the factor):
   static and dynamic friction by another, uniform in [0.5, 1.5].
 - ``object_size``: the task's cube scaled by a factor uniform in [0.75, 1.25] (the tasks whose one
   cube's size the task itself reads everywhere: :data:`vihe.sim.perturb_maniskill.SIZE_TASKS`).
-- ``table_texture``, ``background``: a procedural texture (:class:`Texture`: checker, stripes or
-  smooth noise between two colours uniform in [0, 1]^3, 2-12 cells across) on the table top, or on
+- ``table_texture``, ``background``: a procedural texture (:class:`Texture`: checker, stripes
+  (vertical, horizontal or diagonal) or smooth noise between two colours uniform in [0, 1]^3, an
+  even number of cells in 2-12 across, tiling without seams) on the table top, or on
   the floor (the backdrop of ManiSkill's table scene; beyond it the views are empty). COLOSSEUM
   draws its textures from a folder of images; vihe downloads nothing, so it makes them from the
   seed. With ``table_color`` on too, the table's texture is tinted by that colour.
@@ -75,6 +76,7 @@ PHYSICS_SCALE = (0.5, 1.5)
 SIZE_SCALE = (0.75, 1.25)
 TEXTURE_KINDS = ("checker", "stripes", "noise")
 TEXTURE_CELLS = (2, 12)
+STRIPE_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (1, -1))
 TEXTURE_PIXELS = 256
 
 
@@ -190,27 +192,33 @@ class Distractor:
 
 @dataclass(frozen=True)
 class Texture:
-    """A procedural texture: ``kind`` of :data:`TEXTURE_KINDS` between ``colors`` (two RGB in [0, 1]),
-    ``cells`` periods (checks, stripes or noise cells) across the image; ``angle`` (rad) turns the
-    stripes; ``seed`` draws the noise's cell values. :meth:`image` makes it."""
+    """A procedural texture that tiles (the table and the floor repeat it): ``kind`` of
+    :data:`TEXTURE_KINDS` between ``colors`` (two RGB in [0, 1]), ``cells`` periods across the image
+    (even: checks and stripes, like the noise, match across the image's edges); ``direction`` the
+    stripes' normal in cells, one of :data:`STRIPE_DIRECTIONS`; ``seed`` draws the noise's cell
+    values. :meth:`image` makes it."""
 
     kind: str
     colors: tuple[tuple[float, float, float], tuple[float, float, float]]
     cells: int
-    angle: float = 0.0
+    direction: tuple[int, int] = (1, 0)
     seed: int = 0
 
     def image(self, pixels: int = TEXTURE_PIXELS) -> np.ndarray:
         """``(pixels, pixels, 3)`` uint8 RGB: per pixel ``colors[0] * (1 - t) + colors[1] * t``, with
-        ``t`` the checker's parity, the stripe's parity, or the noise's bilinear value in [0, 1]."""
-        u = (np.arange(pixels) + 0.5) / pixels * self.cells  # cell coordinate of each pixel centre
-        x, y = np.meshgrid(u, u, indexing="xy")
+        ``t`` the checker's parity, the stripe's parity (of ``direction . (x, y)``), or the noise's
+        bilinear value in [0, 1] on a grid that wraps around."""
+        # pixel centres in half-pixels, so the cell a centre falls in is an exact integer division
+        twice = np.meshgrid(2 * np.arange(pixels) + 1, 2 * np.arange(pixels) + 1, indexing="xy")
+        half_cells, (x, y) = 2 * pixels, ((c * self.cells) / (2 * pixels) for c in twice)
         if self.kind == "checker":
-            t = (np.floor(x) + np.floor(y)) % 2
+            t = ((twice[0] * self.cells // half_cells) + (twice[1] * self.cells // half_cells)) % 2
         elif self.kind == "stripes":
-            t = np.floor(x * np.cos(self.angle) + y * np.sin(self.angle)) % 2
+            along = self.direction[0] * twice[0] + self.direction[1] * twice[1]
+            t = (along * self.cells // half_cells) % 2
         elif self.kind == "noise":
-            grid = np.random.default_rng(self.seed).uniform(0.0, 1.0, (self.cells + 1, self.cells + 1))
+            grid = np.random.default_rng(self.seed).uniform(0.0, 1.0, (self.cells, self.cells))
+            grid = np.pad(grid, ((0, 1), (0, 1)), mode="wrap")  # the last row and column are the first
             x0 = np.minimum(np.floor(x).astype(int), self.cells - 1)  # the last pixel stays in the last cell
             y0 = np.minimum(np.floor(y).astype(int), self.cells - 1)
             fx, fy = x - x0, y - y0
@@ -231,18 +239,19 @@ class Texture:
             "kind": self.kind,
             "colors": [_round(c) for c in self.colors],
             "cells": self.cells,
-            "angle_rad": _round(self.angle)[0],
+            "direction": list(self.direction),
             "seed": self.seed,
         }
 
 
 def draw_texture(rng: np.random.Generator) -> Texture:
-    """A :class:`Texture` drawn from ``rng``: kind, two colours, cells, stripe angle, noise seed."""
+    """A :class:`Texture` drawn from ``rng``: kind, two colours, an even number of cells in
+    :data:`TEXTURE_CELLS`, a stripe direction, a noise seed."""
     return Texture(
         str(rng.choice(TEXTURE_KINDS)),
         tuple(tuple(float(v) for v in rng.uniform(0.0, 1.0, 3)) for _ in range(2)),
-        int(rng.integers(TEXTURE_CELLS[0], TEXTURE_CELLS[1] + 1)),
-        float(rng.uniform(0.0, np.pi)),
+        2 * int(rng.integers(TEXTURE_CELLS[0] // 2, TEXTURE_CELLS[1] // 2 + 1)),
+        STRIPE_DIRECTIONS[int(rng.integers(len(STRIPE_DIRECTIONS)))],
         int(rng.integers(0, 2**31)),
     )
 
