@@ -175,16 +175,20 @@ def load_matching(module: torch.nn.Module, weights: dict, source: str, reshaped:
     """Copy into ``module`` the tensors of ``weights`` it has under the same name and shape
     (``source`` names them in errors). Returns ``{"loaded", "fresh", "reshaped", "unused"}``, tensor
     names: loaded from ``weights``; the module's own not in them, left as initialised; of the same
-    name and another shape, left as initialised (``reshaped="fresh"``; by default an error naming
-    them and both shapes); theirs the module has no place for."""
+    name and another shape, with the rest of their module, left as initialised (``reshaped="fresh"``;
+    by default an error naming them and both shapes); theirs the module has no place for."""
     own = module.state_dict()
-    other = [k for k, v in own.items() if k in weights and weights[k].shape != v.shape]
-    if other and reshaped != "fresh":
-        shown = "; ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in other[:3])
+    bad = [k for k, v in own.items() if k in weights and weights[k].shape != v.shape]
+    if bad and reshaped != "fresh":
+        shown = "; ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in bad[:3])
         raise VIHEError(
-            f"{source}: {len(other)} tensor(s) of another shape than this policy's ({shown}); start from "
+            f"{source}: {len(bad)} tensor(s) of another shape than this policy's ({shown}); start from "
             "weights of the same architecture, or let them start fresh with training.init_reshaped=fresh"
         )
+    # A reshaped tensor's whole module starts fresh: half a layer (a norm's step count with fresh
+    # statistics, a bias beside a fresh weight) is neither the source's nor a clean start.
+    owners = {k.rpartition(".")[0] for k in bad}
+    other = [k for k in own if k in weights and k.rpartition(".")[0] in owners]
     loaded = [k for k in own if k in weights and k not in other]
     module.load_state_dict({**own, **{k: weights[k] for k in loaded}})
     return {

@@ -251,7 +251,8 @@ def test_init_from_loads_the_shared_tensors_keeps_a_new_heads_fresh_and_records_
     report = initialise_from(policy, str(tmp_path / "source"), reshaped="fresh")
     after = policy.state_dict()
     assert report["fresh"] and set(report["fresh"]) == set(after) - set(source)  # the window reader's
-    assert report["reshaped"] == ["heads.0.mlp.0.weight", "heads.1.mlp.0.weight", "heads.2.mlp.0.weight"]
+    # the widened layers start fresh whole: their biases too, though those kept their shape
+    assert report["reshaped"] == [f"heads.{i}.mlp.0.{p}" for i in range(3) for p in ("weight", "bias")]
     assert set(report["loaded"]) == (set(after) & set(source)) - set(report["reshaped"])
     assert report["unused"] == [k for k in source if k not in after]
     for k in report["loaded"]:
@@ -278,6 +279,16 @@ def test_init_from_loads_the_shared_tensors_keeps_a_new_heads_fresh_and_records_
     assert run.steps == 2
     saved = json.loads((tmp_path / "tuned" / "init_from.json").read_text())
     assert saved["init_from"] == str(tmp_path / "source") and saved["fresh"] == report["fresh"]
+    assert saved["source_config"] == cfg.policy.name
+    tuned = _weights(tmp_path / "tuned")
+    import shutil
+
+    shutil.rmtree(tmp_path / "source")  # a resumed run reads its own checkpoint, not the source
+    windowed_cfg = cfg.override(["network.rotation_reader=window"])  # as `--config ... --resume` would give it
+    again = train(
+        windowed_cfg, [episode_dir], tmp_path / "tuned", 3, resume=True, cache_dir=sample_cache, progress=False
+    )
+    assert again.start_step == 2 and again.steps == 3 and _weights(tmp_path / "tuned").keys() == tuned.keys()
 
 
 def test_init_from_refuses_weights_of_another_shape_and_a_missing_source(

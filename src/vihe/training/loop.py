@@ -12,6 +12,7 @@ checkpoints (slightly over 300 lines, kept together because the resume rules spa
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
@@ -137,6 +138,11 @@ def augment_batch(batch: dict, config: VIHEConfig, generator: torch.Generator) -
         batch["proprio"] = shift_time(batch["proprio"], shift, config.data.max_keyframe_steps)
 
 
+START_ONLY_SETTINGS = ("training.init_from:", "training.init_reshaped:")
+"""Settings that act only where a run starts: a resumed run continues from its own checkpoint
+whatever they say now."""
+
+
 def _config_diff(a: dict, b: dict, prefix="") -> list[str]:
     out = []
     for key in sorted(set(a) | set(b)):
@@ -199,10 +205,20 @@ def initialise_from(policy: VIHEPolicy, name_or_path: str, reshaped: str = "erro
     path = _init_weights_path(name_or_path)
     directory = path.parent
     report = load_matching(policy, load_weights(path), f"training.init_from={name_or_path} ({path})", reshaped)
+    source_config = json.loads((directory / "config.json").read_text()) if (directory / "config.json").is_file() else {}
+    if source_config.get("name") not in (None, policy.config.name):
+        logger.warning(
+            "training.init_from=%s is a %r policy, this run a %r one: "
+            "only the tensors they share by name and shape load",
+            name_or_path,
+            source_config.get("name"),
+            policy.config.name,
+        )
     return {
         "init_from": name_or_path,
         "resolved": str(directory),
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "source_config": source_config.get("name"),
         **report,
     }
 
@@ -256,7 +272,10 @@ def train(
             "policy": to_dict(load_saved_config(ckpt / "config.json")),
             "training": to_dict(saved_training_settings(ckpt)),
         }
-        diff = _config_diff({"policy": to_dict(config), "training": to_dict(tc)}, saved)
+        diff = [
+            d for d in _config_diff({"policy": to_dict(config), "training": to_dict(tc)}, saved)
+            if not d.startswith(START_ONLY_SETTINGS)
+        ]  # fmt: skip
         if diff:
             raise ConfigError(
                 f"resume: the config differs from the checkpoint's ({'; '.join(diff[:5])})", param="resume"
