@@ -173,6 +173,9 @@ def test_generate_with_perturbations_records_them_and_the_depth_noise_is_in_the_
     np.testing.assert_allclose(plain.states[0].gripper_pose, perturbed.states[0].gripper_pose, atol=1e-6)
     with pytest.raises(Exception, match="object_size: applies to"):
         generate(["StackCube-v1"], 1, tmp_path / "x", options=options, progress=False, perturb="object_size")
+    for other in (None, "table_color"):  # more demonstrations into the same folder: the same factors only
+        with pytest.raises(Exception, match=r"holds demonstrations made with perturbations \['depth_noise', 'dis"):
+            generate(["PickCube-v1"], 2, tmp_path / "perturbed", seed=3, options=options, progress=False, perturb=other)
 
 
 def test_collision_labels_follow_the_contact_moves_rule():

@@ -173,6 +173,7 @@ def generate(
     for task in tasks:
         task_spec(task)
         attempts = _load_attempts(out, task)
+        _check_same_perturbations(out, task, attempts, per_task[task])
         have = sum(
             1
             for a in attempts.values()
@@ -221,6 +222,21 @@ def generate(
             "seconds_per_episode": _mean([a.get("total_s") for a in tried]),
         }
     return summary
+
+
+def _check_same_perturbations(out: Path, task: str, attempts: dict[str, dict], perturbations: tuple) -> None:
+    """Refuse to add demonstrations to ``OUT/<task>`` made with other perturbation factors than
+    those it holds (a dataset of plain and perturbed episodes mixed would say neither)."""
+    from vihe.errors import VIHEError
+
+    wanted = sorted(p.factor for p in perturbations)
+    for seed, attempt in attempts.items():
+        have = sorted(attempt.get("perturbation", {}))
+        if attempt.get("success") and have != wanted:
+            raise VIHEError(
+                f"{out / task}: holds demonstrations made with perturbations {have or 'none'} (seed {seed}), "
+                f"this run asks for {wanted or 'none'}; write them into another --out"
+            )
 
 
 def _mean(values) -> float | None:
