@@ -40,11 +40,15 @@ def robustness_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
         reports_now = _both(reports, condition)
         if reports_now is None:
             continue
-        tasks = list(reports_now["vihe"]["tasks"])
+        tasks = [
+            t
+            for t in reports_now["vihe"]["tasks"]
+            if all(t in r["tasks"] for r in (*reports_now.values(), *base.values()))
+        ]
         row = {
             "condition": f"`{condition}`" if condition != "none" else "unperturbed",
             "tasks": f"all {len(tasks)}"
-            if len(tasks) == len(base["vihe"]["tasks"])
+            if set(tasks) == set(base["vihe"]["tasks"])
             else ", ".join(t.removesuffix("-v1") for t in tasks),
         }
         rates = {}
@@ -70,7 +74,7 @@ def per_task_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
         both = _both(reports, condition)
         if both is None:
             continue
-        for task in both["vihe"]["tasks"]:
+        for task in (t for t in both["vihe"]["tasks"] if t in both["rvt"]["tasks"]):
             row = rows.setdefault(task, {"task": task.removesuffix("-v1")})
             row[condition] = " / ".join(str(pooled(both[p], [task])[0]) for p, _ in POLICIES)
     columns = ["task", *(c for c in CONDITIONS if any(c in r for r in rows.values()))]
@@ -84,21 +88,23 @@ def robustness_section() -> list[str]:
         return []
     base = reports[("vihe", "none")]
     per_task = per_task_rows(reports)
+    episodes = sorted({e["episodes"] for r in reports.values() for e in r["tasks"].values()})
+    seeds = " or ".join(map(str, episodes))
     return [
         "## Robustness: the shipped pair under COLOSSEUM's perturbations (`experiments/robustness`)",
         "",
         (
             f"`vihe sim eval --perturb FACTOR`, {len(base['tasks'])} tasks chosen before any perturbed run "
             f"({', '.join(t.removesuffix('-v1') for t in base['tasks'])}: both shipped policies solve them), "
-            f"25 seeds from {base['seed']} each, at most {base['max_keyframe_steps']} keyposes; success pooled over "
-            "the tasks that take the factor; change: against the same tasks unperturbed (same seeds, same scenes), "
-            "kept: perturbed / unperturbed. "
+            f"{seeds} seeds from {base['seed']} each, at most {base['max_keyframe_steps']} keyposes; success "
+            "pooled over the tasks that take the factor; change: against the same tasks unperturbed (same seeds, "
+            "same scenes), kept: perturbed / unperturbed. "
             "Factors as in `docs/simulation.md`; `all` is every factor each task can take at once."
         ),
         "",
         markdown_table(rows, list(rows[0])),
         "",
-        "Successes per task (of 25), VIHE / RVT:",
+        f"Successes per task (of {seeds}), VIHE / RVT:",
         "",
         markdown_table(per_task, list(per_task[0])),
         "",

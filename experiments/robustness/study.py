@@ -12,11 +12,13 @@ other for each, so a partial study compares them on the same conditions.
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 from vihe.errors import ConfigError
+from vihe.io import write_json
 from vihe.sim.maniskill_env import ManiSkillEnv
 from vihe.sim.perturb import FACTORS, Perturbation
 
@@ -36,6 +38,8 @@ POLICIES = {"vihe": "pretrained", "rvt": "pretrained:rvt"}
 
 def condition_tasks(condition: str) -> list[str]:
     """The tasks of :data:`TASKS` that take ``condition`` (every task for ``none`` and ``all``)."""
+    if condition not in CONDITIONS:
+        raise SystemExit(f"condition {condition!r}: expected one of {', '.join(CONDITIONS)}")
     if condition in ("none", "all"):
         return list(TASKS)
     kept = []
@@ -47,6 +51,18 @@ def condition_tasks(condition: str) -> list[str]:
         else:
             kept.append(task)
     return kept
+
+
+def code_version() -> dict:
+    """The commit the study's code is at, and whether the working tree differs from it."""
+    repo = Path(__file__).resolve().parents[2]
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], check=False, cwd=repo, capture_output=True, text=True
+    )
+    dirty = subprocess.run(
+        ["git", "status", "--porcelain", "src"], check=False, cwd=repo, capture_output=True, text=True
+    )
+    return {"commit": commit.stdout.strip() or None, "src_modified": bool(dirty.stdout.strip())}
 
 
 def result_path(policy: str, condition: str) -> Path:
@@ -75,15 +91,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    for condition in args.conditions.split(","):
+    conditions = args.conditions.split(",")
+    for condition in conditions:
+        condition_tasks(condition)  # an unknown name fails before anything runs
+    for condition in conditions:
         for policy in args.policies.split(","):
             out = result_path(policy, condition)
             if out.exists():
                 print(f"{out.name}: there, skipped", flush=True)
                 continue
-            cmd = command(policy, condition, args.workers)
+            cmd, version = command(policy, condition, args.workers), code_version()
             print("$", " ".join(cmd), flush=True)
             subprocess.run(cmd, check=True)
+            report = json.loads(out.read_text())
+            report["code"] = version  # what the evaluation ran (each condition is a process of its own)
+            write_json(out, report)
     return 0
 
 
