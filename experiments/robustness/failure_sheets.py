@@ -26,16 +26,19 @@ DOCS = Path(__file__).resolve().parents[2] / "docs"
 DEPART_M, DEPART_DEG = 0.02, 10.0
 
 
-def flipped_episode(policy: str, condition: str) -> tuple[str, int]:
-    """The first (task, seed) solved in the study's unperturbed run and failed under ``condition``."""
+def flipped_episode(policy: str, condition: str, task: str | None = None) -> tuple[str, int]:
+    """The first (task, seed) solved in the study's unperturbed run and failed under ``condition``
+    by the policy (not by a simulator error); only of ``task``, if given."""
     plain = json.loads(result_path(policy, "none").read_text())["tasks"]
     perturbed = json.loads(result_path(policy, condition).read_text())["tasks"]
-    for task, report in perturbed.items():
-        solved = {r["seed"] for r in plain[task]["records"] if r["success"]}
+    for name, report in perturbed.items():
+        if task is not None and name != task:
+            continue
+        solved = {r["seed"] for r in plain[name]["records"] if r["success"]}
         for record in report["records"]:
-            if not record["success"] and record["seed"] in solved:
-                return task, record["seed"]
-    raise SystemExit(f"{condition}: no episode solved unperturbed and failed perturbed")
+            if not record["success"] and "error" not in record and record["seed"] in solved:
+                return name, record["seed"]
+    raise SystemExit(f"{condition}: no episode solved unperturbed and failed perturbed by the policy")
 
 
 def departs(a, b) -> bool:
@@ -51,34 +54,55 @@ def main(argv: list[str] | None = None) -> int:
     from vihe.evaluation.prediction_sheet import observation_sheet
     from vihe.policies.factory import make_policy
     from vihe.sim.maniskill_env import ManiSkillEnv
-    from vihe.sim.perturb import parse_perturbations
+    from vihe.sim.runner import task_perturbations
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--condition", required=True)
     parser.add_argument("--policy", default="vihe", choices=list(POLICIES))
     parser.add_argument("--task")
-    parser.add_argument("--seed", type=int)
+    parser.add_argument("--seed", type=int, help="with --task: this episode (default: the study's first flipped one)")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
-    task, seed = (args.task, args.seed) if args.task else flipped_episode(args.policy, args.condition)
+    if args.seed is not None and args.task is None:
+        parser.error("--seed needs --task")
+    task, seed = (
+        (args.task, args.seed) if args.seed is not None else flipped_episode(args.policy, args.condition, args.task)
+    )
+    _, per_task = task_perturbations(ManiSkillEnv, [task], args.condition)  # 'all': what the task takes
     policy = make_policy(POLICIES[args.policy], device="cpu")
     envs = {}
-    for name, perturb in (("plain", None), ("perturbed", args.condition)):
-        env = ManiSkillEnv(task, image_size=128)
-        env.set_perturbations(parse_perturbations(None if perturb is None else perturb))
-        env.reset(seed)
-        envs[name] = env
-    instruction = envs["plain"].episode_instruction()
-    for step in range(MAX_KEYFRAME_STEPS):
-        sheets = {
-            name: observation_sheet(policy, env.observe(), instruction, step, label=f"{name}, decision {step}")
-            for name, env in envs.items()
-        }
-        actions = {name: s.prediction.action for name, s in sheets.items()}
-        if departs(actions["plain"], actions["perturbed"]) or step == MAX_KEYFRAME_STEPS - 1:
-            break
-        for name, env in envs.items():
-            env.execute(actions[name])
+    try:
+        for name, perturbations in (("plain", ()), ("perturbed", per_task[task])):
+            env = ManiSkillEnv(task, image_size=128)
+            envs[name] = env
+            env.set_perturbations(perturbations)
+            env.reset(seed)
+        instruction = envs["plain"].episode_instruction()
+        departed = None
+        for step in range(MAX_KEYFRAME_STEPS):  # the runner's episode: a decision, a move, success ends it
+            sheets = {
+                name: observation_sheet(policy, env.observe(), instruction, step, label=f"{name}, decision {step}")
+                for name, env in envs.items()
+            }
+            actions = {name: s.prediction.action for name, s in sheets.items()}
+            if departs(actions["plain"], actions["perturbed"]):
+                departed = step
+                break
+            for name, env in envs.items():
+                env.execute(actions[name])
+            if envs["plain"].success() or envs["perturbed"].success():
+                break
+        if departed is None:
+            raise SystemExit(
+                f"{task} seed {seed} under {args.condition}: no decision departs (> {DEPART_M * 100:.0f} cm, "
+                f"> {DEPART_DEG:.0f} deg or the gripper) before the episode ends; the failure is in execution"
+            )
+        record = envs["perturbed"].perturbation_record()
+    except envs.get("plain", ManiSkillEnv).rollout_exceptions as exc:
+        raise SystemExit(f"{task} seed {seed}: the simulator failed ({type(exc).__name__}: {exc})") from exc
+    finally:
+        for env in envs.values():
+            env.close()
     out = Path(args.out) if args.out else DOCS / f"robustness_{args.condition}.png"
     top, bottom = (np.asarray(sheets[n].image.convert("RGB")) for n in ("plain", "perturbed"))
     width = max(top.shape[1], bottom.shape[1])
@@ -95,16 +119,14 @@ def main(argv: list[str] | None = None) -> int:
                 "condition": args.condition,
                 "task": task,
                 "seed": seed,
-                "decision": step,
+                "decision": departed,
                 "plain": {"position": np.round(a.position, 4).tolist(), "gripper_open": a.gripper_open},
                 "perturbed": {"position": np.round(b.position, 4).tolist(), "gripper_open": b.gripper_open},
-                "perturbation": envs["perturbed"].perturbation_record(),
+                "perturbation": record,
             }
         )
     )
     print(f"wrote {out}")
-    for env in envs.values():
-        env.close()
     return 0
 
 
