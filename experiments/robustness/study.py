@@ -6,7 +6,7 @@ condition's factor, 25 seeds from :data:`SEED`, and writes each report to
 on where it stopped). Conditions go in :data:`CONDITIONS` order, the two policies one after the
 other for each, so a partial study compares them on the same conditions.
 
-    .venv/bin/python -m experiments.robustness.study [--conditions none,camera_pose] [--policies vihe,rvt]
+    .venv/bin/python -m experiments.robustness.study [--conditions none,depth_noise+outliers] [--policies vihe]
 """
 
 from __future__ import annotations
@@ -34,10 +34,23 @@ MAX_KEYFRAME_STEPS = 15
 """As the shipped policies' own evaluation (``benchmarks/results/shipped_eval_*.json``)."""
 CONDITIONS = ("none", *FACTORS, "all")
 POLICIES = {"vihe": "pretrained", "rvt": "pretrained:rvt"}
+VARIANTS = {"outliers": ("data.outlier_voxel=0.01", "data.outlier_min_points=8")}
+"""Acting changes a condition may run with (``CONDITION+VARIANT``): ``outliers`` drops the cloud's
+isolated points (:func:`vihe.data.pointcloud.dense_points`; 1 cm voxels, 8 points), chosen on
+training seeds 0-1 of PickCube and StackCube, where it keeps 99.9 % of the clean cloud."""
+
+
+def split_condition(name: str) -> tuple[str, tuple[str, ...]]:
+    """``"depth_noise+outliers"`` -> ``("depth_noise", (acting overrides of the variant))``."""
+    condition, _, variant = name.partition("+")
+    if variant and variant not in VARIANTS:
+        raise SystemExit(f"variant {variant!r}: expected one of {', '.join(VARIANTS)}")
+    return condition, VARIANTS.get(variant, ())
 
 
 def condition_tasks(condition: str) -> list[str]:
     """The tasks of :data:`TASKS` that take ``condition`` (every task for ``none`` and ``all``)."""
+    condition, _ = split_condition(condition)
     if condition not in CONDITIONS:
         raise SystemExit(f"condition {condition!r}: expected one of {', '.join(CONDITIONS)}")
     if condition in ("none", "all"):
@@ -79,8 +92,11 @@ def command(policy: str, condition: str, workers: int) -> list[str]:
         "--workers", str(workers),
         "--json", str(result_path(policy, condition)),
     ]  # fmt: skip
-    if condition != "none":
-        cmd += ["--perturb", condition]
+    factor, acting = split_condition(condition)
+    if factor != "none":
+        cmd += ["--perturb", factor]
+    for item in acting:
+        cmd += ["--set", item]
     return cmd
 
 

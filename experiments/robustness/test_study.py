@@ -20,3 +20,10 @@ def test_the_command_is_a_valid_vihe_sim_eval_with_the_protocols_seeds():
         assert args.seed == 300000 and args.episodes == 25 and args.max_keyframe_steps == 15
         assert args.perturb == (None if condition == "none" else condition)
         assert args.json.endswith(f"vihe_{condition}.json")
+
+
+def test_a_variant_adds_its_acting_overrides_to_the_condition():
+    args = build_parser().parse_args(command("vihe", "depth_noise+outliers", workers=2)[1:])
+    assert args.perturb == "depth_noise" and args.set == ["data.outlier_voxel=0.01", "data.outlier_min_points=8"]
+    assert args.json.endswith("vihe_depth_noise+outliers.json")
+    assert build_parser().parse_args(command("vihe", "none+outliers", workers=2)[1:]).perturb is None

@@ -56,3 +56,38 @@ def fuse_point_cloud(
     if not all_points:
         raise EpisodeFormatError("fuse_point_cloud: no cameras chosen")
     return np.concatenate(all_points), np.concatenate(all_colors)
+
+
+NEIGHBOURHOOD = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+"""The 27 voxel offsets of a voxel's 3 x 3 x 3 neighbourhood (itself included)."""
+
+
+def dense_points(points: np.ndarray, voxel: float, min_points: int) -> np.ndarray:
+    """Which points have at least ``min_points`` points (themselves included) in the 3 x 3 x 3
+    voxels of side ``voxel`` around their own: the mask that drops isolated points, such as depth
+    noise flung off a surface, and keeps surfaces (a surface seen at a few millimetres' spacing
+    fills its neighbourhood many times over). ``(N, 3) -> (N,)`` bool; exact (no hashing)."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    cells = np.floor(np.asarray(points, dtype=np.float64) / voxel).astype(np.int64)
+    cells -= cells.min(0) - 1  # every neighbour index >= 0
+    dims = cells.max(0) + 2
+    flat = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    occupied, counts = np.unique(flat, return_counts=True)
+    total = np.zeros(len(points), dtype=np.int64)
+    for dx, dy, dz in NEIGHBOURHOOD:
+        neighbour = flat + (dx * dims[1] + dy) * dims[2] + dz
+        at = np.minimum(np.searchsorted(occupied, neighbour), len(occupied) - 1)
+        total += np.where(occupied[at] == neighbour, counts[at], 0)
+    return total >= min_points
+
+
+def drop_outliers(
+    points: np.ndarray, colors: np.ndarray, voxel: float, min_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``points (N, 3)`` and their ``colors`` without the points :func:`dense_points` finds
+    isolated; as they are when ``voxel`` is 0 (off)."""
+    if voxel <= 0:
+        return points, colors
+    keep = dense_points(points, voxel, min_points)
+    return points[keep], colors[keep]

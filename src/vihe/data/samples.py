@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from vihe.data.episodes import episode_keyframes, find_episodes
-from vihe.data.pointcloud import fuse_point_cloud
+from vihe.data.pointcloud import drop_outliers, fuse_point_cloud
 from vihe.errors import ConfigError, EpisodeFormatError
 from vihe.policies.vihe.processor_vihe import PROPRIO_TIME, proprioception, subsample_indices
 
@@ -139,6 +139,8 @@ def _write_episode(episode, specs: list[SampleSpec], cameras, bounds, target: Pa
     for spec in specs:
         obs = episode.observation(spec.frame, cameras=tuple(cameras))
         pts, cols = fuse_point_cloud(obs, cameras, bounds)
+        if "outliers" in settings:
+            pts, cols = drop_outliers(pts, cols, *settings["outliers"])
         if len(pts) == 0:
             raise EpisodeFormatError(
                 f"{episode.path}: frame {spec.frame} has no point inside the workspace bounds {bounds}; "
@@ -211,8 +213,10 @@ def cache_episodes(
     keyframes_only: bool = False,
     cache_dir: str | Path | None = None,
     progress: bool = True,
+    outliers: tuple[float, int] = (0.0, 4),
 ) -> list[EpisodeSamples]:
-    """Cache (once) and open the samples of every episode under the ``data`` folders."""
+    """Cache (once) and open the samples of every episode under the ``data`` folders;
+    ``outliers``: ``(voxel, min_points)`` of :func:`vihe.data.pointcloud.drop_outliers` (voxel 0: off)."""
     from tqdm import tqdm
 
     episodes = [e for path in data for e in find_episodes(path)]
@@ -225,6 +229,8 @@ def cache_episodes(
         "stopped_buffer": stopped_buffer,
         "keyframes_only": keyframes_only,
     }
+    if outliers[0] > 0:  # only then: caches made before the filter keep their keys
+        settings["outliers"] = [float(outliers[0]), int(outliers[1])]
     out = []
     for episode in tqdm(episodes, desc="caching samples", unit="episode", disable=not progress, leave=False):
         folder = root / _cache_key(episode, settings)

@@ -405,6 +405,12 @@ class DataConfig:
         stopping_delta, stopped_buffer: keyframe discovery thresholds (PerAct's heuristic).
         max_points: random subset of the cloud kept per sample (0 keeps all).
         max_keyframe_steps: the episode-time proprioception counts decisions up to this.
+        outlier_voxel, outlier_min_points: drop the points of the cropped cloud that have fewer
+            than ``outlier_min_points`` points (themselves included) in the 3 x 3 x 3 voxels of
+            side ``outlier_voxel`` metres around their own (:func:`vihe.data.pointcloud.dense_points`):
+            noisy depth's flying points, which the renderer's nearest-point-wins would paint over
+            the surfaces behind them. ``outlier_voxel=0`` (default) keeps every point. Training
+            and acting filter alike.
     """
 
     cameras: tuple[str, ...] = DEFAULT_CAMERAS
@@ -413,12 +419,19 @@ class DataConfig:
     stopped_buffer: int = 4
     max_points: int = 0
     max_keyframe_steps: int = 25
+    outlier_voxel: float = 0.0
+    outlier_min_points: int = 4
 
     def __post_init__(self) -> None:
         if not self.cameras:
             raise ConfigError("data.cameras: expected at least one camera")
         if self.frame_stride < 0 or self.max_points < 0 or self.max_keyframe_steps < 2:
             raise ConfigError("data: frame_stride and max_points must be >= 0, max_keyframe_steps >= 2")
+        if self.outlier_voxel < 0 or self.outlier_min_points < 1:
+            raise ConfigError(
+                f"data.outlier_voxel: expected >= 0 metres (0: off), got {self.outlier_voxel}; "
+                f"data.outlier_min_points: expected >= 1, got {self.outlier_min_points}"
+            )
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from vihe.data.observation import Observation
-from vihe.data.pointcloud import fuse_point_cloud, points_inside_bounds
+from vihe.data.pointcloud import drop_outliers, fuse_point_cloud, points_inside_bounds
 from vihe.errors import VIHEError
 from vihe.policies.base import Action
 from vihe.policies.vihe.configuration import VIHEConfig
@@ -128,6 +128,7 @@ class VIHEProcessor:
             colors = observation.colors[keep].astype(np.float32) / 255.0
         else:
             points, colors = fuse_point_cloud(observation, cfg.data.cameras, cfg.workspace)
+        points, colors = drop_outliers(points, colors, cfg.data.outlier_voxel, cfg.data.outlier_min_points)
         if len(points) == 0:
             raise VIHEError("the observation has no point inside the workspace; check cameras and workspace bounds")
         keep = subsample_indices(len(points), cfg.data.max_points, torch.Generator().manual_seed(0))

@@ -1,0 +1,72 @@
+"""``dense_points`` / ``drop_outliers``: exactly the brute-force neighbourhood count, surfaces kept
+and flying points dropped, and the same filter in the training cache and in the policy's processor."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vihe.data.pointcloud import dense_points, drop_outliers
+
+
+def brute_force(points: np.ndarray, voxel: float, min_points: int) -> np.ndarray:
+    """Per point, the points whose voxel index is within one of its own on every axis, counted one by one."""
+    cells = np.floor(points / voxel).astype(int)
+    return np.array([(np.abs(cells - c).max(1) <= 1).sum() >= min_points for c in cells], dtype=bool)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_dense_points_is_the_brute_force_count(seed):
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-0.1, 0.1, (400, 3))
+    points[:50] = np.round(points[:50] / 0.02) * 0.02  # on voxel boundaries exactly
+    for voxel, k in ((0.01, 2), (0.02, 4), (0.05, 20)):
+        np.testing.assert_array_equal(dense_points(points, voxel, k), brute_force(points, voxel, k))
+    assert dense_points(np.zeros((0, 3)), 0.01, 1).shape == (0,)
+
+
+def test_a_surface_stays_and_noise_flung_off_it_goes():
+    rng = np.random.default_rng(0)
+    g = np.arange(0, 0.3, 0.004)
+    table = np.stack([*np.meshgrid(g, g), np.zeros((len(g), len(g)))], -1).reshape(-1, 3)  # 4 mm spacing
+    flung = table[rng.choice(len(table), 2000, replace=False)] + rng.normal(0, 0.1, (2000, 3))  # sigma 10 cm
+    points = np.concatenate([table, flung]).astype(np.float32)
+    colors = np.zeros_like(points)
+    kept, _ = drop_outliers(points, colors, 0.01, 4)
+    on_table = np.abs(kept[:, 2]) < 0.005
+    assert on_table.sum() >= 0.99 * len(table)  # the surface, edges included
+    far = np.abs(flung[:, 2]) > 0.03  # noise more than 3 cm off the surface: beyond any surface's neighbourhood
+    assert (np.abs(kept[:, 2]) > 0.03).sum() < 0.05 * far.sum()  # at most a twentieth of it survives
+    same, _ = drop_outliers(points, colors, 0.0, 4)
+    assert same is points  # off: as it is
+
+
+def test_the_config_refuses_bad_filter_settings():
+    from vihe.errors import ConfigError
+    from vihe.policies.vihe.configuration import load_config
+
+    with pytest.raises(ConfigError, match="data.outlier_voxel: expected >= 0"):
+        load_config("cpu-small", ["data.outlier_voxel=-0.01"])
+    with pytest.raises(ConfigError, match="data.outlier_min_points: expected >= 1"):
+        load_config("cpu-small", ["data.outlier_min_points=0"])
+
+
+def test_the_processor_and_the_cache_filter_alike(episode_dir, tmp_path):
+    from vihe.data.episodes import open_episode
+    from vihe.data.samples import cache_episodes
+    from vihe.policies.vihe.configuration import load_config
+    from vihe.policies.vihe.processor_vihe import VIHEProcessor
+
+    on = load_config("cpu-small", ["data.outlier_voxel=0.01", "data.outlier_min_points=6"])
+    off = load_config("cpu-small")
+    episode = open_episode(episode_dir)
+    common = {"cameras": on.data.cameras, "bounds": on.workspace, "frame_stride": 0, "progress": False}
+    (plain,) = cache_episodes([episode_dir], cache_dir=tmp_path, **common)
+    (filtered,) = cache_episodes([episode_dir], cache_dir=tmp_path, outliers=(0.01, 6), **common)
+    assert plain.path != filtered.path  # its own cache entry; the plain one keeps its old key
+    frame = filtered.samples[0]["frame"]
+    observation = episode.observation(frame, cameras=on.data.cameras)
+    for config, cached in ((on, filtered), (off, plain)):
+        inputs = VIHEProcessor(config).preprocess(observation, "open the drawer", 0, "cpu")
+        np.testing.assert_allclose(inputs.points[0].numpy(), cached.cloud(0)[0], atol=1e-6)
+    assert len(filtered.cloud(0)[0]) < len(plain.cloud(0)[0])
