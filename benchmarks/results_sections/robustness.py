@@ -17,10 +17,21 @@ def pooled(report: dict, tasks: list[str]) -> tuple[int, int]:
     return sum(round(e["success"] * e["episodes"]) for e in entries), sum(e["episodes"] for e in entries)
 
 
+VARIANTS = ("outliers",)
+"""Acting changes the study ran some conditions with (``CONDITION+VARIANT``, its ``VARIANTS``)."""
+VARIANT_CONDITIONS = tuple(f"{c}+{v}" for v in VARIANTS for c in CONDITIONS)
+
+
 def study_reports() -> dict[tuple[str, str], dict]:
     """The study's reports there are, by ``(policy, condition)``."""
-    found = {(p, c): load(f"{p}_{c}.json") for p, _ in POLICIES for c in CONDITIONS}
+    found = {(p, c): load(f"{p}_{c}.json") for p, _ in POLICIES for c in (*CONDITIONS, *VARIANT_CONDITIONS)}
     return {key: r for key, r in found.items() if r is not None}
+
+
+def _label(condition: str) -> str:
+    factor, _, variant = condition.partition("+")
+    name = f"`{factor}`" if factor != "none" else "unperturbed"
+    return f"{name}, acting with `{variant}`" if variant else name
 
 
 def _both(reports: dict, condition: str) -> dict | None:
@@ -28,32 +39,36 @@ def _both(reports: dict, condition: str) -> dict | None:
     return None if any(r is None for r in both.values()) else both
 
 
-def robustness_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
-    """Per condition both policies have run (``reports`` by ``(policy, condition)``): each policy's
-    pooled success with its 95% interval, and its change from its unperturbed success on the same
-    tasks (negative: a drop), with the fraction it keeps."""
+def robustness_rows(reports: dict[tuple[str, str], dict], conditions=CONDITIONS) -> list[dict]:
+    """Per condition of ``conditions`` both policies have run (``reports`` by ``(policy,
+    condition)``; a variant's row where VIHE ran it, RVT's cells "not run" where it did not): each
+    policy's pooled success with its 95% interval, and its change from its plain unperturbed
+    success on the same tasks (negative: a drop), with the fraction it keeps."""
     base = _both(reports, "none")
     if base is None:
         return []
     rows = []
-    for condition in CONDITIONS:
-        reports_now = _both(reports, condition)
-        if reports_now is None:
+    for condition in conditions:
+        ran = {p: reports.get((p, condition)) for p, _ in POLICIES}
+        if ran["vihe"] is None or (ran["rvt"] is None and "+" not in condition):
             continue
         tasks = [
             t
-            for t in reports_now["vihe"]["tasks"]
-            if all(t in r["tasks"] for r in (*reports_now.values(), *base.values()))
+            for t in ran["vihe"]["tasks"]
+            if all(t in r["tasks"] for r in (*ran.values(), *base.values()) if r is not None)
         ]
         row = {
-            "condition": f"`{condition}`" if condition != "none" else "unperturbed",
+            "condition": _label(condition),
             "tasks": f"all {len(tasks)}"
             if set(tasks) == set(base["vihe"]["tasks"])
             else ", ".join(t.removesuffix("-v1") for t in tasks),
         }
         rates = {}
         for p, name in POLICIES:
-            k, n = pooled(reports_now[p], tasks)
+            if ran[p] is None:
+                row[f"{name} [95% CI]"] = row[f"{name} change (kept)"] = "not run"
+                continue
+            k, n = pooled(ran[p], tasks)
             k0, n0 = pooled(base[p], tasks)
             lo, hi = wilson(k, n)
             rates[p] = k / n
@@ -62,7 +77,7 @@ def robustness_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
                 row[f"{name} change (kept)"] = f"{100 * (k / n - k0 / n0):+.0f} pts ({k / n / max(k0 / n0, 1e-9):.2f})"
             else:
                 row[f"{name} change (kept)"] = "-"
-        row["VIHE - RVT"] = f"{100 * (rates['vihe'] - rates['rvt']):+.0f} pts"
+        row["VIHE - RVT"] = f"{100 * (rates['vihe'] - rates['rvt']):+.0f} pts" if len(rates) == 2 else "-"
         rows.append(row)
     return rows
 
@@ -87,6 +102,7 @@ def robustness_section() -> list[str]:
     if not rows:
         return []
     base = reports[("vihe", "none")]
+    variant_rows = robustness_rows(reports, VARIANT_CONDITIONS)
     per_task = per_task_rows(reports)
     episodes = sorted({e["episodes"] for r in reports.values() for e in r["tasks"].values()})
     seeds = " or ".join(map(str, episodes))
@@ -104,6 +120,20 @@ def robustness_section() -> list[str]:
         "",
         markdown_table(rows, list(rows[0])),
         "",
+        *(
+            [
+                (
+                    "Acting with `outliers` (`--set data.outlier_voxel=0.01 --set data.outlier_min_points=8`: the "
+                    "cloud's isolated points dropped before rendering, the weights unchanged); change and kept "
+                    "against the plain unperturbed run:"
+                ),
+                "",
+                markdown_table(variant_rows, list(variant_rows[0])),
+                "",
+            ]
+            if variant_rows
+            else []
+        ),
         f"Successes per task (of {seeds}), VIHE / RVT:",
         "",
         markdown_table(per_task, list(per_task[0])),

@@ -235,6 +235,13 @@ def test_robustness_rows_pool_the_tasks_a_factor_takes_and_drop_against_the_same
     assert size["tasks"] == "PickCube"
     assert size["VIHE change (kept)"] == "-20 pts (0.80)"  # 25/25 -> 20/25 on PickCube, not 45/50
     assert size["RVT change (kept)"] == "+0 pts (1.00)" and size["VIHE - RVT"] == "+0 pts"
+    variants = {
+        **reports,
+        ("vihe", "light+outliers"): _report({"PickCube-v1": 25, "StackCube-v1": 15}),  # RVT's not run
+    }
+    (variant,) = robustness_rows(variants, ["light+outliers", "object_size+outliers"])
+    assert variant["condition"] == "`light`, acting with `outliers`" and variant["RVT [95% CI]"] == "not run"
+    assert variant["VIHE change (kept)"] == "-10 pts (0.89)" and variant["VIHE - RVT"] == "-"  # against plain none
     table = per_task_rows(reports)
     assert table[0] == {"task": "PickCube", "none": "25 / 20", "object_size": "20 / 20"}
     assert table[1] == {"task": "StackCube", "none": "20 / 10", "object_size": "-"}
