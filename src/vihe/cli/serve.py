@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from vihe.cli.args import add_device, add_listen_address, add_token_file, read_token
+from vihe.cli.args import add_device, add_listen_address, add_set, add_token_file, read_token
 from vihe.errors import VIHEError
 
 
@@ -27,7 +27,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     safety = SafetyLimits(args.on_outside, args.max_translation)
     if args.host not in LOOPBACK and not token:
         raise VIHEError(f"--host {args.host}: serving beyond this machine needs a token (--token-file)")
-    policy = make_policy(args.policy, device=args.device)
+    policy = make_policy(args.policy, device=args.device, overrides=args.set)
     server = PolicyServer(policy, str(args.policy), args.host, args.port, token, args.max_message_mb, safety)
 
     async def run() -> None:
@@ -67,4 +67,5 @@ def add_serve_command(sub) -> None:
     )
     p.add_argument("--max-translation", type=float, help="metres an action may move from the current gripper pose")
     add_device(p)
+    add_set(p, help="policy config override for acting, e.g. data.outlier_voxel=0.01 (repeatable)")
     p.set_defaults(func=_cmd_serve)
