@@ -17,7 +17,7 @@ def pooled(report: dict, tasks: list[str]) -> tuple[int, int]:
     return sum(round(e["success"] * e["episodes"]) for e in entries), sum(e["episodes"] for e in entries)
 
 
-VARIANTS = ("outliers",)
+VARIANTS = ("outliers", "denoise")
 """Acting changes the study ran some conditions with (``CONDITION+VARIANT``, its ``VARIANTS``)."""
 VARIANT_CONDITIONS = tuple(f"{c}+{v}" for v in VARIANTS for c in CONDITIONS)
 
@@ -123,9 +123,10 @@ def robustness_section() -> list[str]:
         *(
             [
                 (
-                    "Acting with `outliers` (`--set data.outlier_voxel=0.01 --set data.outlier_min_points=8`: the "
-                    "cloud's isolated points dropped before rendering, the weights unchanged); change and kept "
-                    "against the plain unperturbed run:"
+                    "Acting with a denoised cloud, the weights unchanged: `outliers` (`--set data.outlier_voxel=0.01 "
+                    "--set data.outlier_min_points=8`: the cloud's isolated points dropped before rendering) and "
+                    "`denoise` (`--set data.depth_median=5` too: each depth image median-filtered over 5 x 5 pixels "
+                    "first); change and kept against the plain unperturbed run:"
                 ),
                 "",
                 markdown_table(variant_rows, list(variant_rows[0])),

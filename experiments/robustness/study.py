@@ -34,10 +34,14 @@ MAX_KEYFRAME_STEPS = 15
 """As the shipped policies' own evaluation (``benchmarks/results/shipped_eval_*.json``)."""
 CONDITIONS = ("none", *FACTORS, "all")
 POLICIES = {"vihe": "pretrained", "rvt": "pretrained:rvt"}
-VARIANTS = {"outliers": ("data.outlier_voxel=0.01", "data.outlier_min_points=8")}
+VARIANTS = {
+    "outliers": ("data.outlier_voxel=0.01", "data.outlier_min_points=8"),
+    "denoise": ("data.depth_median=5", "data.outlier_voxel=0.01", "data.outlier_min_points=8"),
+}
 """Acting changes a condition may run with (``CONDITION+VARIANT``): ``outliers`` drops the cloud's
-isolated points (:func:`vihe.data.pointcloud.dense_points`; 1 cm voxels, 8 points), chosen on
-training seeds 0-1 of PickCube and StackCube, where it keeps 99.9 % of the clean cloud."""
+isolated points (:func:`vihe.data.pointcloud.dense_points`; 1 cm voxels, 8 points); ``denoise``
+first median-filters each depth image over 5 x 5 pixels. Chosen with ``depth_probe.py`` on
+training seeds 0-1 of PickCube and StackCube (not the study's seeds)."""
 
 
 def split_condition(name: str) -> tuple[str, tuple[str, ...]]:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vihe.data.pointcloud import dense_points, drop_outliers
+from vihe.data.pointcloud import dense_points, drop_outliers, median_depth
 
 
 def brute_force(points: np.ndarray, voxel: float, min_points: int) -> np.ndarray:
@@ -49,6 +49,38 @@ def test_the_config_refuses_bad_filter_settings():
         load_config("cpu-small", ["data.outlier_voxel=-0.01"])
     with pytest.raises(ConfigError, match="data.outlier_min_points: expected >= 1"):
         load_config("cpu-small", ["data.outlier_min_points=0"])
+    with pytest.raises(ConfigError, match=r"data.depth_median: expected an odd window \(3, 5, ...\) or 0"):
+        load_config("cpu-small", ["data.depth_median=4"])
+
+
+def test_median_depth_is_the_windows_median_of_valid_pixels():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 1.5, (9, 11)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = np.nan
+    for size in (3, 5):
+        r, out = size // 2, median_depth(depth, size)
+        for i in range(depth.shape[0]):
+            for j in range(depth.shape[1]):
+                if np.isnan(depth[i, j]):
+                    assert np.isnan(out[i, j])  # no reading stays no reading
+                    continue
+                window = depth[max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1]
+                assert out[i, j] == pytest.approx(np.nanmedian(window), abs=1e-7), (size, i, j)
+    assert median_depth(depth, 1) is not depth and np.array_equal(median_depth(depth, 1), depth, equal_nan=True)
+    with pytest.raises(ValueError, match="odd"):
+        median_depth(depth, 4)
+
+
+def test_median_depth_undoes_noise_on_a_minority_of_pixels_and_keeps_an_edge():
+    rng = np.random.default_rng(1)
+    clean = np.full((64, 64), 1.0, np.float32)
+    clean[:, 32:] = 0.8  # a step: a box's face in front of the table
+    noisy = clean.copy()
+    hit = rng.random(clean.shape) < 0.3
+    noisy[hit] += rng.normal(0, 0.2, hit.sum()).astype(np.float32)
+    out = median_depth(noisy, 5)
+    assert np.mean(np.abs(out - clean) > 0.01) < 0.05 < np.mean(np.abs(noisy - clean) > 0.01)
+    np.testing.assert_array_equal(median_depth(clean, 5), clean)  # a clean step stays where it is
 
 
 def test_the_processor_and_the_cache_filter_alike(episode_dir, tmp_path):
@@ -57,12 +89,12 @@ def test_the_processor_and_the_cache_filter_alike(episode_dir, tmp_path):
     from vihe.policies.vihe.configuration import load_config
     from vihe.policies.vihe.processor_vihe import VIHEProcessor
 
-    on = load_config("cpu-small", ["data.outlier_voxel=0.01", "data.outlier_min_points=6"])
+    on = load_config("cpu-small", ["data.outlier_voxel=0.01", "data.outlier_min_points=6", "data.depth_median=3"])
     off = load_config("cpu-small")
     episode = open_episode(episode_dir)
     common = {"cameras": on.data.cameras, "bounds": on.workspace, "frame_stride": 0, "progress": False}
     (plain,) = cache_episodes([episode_dir], cache_dir=tmp_path, **common)
-    (filtered,) = cache_episodes([episode_dir], cache_dir=tmp_path, outliers=(0.01, 6), **common)
+    (filtered,) = cache_episodes([episode_dir], cache_dir=tmp_path, outliers=(0.01, 6), depth_median=3, **common)
     assert plain.path != filtered.path  # its own cache entry; the plain one keeps its old key
     frame = filtered.samples[0]["frame"]
     observation = episode.observation(frame, cameras=on.data.cameras)

@@ -24,16 +24,35 @@ def points_inside_bounds(points: np.ndarray, bounds: Sequence[float]) -> np.ndar
         return np.isfinite(points).all(-1) & (points >= lo).all(-1) & (points <= hi).all(-1)
 
 
+def median_depth(depth: np.ndarray, size: int) -> np.ndarray:
+    """``depth (H, W)`` with each valid pixel replaced by the median of the valid pixels of the
+    ``size x size`` window around it (``size`` odd; NaN: no reading, left as it is and ignored by
+    its neighbours): noise on a minority of the pixels around a pixel no longer moves it, and a
+    depth edge stays where the window's majority puts it."""
+    if size % 2 != 1 or size < 1:
+        raise ValueError(f"median_depth: size must be odd and >= 1, got {size}")
+    r = size // 2
+    padded = np.pad(np.asarray(depth, dtype=np.float32), r, mode="constant", constant_values=np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (size, size)).reshape(*depth.shape, size * size)
+    valid = np.isfinite(depth)
+    out = np.array(depth, dtype=np.float32, copy=True)
+    with np.errstate(all="ignore"):
+        out[valid] = np.nanmedian(windows[valid], axis=-1)
+    return out
+
+
 def fuse_point_cloud(
     observation: Observation,
     cameras: Sequence[str] = DEFAULT_CAMERAS,
     bounds: Sequence[float] | None = DEFAULT_BOUNDS,
+    depth_median: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fuse the chosen cameras into one world-frame cloud.
 
     Every pixel with finite depth becomes a point (PyRep's back-projection, see
     :meth:`PinholeCamera.depth_to_world`); points outside ``bounds`` are dropped (``None`` keeps
-    all). Raises when a camera is missing or its depth has no finite value at all.
+    all). ``depth_median`` > 1: each depth image first goes through :func:`median_depth` of that
+    window. Raises when a camera is missing or its depth has no finite value at all.
 
     Returns:
         points ``(N, 3)`` float32 metres and colours ``(N, 3)`` float32 in [0, 1], in camera
@@ -48,7 +67,8 @@ def fuse_point_cloud(
         view = observation.cameras[name]
         if not np.isfinite(view.depth).any():
             raise EpisodeFormatError(f"camera {name!r}: the depth image has no finite value (all NaN/inf)")
-        points = view.camera.depth_to_world(view.depth).reshape(-1, 3)
+        depth = median_depth(view.depth, depth_median) if depth_median > 1 else view.depth
+        points = view.camera.depth_to_world(depth).reshape(-1, 3)
         colors = view.rgb.reshape(-1, 3)
         keep = points_inside_bounds(points, bounds) if bounds is not None else np.isfinite(points).all(-1)
         all_points.append(points[keep].astype(np.float32))

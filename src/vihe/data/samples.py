@@ -138,7 +138,7 @@ def _write_episode(episode, specs: list[SampleSpec], cameras, bounds, target: Pa
     clouds, colors, samples = [], [], []
     for spec in specs:
         obs = episode.observation(spec.frame, cameras=tuple(cameras))
-        pts, cols = fuse_point_cloud(obs, cameras, bounds)
+        pts, cols = fuse_point_cloud(obs, cameras, bounds, settings.get("depth_median", 0))
         if "outliers" in settings:
             pts, cols = drop_outliers(pts, cols, *settings["outliers"])
         if len(pts) == 0:
@@ -214,9 +214,11 @@ def cache_episodes(
     cache_dir: str | Path | None = None,
     progress: bool = True,
     outliers: tuple[float, int] = (0.0, 4),
+    depth_median: int = 0,
 ) -> list[EpisodeSamples]:
     """Cache (once) and open the samples of every episode under the ``data`` folders;
-    ``outliers``: ``(voxel, min_points)`` of :func:`vihe.data.pointcloud.drop_outliers` (voxel 0: off)."""
+    ``outliers``: ``(voxel, min_points)`` of :func:`vihe.data.pointcloud.drop_outliers` (voxel 0: off);
+    ``depth_median``: :func:`vihe.data.pointcloud.median_depth`'s window (0 or 1: off)."""
     from tqdm import tqdm
 
     episodes = [e for path in data for e in find_episodes(path)]
@@ -231,6 +233,8 @@ def cache_episodes(
     }
     if outliers[0] > 0:  # only then: caches made before the filter keep their keys
         settings["outliers"] = [float(outliers[0]), int(outliers[1])]
+    if depth_median > 1:
+        settings["depth_median"] = int(depth_median)
     out = []
     for episode in tqdm(episodes, desc="caching samples", unit="episode", disable=not progress, leave=False):
         folder = root / _cache_key(episode, settings)

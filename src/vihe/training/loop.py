@@ -107,6 +107,7 @@ def load_datasets(config: VIHEConfig, data, cache_dir, keyframes_only=False, pro
         cache_dir=cache_dir,
         progress=progress,
         outliers=(d.outlier_voxel, d.outlier_min_points),
+        depth_median=d.depth_median,
     )
     outside = check_targets_in_bounds(episodes, config.workspace)
     if outside and progress:

@@ -411,6 +411,9 @@ class DataConfig:
             noisy depth's flying points, which the renderer's nearest-point-wins would paint over
             the surfaces behind them. ``outlier_voxel=0`` (default) keeps every point. Training
             and acting filter alike.
+        depth_median: median-filter every depth image over this odd window before fusing
+            (:func:`vihe.data.pointcloud.median_depth`; 0 or 1: off), against noise on a minority
+            of the pixels, in training and acting alike.
     """
 
     cameras: tuple[str, ...] = DEFAULT_CAMERAS
@@ -421,12 +424,17 @@ class DataConfig:
     max_keyframe_steps: int = 25
     outlier_voxel: float = 0.0
     outlier_min_points: int = 4
+    depth_median: int = 0
 
     def __post_init__(self) -> None:
         if not self.cameras:
             raise ConfigError("data.cameras: expected at least one camera")
         if self.frame_stride < 0 or self.max_points < 0 or self.max_keyframe_steps < 2:
             raise ConfigError("data: frame_stride and max_points must be >= 0, max_keyframe_steps >= 2")
+        if self.depth_median < 0 or (self.depth_median > 1 and self.depth_median % 2 == 0):
+            raise ConfigError(
+                f"data.depth_median: expected an odd window (3, 5, ...) or 0 (off), got {self.depth_median}"
+            )
         if self.outlier_voxel < 0 or self.outlier_min_points < 1:
             raise ConfigError(
                 f"data.outlier_voxel: expected >= 0 metres (0: off), got {self.outlier_voxel}; "

@@ -127,7 +127,7 @@ class VIHEProcessor:
             points = observation.points[keep].astype(np.float32)
             colors = observation.colors[keep].astype(np.float32) / 255.0
         else:
-            points, colors = fuse_point_cloud(observation, cfg.data.cameras, cfg.workspace)
+            points, colors = fuse_point_cloud(observation, cfg.data.cameras, cfg.workspace, cfg.data.depth_median)
         points, colors = drop_outliers(points, colors, cfg.data.outlier_voxel, cfg.data.outlier_min_points)
         if len(points) == 0:
             raise VIHEError("the observation has no point inside the workspace; check cameras and workspace bounds")
