@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import json
+
 from benchmarks.common import markdown_table
-from benchmarks.results_sections.common import load, wilson
+from benchmarks.results_sections.common import load, result_paths, wilson
 from vihe.sim.perturb import FACTORS
 
 CONDITIONS = ("none", *FACTORS, "all")
@@ -96,6 +98,20 @@ def per_task_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
     return [{c: r.get(c, "-") for c in columns} for r in rows.values()]
 
 
+def failure_lines() -> list[str]:
+    """A line per failure picture (``failure_sheets.py``'s records): what it shows and where."""
+    lines = []
+    for path in result_paths("failure_sheet_*.json"):
+        f = json.loads(path.read_text())
+        name = "VIHE" if f["policy"] == "vihe" else "RVT"
+        lines.append(
+            f"Why {name} fails under `{f['condition']}`: [docs/{f['picture']}]({f['picture']}), {f['task']} seed "
+            f"{f['seed']}, every stage of decision {f['decision']} unperturbed (above) and perturbed (below), "
+            "the first decision that departs (> 2 cm, > 10° or the gripper)."
+        )
+    return [*lines, ""] if lines else []
+
+
 def robustness_section() -> list[str]:
     reports = study_reports()
     rows = robustness_rows(reports)
@@ -135,6 +151,7 @@ def robustness_section() -> list[str]:
             if variant_rows
             else []
         ),
+        *failure_lines(),
         f"Successes per task (of {seeds}), VIHE / RVT:",
         "",
         markdown_table(per_task, list(per_task[0])),

@@ -27,8 +27,8 @@ TASKS, SEEDS = ("PickCube-v1", "StackCube-v1"), (0, 1)
 def main() -> None:
     from scipy.spatial import cKDTree
 
+    from benchmarks.common import write_json
     from vihe.data.pointcloud import drop_outliers, fuse_point_cloud
-    from vihe.io import write_json
     from vihe.policies.factory import make_policy
     from vihe.sim.maniskill_env import ManiSkillEnv
     from vihe.sim.perturb import parse_perturbations

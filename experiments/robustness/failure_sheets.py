@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from experiments.robustness.study import MAX_KEYFRAME_STEPS, POLICIES, result_path
+from experiments.robustness.study import MAX_KEYFRAME_STEPS, POLICIES, RESULTS, result_path
 from vihe.geometry.se3 import quat_angle
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
@@ -107,25 +107,25 @@ def main(argv: list[str] | None = None) -> int:
     top, bottom = (np.asarray(sheets[n].image.convert("RGB")) for n in ("plain", "perturbed"))
     width = max(top.shape[1], bottom.shape[1])
     pad = [np.pad(im, ((0, 8), (0, width - im.shape[1]), (0, 0)), constant_values=255) for im in (top, bottom)]
+    from benchmarks.common import write_json
     from vihe.io import atomic_open
 
     with atomic_open(out) as handle:
         Image.fromarray(np.concatenate(pad, 0)).save(handle, format="PNG")
     a, b = actions["plain"], actions["perturbed"]
-    print(
-        json.dumps(
-            {
-                "policy": args.policy,
-                "condition": args.condition,
-                "task": task,
-                "seed": seed,
-                "decision": departed,
-                "plain": {"position": np.round(a.position, 4).tolist(), "gripper_open": a.gripper_open},
-                "perturbed": {"position": np.round(b.position, 4).tolist(), "gripper_open": b.gripper_open},
-                "perturbation": record,
-            }
-        )
-    )
+    summary = {
+        "policy": args.policy,
+        "condition": args.condition,
+        "task": task,
+        "seed": seed,
+        "decision": departed,
+        "picture": out.name,
+        "plain": {"position": np.round(a.position, 4).tolist(), "gripper_open": a.gripper_open},
+        "perturbed": {"position": np.round(b.position, 4).tolist(), "gripper_open": b.gripper_open},
+        "perturbation": record,
+    }
+    write_json(RESULTS / f"failure_sheet_{args.policy}_{args.condition}.json", summary)
+    print(json.dumps(summary))
     print(f"wrote {out}")
     return 0
 

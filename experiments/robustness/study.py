@@ -17,6 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from benchmarks.common import recorded
 from vihe.errors import ConfigError
 from vihe.io import write_json
 from vihe.sim.maniskill_env import ManiSkillEnv
@@ -70,18 +71,6 @@ def condition_tasks(condition: str) -> list[str]:
     return kept
 
 
-def code_version() -> dict:
-    """The commit the study's code is at, and whether the working tree differs from it."""
-    repo = Path(__file__).resolve().parents[2]
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], check=False, cwd=repo, capture_output=True, text=True
-    )
-    dirty = subprocess.run(
-        ["git", "status", "--porcelain", "src"], check=False, cwd=repo, capture_output=True, text=True
-    )
-    return {"commit": commit.stdout.strip() or None, "src_modified": bool(dirty.stdout.strip())}
-
-
 def result_path(policy: str, condition: str) -> Path:
     return RESULTS / f"{policy}_{condition}.json"
 
@@ -120,11 +109,11 @@ def main(argv: list[str] | None = None) -> int:
             if out.exists():
                 print(f"{out.name}: there, skipped", flush=True)
                 continue
-            cmd, version = command(policy, condition, args.workers), code_version()
+            cmd, at_start = command(policy, condition, args.workers), recorded()
             print("$", " ".join(cmd), flush=True)
             subprocess.run(cmd, check=True)
             report = json.loads(out.read_text())
-            report["code"] = version  # what the evaluation ran (each condition is a process of its own)
+            report["recorded"] = at_start  # the code the evaluation ran (each condition is a process of its own)
             write_json(out, report)
     return 0
 
