@@ -42,7 +42,11 @@ def scene_batch(config, batch_size: int, device, seed: int = 0) -> tuple[dict, s
             cameras=d.cameras,
             bounds=config.workspace,
             frame_stride=d.frame_stride,
+            stopping_delta=d.stopping_delta,
+            stopped_buffer=d.stopped_buffer,
             progress=False,
+            outliers=(d.outlier_voxel, d.outlier_min_points),
+            depth_median=d.depth_median,
         )
         ds = SampleDataset(eps, d.max_points, d.max_keyframe_steps)
         batch = ds.batch(torch.arange(batch_size) % len(ds), g)

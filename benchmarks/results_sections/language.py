@@ -25,6 +25,8 @@ def by_variation(report: dict, task: str) -> dict[int, tuple[int, int]]:
     """``{variation: (successes, episodes)}`` of ``task`` in ``report`` (a record's ``variation``)."""
     out: dict[int, tuple[int, int]] = {}
     for r in report["tasks"][task]["records"]:
+        if "variation" not in r:  # the simulator failed before the episode began
+            continue
         k, n = out.get(r["variation"], (0, 0))
         out[r["variation"]] = (k + bool(r["success"]), n + 1)
     return dict(sorted(out.items()))
@@ -32,7 +34,7 @@ def by_variation(report: dict, task: str) -> dict[int, tuple[int, int]]:
 
 def _instruction(report: dict, task: str, variation: int) -> str:
     """The instruction the ``own`` report gave ``variation``'s episodes (its colour, in words)."""
-    return next(r["instruction"] for r in report["tasks"][task]["records"] if r["variation"] == variation)
+    return next(r["instruction"] for r in report["tasks"][task]["records"] if r.get("variation") == variation)
 
 
 def language_rows(reports: dict[tuple[str, str], dict]) -> tuple[list[dict], list[dict]]:
@@ -79,7 +81,8 @@ def language_section() -> list[str]:
         (
             f"`vihe sim eval --instructions own|shuffled|paraphrase`, 25 seeds from {seed} per task (the variation "
             "is the seed modulo the number of variations). `own`: each episode its variation's instruction; "
-            "`shuffled`: another variation's (a policy that follows the words falls to chance, 1 / variations); "
+            "`shuffled`: another variation's (a policy that follows the words moves the cube they name, the wrong one, "
+            "and fails; one that ignores them scores about 1 / variations whatever it is told); "
             "`paraphrase`: a wording never seen in training. Beside: the single-object task each colour task is "
             "made from, on the same seeds."
         ),

@@ -2,7 +2,8 @@
 
 Runs ``vihe sim eval`` per (policy, condition) on the colour tasks (:data:`TASKS`), 25 seeds from
 :data:`SEED`: ``own`` (each episode told its variation's instruction), ``shuffled`` (another
-variation's: success must fall to what ignoring language gets), ``paraphrase`` (a held-out wording
+variation's: a policy that follows the words moves the wrong cube; one that ignores them scores
+about 1 / variations), ``paraphrase`` (a held-out wording
 of its own), and ``counterpart``: the single-object task each colour task is made from, on the same
 seeds (the bar the language tasks are held to). Reports go to
 ``results/language_<policy>_<condition>.json``; a condition already there is skipped.

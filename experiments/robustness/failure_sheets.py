@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from experiments.robustness.study import MAX_KEYFRAME_STEPS, POLICIES, RESULTS, result_path
+from experiments.robustness.study import MAX_KEYFRAME_STEPS, POLICIES, RESULTS, result_path, split_condition
 from vihe.geometry.se3 import quat_angle
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
@@ -68,8 +68,9 @@ def main(argv: list[str] | None = None) -> int:
     task, seed = (
         (args.task, args.seed) if args.seed is not None else flipped_episode(args.policy, args.condition, args.task)
     )
-    _, per_task = task_perturbations(ManiSkillEnv, [task], args.condition)  # 'all': what the task takes
-    policy = make_policy(POLICIES[args.policy], device="cpu")
+    factor, acting = split_condition(args.condition)  # a variant: the policy acts with its overrides
+    _, per_task = task_perturbations(ManiSkillEnv, [task], () if factor == "none" else factor)  # 'all': what it takes
+    policy = make_policy(POLICIES[args.policy], device="cpu", overrides=list(acting))
     envs = {}
     try:
         for name, perturbations in (("plain", ()), ("perturbed", per_task[task])):

@@ -22,7 +22,13 @@ def test_dense_points_is_the_brute_force_count(seed):
     points[:50] = np.round(points[:50] / 0.02) * 0.02  # on voxel boundaries exactly
     for voxel, k in ((0.01, 2), (0.02, 4), (0.05, 20)):
         np.testing.assert_array_equal(dense_points(points, voxel, k), brute_force(points, voxel, k))
+        single = points.astype(np.float32)  # the processor's and the cache's clouds: float32 alike
+        np.testing.assert_array_equal(dense_points(single, voxel, k), brute_force(single.astype(np.float64), voxel, k))
     assert dense_points(np.zeros((0, 3)), 0.01, 1).shape == (0,)
+    with pytest.raises(ValueError, match="finite"):
+        dense_points(np.array([[0.0, 0.0, np.nan]]), 0.01, 1)
+    with pytest.raises(ValueError, match="overflow"):
+        dense_points(np.array([[0.0, 0.0, 0.0], [1e5, 1e5, 1e5]]), 1e-4, 1)
 
 
 def test_a_surface_stays_and_noise_flung_off_it_goes():
@@ -45,12 +51,14 @@ def test_the_config_refuses_bad_filter_settings():
     from vihe.errors import ConfigError
     from vihe.policies.vihe.configuration import load_config
 
-    with pytest.raises(ConfigError, match="data.outlier_voxel: expected >= 0"):
-        load_config("cpu-small", ["data.outlier_voxel=-0.01"])
+    for bad in ("-0.01", "1e-6"):  # (nan is no number to --set at all)
+        with pytest.raises(ConfigError, match="data.outlier_voxel: expected 0 .off. or at least 1e-4"):
+            load_config("cpu-small", [f"data.outlier_voxel={bad}"])
     with pytest.raises(ConfigError, match="data.outlier_min_points: expected >= 1"):
         load_config("cpu-small", ["data.outlier_min_points=0"])
-    with pytest.raises(ConfigError, match=r"data.depth_median: expected an odd window \(3, 5, ...\) or 0"):
-        load_config("cpu-small", ["data.depth_median=4"])
+    for bad in ("4", "17", "-1"):
+        with pytest.raises(ConfigError, match="data.depth_median: expected an odd window from 3 to 15"):
+            load_config("cpu-small", [f"data.depth_median={bad}"])
 
 
 def test_median_depth_is_the_windows_median_of_valid_pixels():
@@ -65,8 +73,17 @@ def test_median_depth_is_the_windows_median_of_valid_pixels():
                     assert np.isnan(out[i, j])  # no reading stays no reading
                     continue
                 window = depth[max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1]
-                assert out[i, j] == pytest.approx(np.nanmedian(window), abs=1e-7), (size, i, j)
+                values = sorted(window[np.isfinite(window)])
+                assert out[i, j] == values[(len(values) - 1) // 2], (size, i, j)  # the lower median: a depth seen
     assert median_depth(depth, 1) is not depth and np.array_equal(median_depth(depth, 1), depth, equal_nan=True)
+    # an edge beside a hole: two sides in equal number give one of them, never their mean
+    edge = np.array([[1.0, 1.0, np.nan, 2.0, 2.0]] * 3, np.float32)
+    assert set(np.unique(median_depth(edge, 3)[np.isfinite(edge)])) <= {1.0, 2.0}
+    with_inf = depth.copy()
+    with_inf[0, 0] = np.inf
+    np.testing.assert_array_equal(
+        median_depth(with_inf, 3)[1:, 1:], median_depth(np.where(np.isinf(with_inf), np.nan, with_inf), 3)[1:, 1:]
+    )
     with pytest.raises(ValueError, match="odd"):
         median_depth(depth, 4)
 
@@ -95,7 +112,12 @@ def test_the_processor_and_the_cache_filter_alike(episode_dir, tmp_path):
     common = {"cameras": on.data.cameras, "bounds": on.workspace, "frame_stride": 0, "progress": False}
     (plain,) = cache_episodes([episode_dir], cache_dir=tmp_path, **common)
     (filtered,) = cache_episodes([episode_dir], cache_dir=tmp_path, outliers=(0.01, 6), depth_median=3, **common)
-    assert plain.path != filtered.path  # its own cache entry; the plain one keeps its old key
+    assert plain.path != filtered.path  # its own cache entry; the plain one keeps its old key:
+    from vihe.data.samples import _cache_key
+
+    before_filters = {"cameras": list(on.data.cameras), "bounds": list(on.workspace), "frame_stride": 0,
+                      "stopping_delta": 0.1, "stopped_buffer": 4, "keyframes_only": False}  # fmt: skip
+    assert plain.path.name == _cache_key(episode, before_filters)
     frame = filtered.samples[0]["frame"]
     observation = episode.observation(frame, cameras=on.data.cameras)
     for config, cached in ((on, filtered), (off, plain)):

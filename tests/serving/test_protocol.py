@@ -27,3 +27,8 @@ def test_rlbench_cameras_go_out_in_opencv_convention_and_give_the_same_cloud(epi
     np.testing.assert_array_equal(request.observation.colors, (colors * 255).round().astype(np.uint8))
     assert request.step == 2 and request.instruction == "open the top drawer"
     np.testing.assert_allclose(request.observation.gripper_pose, observation.gripper_pose)
+    # a policy that median-filters its depth (data.depth_median) gets the same filtered cloud served
+    filtered = parse_request(message, DEFAULT_BOUNDS, trained_cameras=cameras, depth_median=5)
+    points5, _ = fuse_point_cloud(observation, cameras, DEFAULT_BOUNDS, depth_median=5)
+    np.testing.assert_allclose(filtered.observation.points, points5, atol=1e-6)
+    assert not np.allclose(points5[: len(points)], points[: len(points5)], atol=1e-4)  # the filter did change it

@@ -24,20 +24,33 @@ def points_inside_bounds(points: np.ndarray, bounds: Sequence[float]) -> np.ndar
         return np.isfinite(points).all(-1) & (points >= lo).all(-1) & (points <= hi).all(-1)
 
 
+MEDIAN_ROWS = 128
+"""Rows :func:`median_depth` filters at a time: a window's copies of a large image stay small."""
+
+
 def median_depth(depth: np.ndarray, size: int) -> np.ndarray:
-    """``depth (H, W)`` with each valid pixel replaced by the median of the valid pixels of the
-    ``size x size`` window around it (``size`` odd; NaN: no reading, left as it is and ignored by
-    its neighbours): noise on a minority of the pixels around a pixel no longer moves it, and a
-    depth edge stays where the window's majority puts it."""
+    """``depth (H, W)`` with each valid pixel replaced by the lower median of the valid pixels of
+    the ``size x size`` window around it (``size`` odd; NaN or inf: no reading, left as it is and
+    ignored by its neighbours). Noise on a minority of the pixels around a pixel no longer moves
+    it, and a depth edge stays where the window's majority puts it: the lower median is always one
+    of the window's own depths, never the mean of two sides of an edge."""
     if size % 2 != 1 or size < 1:
         raise ValueError(f"median_depth: size must be odd and >= 1, got {size}")
-    r = size // 2
-    padded = np.pad(np.asarray(depth, dtype=np.float32), r, mode="constant", constant_values=np.nan)
-    windows = np.lib.stride_tricks.sliding_window_view(padded, (size, size)).reshape(*depth.shape, size * size)
+    depth = np.asarray(depth, dtype=np.float32)
     valid = np.isfinite(depth)
-    out = np.array(depth, dtype=np.float32, copy=True)
-    with np.errstate(all="ignore"):
-        out[valid] = np.nanmedian(windows[valid], axis=-1)
+    out = depth.copy()
+    if size == 1:
+        return out
+    r = size // 2
+    padded = np.pad(np.where(valid, depth, np.nan), r, mode="constant", constant_values=np.nan)
+    for top in range(0, depth.shape[0], MEDIAN_ROWS):
+        rows = slice(top, min(top + MEDIAN_ROWS, depth.shape[0]))
+        band = padded[rows.start : rows.stop + 2 * r]
+        windows = np.lib.stride_tricks.sliding_window_view(band, (size, size))
+        here = valid[rows]
+        values = np.sort(windows[here].reshape(-1, size * size), axis=-1)  # NaN sort last
+        count = np.isfinite(values).sum(-1)  # >= 1: the centre itself
+        out[rows][here] = values[np.arange(len(values)), (count - 1) // 2]
     return out
 
 
@@ -86,20 +99,26 @@ def dense_points(points: np.ndarray, voxel: float, min_points: int) -> np.ndarra
     """Which points have at least ``min_points`` points (themselves included) in the 3 x 3 x 3
     voxels of side ``voxel`` around their own: the mask that drops isolated points, such as depth
     noise flung off a surface, and keeps surfaces (a surface seen at a few millimetres' spacing
-    fills its neighbourhood many times over). ``(N, 3) -> (N,)`` bool; exact (no hashing)."""
+    fills its neighbourhood many times over). ``(N, 3)`` finite points ``-> (N,)`` bool; exact (no
+    hashing: the voxel grid's size is checked to fit the 64-bit keys)."""
     if len(points) == 0:
         return np.zeros(0, dtype=bool)
-    cells = np.floor(np.asarray(points, dtype=np.float64) / voxel).astype(np.int64)
+    points = np.asarray(points, dtype=np.float64)
+    if not (np.isfinite(voxel) and voxel > 0) or not np.isfinite(points).all():
+        raise ValueError("dense_points: expected finite points and a finite voxel > 0")
+    cells = np.floor(points / voxel).astype(np.int64)
     cells -= cells.min(0) - 1  # every neighbour index >= 0
     dims = cells.max(0) + 2
+    if int(dims[0]) * int(dims[1]) * int(dims[2]) >= 2**62:
+        raise ValueError(f"dense_points: {voxel} m voxels over this cloud's extent overflow the voxel keys")
     flat = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-    occupied, counts = np.unique(flat, return_counts=True)
-    total = np.zeros(len(points), dtype=np.int64)
+    occupied, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    total = np.zeros(len(occupied), dtype=np.int64)  # per occupied voxel, the points around it
     for dx, dy, dz in NEIGHBOURHOOD:
-        neighbour = flat + (dx * dims[1] + dy) * dims[2] + dz
+        neighbour = occupied + (dx * dims[1] + dy) * dims[2] + dz
         at = np.minimum(np.searchsorted(occupied, neighbour), len(occupied) - 1)
         total += np.where(occupied[at] == neighbour, counts[at], 0)
-    return total >= min_points
+    return total[inverse.reshape(-1)] >= min_points
 
 
 def drop_outliers(

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vihe.data.observation import Observation
-from vihe.data.pointcloud import points_inside_bounds
+from vihe.data.pointcloud import median_depth, points_inside_bounds
 from vihe.errors import VIHEError
 from vihe.geometry.cameras import PinholeCamera
 from vihe.serving.codec import quote
@@ -103,8 +103,9 @@ def _finite_in_float32(values: np.ndarray) -> bool:
 FLOATS = ("f4", "f8")
 
 
-def _camera(name: str, spec, limits: Limits) -> tuple[np.ndarray, np.ndarray]:
-    """One camera's world-frame points and colours (uint8)."""
+def _camera(name: str, spec, limits: Limits, depth_median: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """One camera's world-frame points and colours (uint8); ``depth_median`` > 1: its depth median-filtered
+    first (:func:`vihe.data.pointcloud.median_depth`), as the policy's own fusion does."""
     where = f"cameras.{name}"
     if not isinstance(spec, dict):
         raise ProtocolError(f"{where}: expected a map with {', '.join(sorted(CAMERA_FIELDS))}", where)
@@ -128,6 +129,8 @@ def _camera(name: str, spec, limits: Limits) -> tuple[np.ndarray, np.ndarray]:
     _check_intrinsics(K, f"{where}.intrinsics")
     _check_extrinsics(T, f"{where}.extrinsics")
     depth = np.where((depth > 0) & np.isfinite(depth), depth, np.nan)  # 0, NaN or inf: no reading
+    if depth_median > 1:
+        depth = median_depth(depth, depth_median)
     camera = PinholeCamera(K, T, 0.0, float("inf"), h, w)
     with np.errstate(over="ignore", invalid="ignore"):  # far points overflow to inf: cropped away
         return camera.depth_to_world(depth).reshape(-1, 3), rgb.reshape(-1, 3)
@@ -205,8 +208,12 @@ def _request_id(value, limits: Limits):
     raise ProtocolError(f"id: expected a scalar (null, bool, number or string), got {type(value).__name__}", "id")
 
 
-def parse_request(message, workspace, trained_cameras=(), limits: Limits | None = None) -> Request:
-    """A checked :class:`Request` from a decoded message; raises :class:`ProtocolError`."""
+def parse_request(
+    message, workspace, trained_cameras=(), limits: Limits | None = None, depth_median: int = 0
+) -> Request:
+    """A checked :class:`Request` from a decoded message; raises :class:`ProtocolError`.
+    ``depth_median``: the policy's ``data.depth_median``, applied to camera requests' depth (a
+    point request's cloud is the client's own, taken as it comes)."""
     limits = limits or Limits()
     if not isinstance(message, dict):
         raise ProtocolError(f"expected a map (a msgpack object), got {type(message).__name__}", "request")
@@ -249,7 +256,7 @@ def parse_request(message, workspace, trained_cameras=(), limits: Limits | None 
                 f"got {quote(fingers.tolist())}",
                 "finger_positions",
             )
-    points, colors, form = _cloud(message, trained_cameras, limits)
+    points, colors, form = _cloud(message, trained_cameras, limits, depth_median)
     keep = points_inside_bounds(points, workspace)
     if not keep.any():
         raise ProtocolError(
@@ -268,7 +275,7 @@ def parse_request(message, workspace, trained_cameras=(), limits: Limits | None 
     return Request(request_id, instruction, step, observation)
 
 
-def _cloud(message: dict, trained_cameras, limits: Limits) -> tuple[np.ndarray, np.ndarray, str]:
+def _cloud(message: dict, trained_cameras, limits: Limits, depth_median: int = 0) -> tuple[np.ndarray, np.ndarray, str]:
     """The request's points ``(N, 3)``, colours ``(N, 3)`` uint8 and which form carried them."""
     has_cameras, has_points = message.get("cameras") is not None, message.get("points") is not None
     if has_cameras == has_points:
@@ -297,7 +304,7 @@ def _cloud(message: dict, trained_cameras, limits: Limits) -> tuple[np.ndarray, 
                 "cameras",
             )
     names = [n for n in trained_cameras if n in cameras] + [n for n in cameras if n not in trained_cameras]
-    parts = [_camera(n, cameras[n], limits) for n in names]
+    parts = [_camera(n, cameras[n], limits, depth_median) for n in names]
     return np.concatenate([p for p, _ in parts]), np.concatenate([c for _, c in parts]), "cameras"
 
 

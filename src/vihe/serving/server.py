@@ -139,7 +139,9 @@ class PolicyServer:
         The answer is checked before it leaves: finite, a unit quaternion, inside the workspace
         (clamped or refused) and within ``max_translation``; otherwise an ``action`` error."""
         t0 = time.perf_counter()
-        request = parse_request(message, self.config.workspace, self.config.data.cameras, self.limits)
+        request = parse_request(
+            message, self.config.workspace, self.config.data.cameras, self.limits, self.config.data.depth_median
+        )
         t1 = time.perf_counter()
         prediction = self.policy.predict(request.observation, request.instruction, step=request.step)
         infer_ms = (time.perf_counter() - t1) * 1000

@@ -179,7 +179,8 @@ class SceneBuilder:
     def _build(self, frame: int) -> FrameView:
         episode = self.episode
         observation = episode.observation(frame, self.cameras)
-        points, colors = fuse_point_cloud(observation, self.cameras, self.bounds)
+        median = self.policy.config.data.depth_median if self.policy is not None else 0  # as the policy fuses
+        points, colors = fuse_point_cloud(observation, self.cameras, self.bounds, median)
         keep = subsample_indices(len(points), self.max_points, torch.Generator().manual_seed(0))
         shown_points, shown_colors = (points, colors) if keep is None else (points[keep], colors[keep])
         step, target = decision_step(self.keyframes, frame)

@@ -23,6 +23,7 @@ file is over 300 lines because every section documents each of its keys where it
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -431,13 +432,14 @@ class DataConfig:
             raise ConfigError("data.cameras: expected at least one camera")
         if self.frame_stride < 0 or self.max_points < 0 or self.max_keyframe_steps < 2:
             raise ConfigError("data: frame_stride and max_points must be >= 0, max_keyframe_steps >= 2")
-        if self.depth_median < 0 or (self.depth_median > 1 and self.depth_median % 2 == 0):
+        if not 0 <= self.depth_median <= 15 or (self.depth_median > 1 and self.depth_median % 2 == 0):
             raise ConfigError(
-                f"data.depth_median: expected an odd window (3, 5, ...) or 0 (off), got {self.depth_median}"
+                f"data.depth_median: expected an odd window from 3 to 15, or 0 (off), got {self.depth_median}"
             )
-        if self.outlier_voxel < 0 or self.outlier_min_points < 1:
+        voxel_ok = self.outlier_voxel == 0 or (math.isfinite(self.outlier_voxel) and self.outlier_voxel >= 1e-4)
+        if not voxel_ok or self.outlier_min_points < 1:
             raise ConfigError(
-                f"data.outlier_voxel: expected >= 0 metres (0: off), got {self.outlier_voxel}; "
+                f"data.outlier_voxel: expected 0 (off) or at least 1e-4 metres, got {self.outlier_voxel}; "
                 f"data.outlier_min_points: expected >= 1, got {self.outlier_min_points}"
             )
 
