@@ -248,7 +248,7 @@ def test_serve_command_errors_are_clear(tmp_path, capsys):
     assert "--max-translation: expected metres > 0, got -1.0" in capsys.readouterr().err
     # acting overrides reach the served policy's config, checked as any --set
     assert main(["serve", "--policy", "pretrained", "--set", "data.outlier_voxel=-1", "--port", str(port)]) == 2
-    assert "data.outlier_voxel: expected >= 0" in capsys.readouterr().err
+    assert "data.outlier_voxel: expected 0 (off) or at least 1e-4 metres, got -1.0" in capsys.readouterr().err
 
 
 def test_healthz_is_refused_nowhere_and_unknown_paths_need_the_token(server):

@@ -436,12 +436,10 @@ class DataConfig:
             raise ConfigError(
                 f"data.depth_median: expected an odd window from 3 to 15, or 0 (off), got {self.depth_median}"
             )
-        voxel_ok = self.outlier_voxel == 0 or (math.isfinite(self.outlier_voxel) and self.outlier_voxel >= 1e-4)
-        if not voxel_ok or self.outlier_min_points < 1:
-            raise ConfigError(
-                f"data.outlier_voxel: expected 0 (off) or at least 1e-4 metres, got {self.outlier_voxel}; "
-                f"data.outlier_min_points: expected >= 1, got {self.outlier_min_points}"
-            )
+        if not (self.outlier_voxel == 0 or (math.isfinite(self.outlier_voxel) and self.outlier_voxel >= 1e-4)):
+            raise ConfigError(f"data.outlier_voxel: expected 0 (off) or at least 1e-4 metres, got {self.outlier_voxel}")
+        if self.outlier_min_points < 1:
+            raise ConfigError(f"data.outlier_min_points: expected >= 1, got {self.outlier_min_points}")
 
 
 @dataclass(frozen=True)
