@@ -107,7 +107,8 @@ def failure_lines() -> list[str]:
         lines.append(
             f"Why {name} fails under `{f['condition']}`: [docs/{f['picture']}]({f['picture']}), {f['task']} seed "
             f"{f['seed']}, every stage of decision {f['decision']} unperturbed (above) and perturbed (below), "
-            "the first decision that departs (> 2 cm, > 10° or the gripper)."
+            "the first decision that departs (> 2 cm, > 10° or the gripper)"
+            + (f": {f['distance_cm']:.1f} cm and {f['turn_deg']:.0f}° apart." if "turn_deg" in f else ".")
         )
     return [*lines, ""] if lines else []
 

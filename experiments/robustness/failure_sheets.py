@@ -123,6 +123,10 @@ def main(argv: list[str] | None = None) -> int:
         "picture": out.name,
         "plain": {"position": np.round(a.position, 4).tolist(), "gripper_open": a.gripper_open},
         "perturbed": {"position": np.round(b.position, 4).tolist(), "gripper_open": b.gripper_open},
+        "distance_cm": round(float(np.linalg.norm(np.asarray(a.position) - np.asarray(b.position))) * 100, 2),
+        "turn_deg": round(
+            float(torch.rad2deg(quat_angle(torch.as_tensor(a.quaternion), torch.as_tensor(b.quaternion)))), 1
+        ),
         "perturbation": record,
     }
     write_json(RESULTS / f"failure_sheet_{args.policy}_{args.condition}.json", summary)

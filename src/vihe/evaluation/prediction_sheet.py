@@ -109,9 +109,13 @@ def observation_sheet(
         rows.append(row)
         names.append(f"stage {result.stage}")
     a = prediction.action
+    from vihe.geometry.se3 import quat_to_euler
+
+    euler = np.degrees(quat_to_euler(torch.as_tensor(np.asarray(a.quaternion, np.float64))).numpy())
     title = (
-        f"{instruction!r} {label}: xyz {np.round(a.position, 3).tolist()} open={a.gripper_open} "
-        f"collision_avoidance={a.collision_avoidance} (green: prediction, blue cross: recorded keyframe)"
+        f"{instruction!r} {label}: xyz {np.round(a.position, 3).tolist()} euler {np.round(euler).astype(int).tolist()} "
+        f"open={a.gripper_open} collision_avoidance={a.collision_avoidance} "
+        "(green: prediction, blue cross: recorded keyframe)"
     )
     sheet = contact_sheet(rows, list(prediction.stages[0].cameras.names), names, title)
     return PredictionSheet(sheet, prediction, target, instruction)
