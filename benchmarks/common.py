@@ -250,3 +250,22 @@ def protocol_command(name: str, steps: int, results: Path, out: Path, threads: i
         *extra,
         *[x for s in sets for x in ("--set", s)],
     ]
+
+
+def run_missing_evaluations(runs: list[tuple[list[str], Path]]) -> None:
+    """Run each ``(command, result file)`` whose file is not there yet (a stopped study goes on
+    where it stopped), one after the other, and add to each report the ``recorded`` of the code it
+    started from (each command is a process of its own, which reads the tree as it is then)."""
+    import json
+    import subprocess
+
+    from vihe.io import write_json as write
+
+    for cmd, out in runs:
+        if out.exists():
+            print(f"{out.name}: there, skipped", flush=True)
+            continue
+        at_start = recorded()
+        print("$", " ".join(cmd), flush=True)
+        subprocess.run(cmd, check=True)
+        write(out, {"recorded": at_start, **json.loads(out.read_text())})

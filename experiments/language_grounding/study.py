@@ -14,9 +14,10 @@ seeds (the bar the language tasks are held to). Reports go to
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 from pathlib import Path
+
+from benchmarks.common import run_missing_evaluations
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TASKS = {"PickColorCube-v1": "PickCube-v1", "PushColorCube-v1": "PushCube-v1", "StackColorCube-v1": "StackCube-v1"}
@@ -56,15 +57,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    for condition in args.conditions.split(","):
-        for policy in args.policies.split(","):
-            out = result_path(policy, condition)
-            if out.exists():
-                print(f"{out.name}: there, skipped", flush=True)
-                continue
-            cmd = command(policy, condition, args.workers)
-            print("$", " ".join(cmd), flush=True)
-            subprocess.run(cmd, check=True)
+    runs = [
+        (command(p, c, args.workers), result_path(p, c))
+        for c in args.conditions.split(",")
+        for p in args.policies.split(",")
+    ]
+    run_missing_evaluations(runs)
     return 0
 
 

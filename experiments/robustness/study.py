@@ -12,14 +12,11 @@ other for each, so a partial study compares them on the same conditions.
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 from pathlib import Path
 
-from benchmarks.common import recorded
+from benchmarks.common import run_missing_evaluations
 from vihe.errors import ConfigError
-from vihe.io import write_json
 from vihe.sim.maniskill_env import ManiSkillEnv
 from vihe.sim.perturb import FACTORS, Perturbation
 
@@ -103,18 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     conditions = args.conditions.split(",")
     for condition in conditions:
         condition_tasks(condition)  # an unknown name fails before anything runs
-    for condition in conditions:
-        for policy in args.policies.split(","):
-            out = result_path(policy, condition)
-            if out.exists():
-                print(f"{out.name}: there, skipped", flush=True)
-                continue
-            cmd, at_start = command(policy, condition, args.workers), recorded()
-            print("$", " ".join(cmd), flush=True)
-            subprocess.run(cmd, check=True)
-            report = json.loads(out.read_text())
-            report["recorded"] = at_start  # the code the evaluation ran (each condition is a process of its own)
-            write_json(out, report)
+    policies = args.policies.split(",")
+    runs = [(command(p, c, args.workers), result_path(p, c)) for c in conditions for p in policies]
+    run_missing_evaluations(runs)
     return 0
 
 
