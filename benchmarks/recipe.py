@@ -3,7 +3,8 @@
 
     .venv/bin/python -m benchmarks.recipe [--config cpu-small|rvt-small] [--tasks ...] [--demos 20] \
         [--steps 4000] [--max-minutes 110] [--episodes 25] [--eval-seed 100000] [--out outputs/recipe] \
-        [--json benchmarks/results/recipe_<config>.json] [--checkpoints 1000 2000 ...]
+        [--json benchmarks/results/recipe_<config>.json] [--checkpoints 1000 2000 ...] \
+        [--perturb FACTORS --perturbed-demos 40 --perturbed-seed 50000]
 
 Every stage resumes where it stopped: demonstrations (``attempts.json`` per task), training
 (``--resume`` of the run folder up to ``--steps``; ``--max-minutes`` guards one sitting), and
@@ -11,6 +12,11 @@ evaluation (each task's result is written as soon as it is done and skipped when
 are fixed: demonstrations from seed 0 up, evaluation from ``--eval-seed`` (far from them).
 ``--checkpoints`` also evaluates earlier saved steps (the learning curve), each saved as it ends.
 Each evaluation records its checkpoint, so ``scripts/ship.py RESULTS --name NAME`` can ship it.
+
+``--perturb FACTORS`` (``vihe sim generate --perturb``'s text, e.g. ``all``) adds domain
+randomisation: ``--perturbed-demos`` more demonstrations per task in scenes perturbed by their seeds
+(from ``--perturbed-seed``, away from the plain ones and from every evaluation's), in their own
+folder ``demos-perturbed-<factors>``; the policy trains on both folders.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from vihe.sim.maniskill import TASKS
 
 def train_run(
     config: str,
-    demos: Path,
+    demos: list[Path],
     tasks: list[str],
     run: Path,
     steps: int,
@@ -37,10 +43,11 @@ def train_run(
     settings: list[str],
     keep_every: int = 0,
 ):
-    """Train (or resume) ``run`` up to ``steps``; returns the training summary's figures."""
+    """Train (or resume) ``run`` up to ``steps`` on the ``tasks`` of every folder of ``demos``;
+    returns the training summary's figures."""
     from vihe.training.loop import load_training_config, train
 
-    data = [demos / t for t in tasks]
+    data = [folder / t for folder in demos for t in tasks]
     overrides = [f"training.save_every={save_every}", *settings]
     config_obj, _ = load_training_config(config, data, overrides)
     resume = (run / "latest").is_file()
@@ -102,12 +109,23 @@ def torch_threads() -> int:
     return torch.get_num_threads()
 
 
+def perturbed_folder(out: Path, perturb: str) -> Path:
+    """Where the demonstrations perturbed by ``perturb`` go: one folder per set of factors."""
+    slug = "".join(c if c.isalnum() or c in "_-" else "+" for c in perturb.replace(":", "-"))
+    return out / f"demos-perturbed-{slug}"
+
+
 def reproduce_commands(protocol: dict, args, results: Path) -> dict:
     """The commands that remake a shipped policy: demonstrations + training, evaluation, shipping."""
     base = f"python -m benchmarks.recipe --config {protocol['config']}" + "".join(
         f" --set {shlex.quote(o)}" for o in protocol["set"]
     )
     base += f" --tasks {' '.join(protocol['tasks'])} --demos {protocol['demos']} --steps {protocol['steps']}"
+    if "perturb" in protocol:
+        base += (
+            f" --perturb {shlex.quote(protocol['perturb'])} --perturbed-demos {protocol['perturbed_demos']}"
+            f" --perturbed-seed {protocol['perturbed_seed']}"
+        )
     return {
         "demonstrations_and_training": f"{base} --max-minutes {args.max_minutes:g} --train-only",
         "evaluation": f"{base} --skip-train --episodes {args.episodes}"
@@ -151,6 +169,13 @@ def main() -> None:
     parser.add_argument(
         "--max-keyframe-steps", type=int, default=15, help="keyposes a policy episode may take (demos: 3-12)"
     )
+    parser.add_argument(
+        "--perturb",
+        default=None,
+        help="also train on demonstrations in perturbed scenes ('all', ...)",
+    )
+    parser.add_argument("--perturbed-demos", type=int, default=None, help="per task (default --demos)")
+    parser.add_argument("--perturbed-seed", type=int, default=50_000, help="first seed of the perturbed demonstrations")
     parser.add_argument("--workers", type=int, default=2, help="processes for demonstrations and evaluation")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--out", default=str(REPO / "outputs" / "recipe"))
@@ -167,6 +192,12 @@ def main() -> None:
     path = Path(args.json or REPO / "benchmarks" / "results" / f"recipe_{args.config}.json")
     results = json.loads(path.read_text()) if path.is_file() else {}
     protocol = {"config": args.config, "set": args.set, "tasks": args.tasks, "demos": args.demos, "steps": args.steps}
+    if args.perturb:  # absent otherwise: the protocols recorded before perturbations still match
+        protocol.update(
+            perturb=args.perturb,
+            perturbed_demos=args.demos if args.perturbed_demos is None else args.perturbed_demos,
+            perturbed_seed=args.perturbed_seed,
+        )
     if results.get("protocol", protocol) != protocol:
         raise SystemExit(f"{path} holds another recipe ({results['protocol']}); pass another --json")
     results["protocol"] = protocol
@@ -176,12 +207,23 @@ def main() -> None:
 
     t0 = time.perf_counter()
     results["demos"] = generate(args.tasks, args.demos, out / "demos", workers=args.workers)
+    folders = [out / "demos"]
+    if args.perturb:
+        folders.append(perturbed_folder(out, args.perturb))
+        results["perturbed_demos"] = generate(
+            args.tasks,
+            protocol["perturbed_demos"],
+            folders[-1],
+            seed=args.perturbed_seed,
+            workers=args.workers,
+            perturb=args.perturb,
+        )
     print(f"demonstrations ready in {time.perf_counter() - t0:.0f} s", flush=True)
     run = out / (args.run_name or f"run-{args.config}")
     if not (args.skip_train or args.oracle_only):
         trained = train_run(
             args.config,
-            out / "demos",
+            folders,
             args.tasks,
             run,
             args.steps,

@@ -7,6 +7,10 @@ on where it stopped). Conditions go in :data:`CONDITIONS` order, the two policie
 other for each, so a partial study compares them on the same conditions.
 
     .venv/bin/python -m experiments.robustness.study [--conditions none,depth_noise+outliers] [--policies vihe]
+
+A policy besides the shipped two (a training run, a checkpoint) joins with ``--policy NAME=SOURCE``
+and its acting settings with ``--set KEY=VALUE`` (for every run of that call); its reports are
+``results/NAME_<condition>.json`` like theirs.
 """
 
 from __future__ import annotations
@@ -72,10 +76,12 @@ def result_path(policy: str, condition: str) -> Path:
     return RESULTS / f"{policy}_{condition}.json"
 
 
-def command(policy: str, condition: str, workers: int) -> list[str]:
+def command(
+    policy: str, condition: str, workers: int, policies: dict | None = None, extra_acting: tuple[str, ...] = ()
+) -> list[str]:
     cmd = [
         str(Path(sys.executable).parent / "vihe"), "sim", "eval",
-        "--policy", POLICIES[policy],
+        "--policy", (policies or POLICIES)[policy],
         "--tasks", ",".join(condition_tasks(condition)),
         "--episodes", str(EPISODES), "--seed", str(SEED),
         "--max-keyframe-steps", str(MAX_KEYFRAME_STEPS),
@@ -85,7 +91,7 @@ def command(policy: str, condition: str, workers: int) -> list[str]:
     factor, acting = split_condition(condition)
     if factor != "none":
         cmd += ["--perturb", factor]
-    for item in acting:
+    for item in (*acting, *extra_acting):
         cmd += ["--set", item]
     return cmd
 
@@ -94,14 +100,26 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--conditions", default=",".join(CONDITIONS))
     parser.add_argument("--policies", default=",".join(POLICIES))
+    parser.add_argument("--policy", action="append", default=[], metavar="NAME=SOURCE", help="another policy")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="acting change for every run")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
+    known = dict(POLICIES)
+    for item in args.policy:
+        name, _, source = item.partition("=")
+        if not (name and source) or not all(c.isalnum() or c in "-_" for c in name):
+            raise SystemExit(f"--policy {item!r}: expected NAME=SOURCE, NAME of letters, digits, - and _")
+        known[name] = source
     RESULTS.mkdir(parents=True, exist_ok=True)
     conditions = args.conditions.split(",")
     for condition in conditions:
         condition_tasks(condition)  # an unknown name fails before anything runs
     policies = args.policies.split(",")
-    runs = [(command(p, c, args.workers), result_path(p, c)) for c in conditions for p in policies]
+    if unknown := sorted(set(policies) - set(known)):
+        raise SystemExit(f"--policies: unknown {', '.join(unknown)} (known: {', '.join(known)}; add one with --policy)")
+    runs = [
+        (command(p, c, args.workers, known, tuple(args.set)), result_path(p, c)) for c in conditions for p in policies
+    ]
     run_missing_evaluations(runs)
     return 0
 

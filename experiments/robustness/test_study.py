@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from experiments.robustness.study import CONDITIONS, TASKS, command, condition_tasks
+import pytest
+
+from experiments.robustness.study import CONDITIONS, TASKS, command, condition_tasks, main
 from vihe.cli import build_parser
 
 
@@ -27,3 +29,19 @@ def test_a_variant_adds_its_acting_overrides_to_the_condition():
     assert args.perturb == "depth_noise" and args.set == ["data.outlier_voxel=0.01", "data.outlier_min_points=8"]
     assert args.json.endswith("vihe_depth_noise+outliers.json")
     assert build_parser().parse_args(command("vihe", "none+outliers", workers=2)[1:]).perturb is None
+
+
+def test_another_policy_joins_with_its_source_and_acting_settings():
+    policies = {"vihe-dr": "outputs/recipe-dr/run-cpu-small"}
+    argv = command("vihe-dr", "table_color+denoise", 2, policies, ("action.test_time_yaws_deg=[-10,10]",))
+    args = build_parser().parse_args(argv[1:])
+    assert args.policy == "outputs/recipe-dr/run-cpu-small" and args.perturb == "table_color"
+    assert args.set[-1] == "action.test_time_yaws_deg=[-10,10]" and args.set[0] == "data.depth_median=5"
+    assert args.json.endswith("vihe-dr_table_color+denoise.json")
+
+
+def test_a_bad_policy_option_stops_before_anything_runs():
+    for argv in (["--policy", "../x=run"], ["--policy", "noequals"], ["--policies", "nobody"]):
+        with pytest.raises(SystemExit) as stop:
+            main(["--conditions", "none", *argv])
+        assert "--polic" in str(stop.value)
