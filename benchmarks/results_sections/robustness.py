@@ -11,6 +11,9 @@ from vihe.sim.perturb import FACTORS
 
 CONDITIONS = ("none", *FACTORS, "all")
 POLICIES = (("vihe", "VIHE"), ("rvt", "RVT"))
+RANDOMISED = "vihe-dr"
+"""The study's name for VIHE fine-tuned on demonstrations in randomised scenes (the training-time
+fix, ``benchmarks.recipe --perturb all``; its README gives the command)."""
 
 
 def pooled(report: dict, tasks: list[str]) -> tuple[int, int]:
@@ -26,7 +29,8 @@ VARIANT_CONDITIONS = tuple(f"{c}+{v}" for v in VARIANTS for c in CONDITIONS)
 
 def study_reports() -> dict[tuple[str, str], dict]:
     """The study's reports there are, by ``(policy, condition)``."""
-    found = {(p, c): load(f"{p}_{c}.json") for p, _ in POLICIES for c in (*CONDITIONS, *VARIANT_CONDITIONS)}
+    names = (*(p for p, _ in POLICIES), RANDOMISED)
+    found = {(p, c): load(f"{p}_{c}.json") for p in names for c in (*CONDITIONS, *VARIANT_CONDITIONS)}
     return {key: r for key, r in found.items() if r is not None}
 
 
@@ -42,8 +46,8 @@ def _both(reports: dict, condition: str) -> dict | None:
 
 
 def robustness_rows(reports: dict[tuple[str, str], dict], conditions=CONDITIONS) -> list[dict]:
-    """Per condition of ``conditions`` both policies have run (``reports`` by ``(policy,
-    condition)``; a variant's row where VIHE ran it, RVT's cells "not run" where it did not): each
+    """Per condition of ``conditions`` VIHE has run (``reports`` by ``(policy, condition)``; RVT's
+    cells "not run" where it did not): each
     policy's pooled success with its 95% interval, and its change from its plain unperturbed
     success on the same tasks (negative: a drop), with the fraction it keeps."""
     base = _both(reports, "none")
@@ -52,7 +56,7 @@ def robustness_rows(reports: dict[tuple[str, str], dict], conditions=CONDITIONS)
     rows = []
     for condition in conditions:
         ran = {p: reports.get((p, condition)) for p, _ in POLICIES}
-        if ran["vihe"] is None or (ran["rvt"] is None and "+" not in condition):
+        if ran["vihe"] is None:
             continue
         tasks = [
             t
@@ -81,6 +85,52 @@ def robustness_rows(reports: dict[tuple[str, str], dict], conditions=CONDITIONS)
                 row[f"{name} change (kept)"] = "-"
         row["VIHE - RVT"] = f"{100 * (rates['vihe'] - rates['rvt']):+.0f} pts" if len(rates) == 2 else "-"
         rows.append(row)
+    return rows
+
+
+def _rate_cell(report: dict, tasks: list[str]) -> tuple[float, str]:
+    k, n = pooled(report, tasks)
+    lo, hi = wilson(k, n)
+    return k / n, f"{k / n:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def randomised_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
+    """Per condition the randomised VIHE ran: the shipped VIHE (plain, and acting with ``denoise``
+    where it ran so), the randomised one (which trains and acts with the denoised cloud), the
+    difference, and the randomised one's change from its own unperturbed run on the same tasks."""
+    base = reports.get((RANDOMISED, "none"))
+    shipped_base = reports.get(("vihe", "none"))
+    if base is None or shipped_base is None:
+        return []
+    rows = []
+    for condition in CONDITIONS:
+        fixed, shipped = reports.get((RANDOMISED, condition)), reports.get(("vihe", condition))
+        if fixed is None or shipped is None:
+            continue
+        denoised = reports.get(("vihe", f"{condition}+denoise"))
+        tasks = [
+            t
+            for t in fixed["tasks"]
+            if all(t in r["tasks"] for r in (shipped, base, shipped_base, denoised) if r is not None)
+        ]
+        shipped_rate, shipped_cell = _rate_cell(shipped, tasks)
+        rate, cell = _rate_cell(fixed, tasks)
+        own_base, _ = _rate_cell(base, tasks)
+        rows.append(
+            {
+                "condition": _label(condition),
+                "tasks": f"all {len(tasks)}"
+                if set(tasks) == set(shipped_base["tasks"])
+                else ", ".join(t.removesuffix("-v1") for t in tasks),
+                "shipped VIHE": shipped_cell,
+                "shipped, acting with `denoise`": _rate_cell(denoised, tasks)[1] if denoised else "not run",
+                "randomised VIHE": cell,
+                "randomised - shipped": f"{100 * (rate - shipped_rate):+.0f} pts",
+                "randomised change (kept)": "-"
+                if condition == "none"
+                else f"{100 * (rate - own_base):+.0f} pts ({rate / max(own_base, 1e-9):.2f})",
+            }
+        )
     return rows
 
 
@@ -150,6 +200,21 @@ def robustness_section() -> list[str]:
                 "",
             ]
             if variant_rows
+            else []
+        ),
+        *(
+            [
+                (
+                    "The training-time fix: VIHE fine-tuned from the shipped weights on its demonstrations "
+                    "plus as many again in scenes randomised by every factor (`benchmarks.recipe --perturb all`, "
+                    "seeds away from the study's; trained and acting with the `denoise` filters; "
+                    "`experiments/robustness/README.md` gives the command), on the same seeds:"
+                ),
+                "",
+                markdown_table(fixed_rows, list(fixed_rows[0])),
+                "",
+            ]
+            if (fixed_rows := randomised_rows(reports))
             else []
         ),
         *failure_lines(),

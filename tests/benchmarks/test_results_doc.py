@@ -225,11 +225,14 @@ def test_robustness_rows_pool_the_tasks_a_factor_takes_and_drop_against_the_same
         ("rvt", "none"): _report({"PickCube-v1": 20, "StackCube-v1": 10}),
         ("vihe", "object_size"): _report({"PickCube-v1": 20}),  # the one task it applies to
         ("rvt", "object_size"): _report({"PickCube-v1": 20}),
-        ("vihe", "light"): _report({"PickCube-v1": 0, "StackCube-v1": 0}),  # RVT's not run: no row
+        ("vihe", "light"): _report({"PickCube-v1": 0, "StackCube-v1": 0}),  # RVT's not run
+        ("rvt", "table_color"): _report({"PickCube-v1": 0, "StackCube-v1": 0}),  # VIHE's not run: no row
     }
     rows = robustness_rows(reports)
-    assert [r["condition"] for r in rows] == ["unperturbed", "`object_size`"]
-    plain, size = rows
+    assert [r["condition"] for r in rows] == ["unperturbed", "`light`", "`object_size`"]
+    plain, light, size = rows
+    assert light["RVT [95% CI]"] == "not run" and light["VIHE change (kept)"] == "-90 pts (0.00)"
+    assert light["VIHE - RVT"] == "-"
     assert plain["tasks"] == "all 2" and plain["VIHE [95% CI]"].startswith("0.90 [0.79, 0.96]")
     assert plain["VIHE - RVT"] == "+30 pts"
     assert size["tasks"] == "PickCube"
@@ -245,6 +248,31 @@ def test_robustness_rows_pool_the_tasks_a_factor_takes_and_drop_against_the_same
     table = per_task_rows(reports)
     assert table[0] == {"task": "PickCube", "none": "25 / 20", "object_size": "20 / 20"}
     assert table[1] == {"task": "StackCube", "none": "20 / 10", "object_size": "-"}
+
+
+def test_randomised_rows_set_the_fine_tuned_vihe_beside_the_shipped_one_on_the_same_tasks():
+    from benchmarks.results_sections.robustness import randomised_rows
+
+    reports = {
+        ("vihe", "none"): _report({"PickCube-v1": 25, "StackCube-v1": 20}),
+        ("vihe-dr", "none"): _report({"PickCube-v1": 24, "StackCube-v1": 20}),
+        ("vihe", "table_color"): _report({"PickCube-v1": 5, "StackCube-v1": 2}),
+        ("vihe-dr", "table_color"): _report({"PickCube-v1": 22, "StackCube-v1": 18}),
+        ("vihe", "object_size"): _report({"PickCube-v1": 20}),
+        ("vihe-dr", "object_size"): _report({"PickCube-v1": 24}),
+        ("vihe", "object_size+denoise"): _report({"PickCube-v1": 21}),
+        ("vihe-dr", "light"): _report({"PickCube-v1": 25, "StackCube-v1": 25}),  # the shipped one's not run: no row
+    }
+    rows = randomised_rows(reports)
+    assert [r["condition"] for r in rows] == ["unperturbed", "`table_color`", "`object_size`"]
+    plain, color, size = rows
+    assert plain["randomised - shipped"] == "-2 pts" and plain["randomised change (kept)"] == "-"
+    assert color["shipped VIHE"].startswith("0.14 ") and color["randomised VIHE"].startswith("0.80 ")
+    assert color["randomised - shipped"] == "+66 pts" and color["randomised change (kept)"] == "-8 pts (0.91)"
+    assert color["shipped, acting with `denoise`"] == "not run"
+    assert size["tasks"] == "PickCube" and size["shipped, acting with `denoise`"].startswith("0.84 ")
+    assert size["randomised change (kept)"] == "+0 pts (1.00)"  # 24/25 on PickCube unperturbed too
+    assert randomised_rows({k: v for k, v in reports.items() if k != ("vihe-dr", "none")}) == []
 
 
 def _language_report(task: str, successes: list[bool], variations: int = 4, instruction: str = "pick the {v}") -> dict:
