@@ -16,7 +16,7 @@ Each evaluation records its checkpoint, so ``scripts/ship.py RESULTS --name NAME
 ``--perturb FACTORS`` (``vihe sim generate --perturb``'s text, e.g. ``all``) adds domain
 randomisation: ``--perturbed-demos`` more demonstrations per task in scenes perturbed by their seeds
 (from ``--perturbed-seed``, away from the plain ones and from every evaluation's), in their own
-folder ``demos-perturbed-<factors>``; the policy trains on both folders.
+folder ``demos-perturbed-<factors>-from<seed>``; the policy trains on both folders.
 """
 
 from __future__ import annotations
@@ -109,10 +109,11 @@ def torch_threads() -> int:
     return torch.get_num_threads()
 
 
-def perturbed_folder(out: Path, perturb: str) -> Path:
-    """Where the demonstrations perturbed by ``perturb`` go: one folder per set of factors."""
+def perturbed_folder(out: Path, perturb: str, seed: int) -> Path:
+    """Where the demonstrations perturbed by ``perturb`` from ``seed`` go: one folder per set of
+    factors and first seed (a recipe with other seeds never counts another's episodes)."""
     slug = "".join(c if c.isalnum() or c in "_-" else "+" for c in perturb.replace(":", "-"))
-    return out / f"demos-perturbed-{slug}"
+    return out / f"demos-perturbed-{slug}-from{seed}"
 
 
 def reproduce_commands(protocol: dict, args, results: Path) -> dict:
@@ -193,6 +194,13 @@ def main() -> None:
     results = json.loads(path.read_text()) if path.is_file() else {}
     protocol = {"config": args.config, "set": args.set, "tasks": args.tasks, "demos": args.demos, "steps": args.steps}
     if args.perturb:  # absent otherwise: the protocols recorded before perturbations still match
+        from vihe.errors import VIHEError
+        from vihe.sim.perturb import parse_perturbations
+
+        try:  # a typo stops here, not after the plain demonstrations
+            parse_perturbations(args.perturb)
+        except VIHEError as exc:
+            raise SystemExit(f"--perturb: {exc}") from None
         protocol.update(
             perturb=args.perturb,
             perturbed_demos=args.demos if args.perturbed_demos is None else args.perturbed_demos,
@@ -209,7 +217,7 @@ def main() -> None:
     results["demos"] = generate(args.tasks, args.demos, out / "demos", workers=args.workers)
     folders = [out / "demos"]
     if args.perturb:
-        folders.append(perturbed_folder(out, args.perturb))
+        folders.append(perturbed_folder(out, args.perturb, args.perturbed_seed))
         results["perturbed_demos"] = generate(
             args.tasks,
             protocol["perturbed_demos"],

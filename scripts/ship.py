@@ -59,6 +59,15 @@ def provenance(results_path: Path, results: dict, key: str, argv: list[str]) -> 
         "acting": evaluation.get("acting", []),
         "protocol": results["protocol"],
         "demos": {t: {k: v for k, v in d.items() if k != "records"} for t, d in demos.items()},
+        **(
+            {
+                "perturbed_demos": {
+                    t: {k: v for k, v in d.items() if k != "records"} for t, d in results["perturbed_demos"].items()
+                }
+            }
+            if "perturbed_demos" in results
+            else {}
+        ),
         "training": results.get("training", []),
         "evaluation": {t: {"success": r["success"], "episodes": r["episodes"]} for t, r in evaluation["tasks"].items()},
         "eval_seed": evaluation["eval_seed"],

@@ -20,6 +20,17 @@ from benchmarks.results_sections.common import (
 )
 
 
+def demonstrations(protocol: dict) -> str:
+    """What a recipe trained on, e.g. "40 demonstrations" or "40 + 40 randomised (`all`) demonstrations",
+    and the weights it started from when it fine-tuned."""
+    text = f"{protocol['demos']}"
+    if "perturb" in protocol:
+        text += f" + {protocol['perturbed_demos']} randomised (`--perturb {protocol['perturb']}`)"
+    text += " demonstrations"
+    start = next((o.split("=", 1)[1] for o in protocol.get("set", []) if o.startswith("training.init_from=")), None)
+    return text + (f" (fine-tuned from `{start}`)" if start else "")
+
+
 def suite_section() -> list[str]:
     sim = load("sim.json")
     if sim is None:
@@ -68,7 +79,7 @@ def policy_section() -> tuple[list[str], dict]:
         minutes = training_minutes(r)
         lines.append(
             f"- `{config}`{' (' + ', '.join(f'`{c}`' for c in p['set']) + ')' if p.get('set') else ''}: "
-            f"{p['demos']} demonstrations per task, {step.replace('_', ' ')} of {p['steps']}, "
+            f"{demonstrations(p)} per task, {step.replace('_', ' ')} of {p['steps']}, "
             f"{minutes:.0f} min of training on this CPU; {evals[step]['episodes']} episodes per task from seed "
             f"{evals[step]['eval_seed']}."
         )
@@ -155,7 +166,7 @@ def shipped_section(root: Path | None = None) -> list[str]:
         acting = ", ".join(f"`{o}`" for o in prov.get("acting", [])) or "the preset's"
         notes.append(
             f"{label}: `{json_path}`, step {prov['checkpoint_step']} of {prov['protocol']['steps']}, "
-            f"{prov['protocol']['demos']} demonstrations per task, {training_minutes(recipe):.0f} min of training; "
+            f"{demonstrations(prov['protocol'])} per task, {training_minutes(recipe):.0f} min of training; "
             f"acting {acting}; {evaluation['episodes']} episodes per task from seed {evaluation['eval_seed']}."
         )
     if not columns:

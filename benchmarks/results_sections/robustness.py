@@ -107,12 +107,12 @@ def randomised_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
         fixed, shipped = reports.get((RANDOMISED, condition)), reports.get(("vihe", condition))
         if fixed is None or shipped is None:
             continue
+        tasks = [t for t in fixed["tasks"] if all(t in r["tasks"] for r in (shipped, base, shipped_base))]
+        if not tasks:
+            continue
         denoised = reports.get(("vihe", f"{condition}+denoise"))
-        tasks = [
-            t
-            for t in fixed["tasks"]
-            if all(t in r["tasks"] for r in (shipped, base, shipped_base, denoised) if r is not None)
-        ]
+        if denoised is not None and not all(t in denoised["tasks"] for t in tasks):
+            denoised = None  # not run on the same tasks: no cell to set beside
         shipped_rate, shipped_cell = _rate_cell(shipped, tasks)
         rate, cell = _rate_cell(fixed, tasks)
         own_base, _ = _rate_cell(base, tasks)
@@ -135,15 +135,18 @@ def randomised_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
 
 
 def per_task_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
-    """Per task, each condition's successes ``VIHE / RVT`` (of the seeds run)."""
+    """Per task, each condition's successes ``VIHE / RVT`` (of the seeds run; ``-`` for RVT where it
+    did not run the condition)."""
     rows: dict[str, dict] = {}
     for condition in CONDITIONS:
-        both = _both(reports, condition)
-        if both is None:
+        ran = {p: reports.get((p, condition)) for p, _ in POLICIES}
+        if ran["vihe"] is None:
             continue
-        for task in (t for t in both["vihe"]["tasks"] if t in both["rvt"]["tasks"]):
+        for task in ran["vihe"]["tasks"]:
             row = rows.setdefault(task, {"task": task.removesuffix("-v1")})
-            row[condition] = " / ".join(str(pooled(both[p], [task])[0]) for p, _ in POLICIES)
+            row[condition] = " / ".join(
+                str(pooled(r, [task])[0]) if r is not None and task in r["tasks"] else "-" for r in ran.values()
+            )
     columns = ["task", *(c for c in CONDITIONS if any(c in r for r in rows.values()))]
     return [{c: r.get(c, "-") for c in columns} for r in rows.values()]
 
@@ -205,10 +208,9 @@ def robustness_section() -> list[str]:
         *(
             [
                 (
-                    "The training-time fix: VIHE fine-tuned from the shipped weights on its demonstrations "
-                    "plus as many again in scenes randomised by every factor (`benchmarks.recipe --perturb all`, "
-                    "seeds away from the study's; trained and acting with the `denoise` filters; "
-                    "`experiments/robustness/README.md` gives the command), on the same seeds:"
+                    "The training-time fix, `vihe-dr`: VIHE trained on demonstrations in randomised scenes as "
+                    "well as plain ones (`benchmarks.recipe --perturb`; its command and settings in "
+                    "`experiments/robustness/README.md`), on the same seeds and tasks as the shipped VIHE:"
                 ),
                 "",
                 markdown_table(fixed_rows, list(fixed_rows[0])),

@@ -109,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         name, _, source = item.partition("=")
         if not (name and source) or not all(c.isalnum() or c in "-_" for c in name):
             raise SystemExit(f"--policy {item!r}: expected NAME=SOURCE, NAME of letters, digits, - and _")
+        if name in POLICIES:  # its reports are the shipped policy's: another source would pose as it
+            raise SystemExit(f"--policy {name}: the study's own name for {POLICIES[name]}; pick another")
         known[name] = source
     RESULTS.mkdir(parents=True, exist_ok=True)
     conditions = args.conditions.split(",")
@@ -117,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     policies = args.policies.split(",")
     if unknown := sorted(set(policies) - set(known)):
         raise SystemExit(f"--policies: unknown {', '.join(unknown)} (known: {', '.join(known)}; add one with --policy)")
+    if args.set and (shipped := sorted(set(policies) & set(POLICIES))):
+        # the shipped policies' acting is the study's conditions and variants, nothing else
+        raise SystemExit(f"--set: only for policies added with --policy, not {', '.join(shipped)}")
     runs = [
         (command(p, c, args.workers, known, tuple(args.set)), result_path(p, c)) for c in conditions for p in policies
     ]

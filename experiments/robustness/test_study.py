@@ -41,7 +41,13 @@ def test_another_policy_joins_with_its_source_and_acting_settings():
 
 
 def test_a_bad_policy_option_stops_before_anything_runs():
-    for argv in (["--policy", "../x=run"], ["--policy", "noequals"], ["--policies", "nobody"]):
+    for argv in (
+        ["--policy", "../x=run"],
+        ["--policy", "noequals"],
+        ["--policies", "nobody"],
+        ["--policy", "vihe=outputs/other"],  # would pose as the shipped VIHE's reports
+        ["--policies", "vihe", "--set", "data.depth_median=5"],  # a variant has its own name
+    ):
         with pytest.raises(SystemExit) as stop:
             main(["--conditions", "none", *argv])
-        assert "--polic" in str(stop.value)
+        assert "--polic" in str(stop.value) or "--set" in str(stop.value)

@@ -8,9 +8,11 @@ from benchmarks.recipe import perturbed_folder, reproduce_commands
 
 def test_perturbed_folders_are_one_per_set_of_factors_and_stay_inside_out():
     out = Path("/runs/x")
-    assert perturbed_folder(out, "all") == out / "demos-perturbed-all"
-    assert perturbed_folder(out, "depth_noise:mid,table_color") == out / "demos-perturbed-depth_noise-mid+table_color"
-    assert perturbed_folder(out, "../../etc").parent == out  # a slug, never a path
+    assert perturbed_folder(out, "all", 50000) == out / "demos-perturbed-all-from50000"
+    mixed = perturbed_folder(out, "depth_noise:mid,table_color", 7)
+    assert mixed == out / "demos-perturbed-depth_noise-mid+table_color-from7"
+    assert perturbed_folder(out, "all", 50000) != perturbed_folder(out, "all", 60000)  # never another's episodes
+    assert perturbed_folder(out, "../../etc", 0).parent == out  # a slug, never a path
 
 
 def test_reproduce_commands_carry_the_perturbed_demonstrations_only_when_there_are_some():

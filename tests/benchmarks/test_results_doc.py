@@ -246,8 +246,8 @@ def test_robustness_rows_pool_the_tasks_a_factor_takes_and_drop_against_the_same
     assert variant["condition"] == "`light`, acting with `outliers`" and variant["RVT [95% CI]"] == "not run"
     assert variant["VIHE change (kept)"] == "-10 pts (0.89)" and variant["VIHE - RVT"] == "-"  # against plain none
     table = per_task_rows(reports)
-    assert table[0] == {"task": "PickCube", "none": "25 / 20", "object_size": "20 / 20"}
-    assert table[1] == {"task": "StackCube", "none": "20 / 10", "object_size": "-"}
+    assert table[0] == {"task": "PickCube", "none": "25 / 20", "light": "0 / -", "object_size": "20 / 20"}
+    assert table[1] == {"task": "StackCube", "none": "20 / 10", "light": "0 / -", "object_size": "-"}
 
 
 def test_randomised_rows_set_the_fine_tuned_vihe_beside_the_shipped_one_on_the_same_tasks():
@@ -273,6 +273,11 @@ def test_randomised_rows_set_the_fine_tuned_vihe_beside_the_shipped_one_on_the_s
     assert size["tasks"] == "PickCube" and size["shipped, acting with `denoise`"].startswith("0.84 ")
     assert size["randomised change (kept)"] == "+0 pts (1.00)"  # 24/25 on PickCube unperturbed too
     assert randomised_rows({k: v for k, v in reports.items() if k != ("vihe-dr", "none")}) == []
+    elsewhere = reports | {("vihe-dr", "light"): _report({"PushCube-v1": 25}), ("vihe", "light"): _report({})}
+    assert "`light`" not in [r["condition"] for r in randomised_rows(elsewhere)]  # no task in common: no row
+    narrow = reports | {("vihe", "table_color+denoise"): _report({"PickCube-v1": 9})}  # not on StackCube
+    assert randomised_rows(narrow)[1]["shipped, acting with `denoise`"] == "not run"
+    assert randomised_rows(narrow)[1]["tasks"] == "all 2"
 
 
 def _language_report(task: str, successes: list[bool], variations: int = 4, instruction: str = "pick the {v}") -> dict:
@@ -307,3 +312,18 @@ def test_language_rows_split_success_by_variation_and_set_the_counterpart_beside
     ]
     assert per_variation[1]["instruction"] == "pick the 1" and per_variation[1]["RVT [95% CI]"].endswith("(0/2)")
     assert language_rows({("vihe", "own"): reports[("vihe", "own")]}) == ([], [])  # RVT's not run: nothing yet
+
+
+def test_a_recipe_says_what_it_trained_on_and_what_it_started_from():
+    from benchmarks.results_sections.closed_loop import demonstrations
+
+    assert demonstrations({"demos": 40, "set": []}) == "40 demonstrations"
+    fine_tuned = {
+        "demos": 40,
+        "set": ["training.lr=1e-3", "training.init_from=pretrained"],
+        "perturb": "all",
+        "perturbed_demos": 30,
+    }
+    assert demonstrations(fine_tuned) == (
+        "40 + 30 randomised (`--perturb all`) demonstrations (fine-tuned from `pretrained`)"
+    )

@@ -68,6 +68,18 @@ def test_ship_copies_the_latest_evaluation_with_its_acting_changes_into_the_ship
     assert not list(target.glob(".*.tmp"))
 
 
+def test_ship_records_the_randomised_demonstrations_a_recipe_trained_on(tmp_path):
+    results = recipe_results(tmp_path)
+    data = json.loads(results.read_text())
+    data["protocol"] |= {"perturb": "all", "perturbed_demos": 3, "perturbed_seed": 50000}
+    data["perturbed_demos"] = {"PickCube-v1": {"episodes": 3, "records": [1]}}
+    results.write_text(json.dumps(data))
+    ship_script.main([str(results), "--name", "dr", "--pretrained-dir", str(tmp_path / "pretrained")])
+    provenance = json.loads((tmp_path / "pretrained" / "dr" / "provenance.json").read_text())
+    assert provenance["perturbed_demos"] == {"PickCube-v1": {"episodes": 3}}
+    assert provenance["protocol"]["perturb"] == "all"
+
+
 def test_ship_ships_the_evaluation_it_is_told(tmp_path):
     results = recipe_results(tmp_path)
     ship_script.main([str(results), "--name", "old", "--evaluation", "step_5", "--pretrained-dir", str(tmp_path)])
