@@ -65,9 +65,7 @@ def robustness_rows(reports: dict[tuple[str, str], dict], conditions=CONDITIONS)
         ]
         row = {
             "condition": _label(condition),
-            "tasks": f"all {len(tasks)}"
-            if set(tasks) == set(base["vihe"]["tasks"])
-            else ", ".join(t.removesuffix("-v1") for t in tasks),
+            "tasks": _tasks_label(tasks, base["vihe"]),
         }
         rates = {}
         for p, name in POLICIES:
@@ -86,6 +84,11 @@ def robustness_rows(reports: dict[tuple[str, str], dict], conditions=CONDITIONS)
         row["VIHE - RVT"] = f"{100 * (rates['vihe'] - rates['rvt']):+.0f} pts" if len(rates) == 2 else "-"
         rows.append(row)
     return rows
+
+
+def _tasks_label(tasks: list[str], base: dict) -> str:
+    """``"all 4"`` when ``tasks`` are every task of the unperturbed ``base``, else their names."""
+    return f"all {len(tasks)}" if set(tasks) == set(base["tasks"]) else ", ".join(t.removesuffix("-v1") for t in tasks)
 
 
 def _rate_cell(report: dict, tasks: list[str]) -> tuple[float, str]:
@@ -119,9 +122,7 @@ def randomised_rows(reports: dict[tuple[str, str], dict]) -> list[dict]:
         rows.append(
             {
                 "condition": _label(condition),
-                "tasks": f"all {len(tasks)}"
-                if set(tasks) == set(shipped_base["tasks"])
-                else ", ".join(t.removesuffix("-v1") for t in tasks),
+                "tasks": _tasks_label(tasks, shipped_base),
                 "shipped VIHE": shipped_cell,
                 "shipped, acting with `denoise`": _rate_cell(denoised, tasks)[1] if denoised else "not run",
                 "randomised VIHE": cell,
