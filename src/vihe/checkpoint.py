@@ -173,17 +173,38 @@ def load_weights(path: str | Path) -> dict:
 
 def load_matching(module: torch.nn.Module, weights: dict, source: str, reshaped: str = "error") -> dict:
     """Copy into ``module`` the tensors of ``weights`` it has under the same name and shape
-    (``source`` names them in errors). Returns ``{"loaded", "fresh", "reshaped", "unused"}``, tensor
-    names: loaded from ``weights``; the module's own not in them, left as initialised; of the same
-    name and another shape, with the rest of their module, left as initialised (``reshaped="fresh"``;
-    by default an error naming them and both shapes); theirs the module has no place for."""
+    (``source`` names them in errors). Returns ``{"loaded", "fresh", "reshaped", "widened",
+    "unused"}``, tensor names: loaded from ``weights``; the module's own not in them, left as
+    initialised; of the same name and another shape, by ``reshaped``: ``error`` (default) names them
+    and both shapes, ``fresh`` leaves them with the rest of their module as initialised
+    (``reshaped``), ``widen`` grows them (``widened``, see :func:`widen_tensor`; a tensor that
+    shrinks on some dimension is an error); theirs the module has no place for (``unused``)."""
     own = module.state_dict()
     bad = [k for k, v in own.items() if k in weights and weights[k].shape != v.shape]
+    if reshaped == "widen":
+        shrunk = [k for k in bad if not _grows(tuple(weights[k].shape), tuple(own[k].shape))]
+        if shrunk:
+            shown = "; ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in shrunk[:3])
+            raise VIHEError(
+                f"{source}: {len(shrunk)} tensor(s) smaller than the source's on some dimension ({shown}): "
+                "training.init_reshaped=widen only grows tensors; use training.init_reshaped=fresh"
+            )
+        module.load_state_dict(
+            {**own, **{k: widen_tensor(weights[k], own[k]) if k in bad else weights[k] for k in own if k in weights}}
+        )
+        return {
+            "loaded": [k for k in own if k in weights and k not in bad],
+            "fresh": [k for k in own if k not in weights],
+            "reshaped": [],
+            "widened": bad,
+            "unused": [k for k in weights if k not in own],
+        }
     if bad and reshaped != "fresh":
         shown = "; ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in bad[:3])
         raise VIHEError(
             f"{source}: {len(bad)} tensor(s) of another shape than this policy's ({shown}); start from "
-            "weights of the same architecture, or let them start fresh with training.init_reshaped=fresh"
+            "weights of the same architecture, let them start fresh with training.init_reshaped=fresh, "
+            "or grow them with training.init_reshaped=widen"
         )
     # A reshaped tensor's whole module starts fresh: half a layer (a norm's step count with fresh
     # statistics, a bias beside a fresh weight) is neither the source's nor a clean start.
@@ -195,8 +216,26 @@ def load_matching(module: torch.nn.Module, weights: dict, source: str, reshaped:
         "loaded": loaded,
         "fresh": [k for k in own if k not in weights],
         "reshaped": other,
+        "widened": [],
         "unused": [k for k in weights if k not in own],
     }
+
+
+def _grows(old: tuple, new: tuple) -> bool:
+    return len(old) == len(new) and all(o <= n for o, n in zip(old, new))
+
+
+def widen_tensor(old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+    """``new`` (as initialised, at least ``old``'s size on every dimension) with ``old`` in its
+    leading block and, for a weight of two or more dimensions (``[out, in, ...]``), zeros where
+    the old outputs meet the new inputs: a layer whose input grew by appended features (the window
+    reader's, after the pooled ones) answers exactly as the source did until training moves those
+    zeros. New outputs (rows) keep their initialisation."""
+    grown = new.detach().clone()
+    grown[tuple(slice(0, n) for n in old.shape)] = old.to(grown.dtype)
+    if grown.ndim >= 2 and grown.shape[1] > old.shape[1]:
+        grown[: old.shape[0], old.shape[1] :] = 0
+    return grown
 
 
 def available_pretrained(root: Path = PRETRAINED_DIR) -> list[str]:

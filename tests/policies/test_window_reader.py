@@ -124,3 +124,47 @@ def test_with_windows_the_residual_correction_is_read_from_the_windows_alone():
     batch = _fake_batch(policy.config)
     policy(batch, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(inputs["x"], inputs["read"])
+
+
+def test_a_window_policy_widened_from_a_pooled_one_answers_exactly_as_it_did():
+    # training.init_reshaped=widen: the heads' first layers keep the source's columns and start the
+    # window features' columns at zero, so the fine-tune starts from the source's behaviour.
+    from vihe.checkpoint import load_matching
+
+    torch.manual_seed(3)
+    source = VIHEPolicy(load_config("cpu-small", list(TINY_POLICY)))
+    widened = _window_policy()
+    report = load_matching(widened, source.state_dict(), "source", reshaped="widen")
+    assert report["widened"] == [f"heads.{i}.mlp.0.weight" for i in range(len(widened.heads))]
+    assert report["reshaped"] == [] and set(report["fresh"]) == set(widened.state_dict()) - set(source.state_dict())
+    for name in report["widened"]:
+        old, new = source.state_dict()[name], widened.state_dict()[name]
+        assert torch.equal(new[:, : old.shape[1]], old) and torch.equal(new[:, old.shape[1] :], torch.zeros_like(new[:, old.shape[1] :]))
+    batch = _fake_batch(source.config)
+    source.eval(), widened.eval()
+    with torch.no_grad():
+        a = source.act(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
+        b = widened.act(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
+    for x, y in zip(a, b, strict=True):
+        torch.testing.assert_close(y.pose, x.pose, atol=0, rtol=0)
+        for key in x.logits:
+            torch.testing.assert_close(y.logits[key], x.logits[key], atol=0, rtol=0, msg=key)
+    # and training moves the zero columns: the reader starts to count from the first step
+    widened.train()
+    loss, _ = widened(batch, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    for name in report["widened"]:
+        module = widened.get_submodule(name.rpartition(".")[0])
+        width = source.state_dict()[name].shape[1]
+        assert module.weight.grad[:, width:].abs().sum() > 0, name
+
+
+def test_widening_refuses_a_tensor_that_shrinks():
+    from vihe.checkpoint import load_matching
+    from vihe.errors import VIHEError
+
+    torch.manual_seed(3)
+    source = _window_policy()  # the wider heads' input
+    narrower = VIHEPolicy(load_config("cpu-small", list(TINY_POLICY)))
+    with pytest.raises(VIHEError, match=r"smaller than the source's .*heads.0.mlp.0.weight.*init_reshaped=fresh"):
+        load_matching(narrower, source.state_dict(), "source", reshaped="widen")

@@ -41,7 +41,11 @@ class TrainingConfig:
             ``init_from.json`` says what came from where.
         init_reshaped: a tensor of ``init_from`` whose shape differs from the policy's (a head a
             switch widens): ``error`` (default: most often the wrong architecture) or ``fresh``
-            (it starts as initialised, and ``init_from.json`` lists it).
+            (it starts as initialised, and ``init_from.json`` lists it) or ``widen``: a tensor that
+            grew keeps the source's values in its leading block and starts the new input columns of
+            a layer at zero, so a switch that appends features to a head's input (the ``conv`` and
+            ``window`` rotation readers) starts from a policy that answers exactly as the source
+            did; ``init_from.json`` lists them as ``widened``.
     """
 
     batch_size: int = 3
@@ -57,7 +61,7 @@ class TrainingConfig:
     val_every: int = 500
     save_every: int = 500
     init_from: str | None = None
-    init_reshaped: Literal["error", "fresh"] = "error"
+    init_reshaped: Literal["error", "fresh", "widen"] = "error"
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:

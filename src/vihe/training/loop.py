@@ -199,7 +199,7 @@ def initialise_from(policy: VIHEPolicy, name_or_path: str, reshaped: str = "erro
     checkpoint folder) it shares with them (:func:`vihe.checkpoint.load_matching`). Returns what
     the run's ``init_from.json`` records: the source as given and resolved, its weights' SHA-256
     (a shipped policy's name may later stand for other weights), and the tensor names loaded,
-    fresh, reshaped (``reshaped``: ``error`` or ``fresh``) and unused."""
+    fresh, reshaped, widened (``reshaped``: ``error``, ``fresh`` or ``widen``) and unused."""
     import hashlib
 
     from vihe.checkpoint import load_matching
@@ -329,9 +329,10 @@ def train(
             out.mkdir(parents=True, exist_ok=True)
             write_json(out / "init_from.json", init_report)
             logger.info(
-                "started from %s: %d tensors loaded, %d fresh%s",
+                "started from %s: %d tensors loaded, %d widened, %d fresh%s",
                 init_report["resolved"],
                 len(init_report["loaded"]),
+                len(init_report["widened"]),
                 len(fresh := init_report["fresh"] + init_report["reshaped"]),
                 f" ({', '.join(_module_names(fresh))})" if fresh else "",
             )
