@@ -252,6 +252,35 @@ def protocol_command(name: str, steps: int, results: Path, out: Path, threads: i
     ]
 
 
+def add_study_policy_arguments(parser, shipped: dict) -> None:
+    """A study's ``--policies`` (which to run, default the shipped ones), ``--policy NAME=SOURCE``
+    (another: a run or checkpoint folder) and ``--set KEY=VALUE`` (acting settings of those)."""
+    parser.add_argument("--policies", default=",".join(shipped))
+    parser.add_argument("--policy", action="append", default=[], metavar="NAME=SOURCE", help="another policy")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="acting change for every run")
+
+
+def study_policies(args, shipped: dict) -> tuple[dict, list[str]]:
+    """``({name: source}, names to run)`` from :func:`add_study_policy_arguments`'s options; a bad
+    one stops before anything runs. A name is letters, digits, ``-`` and ``_`` (it names result
+    files); the shipped names keep their sources (another would pose as their reports), and
+    ``--set`` only goes with added policies (the shipped ones act as shipped)."""
+    known = dict(shipped)
+    for item in args.policy:
+        name, _, source = item.partition("=")
+        if not (name and source) or not all(c.isalnum() or c in "-_" for c in name):
+            raise SystemExit(f"--policy {item!r}: expected NAME=SOURCE, NAME of letters, digits, - and _")
+        if name in shipped:
+            raise SystemExit(f"--policy {name}: the study's own name for {shipped[name]}; pick another")
+        known[name] = source
+    names = args.policies.split(",")
+    if unknown := sorted(set(names) - set(known)):
+        raise SystemExit(f"--policies: unknown {', '.join(unknown)} (known: {', '.join(known)}; add one with --policy)")
+    if args.set and (fixed := sorted(set(names) & set(shipped))):
+        raise SystemExit(f"--set: only for policies added with --policy, not {', '.join(fixed)}")
+    return known, names
+
+
 def run_missing_evaluations(runs: list[tuple[list[str], Path]]) -> None:
     """Run each ``(command, result file)`` whose file is not there yet (a stopped study goes on
     where it stopped), one after the other, and add to each report the ``recorded`` of the code it

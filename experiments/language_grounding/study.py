@@ -9,6 +9,9 @@ seeds (the bar the language tasks are held to). Reports go to
 ``results/language_<policy>_<condition>.json``; a condition already there is skipped.
 
     .venv/bin/python -m experiments.language_grounding.study [--policies vihe,rvt] [--conditions own,shuffled]
+
+A policy besides the shipped two (a training run, a checkpoint) joins with ``--policy NAME=SOURCE``
+and its acting settings with ``--set KEY=VALUE``; its reports are ``results/language_NAME_<condition>.json``.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from benchmarks.common import run_missing_evaluations
+from benchmarks.common import add_study_policy_arguments, run_missing_evaluations, study_policies
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TASKS = {"PickColorCube-v1": "PickCube-v1", "PushColorCube-v1": "PushCube-v1", "StackColorCube-v1": "StackCube-v1"}
@@ -34,11 +37,15 @@ def result_path(policy: str, condition: str) -> Path:
     return RESULTS / f"language_{policy}_{condition}.json"
 
 
-def command(policy: str, condition: str, workers: int, policy_path: str | None = None) -> list[str]:
+def command(
+    policy: str, condition: str, workers: int, policies: dict | None = None, acting: tuple[str, ...] = ()
+) -> list[str]:
+    if condition not in CONDITIONS:
+        raise SystemExit(f"condition {condition!r}: expected one of {', '.join(CONDITIONS)}")
     tasks = list(TASKS.values()) if condition == "counterpart" else list(TASKS)
     cmd = [
         str(Path(sys.executable).parent / "vihe"), "sim", "eval",
-        "--policy", policy_path or POLICIES[policy],
+        "--policy", (policies or POLICIES)[policy],
         "--tasks", ",".join(tasks),
         "--episodes", str(EPISODES), "--seed", str(SEED),
         "--max-keyframe-steps", str(MAX_KEYFRAME_STEPS),
@@ -47,21 +54,21 @@ def command(policy: str, condition: str, workers: int, policy_path: str | None =
     ]  # fmt: skip
     if condition != "counterpart":
         cmd += ["--instructions", condition]
+    for item in acting:
+        cmd += ["--set", item]
     return cmd
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--conditions", default=",".join(CONDITIONS))
-    parser.add_argument("--policies", default=",".join(POLICIES))
+    add_study_policy_arguments(parser, POLICIES)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
+    known, policies = study_policies(args, POLICIES)
+    conditions = args.conditions.split(",")
+    runs = [(command(p, c, args.workers, known, tuple(args.set)), result_path(p, c)) for c in conditions for p in policies]
     RESULTS.mkdir(parents=True, exist_ok=True)
-    runs = [
-        (command(p, c, args.workers), result_path(p, c))
-        for c in args.conditions.split(",")
-        for p in args.policies.split(",")
-    ]
     run_missing_evaluations(runs)
     return 0
 

@@ -20,3 +20,29 @@ def test_the_commands_are_valid_vihe_sim_evals():
             assert args.tasks == list(TASKS.values()) and args.instructions == "own"
         else:
             assert args.tasks == list(TASKS) and args.instructions == condition
+
+
+def test_another_policy_joins_with_its_source_and_acting_settings():
+    policies = {"vihe-lang": "outputs/recipe/run-lang"}
+    argv = command("vihe-lang", "shuffled", 2, policies, ("action.test_time_yaws_deg=[-10,10]",))
+    args = build_parser().parse_args(argv[1:])
+    assert args.policy == "outputs/recipe/run-lang" and args.instructions == "shuffled"
+    assert args.set == ["action.test_time_yaws_deg=[-10,10]"]
+    assert args.json.endswith("language_vihe-lang_shuffled.json")
+
+
+def test_a_bad_option_stops_before_anything_runs():
+    import pytest
+
+    from experiments.language_grounding.study import main
+
+    for argv in (
+        ["--policy", "../x=run"],
+        ["--policies", "nobody"],
+        ["--policy", "rvt=outputs/other"],  # would pose as the shipped RVT's reports
+        ["--policies", "vihe", "--set", "action.test_time_yaws_deg=[]"],
+        ["--conditions", "loud"],
+    ):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert any(word in str(stop.value) for word in ("--polic", "--set", "condition"))

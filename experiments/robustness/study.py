@@ -19,7 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from benchmarks.common import run_missing_evaluations
+from benchmarks.common import add_study_policy_arguments, run_missing_evaluations, study_policies
 from vihe.errors import ConfigError
 from vihe.sim.maniskill_env import ManiSkillEnv
 from vihe.sim.perturb import FACTORS, Perturbation
@@ -99,29 +99,14 @@ def command(
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--conditions", default=",".join(CONDITIONS))
-    parser.add_argument("--policies", default=",".join(POLICIES))
-    parser.add_argument("--policy", action="append", default=[], metavar="NAME=SOURCE", help="another policy")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="acting change for every run")
+    add_study_policy_arguments(parser, POLICIES)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
-    known = dict(POLICIES)
-    for item in args.policy:
-        name, _, source = item.partition("=")
-        if not (name and source) or not all(c.isalnum() or c in "-_" for c in name):
-            raise SystemExit(f"--policy {item!r}: expected NAME=SOURCE, NAME of letters, digits, - and _")
-        if name in POLICIES:  # its reports are the shipped policy's: another source would pose as it
-            raise SystemExit(f"--policy {name}: the study's own name for {POLICIES[name]}; pick another")
-        known[name] = source
-    RESULTS.mkdir(parents=True, exist_ok=True)
+    known, policies = study_policies(args, POLICIES)
     conditions = args.conditions.split(",")
     for condition in conditions:
         condition_tasks(condition)  # an unknown name fails before anything runs
-    policies = args.policies.split(",")
-    if unknown := sorted(set(policies) - set(known)):
-        raise SystemExit(f"--policies: unknown {', '.join(unknown)} (known: {', '.join(known)}; add one with --policy)")
-    if args.set and (shipped := sorted(set(policies) & set(POLICIES))):
-        # the shipped policies' acting is the study's conditions and variants, nothing else
-        raise SystemExit(f"--set: only for policies added with --policy, not {', '.join(shipped)}")
+    RESULTS.mkdir(parents=True, exist_ok=True)
     runs = [
         (command(p, c, args.workers, known, tuple(args.set)), result_path(p, c)) for c in conditions for p in policies
     ]
