@@ -67,7 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     known, policies = study_policies(args, POLICIES)
     conditions = args.conditions.split(",")
-    runs = [(command(p, c, args.workers, known, tuple(args.set)), result_path(p, c)) for c in conditions for p in policies]
+    runs = [
+        (command(p, c, args.workers, known, tuple(args.set)), result_path(p, c)) for c in conditions for p in policies
+    ]
     RESULTS.mkdir(parents=True, exist_ok=True)
     run_missing_evaluations(runs)
     return 0

@@ -139,7 +139,9 @@ def test_a_window_policy_widened_from_a_pooled_one_answers_exactly_as_it_did():
     assert report["reshaped"] == [] and set(report["fresh"]) == set(widened.state_dict()) - set(source.state_dict())
     for name in report["widened"]:
         old, new = source.state_dict()[name], widened.state_dict()[name]
-        assert torch.equal(new[:, : old.shape[1]], old) and torch.equal(new[:, old.shape[1] :], torch.zeros_like(new[:, old.shape[1] :]))
+        assert torch.equal(new[:, : old.shape[1]], old) and torch.equal(
+            new[:, old.shape[1] :], torch.zeros_like(new[:, old.shape[1] :])
+        )
     batch = _fake_batch(source.config)
     source.eval(), widened.eval()
     with torch.no_grad():
