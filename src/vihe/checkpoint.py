@@ -178,7 +178,7 @@ def load_matching(module: torch.nn.Module, weights: dict, source: str, reshaped:
     initialised; of the same name and another shape, by ``reshaped``: ``error`` (default) names them
     and both shapes, ``fresh`` leaves them with the rest of their module as initialised
     (``reshaped``), ``widen`` grows them (``widened``, see :func:`widen_tensor`; a tensor that
-    shrinks on some dimension is an error); theirs the module has no place for (``unused``)."""
+    changed otherwise than by more input columns is an error); theirs the module has no place for (``unused``)."""
     own = module.state_dict()
     bad = [k for k, v in own.items() if k in weights and weights[k].shape != v.shape]
     if reshaped == "widen":
@@ -186,8 +186,9 @@ def load_matching(module: torch.nn.Module, weights: dict, source: str, reshaped:
         if shrunk:
             shown = "; ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in shrunk[:3])
             raise VIHEError(
-                f"{source}: {len(shrunk)} tensor(s) smaller than the source's on some dimension ({shown}): "
-                "training.init_reshaped=widen only grows tensors; use training.init_reshaped=fresh"
+                f"{source}: {len(shrunk)} tensor(s) of another shape than the source's other than more input "
+                f"columns ({shown}): training.init_reshaped=widen only grows a layer's inputs; use "
+                "training.init_reshaped=fresh"
             )
         module.load_state_dict(
             {**own, **{k: widen_tensor(weights[k], own[k]) if k in bad else weights[k] for k in own if k in weights}}
@@ -222,19 +223,19 @@ def load_matching(module: torch.nn.Module, weights: dict, source: str, reshaped:
 
 
 def _grows(old: tuple, new: tuple) -> bool:
-    return len(old) == len(new) and all(o <= n for o, n in zip(old, new))
+    """Only a layer's inputs grew (``[out, in, ...]``, ``in`` alone larger): what appending
+    features to its input does. Any other growth (more outputs, a wider kernel, a wider norm) has
+    no function-preserving copy."""
+    return len(old) == len(new) >= 2 and old[0] == new[0] and old[1] < new[1] and old[2:] == new[2:]
 
 
 def widen_tensor(old: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
-    """``new`` (as initialised, at least ``old``'s size on every dimension) with ``old`` in its
-    leading block and, for a weight of two or more dimensions (``[out, in, ...]``), zeros where
-    the old outputs meet the new inputs: a layer whose input grew by appended features (the window
-    reader's, after the pooled ones) answers exactly as the source did until training moves those
-    zeros. New outputs (rows) keep their initialisation."""
-    grown = new.detach().clone()
-    grown[tuple(slice(0, n) for n in old.shape)] = old.to(grown.dtype)
-    if grown.ndim >= 2 and grown.shape[1] > old.shape[1]:
-        grown[: old.shape[0], old.shape[1] :] = 0
+    """A layer weight ``new`` (``[out, in, ...]``, more inputs than ``old``, see :func:`_grows`)
+    holding ``old`` in its leading input columns and zeros in the new ones: a layer whose input
+    grew by appended features (the window reader's, after the pooled ones) answers exactly as the
+    source did until training moves those zeros."""
+    grown = torch.zeros_like(new)
+    grown[:, : old.shape[1]] = old.to(grown.dtype)
     return grown
 
 

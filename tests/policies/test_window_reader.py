@@ -151,22 +151,48 @@ def test_a_window_policy_widened_from_a_pooled_one_answers_exactly_as_it_did():
         torch.testing.assert_close(y.pose, x.pose, atol=0, rtol=0)
         for key in x.logits:
             torch.testing.assert_close(y.logits[key], x.logits[key], atol=0, rtol=0, msg=key)
+    # not vacuous: the same weights with the new columns non-zero answer otherwise
+    with torch.no_grad():
+        for name in report["widened"]:
+            widened.get_submodule(name.rpartition(".")[0]).weight[:, width_of(source, name) :].normal_()
+        c = widened.act(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
+    assert any(not torch.equal(x.logits["rotation"], z.logits["rotation"]) for x, z in zip(a, c))
+    load_matching(widened, source.state_dict(), "source", reshaped="widen")
     # and training moves the zero columns: the reader starts to count from the first step
     widened.train()
     loss, _ = widened(batch, generator=torch.Generator().manual_seed(0))
     loss.backward()
     for name in report["widened"]:
         module = widened.get_submodule(name.rpartition(".")[0])
-        width = source.state_dict()[name].shape[1]
-        assert module.weight.grad[:, width:].abs().sum() > 0, name
+        assert module.weight.grad[:, width_of(source, name) :].abs().sum() > 0, name
 
 
-def test_widening_refuses_a_tensor_that_shrinks():
+def width_of(policy, name):
+    return policy.state_dict()[name].shape[1]
+
+
+def test_widening_refuses_what_is_not_more_input_columns():
     from vihe.checkpoint import load_matching
     from vihe.errors import VIHEError
 
     torch.manual_seed(3)
-    source = _window_policy()  # the wider heads' input
-    narrower = VIHEPolicy(load_config("cpu-small", list(TINY_POLICY)))
-    with pytest.raises(VIHEError, match=r"smaller than the source's .*heads.0.mlp.0.weight.*init_reshaped=fresh"):
-        load_matching(narrower, source.state_dict(), "source", reshaped="widen")
+    pooled = VIHEPolicy(load_config("cpu-small", list(TINY_POLICY)))
+    for target, source in (
+        (pooled, _window_policy()),  # fewer inputs
+        (VIHEPolicy(load_config("cpu-small", [*TINY_POLICY, "network.conv_kernel=5"])), pooled),  # a wider kernel
+        (VIHEPolicy(load_config("cpu-small", [*TINY_POLICY, "network.dim=64"])), pooled),  # wider norms, outputs
+    ):
+        with pytest.raises(VIHEError, match=r"other than more input columns .*init_reshaped=fresh"):
+            load_matching(target, source.state_dict(), "source", reshaped="widen")
+
+
+def test_widening_refuses_a_continuous_correction_that_would_read_the_new_windows(tmp_path):
+    from vihe.errors import VIHEError
+    from vihe.training.loop import initialise_from
+
+    continuous = ["action.refinement_rotation_head=continuous"]
+    torch.manual_seed(3)
+    VIHEPolicy(load_config("cpu-small", [*TINY_POLICY, *continuous])).save_pretrained(tmp_path / "source")
+    with pytest.raises(VIHEError, match="continuous .*init_reshaped=fresh"):
+        initialise_from(_window_policy(continuous), str(tmp_path / "source"), reshaped="widen")
+    initialise_from(_window_policy(continuous), str(tmp_path / "source"), reshaped="fresh")

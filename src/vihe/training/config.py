@@ -41,11 +41,11 @@ class TrainingConfig:
             ``init_from.json`` says what came from where.
         init_reshaped: a tensor of ``init_from`` whose shape differs from the policy's (a head a
             switch widens): ``error`` (default: most often the wrong architecture) or ``fresh``
-            (it starts as initialised, and ``init_from.json`` lists it) or ``widen``: a tensor that
-            grew keeps the source's values in its leading block and starts the new input columns of
-            a layer at zero, so a switch that appends features to a head's input (the ``conv`` and
-            ``window`` rotation readers) starts from a policy that answers exactly as the source
-            did; ``init_from.json`` lists them as ``widened``.
+            (it starts as initialised, and ``init_from.json`` lists it) or ``widen``: a layer whose
+            inputs grew (nothing else may differ) keeps the source's weights on its old inputs and
+            starts the new ones at zero, so a switch that appends features to a head's input (the
+            ``conv`` and ``window`` rotation readers) starts from a policy that answers exactly as
+            the source did; ``init_from.json`` lists them as ``widened``.
     """
 
     batch_size: int = 3

@@ -206,8 +206,22 @@ def initialise_from(policy: VIHEPolicy, name_or_path: str, reshaped: str = "erro
 
     path = _init_weights_path(name_or_path)
     directory = path.parent
-    report = load_matching(policy, load_weights(path), f"training.init_from={name_or_path} ({path})", reshaped)
     source_config = json.loads((directory / "config.json").read_text()) if (directory / "config.json").is_file() else {}
+    net, act = policy.config.network, policy.config.action
+    source_reader = source_config.get("network", {}).get("rotation_reader", "pooled")
+    if (
+        reshaped == "widen"
+        and net.rotation_reader == "window" != source_reader
+        and act.refinement_rotation_head == "continuous"
+    ):
+        # with windows the continuous correction reads the (new) window features instead of the
+        # shared MLP's: its source weights would act on another input, nothing to widen
+        raise VIHEError(
+            f"training.init_from={name_or_path}: training.init_reshaped=widen cannot keep a {source_reader!r} "
+            "policy's answers under network.rotation_reader=window with action.refinement_rotation_head=continuous "
+            "(the correction then reads the windows); use training.init_reshaped=fresh"
+        )
+    report = load_matching(policy, load_weights(path), f"training.init_from={name_or_path} ({path})", reshaped)
     if source_config.get("name") not in (None, policy.config.name):
         logger.warning(
             "training.init_from=%s is a %r policy, this run a %r one: "
