@@ -54,6 +54,25 @@ def insertion_keyframes_section() -> list[str]:
         "",
         markdown_table(rows, list(rows[0])),
         "",
+        *fine_tuned_keyframes_section(),
+    ]
+
+
+def fine_tuned_keyframes_section() -> list[str]:
+    """The same measure for the fine-tuned variants (``insertion_keyframes_offline_window.json``):
+    the randomised VIHE and the window reader fine-tuned into it, beside the shipped one."""
+    r = load("insertion_keyframes_offline_window.json")
+    if r is None:
+        return []
+    rows = [row for row in insertion_keyframes_rows(r) if row["stage"] != "ensemble"]
+    return [
+        "Fine-tuned from `pretrained` (1500 steps on 400 plain and 391 randomised demonstrations, "
+        "`experiments/robustness`): `vihe-dr`, and `vihe-dr-window` the same with "
+        "`network.rotation_reader=window` (heads widened from the shipped ones, `training.init_reshaped=widen`), "
+        f"on demonstrations neither saw ({', '.join(Path(d).name for d in r['data'])}, seeds from 70000):",
+        "",
+        markdown_table(rows, list(rows[0])),
+        "",
     ]
 
 

@@ -22,24 +22,30 @@ from vihe.training.loop import load_datasets
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--policies", nargs="+", default=["pretrained", "pretrained:rvt"])
+    parser.add_argument(
+        "--policies",
+        nargs="+",
+        default=["pretrained", "pretrained:rvt"],
+        help="SOURCE or NAME=SOURCE (a run, a checkpoint)",
+    )
     parser.add_argument("--data", nargs="+", required=True, help="task folders of demonstrations (one row each)")
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
     for folder in args.data:
         if not Path(folder).is_dir():
             raise SystemExit(f"--data {folder}: no such folder")
+    sources = dict(item.partition("=")[::2] if "=" in item else (item, item) for item in args.policies)
     reports: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as cache:
-        for name in args.policies:
-            policy = make_policy(name)
+        for name, source in sources.items():
+            policy = make_policy(source)
             for folder in args.data:
                 dataset = load_datasets(policy.config, [folder], cache, keyframes_only=True, progress=False)
                 report = evaluate_offline(policy, dataset, batch_size=4, progress=False)
                 task = Path(folder).name
                 print(f"{name} on {task}:\n{format_report(report)}\n", flush=True)
                 reports.setdefault(name, {})[task] = report
-    write_json(args.json, {"data": args.data, "policies": reports})
+    write_json(args.json, {"data": args.data, "sources": sources, "policies": reports})
 
 
 if __name__ == "__main__":
