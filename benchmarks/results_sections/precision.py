@@ -66,10 +66,12 @@ def fine_tuned_keyframes_section() -> list[str]:
         return []
     rows = [row for row in insertion_keyframes_rows(r) if row["stage"] != "ensemble"]
     return [
-        "Fine-tuned from `pretrained` (1500 steps on 400 plain and 391 randomised demonstrations, "
-        "`experiments/robustness`): `vihe-dr`, and `vihe-dr-window` the same with "
-        "`network.rotation_reader=window` (heads widened from the shipped ones, `training.init_reshaped=widen`), "
-        f"on demonstrations neither saw ({', '.join(Path(d).name for d in r['data'])}, seeds from 70000):",
+        (
+            "Fine-tuned from `pretrained` (1500 steps on 400 plain and 391 randomised demonstrations, "
+            "`experiments/robustness`): `vihe-dr`, and `vihe-dr-window` the same with "
+            "`network.rotation_reader=window` (heads widened from the shipped ones, `training.init_reshaped=widen`), "
+            f"on demonstrations neither saw ({', '.join(Path(d).name for d in r['data'])}, seeds from 70000):"
+        ),
         "",
         markdown_table(rows, list(rows[0])),
         "",
