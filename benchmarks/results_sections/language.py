@@ -1,14 +1,16 @@
-"""Language: the shipped pair on the colour tasks, where only the instruction says which cube
+"""Language: policies on the colour tasks, where only the instruction says which cube
 (``experiments/language_grounding``), read from its files ``language_<policy>_<condition>.json``:
-per task and condition, per variation (colour) with 95% intervals, and the counterparts."""
+per task and condition, per variation (colour) with 95% intervals, and the counterparts. The
+shipped pair first, then any other policy the study ran (``--policy NAME=SOURCE``)."""
 
 from __future__ import annotations
 
 from benchmarks.common import markdown_table
-from benchmarks.results_sections.common import load, wilson
+from benchmarks.results_sections.common import load, result_paths, wilson
 
 CONDITIONS = ("own", "shuffled", "paraphrase")
 POLICIES = (("vihe", "VIHE"), ("rvt", "RVT"))
+"""The shipped pair's study names and how the tables call them; another policy goes by its name."""
 COUNTERPARTS = {
     "PickColorCube-v1": "PickCube-v1",
     "PushColorCube-v1": "PushCube-v1",
@@ -40,14 +42,19 @@ def _instruction(report: dict, task: str, variation: int) -> str:
 def language_rows(reports: dict[tuple[str, str], dict]) -> tuple[list[dict], list[dict]]:
     """``reports`` by ``(policy, condition)`` (condition of :data:`CONDITIONS` or ``counterpart``):
     the summary rows (per task: each policy's success per condition, and its counterpart's) and the
-    per-variation rows (per task and variation, each policy's ``own`` success)."""
-    summary, per_variation = [], []
-    own = {p: reports.get((p, "own")) for p, _ in POLICIES}
-    if any(r is None for r in own.values()):
+    per-variation rows (per task and variation, each policy's ``own`` success). Policies with an
+    ``own`` report appear, the shipped ones first."""
+    names = dict(POLICIES)
+    policies = [p for p in dict.fromkeys([*names, *(p for p, _ in reports)]) if reports.get((p, "own"))]
+    if not policies:
         return [], []
-    for task in own["vihe"]["tasks"]:
-        row = {"task": task.removesuffix("-v1"), "variations": len(by_variation(own["vihe"], task))}
-        for p, name in POLICIES:
+    summary, per_variation = [], []
+    own = {p: reports[(p, "own")] for p in policies}
+    first = own[policies[0]]
+    for task in first["tasks"]:
+        row = {"task": task.removesuffix("-v1"), "variations": len(by_variation(first, task))}
+        for p in policies:
+            name = names.get(p, p)
             for condition in CONDITIONS:
                 r = reports.get((p, condition))
                 if r is not None and task in r["tasks"]:
@@ -58,22 +65,28 @@ def language_rows(reports: dict[tuple[str, str], dict]) -> tuple[list[dict], lis
                 e = c["tasks"][COUNTERPARTS[task]]
                 row[f"{name} {COUNTERPARTS[task].removesuffix('-v1')}"] = f"{e['success']:.2f}"
         summary.append(row)
-        variations = {p: by_variation(own[p], task) for p, _ in POLICIES}
-        for v, (k, n) in variations["vihe"].items():
-            row = {"task": task.removesuffix("-v1"), "variation": v, "instruction": _instruction(own["vihe"], task, v)}
-            row["VIHE [95% CI]"] = _rate(k, n)
-            row["RVT [95% CI]"] = _rate(*variations["rvt"].get(v, (0, 0)))
+        variations = {p: by_variation(own[p], task) if task in own[p]["tasks"] else {} for p in policies}
+        for v in variations[policies[0]]:
+            row = {"task": task.removesuffix("-v1"), "variation": v, "instruction": _instruction(first, task, v)}
+            for p in policies:
+                row[f"{names.get(p, p)} [95% CI]"] = _rate(*variations[p].get(v, (0, 0)))
             per_variation.append(row)
     return summary, per_variation
 
 
+def studied_policies() -> list[str]:
+    """Every policy with an ``own`` report, by its study name."""
+    found = [p.name.removeprefix("language_").removesuffix("_own.json") for p in result_paths("language_*_own.json")]
+    return list(dict.fromkeys([*(p for p, _ in POLICIES), *sorted(found)]))
+
+
 def language_section() -> list[str]:
-    reports = {(p, c): load(f"language_{p}_{c}.json") for p, _ in POLICIES for c in (*CONDITIONS, "counterpart")}
+    reports = {(p, c): load(f"language_{p}_{c}.json") for p in studied_policies() for c in (*CONDITIONS, "counterpart")}
     reports = {k: r for k, r in reports.items() if r is not None}
     summary, per_variation = language_rows(reports)
     if not summary:
         return []
-    seed = reports[("vihe", "own")]["seed"]
+    seed = next(r["seed"] for (p, c), r in reports.items() if c == "own")
     columns = list(dict.fromkeys(k for row in summary for k in row))
     return [
         "## Language: the colour tasks (`experiments/language_grounding`)",
@@ -85,6 +98,12 @@ def language_section() -> list[str]:
             "and fails; one that ignores them scores about 1 / variations whatever it is told); "
             "`paraphrase`: a wording never seen in training. Beside: the single-object task each colour task is "
             "made from, on the same seeds."
+            + (
+                f" {', '.join(f'`{p}`' for p in others)}: not shipped; what each is and how it was trained is in "
+                "`experiments/language_grounding/README.md`."
+                if (others := sorted({p for p, _ in reports} - {p for p, _ in POLICIES}))
+                else ""
+            )
         ),
         "",
         markdown_table(summary, columns),

@@ -311,7 +311,11 @@ def test_language_rows_split_success_by_variation_and_set_the_counterpart_beside
         (3, "1/2)"),
     ]
     assert per_variation[1]["instruction"] == "pick the 1" and per_variation[1]["RVT [95% CI]"].endswith("(0/2)")
-    assert language_rows({("vihe", "own"): reports[("vihe", "own")]}) == ([], [])  # RVT's not run: nothing yet
+    assert language_rows({("vihe", "shuffled"): reports[("vihe", "shuffled")]}) == ([], [])  # no own: nothing yet
+    # another policy the study ran (--policy NAME=SOURCE) joins under its name, after the shipped ones
+    alone = language_rows({("vihe-lw", "own"): reports[("vihe", "own")], ("rvt", "own"): reports[("rvt", "own")]})
+    assert list(alone[0][0])[2:] == ["RVT own", "vihe-lw own"]
+    assert list(alone[1][0])[3:] == ["RVT [95% CI]", "vihe-lw [95% CI]"]
 
 
 def test_a_recipe_says_what_it_trained_on_and_what_it_started_from():
