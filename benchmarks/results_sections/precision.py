@@ -59,18 +59,20 @@ def insertion_keyframes_section() -> list[str]:
 
 
 def fine_tuned_keyframes_section() -> list[str]:
-    """The same measure for the fine-tuned variants (``insertion_keyframes_offline_window.json``):
-    the randomised VIHE and the window reader fine-tuned into it, beside the shipped one."""
-    r = load("insertion_keyframes_offline_window.json")
-    if r is None:
+    """The same measure for the fine-tuned variants (``insertion_keyframes_offline_window*.json``),
+    beside the shipped VIHE on the same keyframes."""
+    results = [json.loads(p.read_text()) for p in result_paths("insertion_keyframes_offline_window*.json")]
+    if not results:
         return []
-    rows = [row for row in insertion_keyframes_rows(r) if row["stage"] != "ensemble"]
+    rows = [row for r in results for row in insertion_keyframes_rows(r) if row["stage"] != "ensemble"]
     return [
         (
-            "Fine-tuned from `pretrained` (1500 steps on 400 plain and 391 randomised demonstrations, "
-            "`experiments/robustness`): `vihe-dr`, and `vihe-dr-window` the same with "
-            "`network.rotation_reader=window` (heads widened from the shipped ones, `training.init_reshaped=widen`), "
-            f"on demonstrations neither saw ({', '.join(Path(d).name for d in r['data'])}, seeds from 70000):"
+            "Fine-tuned from `pretrained`, on demonstrations none of them saw "
+            f"({', '.join(Path(d).name for d in results[0]['data'])}, seeds from 70000): `vihe-dr` 1500 steps on 400 "
+            "plain and 391 randomised demonstrations (`experiments/robustness`); `vihe-dr-window` the same with "
+            "`network.rotation_reader=window`, heads widened from the shipped ones (`training.init_reshaped=widen`); "
+            "`vihe-lw` the window reader with its heads fresh (`training.init_reshaped=fresh`), 2000 steps on 400 "
+            "plain and 120 colour-task demonstrations (`experiments/language_grounding`):"
         ),
         "",
         markdown_table(rows, list(rows[0])),
