@@ -63,7 +63,8 @@ def language_rows(reports: dict[tuple[str, str], dict]) -> tuple[list[dict], lis
             c = reports.get((p, "counterpart"))
             if c is not None and COUNTERPARTS[task] in c["tasks"]:
                 e = c["tasks"][COUNTERPARTS[task]]
-                row[f"{name} {COUNTERPARTS[task].removesuffix('-v1')}"] = f"{e['success']:.2f}"
+                # one column for every task's counterpart (each row names its own)
+                row[f"{name} counterpart"] = f"{e['success']:.2f} ({COUNTERPARTS[task].removesuffix('-v1')})"
         summary.append(row)
         variations = {p: by_variation(own[p], task) if task in own[p]["tasks"] else {} for p in policies}
         for v in variations[policies[0]]:

@@ -302,8 +302,23 @@ def test_language_rows_split_success_by_variation_and_set_the_counterpart_beside
     }
     summary, per_variation = language_rows(reports)
     (row,) = summary
+    # a second task with another counterpart shares the columns (one table)
+    push = {**_language_report("PushColorCube-v1", own)["tasks"], **reports[("vihe", "own")]["tasks"]}
+    two = {**reports, ("vihe", "own"): {"seed": 0, "tasks": push}}
+    two[("vihe", "counterpart")] = {
+        "tasks": {"PickCube-v1": {"success": 0.96, "episodes": 25}, "PushCube-v1": {"success": 0.5, "episodes": 25}}
+    }
+    rows, _ = language_rows(two)
+    assert {r["task"]: r["VIHE counterpart"] for r in rows} == {
+        "PickColorCube": "0.96 (PickCube)",
+        "PushColorCube": "0.50 (PushCube)",
+    }
     assert row["variations"] == 4 and row["VIHE own"].startswith("0.75 ") and row["VIHE shuffled"].startswith("0.25 ")
-    assert row["VIHE PickCube"] == "0.96" and "RVT shuffled" not in row and row["RVT own"].startswith("0.00 ")
+    assert (
+        row["VIHE counterpart"] == "0.96 (PickCube)"
+        and "RVT shuffled" not in row
+        and row["RVT own"].startswith("0.00 ")
+    )
     assert [(r["variation"], r["VIHE [95% CI]"].split(" (")[-1]) for r in per_variation] == [
         (0, "2/2)"),
         (1, "1/2)"),
