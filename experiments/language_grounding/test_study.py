@@ -46,3 +46,19 @@ def test_a_bad_option_stops_before_anything_runs():
         with pytest.raises(SystemExit) as stop:
             main(argv)
         assert any(word in str(stop.value) for word in ("--polic", "--set", "condition"))
+
+
+def test_colour_swap_metrics_against_hand_computed_values():
+    import numpy as np
+
+    from experiments.language_grounding.colour_swap import swap_metrics
+
+    truth = np.zeros((2, 3))
+    # keyframe 0 follows the words: its own instruction (1) answers at the truth, the other 3 cm off;
+    # keyframe 1 ignores them: both instructions answer 2 cm off (a tie: not "own closest")
+    positions = np.array([[[0.03, 0, 0], [0, 0, 0]], [[0, 0.02, 0], [0, 0.02, 0]]])
+    m = swap_metrics(positions, truth, np.array([1, 0]))
+    assert m["keyframes"] == 2 and m["own_closest"] == 0.5
+    assert np.isclose(m["spread_cm_mean"], 1.5) and np.isclose(m["spread_cm_median"], 1.5)
+    assert np.isclose(m["own_error_cm_median"], 1.0)  # 0 and 2 cm
+    assert np.isclose(m["other_error_cm_median"], 2.5)  # 3 and 2 cm
