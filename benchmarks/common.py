@@ -252,6 +252,17 @@ def protocol_command(name: str, steps: int, results: Path, out: Path, threads: i
     ]
 
 
+def require_folders(folders: list[str], option: str = "--data") -> None:
+    """Stop (exit code 2, as for any bad input), naming it, at the first of ``folders`` (given by
+    ``option``) that is not a folder."""
+    import sys
+
+    for folder in folders:
+        if not Path(folder).is_dir():
+            print(f"{option} {folder}: no such folder", file=sys.stderr)
+            raise SystemExit(2)
+
+
 def add_study_policy_arguments(parser, shipped: dict) -> None:
     """A study's ``--policies`` (which to run, default the shipped ones), ``--policy NAME=SOURCE``
     (another: a run or checkpoint folder) and ``--set KEY=VALUE`` (acting settings of those)."""

@@ -14,7 +14,7 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from benchmarks.common import write_json
+from benchmarks.common import require_folders, write_json
 from vihe.evaluation.offline import evaluate_offline, format_report
 from vihe.policies.factory import make_policy
 from vihe.training.loop import load_datasets
@@ -31,9 +31,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", nargs="+", required=True, help="task folders of demonstrations (one row each)")
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
-    for folder in args.data:
-        if not Path(folder).is_dir():
-            raise SystemExit(f"--data {folder}: no such folder")
+    require_folders(args.data)
     sources = dict(item.partition("=")[::2] if "=" in item else (item, item) for item in args.policies)
     reports: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as cache:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.common import write_json
+from benchmarks.common import require_folders, write_json
 
 
 def swap_metrics(positions: np.ndarray, truth: np.ndarray, own: np.ndarray) -> dict:
@@ -57,9 +57,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", nargs="+", required=True, help="colour-task folders of demonstrations")
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
+    require_folders(args.data)
     for folder in args.data:
-        if not Path(folder).is_dir():
-            raise SystemExit(f"--data {folder}: no such folder")
         if Path(folder).name not in TASKS or len(TASKS[Path(folder).name].task_variations) < 2:
             raise SystemExit(f"--data {folder}: not the folder of a task with variations")
     policy = make_policy(args.policy)

@@ -182,42 +182,34 @@ def load_matching(module: torch.nn.Module, weights: dict, source: str, reshaped:
     own = module.state_dict()
     bad = [k for k, v in own.items() if k in weights and weights[k].shape != v.shape]
     if reshaped == "widen":
-        shrunk = [k for k in bad if not _grows(tuple(weights[k].shape), tuple(own[k].shape))]
-        if shrunk:
+        if shrunk := [k for k in bad if not _grows(tuple(weights[k].shape), tuple(own[k].shape))]:
             shown = "; ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in shrunk[:3])
             raise VIHEError(
                 f"{source}: {len(shrunk)} tensor(s) of another shape than the source's other than more input "
                 f"columns ({shown}): training.init_reshaped=widen only grows a layer's inputs; use "
                 "training.init_reshaped=fresh"
             )
-        module.load_state_dict(
-            {**own, **{k: widen_tensor(weights[k], own[k]) if k in bad else weights[k] for k in own if k in weights}}
-        )
-        return {
-            "loaded": [k for k in own if k in weights and k not in bad],
-            "fresh": [k for k in own if k not in weights],
-            "reshaped": [],
-            "widened": bad,
-            "unused": [k for k in weights if k not in own],
-        }
-    if bad and reshaped != "fresh":
-        shown = "; ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in bad[:3])
-        raise VIHEError(
-            f"{source}: {len(bad)} tensor(s) of another shape than this policy's ({shown}); start from "
-            "weights of the same architecture, let them start fresh with training.init_reshaped=fresh, "
-            "or grow them with training.init_reshaped=widen"
-        )
-    # A reshaped tensor's whole module starts fresh: half a layer (a norm's step count with fresh
-    # statistics, a bias beside a fresh weight) is neither the source's nor a clean start.
-    owners = {k.rpartition(".")[0] for k in bad}
-    other = [k for k in own if k in weights and k.rpartition(".")[0] in owners]
-    loaded = [k for k in own if k in weights and k not in other]
-    module.load_state_dict({**own, **{k: weights[k] for k in loaded}})
+        widened, other = bad, []
+    else:
+        if bad and reshaped != "fresh":
+            shown = "; ".join(f"{k} {tuple(weights[k].shape)} vs {tuple(own[k].shape)}" for k in bad[:3])
+            raise VIHEError(
+                f"{source}: {len(bad)} tensor(s) of another shape than this policy's ({shown}); start from "
+                "weights of the same architecture, let them start fresh with training.init_reshaped=fresh, "
+                "or grow them with training.init_reshaped=widen"
+            )
+        # A reshaped tensor's whole module starts fresh: half a layer (a norm's step count with fresh
+        # statistics, a bias beside a fresh weight) is neither the source's nor a clean start.
+        owners = {k.rpartition(".")[0] for k in bad}
+        widened, other = [], [k for k in own if k in weights and k.rpartition(".")[0] in owners]
+    loaded = [k for k in own if k in weights and k not in other and k not in widened]
+    grown = {k: widen_tensor(weights[k], own[k]) for k in widened}
+    module.load_state_dict({**own, **{k: weights[k] for k in loaded}, **grown})
     return {
         "loaded": loaded,
         "fresh": [k for k in own if k not in weights],
         "reshaped": other,
-        "widened": [],
+        "widened": widened,
         "unused": [k for k in weights if k not in own],
     }
 
