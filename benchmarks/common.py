@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import sys
 from pathlib import Path
@@ -292,15 +293,56 @@ def study_policies(args, shipped: dict) -> tuple[dict, list[str]]:
     return known, names
 
 
+def evaluation_mismatch(cmd: list[str], report: dict) -> str | None:
+    """How the ``vihe sim eval`` command ``cmd`` differs from the one that wrote ``report`` (its
+    policy source, seed or ``--set`` overrides), or None where they agree."""
+
+    def values(flag: str) -> list[str]:
+        return [value for key, value in itertools.pairwise(cmd) if key == flag]
+
+    wanted = {"policy": values("--policy")[:1], "seed": values("--seed")[:1], "overrides": values("--set")}
+    found = {
+        "policy": [report.get("policy")],
+        "seed": [str(report.get("seed"))],
+        "overrides": list(report.get("overrides", [])),
+    }
+    if found["policy"] != wanted["policy"] and same_checkpoint(found["policy"][0], wanted["policy"][0]):
+        found["policy"] = wanted["policy"]  # one checkpoint under two paths (a run's, its shipped copy)
+    for key, value in wanted.items():
+        if found[key] != value:
+            return f"{key} {found[key]} there, {value} asked"
+    return None
+
+
+def same_checkpoint(a: object, b: object) -> bool:
+    """Whether policy sources ``a`` and ``b`` are checkpoint folders holding the same weights and
+    config (byte for byte)."""
+    names = ("model.safetensors", "config.json")
+    if not (isinstance(a, str) and isinstance(b, str)):
+        return False
+    folders = Path(a), Path(b)
+    if not all((f / n).is_file() for f in folders for n in names):
+        return False
+    return all((folders[0] / n).read_bytes() == (folders[1] / n).read_bytes() for n in names)
+
+
 def run_missing_evaluations(runs: list[tuple[list[str], Path]]) -> None:
     """Run each ``(command, result file)`` whose file is not there yet (a stopped study goes on
     where it stopped), one after the other, and add to each report the ``recorded`` of the code it
-    started from (each command is a process of its own, which reads the tree as it is then)."""
+    started from (each command is a process of its own, which reads the tree as it is then). A file
+    that another evaluation wrote (another policy source, seed or acting settings under the same
+    name) stops the study before anything runs (exit code 2): its numbers would pass for these."""
     import json
     import subprocess
 
     from vihe.io import write_json as write
 
+    for cmd, out in runs:
+        if out.exists() and (why := evaluation_mismatch(cmd, json.loads(out.read_text()))):
+            print(
+                f"{out}: written by another evaluation ({why}); remove it or name the policy otherwise", file=sys.stderr
+            )
+            raise SystemExit(2)
     for cmd, out in runs:
         if out.exists():
             print(f"{out.name}: there, skipped", flush=True)

@@ -6,7 +6,8 @@ variation's: a policy that follows the words moves the wrong cube; one that igno
 about 1 / variations), ``paraphrase`` (a held-out wording
 of its own), and ``counterpart``: the single-object task each colour task is made from, on the same
 seeds (the bar the language tasks are held to). Reports go to
-``results/language_<policy>_<condition>.json``; a condition already there is skipped.
+``results/language_<policy>_<condition>.json``; a condition already there is skipped (one that another
+policy source, seed or ``--set`` wrote stops the study, exit 2).
 
     .venv/bin/python -m experiments.language_grounding.study [--policies vihe,rvt] [--conditions own,shuffled]
 

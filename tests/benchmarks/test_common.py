@@ -6,7 +6,9 @@ from __future__ import annotations
 import json
 import subprocess
 
-from benchmarks.common import REPO, result_path, result_paths, write_json
+import pytest
+
+from benchmarks.common import REPO, result_path, result_paths, run_missing_evaluations, write_json
 
 
 def test_a_written_result_records_its_commit_machine_and_date_first(tmp_path):
@@ -27,3 +29,53 @@ def test_results_are_found_by_name_in_benchmarks_and_in_the_studies():
     recipes = [p.name for p in result_paths("recipe_*.json")]
     assert recipes == sorted(recipes) and "recipe_cpu-small_d40_10000.json" in recipes  # benchmarks/results
     assert "recipe_cpu-small_d40.json" in recipes  # experiments/recipe_variants/results
+
+
+def _eval_command(policy: str, out, *sets: str) -> list[str]:
+    """A ``vihe sim eval`` command line as the studies build it; "false" runs in its place, so a
+    run that is not skipped fails the test."""
+    return [
+        "false",
+        "sim",
+        "eval",
+        "--policy",
+        policy,
+        "--seed",
+        "7",
+        *[x for s in sets for x in ("--set", s)],
+        "--json",
+        str(out),
+    ]
+
+
+def test_a_study_skips_the_evaluations_already_written_by_the_same_command(tmp_path):
+    out = tmp_path / "vihe-x_none.json"
+    out.write_text(json.dumps({"policy": "runs/x", "seed": 7, "overrides": ["a=1"], "mean": 0.5}))
+    run_missing_evaluations([(_eval_command("runs/x", out, "a=1"), out)])  # "false" never ran
+    assert json.loads(out.read_text())["mean"] == 0.5
+
+
+def test_a_result_of_another_evaluation_under_the_same_name_stops_the_study(tmp_path, capsys):
+    out, other = tmp_path / "vihe-x_none.json", tmp_path / "vihe-x_light.json"
+    out.write_text(json.dumps({"policy": "runs/x", "seed": 7, "overrides": [], "mean": 0.5}))
+    for cmd, why in (
+        (_eval_command("runs/y", out), "policy"),
+        (_eval_command("runs/x", out, "a=1"), "overrides"),
+        (_eval_command("runs/x", out)[:-4] + ["--seed", "8", "--json", str(out)], "seed"),
+    ):
+        with pytest.raises(SystemExit) as stop:
+            run_missing_evaluations([(_eval_command("runs/x", other), other), (cmd, out)])
+        assert stop.value.code == 2 and why in capsys.readouterr().err
+        assert not other.exists()  # stopped before running anything
+
+
+def test_one_checkpoint_under_two_paths_is_the_same_policy(tmp_path):
+    for name in ("run", "shipped", "other"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text("{}")
+        (tmp_path / name / "model.safetensors").write_bytes(b"other" if name == "other" else b"weights")
+    out = tmp_path / "r.json"
+    out.write_text(json.dumps({"policy": str(tmp_path / "run"), "seed": 7, "overrides": []}))
+    run_missing_evaluations([(_eval_command(str(tmp_path / "shipped"), out), out)])
+    with pytest.raises(SystemExit):
+        run_missing_evaluations([(_eval_command(str(tmp_path / "other"), out), out)])
