@@ -59,22 +59,38 @@ def insertion_keyframes_section() -> list[str]:
 
 
 def fine_tuned_keyframes_section() -> list[str]:
-    """The same measure for the fine-tuned variants (``insertion_keyframes_offline_window*.json``),
-    beside the shipped VIHE on the same keyframes."""
-    results = [json.loads(p.read_text()) for p in result_paths("insertion_keyframes_offline_window*.json")]
+    """The same measure for the trained variants of ``experiments/insertion_precision``
+    (``insertion_keyframes_offline_<variant>.json``), with how each was trained where its result
+    records it."""
+    results = [json.loads(p.read_text()) for p in result_paths("insertion_keyframes_offline_*.json")]
     if not results:
         return []
-    rows = [row for r in results for row in insertion_keyframes_rows(r) if row["stage"] != "ensemble"]
+    rows, seen = [], set()
+    for row in (row for r in results for row in insertion_keyframes_rows(r) if row["stage"] != "ensemble"):
+        if (key := (row["policy"], row["task"], row["stage"])) not in seen:  # the shipped VIHE beside each
+            seen.add(key)
+            rows.append(row)
+    trained = [
+        {
+            "policy": f"`{name}`",
+            "step": t.get("step", "-"),
+            "rotation reader": t.get("rotation_reader") or "-",
+            "started from": t.get("init_from") or "scratch",
+            "heads": {"fresh": "fresh", "widen": "widened", "error": "kept"}.get(t.get("init_reshaped"), "-"),
+        }
+        for r in results
+        for name, t in r.get("trained", {}).items()
+        if t.get("init_from")
+    ]
+    data = sorted({Path(d).parent.name + "/" + Path(d).name for r in results for d in r["data"]})
     return [
         (
-            "Fine-tuned from `pretrained`, on demonstrations none of them saw "
-            f"({', '.join(Path(d).name for d in results[0]['data'])}, seeds from 70000): `vihe-dr` 1500 steps on 400 "
-            "plain and 391 randomised demonstrations (`experiments/robustness`); `vihe-dr-window` the same with "
-            "`network.rotation_reader=window`, heads widened from the shipped ones (`training.init_reshaped=widen`); "
-            "`vihe-lw` the window reader with its heads fresh (`training.init_reshaped=fresh`), 2000 steps on 400 "
-            "plain and 120 colour-task demonstrations (`experiments/language_grounding`):"
+            "Variants trained in `experiments/insertion_precision` and beside it (their demonstrations and "
+            "commands: that study's README), on keyframes of demonstrations none of them saw "
+            f"({', '.join(data)}):"
         ),
         "",
+        *([markdown_table(trained, list(trained[0])), ""] if trained else []),
         markdown_table(rows, list(rows[0])),
         "",
     ]

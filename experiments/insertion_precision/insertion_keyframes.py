@@ -11,13 +11,36 @@ trained on (``vihe evaluate-offline`` per policy and task folder, in one result 
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 from pathlib import Path
 
 from benchmarks.common import require_folders, write_json
+from vihe.checkpoint import resolve_checkpoint, resolve_policy_path, saved_policy_type
 from vihe.evaluation.offline import evaluate_offline, format_report
 from vihe.policies.factory import make_policy
 from vihe.training.loop import load_datasets
+
+
+def training_record(source: str) -> dict:
+    """How the checkpoint ``source`` names was trained, as far as it says: its step, the rotation
+    reader, and where its weights started (a run's ``train_config.json``; a shipped policy's
+    ``provenance.json``)."""
+    folder = resolve_checkpoint(resolve_policy_path(source))
+    network = json.loads((folder / "config.json").read_text()).get("network", {})
+    default = "pooled" if saved_policy_type(folder) == "vihe" else None  # older VIHE configs; RVT has none
+    record: dict = {"rotation_reader": network.get("rotation_reader", default)}
+    if folder.name.startswith("step_"):
+        record["step"] = int(folder.name.removeprefix("step_"))
+    if (folder / "train_config.json").is_file():
+        training = json.loads((folder / "train_config.json").read_text()).get("training", {})
+        record |= {k: training[k] for k in ("init_from", "init_reshaped", "batch_size", "lr") if k in training}
+    if (folder / "provenance.json").is_file():
+        provenance = json.loads((folder / "provenance.json").read_text())
+        protocol = provenance.get("protocol", {})
+        record |= {"step": provenance.get("checkpoint_step"), "tasks": len(protocol.get("tasks", []))}
+        record["demos_per_task"] = protocol.get("demos")
+    return record
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -43,7 +66,8 @@ def main(argv: list[str] | None = None) -> None:
                 task = Path(folder).name
                 print(f"{name} on {task}:\n{format_report(report)}\n", flush=True)
                 reports.setdefault(name, {})[task] = report
-    write_json(args.json, {"data": args.data, "sources": sources, "policies": reports})
+    trained = {name: training_record(source) for name, source in sources.items()}
+    write_json(args.json, {"data": args.data, "sources": sources, "trained": trained, "policies": reports})
 
 
 if __name__ == "__main__":

@@ -3,8 +3,9 @@
 Runs ``vihe sim eval`` once per (policy, condition), on the tasks of :data:`TASKS` that take the
 condition's factor, 25 seeds from :data:`SEED`, and writes each report to
 ``results/<policy>_<condition>.json`` (a condition already there is skipped, so a stopped study goes
-on where it stopped; one that another policy source, seed or ``--set`` wrote stops it, exit 2). Conditions go in :data:`CONDITIONS` order, the two policies one after the
-other for each, so a partial study compares them on the same conditions.
+on where it stopped; one that another policy source, seed or ``--set`` wrote stops it, exit 2).
+Conditions go in :data:`CONDITIONS` order, the two policies one after the other for each, so a
+partial study compares them on the same conditions.
 
     .venv/bin/python -m experiments.robustness.study [--conditions none,depth_noise+outliers] [--policies vihe]
 

@@ -3,6 +3,8 @@ change), the shipped, curve and rig-turn sections."""
 
 from __future__ import annotations
 
+import json
+
 from benchmarks.results_sections.closed_loop import acting_change_lines, comparison_lines
 
 
@@ -248,6 +250,33 @@ def test_robustness_rows_pool_the_tasks_a_factor_takes_and_drop_against_the_same
     table = per_task_rows(reports)
     assert table[0] == {"task": "PickCube", "none": "25 / 20", "light": "0 / -", "object_size": "20 / 20"}
     assert table[1] == {"task": "StackCube", "none": "20 / 10", "light": "0 / -", "object_size": "-"}
+
+
+def test_trained_variants_show_how_each_was_trained_and_the_shipped_rows_once(tmp_path, monkeypatch):
+    from benchmarks.results_sections import precision
+
+    def stage(rot):
+        axes = {"rot_err_axes_deg_median": [0.1, 0.2, rot], "rot_err_axes_deg_p90": [0.2, 0.4, 2 * rot]}
+        return {"rot_err_deg_mean": rot, "rot_err_deg_median": rot, **axes, "trans_err_cm_median": 1.0} | {
+            "within_3mm_2.5deg": 0.0
+        }
+
+    def result(name, rot, trained):
+        policies = {
+            n: {"PegInsertionSide-v1": {"samples": 5, "stage0": stage(r)}}
+            for n, r in (("pretrained", 9.0), (name, rot))
+        }
+        return {"data": ["outputs/demos70000/PegInsertionSide-v1"], "trained": trained, "policies": policies}
+
+    window = {"rotation_reader": "window", "step": 800, "init_from": "pretrained", "init_reshaped": "fresh"}
+    files = [tmp_path / "a.json", tmp_path / "b.json"]
+    files[0].write_text(json.dumps(result("window-800", 7.0, {"pretrained": {"step": 10000}, "window-800": window})))
+    files[1].write_text(json.dumps(result("old", 8.0, {})))  # written before results recorded their training
+    monkeypatch.setattr(precision, "result_paths", lambda pattern: files)
+    text = "\n".join(precision.fine_tuned_keyframes_section())
+    assert "| `window-800` | 800 | window | pretrained | fresh |" in text  # only variants get a training row
+    assert text.count("| `pretrained` | PegInsertion") == 1 and "| `old` | PegInsertion" in text
+    assert "demos70000/PegInsertionSide-v1" in text
 
 
 def test_randomised_rows_set_the_fine_tuned_vihe_beside_the_shipped_one_on_the_same_tasks():
