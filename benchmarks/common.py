@@ -295,35 +295,43 @@ def study_policies(args, shipped: dict) -> tuple[dict, list[str]]:
 
 def evaluation_mismatch(cmd: list[str], report: dict) -> str | None:
     """How the ``vihe sim eval`` command ``cmd`` differs from the one that wrote ``report`` (its
-    policy source, seed or ``--set`` overrides), or None where they agree."""
+    policy, seed or ``--set`` overrides), or None where they agree. The policy is compared by its
+    weights where they can be told (:func:`same_policy`)."""
 
     def values(flag: str) -> list[str]:
         return [value for key, value in itertools.pairwise(cmd) if key == flag]
 
-    wanted = {"policy": values("--policy")[:1], "seed": values("--seed")[:1], "overrides": values("--set")}
-    found = {
-        "policy": [report.get("policy")],
-        "seed": [str(report.get("seed"))],
-        "overrides": list(report.get("overrides", [])),
-    }
-    if found["policy"] != wanted["policy"] and same_checkpoint(found["policy"][0], wanted["policy"][0]):
-        found["policy"] = wanted["policy"]  # one checkpoint under two paths (a run's, its shipped copy)
+    source = values("--policy")[0]
+    if not same_policy(report.get("policy"), report.get("policy_sha256"), source):
+        return f"policy {report.get('policy')!r} there, {source!r} asked"
+    wanted = {"seed": values("--seed")[:1], "overrides": values("--set")}
+    found = {"seed": [str(report.get("seed"))], "overrides": list(report.get("overrides", []))}
     for key, value in wanted.items():
         if found[key] != value:
             return f"{key} {found[key]} there, {value} asked"
     return None
 
 
-def same_checkpoint(a: object, b: object) -> bool:
-    """Whether policy sources ``a`` and ``b`` are checkpoint folders holding the same weights and
-    config (byte for byte)."""
-    names = ("model.safetensors", "config.json")
-    if not (isinstance(a, str) and isinstance(b, str)):
-        return False
-    folders = Path(a), Path(b)
-    if not all((f / n).is_file() for f in folders for n in names):
-        return False
-    return all((folders[0] / n).read_bytes() == (folders[1] / n).read_bytes() for n in names)
+def same_policy(recorded: object, recorded_sha256: object, source: str) -> bool:
+    """Whether a report written for policy ``recorded`` (its weights' digest ``recorded_sha256``,
+    where the report has one) is of the policy ``source`` names. By digest where both can be had;
+    a report without one matches the same name, or another name whose checkpoint has the same
+    weights and config."""
+    from vihe.checkpoint import policy_digest
+    from vihe.errors import VIHEError
+
+    def digest(name: object) -> str | None:
+        try:
+            return policy_digest(str(name)) if name is not None else None
+        except (VIHEError, OSError):  # not here (an ignored run folder), oracle, a server
+            return None
+
+    wanted = digest(source)
+    if recorded_sha256 and wanted:
+        return recorded_sha256 == wanted
+    if recorded == source:
+        return True
+    return wanted is not None and digest(recorded) == wanted
 
 
 def run_missing_evaluations(runs: list[tuple[list[str], Path]]) -> None:

@@ -66,21 +66,23 @@ def fine_tuned_keyframes_section() -> list[str]:
     if not results:
         return []
     rows, seen = [], set()
-    for row in (row for r in results for row in insertion_keyframes_rows(r) if row["stage"] != "ensemble"):
-        if (key := (row["policy"], row["task"], row["stage"])) not in seen:  # the shipped VIHE beside each
-            seen.add(key)
-            rows.append(row)
+    for r in results:
+        for row in insertion_keyframes_rows(r):
+            key = (row["policy"], row["task"], row["stage"], tuple(r["data"]))
+            if row["stage"] != "ensemble" and key not in seen:  # the shipped VIHE beside each variant, once
+                seen.add(key)
+                rows.append(row)
     trained = [
         {
             "policy": f"`{name}`",
             "step": t.get("step", "-"),
             "rotation reader": t.get("rotation_reader") or "-",
-            "started from": t.get("init_from") or "scratch",
-            "heads": {"fresh": "fresh", "widen": "widened", "error": "kept"}.get(t.get("init_reshaped"), "-"),
+            "started from": t["init_from"] or "scratch",
+            "tensors loaded / new / widened": _tensor_counts(t.get("tensors")),
         }
         for r in results
         for name, t in r.get("trained", {}).items()
-        if t.get("init_from")
+        if "init_from" in t  # a run's (the shipped policies' are described above)
     ]
     data = sorted({Path(d).parent.name + "/" + Path(d).name for r in results for d in r["data"]})
     return [
@@ -94,6 +96,16 @@ def fine_tuned_keyframes_section() -> list[str]:
         markdown_table(rows, list(rows[0])),
         "",
     ]
+
+
+def _tensor_counts(counts: dict | None) -> str:
+    """``init_from.json``'s counts: tensors taken from the source, started afresh (absent there or
+    reshaped), widened."""
+    if not counts:
+        return "-"
+    return (
+        f"{counts.get('loaded', 0)} / {counts.get('fresh', 0) + counts.get('reshaped', 0)} / {counts.get('widened', 0)}"
+    )
 
 
 def probe_rows() -> list[dict]:

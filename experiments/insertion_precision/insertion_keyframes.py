@@ -17,6 +17,7 @@ from pathlib import Path
 
 from benchmarks.common import require_folders, write_json
 from vihe.checkpoint import resolve_checkpoint, resolve_policy_path, saved_policy_type
+from vihe.errors import VIHEError
 from vihe.evaluation.offline import evaluate_offline, format_report
 from vihe.policies.factory import make_policy
 from vihe.training.loop import load_datasets
@@ -35,6 +36,12 @@ def training_record(source: str) -> dict:
     if (folder / "train_config.json").is_file():
         training = json.loads((folder / "train_config.json").read_text()).get("training", {})
         record |= {k: training[k] for k in ("init_from", "init_reshaped", "batch_size", "lr") if k in training}
+    for init in (folder / "init_from.json", folder.parent.parent / "init_from.json"):  # a shipped copy, a run
+        if init.is_file():
+            counts = json.loads(init.read_text())
+            names = ("loaded", "fresh", "reshaped", "widened")  # lists of tensor names
+            record["tensors"] = {k: len(counts[k]) for k in names if k in counts}
+            break
     if (folder / "provenance.json").is_file():
         provenance = json.loads((folder / "provenance.json").read_text())
         protocol = provenance.get("protocol", {})
@@ -56,6 +63,12 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     require_folders(args.data)
     sources = dict(item.partition("=")[::2] if "=" in item else (item, item) for item in args.policies)
+    trained = {}
+    for name, source in sources.items():
+        try:
+            trained[name] = training_record(source)
+        except VIHEError:  # oracle, a policy server: nothing saved to describe
+            trained[name] = {}
     reports: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as cache:
         for name, source in sources.items():
@@ -66,7 +79,6 @@ def main(argv: list[str] | None = None) -> None:
                 task = Path(folder).name
                 print(f"{name} on {task}:\n{format_report(report)}\n", flush=True)
                 reports.setdefault(name, {})[task] = report
-    trained = {name: training_record(source) for name, source in sources.items()}
     write_json(args.json, {"data": args.data, "sources": sources, "trained": trained, "policies": reports})
 
 

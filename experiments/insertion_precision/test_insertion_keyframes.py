@@ -27,3 +27,4 @@ def test_a_run_checkpoint_is_described_by_its_training_config(tmp_path):
     record = training_record(str(folder))
     assert record["step"] == 800 and record["rotation_reader"] == "window"
     assert record["init_from"] == "pretrained" and record["init_reshaped"] == "error" and record["lr"] == 0.001
+    assert record["tensors"] == {"loaded": 87, "fresh": 0, "reshaped": 0}  # its init_from.json

@@ -16,6 +16,7 @@ policies under :data:`PRETRAINED_DIR`) and which kind of policy a saved ``config
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import tempfile
@@ -252,6 +253,17 @@ def resolve_policy_path(name_or_path: str | Path, root: Path = PRETRAINED_DIR) -
             raise VIHEError(f"{text}: no shipped policy named {name!r} (shipped: {have})")
         return root / name
     return Path(name_or_path)
+
+
+def policy_digest(name_or_path: str | Path) -> str:
+    """sha256 over the weights and config of the checkpoint a policy name resolves to: the same
+    policy under two names (a run's checkpoint, its shipped copy) has one digest, and new weights
+    under an old name another."""
+    directory = resolve_checkpoint(resolve_policy_path(name_or_path))
+    digest = hashlib.sha256()
+    for name in ("model.safetensors", "config.json"):
+        digest.update((directory / name).read_bytes())
+    return digest.hexdigest()
 
 
 def saved_policy_type(checkpoint: str | Path) -> str:

@@ -79,3 +79,23 @@ def test_one_checkpoint_under_two_paths_is_the_same_policy(tmp_path):
     run_missing_evaluations([(_eval_command(str(tmp_path / "shipped"), out), out)])
     with pytest.raises(SystemExit):
         run_missing_evaluations([(_eval_command(str(tmp_path / "other"), out), out)])
+
+
+def test_a_report_with_a_digest_matches_by_weights_not_by_name(tmp_path):
+    from vihe.checkpoint import policy_digest
+
+    for name, weights in (("run", b"new weights"), ("copy", b"old weights")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text("{}")
+        (tmp_path / name / "model.safetensors").write_bytes(weights)
+    out = tmp_path / "r.json"
+    old = {
+        "policy": str(tmp_path / "run"),
+        "seed": 7,
+        "overrides": [],
+        "policy_sha256": policy_digest(tmp_path / "copy"),
+    }
+    out.write_text(json.dumps(old))
+    with pytest.raises(SystemExit):  # the same name, since retrained
+        run_missing_evaluations([(_eval_command(str(tmp_path / "run"), out), out)])
+    run_missing_evaluations([(_eval_command(str(tmp_path / "copy"), out), out)])  # its weights, another name

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from vihe.checkpoint import available_pretrained, resolve_policy_path, saved_policy_type
+from vihe.checkpoint import available_pretrained, policy_digest, resolve_policy_path, saved_policy_type
 from vihe.errors import ConfigError, VIHEError
 from vihe.policies import registry
 from vihe.policies.base import Action
@@ -50,6 +50,23 @@ def test_make_policy_resolves_run_checkpoint_and_shipped_names(tiny_config, tmp_
     with pytest.raises(VIHEError, match="none in this installation"):
         resolve_policy_path("pretrained", tmp_path / "none")
     assert resolve_policy_path(tmp_path / "ckpt") == tmp_path / "ckpt"
+
+
+def test_a_policy_digest_names_the_weights_and_config_whatever_the_path(tiny_config, tmp_path):
+    torch.manual_seed(0)
+    policy = VIHEPolicy(tiny_config)
+    policy.save_pretrained(tmp_path / "run" / "checkpoints" / "step_0000001")
+    (tmp_path / "run" / "latest").write_text("step_0000001\n")
+    policy.save_pretrained(tmp_path / "copy")
+    assert policy_digest(tmp_path / "run") == policy_digest(tmp_path / "copy")  # a run, its checkpoint's copy
+    config = json.loads((tmp_path / "copy" / "config.json").read_text())
+    (tmp_path / "copy" / "config.json").write_text(json.dumps({**config, "inference_stages": 1}))
+    assert policy_digest(tmp_path / "run") != policy_digest(tmp_path / "copy")
+    VIHEPolicy(tiny_config).save_pretrained(tmp_path / "other")  # new weights
+    assert policy_digest(tmp_path / "run") != policy_digest(tmp_path / "other")
+    assert len(policy_digest("pretrained")) == 64
+    with pytest.raises(VIHEError, match="no such run"):
+        policy_digest(tmp_path / "none")
 
 
 def test_a_saved_config_names_its_type_and_the_factory_loads_it_with_that_class(tiny_config, tmp_path, monkeypatch):

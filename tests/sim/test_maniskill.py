@@ -263,7 +263,7 @@ def test_executor_reaches_keyposes_within_a_millimetre_and_the_oracle_succeeds(p
     report = evaluate("oracle", ["PickCube-v1"], 2, seed=0, image_size=32, progress=False)
     task = report["tasks"]["PickCube-v1"]
     assert task["episodes"] == 2 and task["success"] == 1.0 and report["mean"] == 1.0
-    assert report["oracle_frame"] == "object"
+    assert report["oracle_frame"] == "object" and "policy_sha256" not in report  # no weights to name
     # The carry to the goal is replayed as the cube's pose: at least one keyframe per episode.
     assert all(r["object_keyframes"] >= 1 for r in task["records"])
 

@@ -76,6 +76,10 @@ def evaluate(
         name = None
         report = runner.run(policy)
     report["overrides"] = list(overrides or [])
+    if name is not None and name != "oracle" and not name.startswith(("ws://", "wss://")):
+        from vihe.checkpoint import policy_digest
+
+        report["policy_sha256"] = policy_digest(name)  # which weights, whatever the name
     if name == "oracle":
         report["oracle_frame"] = oracle_frame
     return report
