@@ -69,7 +69,8 @@ def fine_tuned_keyframes_section() -> list[str]:
     for r in results:
         for row in insertion_keyframes_rows(r):
             key = (row["policy"], row["task"], row["stage"], tuple(r["data"]))
-            if row["stage"] != "ensemble" and key not in seen:  # the shipped VIHE beside each variant, once
+            ensemble = row["stage"] == "ensemble" and not r.get("overrides")  # the shipped policies' own: above
+            if not ensemble and key not in seen:  # the shipped VIHE beside each variant, once
                 seen.add(key)
                 rows.append(row)
     trained = [

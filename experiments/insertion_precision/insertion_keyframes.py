@@ -59,6 +59,9 @@ def main(argv: list[str] | None = None) -> None:
         help="SOURCE or NAME=SOURCE (a run, a checkpoint)",
     )
     parser.add_argument("--data", nargs="+", required=True, help="task folders of demonstrations (one row each)")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="acting change for every policy"
+    )
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
     require_folders(args.data)
@@ -72,14 +75,17 @@ def main(argv: list[str] | None = None) -> None:
     reports: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as cache:
         for name, source in sources.items():
-            policy = make_policy(source)
+            policy = make_policy(source, overrides=args.set)
             for folder in args.data:
                 dataset = load_datasets(policy.config, [folder], cache, keyframes_only=True, progress=False)
                 report = evaluate_offline(policy, dataset, batch_size=4, progress=False)
                 task = Path(folder).name
                 print(f"{name} on {task}:\n{format_report(report)}\n", flush=True)
                 reports.setdefault(name, {})[task] = report
-    write_json(args.json, {"data": args.data, "sources": sources, "trained": trained, "policies": reports})
+    write_json(
+        args.json,
+        {"data": args.data, "sources": sources, "overrides": args.set, "trained": trained, "policies": reports},
+    )
 
 
 if __name__ == "__main__":

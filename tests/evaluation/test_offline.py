@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
 
@@ -31,8 +29,9 @@ class _KnownOffsetPolicy(torch.nn.Module):
         gt = batch["pose"]
         results = []
         for stage, (dx, deg) in enumerate(((0.02, 20.0), (0.005, 5.0))):
-            half = math.radians(deg) / 2
-            delta = torch.tensor([0, 0, 0, 0, 0, math.sin(half), math.cos(half)]).expand(B, 7)
+            half = torch.deg2rad(self.degrees(deg, batch["step"])) / 2
+            delta = torch.zeros(B, 7)
+            delta[:, 5], delta[:, 6] = torch.sin(half), torch.cos(half)
             pose = compose_poses(gt, delta)
             pose[:, 0] += dx
             logits = {
@@ -43,6 +42,17 @@ class _KnownOffsetPolicy(torch.nn.Module):
             }
             results.append(type("R", (), {"stage": stage, "pose": pose, "logits": logits})())
         return results
+
+    def degrees(self, deg: float, step: torch.Tensor) -> torch.Tensor:
+        """(B,) the turn of each sample's answer (``step``: its keyframe decisions before)."""
+        return torch.full(step.shape, deg)
+
+
+class _TurnGrowsWithDecision(_KnownOffsetPolicy):
+    """Turns its k-th decision by (k + 1) times the stage's angle."""
+
+    def degrees(self, deg, step):
+        return deg * (step.double() + 1)
 
 
 def test_offline_metrics_from_known_errors(episode_dir, tmp_path):
@@ -74,3 +84,25 @@ def test_offline_metrics_from_known_errors(episode_dir, tmp_path):
     assert s0["open_acc"] == 1.0 and s0["collision_acc"] == 0.0 and s1["collision_acc"] == 1.0
     table = format_report(report)
     assert "| stage0 | 2.000 |" in table and "3 keyframe samples" in table
+
+
+def test_each_decision_of_an_episode_gets_its_own_figures(episode_dir, tmp_path):
+    episodes = cache_episodes(
+        [episode_dir],
+        cameras=DEFAULT_CAMERAS,
+        bounds=DEFAULT_BOUNDS,
+        frame_stride=0,
+        keyframes_only=True,
+        cache_dir=tmp_path,
+        progress=False,
+    )
+    dataset = SampleDataset(episodes, max_points=1000)
+    report = evaluate_offline(_TurnGrowsWithDecision(dataset), dataset, batch_size=2, progress=False)
+    rows = report["stage0"]["by_decision"]
+    assert [r["decision"] for r in rows] == [0, 1, 2] and [r["samples"] for r in rows] == [1, 1, 1]
+    assert [r["rot_err_deg_median"] for r in rows] == pytest.approx([20.0, 40.0, 60.0], abs=1e-2)
+    assert [r["rot_err_deg_mean"] for r in report["stage1"]["by_decision"]] == pytest.approx(
+        [5.0, 10.0, 15.0], abs=1e-2
+    )
+    assert report["stage0"]["rot_err_deg_mean"] == pytest.approx(40.0, abs=1e-2)  # the three together
+    assert all(r["trans_err_cm_median"] == pytest.approx(2.0, abs=1e-3) for r in rows)

@@ -335,4 +335,5 @@ class SampleDataset:
             "instruction": [r[1] for r in rows],
             "episode": [r[2] for r in rows],
             "frame": [x["frame"] for x in s],
+            "step": torch.tensor([x["step"] for x in s]),  # (B,) keyframe decisions before the sample
         }

@@ -6,7 +6,8 @@ translation error (cm, mean and median), rotation error (degrees, geodesic; and 
 recorded gripper frame, median and 90th percentile of the absolute extrinsic xyz Euler angles of
 the error rotation, where z turns about the fingers), gripper-open and collision accuracy, and
 the fractions of samples within 1 cm and 10 degrees and within 3 mm and 2.5 degrees (insertion's
-tolerances). With
+tolerances), and the same rotation and translation figures per decision (``by_decision``: the
+k-th keyframe decision of an episode, as a rollout makes it). With
 ``action.test_time_yaws_deg`` the report also has ``ensemble``: the same figures for the consensus
 of the last stage's answer and the turned scenes' answers, which is what the policy acts on.
 """
@@ -34,6 +35,7 @@ def evaluate_offline(
     ensemble = bool(policy.config.action.test_time_yaws_deg)
     if ensemble:
         errs["ensemble"] = {"t": [], "r": [], "axes": [], "open": [], "coll": []}
+    steps = []
     order = range(0, len(dataset), batch_size)
     for start in tqdm(order, desc="offline eval", unit="batch", disable=not progress, leave=False):
         batch = dataset.batch(range(start, min(len(dataset), start + batch_size)), random_instruction=False)
@@ -47,6 +49,7 @@ def evaluate_offline(
         gripper = batch["gripper_pose"].to(device)
         results = policy.act(*inputs, num_stages=n_stages, gripper_pose=gripper)
         gt = batch["pose"].to(device)
+        steps.append(batch["step"])
         answers = [(r.stage, r.pose, r.logits["open"].argmax(-1), r.logits["collision"].argmax(-1)) for r in results]
         if ensemble:
             pose, open_p, collision_p, _ = policy.turned_consensus(*inputs, gripper, results[-1])
@@ -61,8 +64,19 @@ def evaluate_offline(
             e["coll"].append((collision.cpu() == batch["collision"]).float())
     policy.train(was_training)
     report = {"samples": len(dataset)}
+    step = torch.cat(steps).numpy()
     for s, e in errs.items():
         t, r, axes = torch.cat(e["t"]).numpy(), torch.cat(e["r"]).numpy(), torch.cat(e["axes"]).numpy()
+        by_decision = [
+            {
+                "decision": int(k),
+                "samples": int((step == k).sum()),
+                "trans_err_cm_median": float(np.median(t[step == k])),
+                "rot_err_deg_mean": float(np.mean(r[step == k])),
+                "rot_err_deg_median": float(np.median(r[step == k])),
+            }
+            for k in np.unique(step)
+        ]
         report[s if s == "ensemble" else f"stage{s}"] = {
             "trans_err_cm_mean": float(np.mean(t)),
             "trans_err_cm_median": float(np.median(t)),
@@ -74,6 +88,7 @@ def evaluate_offline(
             "rot_err_axes_deg_p90": [float(v) for v in np.percentile(axes, 90, 0)],
             "within_1cm_10deg": float(np.mean((t <= 1.0) & (r <= 10.0))),
             "within_3mm_2.5deg": float(np.mean((t <= 0.3) & (r <= 2.5))),
+            "by_decision": by_decision,
         }
     return report
 

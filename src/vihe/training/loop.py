@@ -418,6 +418,8 @@ def train(
             for stage, values in validation.items():
                 if isinstance(values, dict):
                     for k, v in values.items():
+                        if k == "by_decision":  # a table per decision: in the summary, not a curve
+                            continue
                         if isinstance(v, list):  # per axis: one scalar each
                             for axis, value in zip("xyz", v):
                                 writer.add_scalar(f"val/{stage}/{k}/{axis}", value, done)
