@@ -97,6 +97,7 @@ def test_each_decision_of_an_episode_gets_its_own_figures(episode_dir, tmp_path)
         progress=False,
     )
     dataset = SampleDataset(episodes, max_points=1000)
+    assert [dataset.decision(i) for i in range(len(dataset))] == [0, 1, 2]
     report = evaluate_offline(_TurnGrowsWithDecision(dataset), dataset, batch_size=2, progress=False)
     rows = report["stage0"]["by_decision"]
     assert [r["decision"] for r in rows] == [0, 1, 2] and [r["samples"] for r in rows] == [1, 1, 1]

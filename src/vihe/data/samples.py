@@ -280,6 +280,11 @@ class SampleDataset:
     def __len__(self) -> int:
         return len(self.index)
 
+    def decision(self, idx: int) -> int:
+        """Sample ``idx``'s keyframe decisions before it in its episode (0: the episode's first)."""
+        e, i = self.index[int(idx)]
+        return int(self.episodes[e].samples[i]["step"])
+
     def instructions(self) -> list[str]:
         return sorted({t for ep in self.episodes for t in ep.instructions})
 
