@@ -73,6 +73,7 @@ def fine_tuned_keyframes_section() -> list[str]:
             if not ensemble and key not in seen:  # the shipped VIHE beside each variant, once
                 seen.add(key)
                 rows.append(row)
+    described = {name: t for r in results for name, t in r.get("trained", {}).items() if "init_from" in t}
     trained = [
         {
             "policy": f"`{name}`",
@@ -81,9 +82,7 @@ def fine_tuned_keyframes_section() -> list[str]:
             "started from": t["init_from"] or "scratch",
             "tensors loaded / new / widened": _tensor_counts(t.get("tensors")),
         }
-        for r in results
-        for name, t in r.get("trained", {}).items()
-        if "init_from" in t  # a run's (the shipped policies' are described above)
+        for name, t in described.items()  # runs (the shipped policies are described above), each once
     ]
     data = sorted({Path(d).parent.name + "/" + Path(d).name for r in results for d in r["data"]})
     return [
