@@ -260,9 +260,17 @@ def policy_digest(name_or_path: str | Path) -> str:
     policy under two names (a run's checkpoint, its shipped copy) has one digest, and new weights
     under an old name another."""
     directory = resolve_checkpoint(resolve_policy_path(name_or_path))
-    digest = hashlib.sha256()
-    for name in ("model.safetensors", "config.json"):
-        digest.update((directory / name).read_bytes())
+    weights = (directory / "model.safetensors").read_bytes()
+    # The file's header is JSON whose metadata keys safetensors writes in no fixed order, so one
+    # policy saved twice can differ in bytes: hash the header canonically, then the tensor data.
+    size = int.from_bytes(weights[:8], "little")
+    try:
+        header = json.loads(weights[8 : 8 + size])
+    except ValueError as exc:
+        raise VIHEError(f"{directory / 'model.safetensors'}: not a safetensors file ({exc})") from exc
+    digest = hashlib.sha256(json.dumps(header, sort_keys=True).encode())
+    digest.update(weights[8 + size :])
+    digest.update((directory / "config.json").read_bytes())
     return digest.hexdigest()
 
 

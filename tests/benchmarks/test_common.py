@@ -69,11 +69,19 @@ def test_a_result_of_another_evaluation_under_the_same_name_stops_the_study(tmp_
         assert not other.exists()  # stopped before running anything
 
 
+def _checkpoint(folder, value: float) -> None:
+    """A checkpoint folder of one tensor filled with ``value``."""
+    import torch
+    from safetensors.torch import save_file
+
+    folder.mkdir()
+    (folder / "config.json").write_text("{}")
+    save_file({"w": torch.full((3,), value)}, str(folder / "model.safetensors"), metadata={"format": "pt"})
+
+
 def test_one_checkpoint_under_two_paths_is_the_same_policy(tmp_path):
     for name in ("run", "shipped", "other"):
-        (tmp_path / name).mkdir()
-        (tmp_path / name / "config.json").write_text("{}")
-        (tmp_path / name / "model.safetensors").write_bytes(b"other" if name == "other" else b"weights")
+        _checkpoint(tmp_path / name, 2.0 if name == "other" else 1.0)
     out = tmp_path / "r.json"
     out.write_text(json.dumps({"policy": str(tmp_path / "run"), "seed": 7, "overrides": []}))
     run_missing_evaluations([(_eval_command(str(tmp_path / "shipped"), out), out)])
@@ -84,10 +92,8 @@ def test_one_checkpoint_under_two_paths_is_the_same_policy(tmp_path):
 def test_a_report_with_a_digest_matches_by_weights_not_by_name(tmp_path):
     from vihe.checkpoint import policy_digest
 
-    for name, weights in (("run", b"new weights"), ("copy", b"old weights")):
-        (tmp_path / name).mkdir()
-        (tmp_path / name / "config.json").write_text("{}")
-        (tmp_path / name / "model.safetensors").write_bytes(weights)
+    _checkpoint(tmp_path / "run", 2.0)  # new weights
+    _checkpoint(tmp_path / "copy", 1.0)  # the old ones
     out = tmp_path / "r.json"
     old = {
         "policy": str(tmp_path / "run"),

@@ -111,7 +111,11 @@ def test_offline_evaluation_reports_the_consensus(tiny_config, episode_dir, tmp_
     last = report[f"stage{cfg.num_stages - 1}"]
     # the unturned scene three times: the consensus is the last stage's answer
     for key, value in report["ensemble"].items():
-        assert value == pytest.approx(last[key], abs=1e-4), key
+        if key == "by_decision":  # one row of figures per decision
+            for row, expected in zip(value, last[key], strict=True):
+                assert row == pytest.approx(expected, abs=1e-4), key
+        else:
+            assert value == pytest.approx(last[key], abs=1e-4), key
     assert "| ensemble |" in format_report(report)
 
 

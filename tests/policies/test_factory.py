@@ -4,6 +4,7 @@ the imports it must not need."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -65,6 +66,18 @@ def test_a_policy_digest_names_the_weights_and_config_whatever_the_path(tiny_con
     VIHEPolicy(tiny_config).save_pretrained(tmp_path / "other")  # new weights
     assert policy_digest(tmp_path / "run") != policy_digest(tmp_path / "other")
     assert len(policy_digest("pretrained")) == 64
+    # safetensors writes its metadata keys in no fixed order: the same tensors, header reordered
+    raw = (tmp_path / "other" / "model.safetensors").read_bytes()
+    size = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8 : 8 + size])
+    header["__metadata__"] = dict(reversed(list(header["__metadata__"].items())))
+    reordered = json.dumps(dict(reversed(list(header.items())))).encode()
+    assert reordered != raw[8 : 8 + size]
+    shutil.copytree(tmp_path / "other", tmp_path / "reordered")
+    (tmp_path / "reordered" / "model.safetensors").write_bytes(
+        len(reordered).to_bytes(8, "little") + reordered + raw[8 + size :]
+    )
+    assert policy_digest(tmp_path / "reordered") == policy_digest(tmp_path / "other")
     with pytest.raises(VIHEError, match="no such run"):
         policy_digest(tmp_path / "none")
 

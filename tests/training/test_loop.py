@@ -203,8 +203,14 @@ def test_ctrl_c_says_where_training_stopped_and_how_to_resume(episode_dir, sampl
     for item in TINY:
         argv += ["--set", item]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join(sys.path)}
+    # A shell without job control starts background jobs with SIGINT ignored, and a child inherits
+    # that: the child takes Python's own Ctrl-C handler back first, as a terminal's Ctrl-C finds it.
+    launch = (
+        "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "sys.argv[0] = 'vihe'; runpy.run_module('vihe.cli', run_name='__main__')"
+    )
     child = subprocess.Popen(
-        [sys.executable, "-m", "vihe.cli", *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [sys.executable, "-c", launch, *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     try:
         deadline = time.monotonic() + 240
