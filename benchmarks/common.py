@@ -253,6 +253,12 @@ def protocol_command(name: str, steps: int, results: Path, out: Path, threads: i
     ]
 
 
+def named_sources(items: list[str]) -> dict[str, str]:
+    """``{name: source}`` from command-line items ``SOURCE`` or ``NAME=SOURCE`` (a bare source
+    names itself)."""
+    return dict(item.partition("=")[::2] if "=" in item else (item, item) for item in items)
+
+
 def require_folders(folders: list[str], option: str = "--data") -> None:
     """Stop (exit code 2, as for any bad input), naming it, at the first of ``folders`` (given by
     ``option``) that is not a folder."""

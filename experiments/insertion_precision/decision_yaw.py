@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.common import require_folders, write_json
+from benchmarks.common import named_sources, require_folders, write_json
 from vihe.geometry.se3 import matrix_to_euler, quat_to_matrix
 from vihe.policies.factory import make_policy
 from vihe.training.loop import load_datasets
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
     require_folders(args.data)
-    sources = dict(item.partition("=")[::2] if "=" in item else (item, item) for item in args.policies)
+    sources = named_sources(args.policies)
     report: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as cache:
         for name, source in sources.items():

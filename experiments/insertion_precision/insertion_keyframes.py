@@ -15,7 +15,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from benchmarks.common import require_folders, write_json
+from benchmarks.common import named_sources, require_folders, write_json
 from vihe.checkpoint import resolve_checkpoint, resolve_policy_path, saved_policy_type
 from vihe.errors import VIHEError
 from vihe.evaluation.offline import evaluate_offline, format_report
@@ -29,7 +29,7 @@ def training_record(source: str) -> dict:
     ``provenance.json``)."""
     folder = resolve_checkpoint(resolve_policy_path(source))
     network = json.loads((folder / "config.json").read_text()).get("network", {})
-    default = "pooled" if saved_policy_type(folder) == "vihe" else None  # older VIHE configs; RVT has none
+    default = "pooled" if saved_policy_type(folder) == "vihe" else None  # configs older than the switch
     record: dict = {"rotation_reader": network.get("rotation_reader", default)}
     if folder.name.startswith("step_"):
         record["step"] = int(folder.name.removeprefix("step_"))
@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
     require_folders(args.data)
-    sources = dict(item.partition("=")[::2] if "=" in item else (item, item) for item in args.policies)
+    sources = named_sources(args.policies)
     trained = {}
     for name, source in sources.items():
         try:

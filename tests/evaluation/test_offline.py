@@ -55,17 +55,22 @@ class _TurnGrowsWithDecision(_KnownOffsetPolicy):
         return deg * (step.double() + 1)
 
 
-def test_offline_metrics_from_known_errors(episode_dir, tmp_path):
+def _keyframes(episode_dir, cache_dir) -> SampleDataset:
+    """The keyframe samples of one episode (three decisions)."""
     episodes = cache_episodes(
         [episode_dir],
         cameras=DEFAULT_CAMERAS,
         bounds=DEFAULT_BOUNDS,
         frame_stride=0,
         keyframes_only=True,
-        cache_dir=tmp_path,
+        cache_dir=cache_dir,
         progress=False,
     )
-    dataset = SampleDataset(episodes, max_points=1000)
+    return SampleDataset(episodes, max_points=1000)
+
+
+def test_offline_metrics_from_known_errors(episode_dir, tmp_path):
+    dataset = _keyframes(episode_dir, tmp_path)
     report = evaluate_offline(_KnownOffsetPolicy(dataset), dataset, batch_size=2, progress=False)
     assert report["samples"] == 3
     s0, s1 = report["stage0"], report["stage1"]
@@ -87,16 +92,7 @@ def test_offline_metrics_from_known_errors(episode_dir, tmp_path):
 
 
 def test_each_decision_of_an_episode_gets_its_own_figures(episode_dir, tmp_path):
-    episodes = cache_episodes(
-        [episode_dir],
-        cameras=DEFAULT_CAMERAS,
-        bounds=DEFAULT_BOUNDS,
-        frame_stride=0,
-        keyframes_only=True,
-        cache_dir=tmp_path,
-        progress=False,
-    )
-    dataset = SampleDataset(episodes, max_points=1000)
+    dataset = _keyframes(episode_dir, tmp_path)
     assert [dataset.decision(i) for i in range(len(dataset))] == [0, 1, 2]
     report = evaluate_offline(_TurnGrowsWithDecision(dataset), dataset, batch_size=2, progress=False)
     rows = report["stage0"]["by_decision"]
