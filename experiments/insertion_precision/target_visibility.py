@@ -1,0 +1,139 @@
+"""How much of the object under a decision's target each stage's views show: is the object there
+to be read, or hidden behind the arm or too small?
+
+    .venv/bin/python -m experiments.insertion_precision.target_visibility \\
+        --data outputs/insertion/demos70000/PlugCharger-v1 outputs/insertion/demos70000/PegInsertionSide-v1 \\
+        --image-sizes 48 96 --json experiments/insertion_precision/results/target_visibility.json
+
+The object is taken from the cloud by geometry: the points within ``--radius`` (horizontally) of
+the decision's target position, above the table (``--table-z`` + 5 mm) and more than 1 cm below the
+target (below the fingers of a top-down grasp). Per stage (in-hand rigs at the demonstrated target,
+as training places them before perturbing), image size and view: the pixels those points win in
+the full render (``shown``), the pixels they fill rendered alone (``alone``: what the view's
+resolution allows), and ``visible`` = shown / alone (0: hidden behind other points, e.g. the arm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from benchmarks.common import require_folders, write_json
+from vihe.policies.factory import make_policy
+from vihe.rendering.rasterizer import rasterize
+from vihe.rendering.rigs import RigConfig, Workspace, stage_rig
+from vihe.training.loop import load_datasets
+
+Tensor = torch.Tensor
+
+
+def object_mask(points: Tensor, valid: Tensor, target: Tensor, radius: float, table_z: float) -> Tensor:
+    """``points (B, N, 3)``, ``valid (B, N)``, ``target (B, 3)`` -> ``(B, N)`` bool: the points within
+    ``radius`` (in x, y) of the target, above ``table_z`` + 5 mm and more than 1 cm below the target."""
+    near = (points[..., :2] - target[:, None, :2]).norm(dim=-1) <= radius
+    z = points[..., 2]
+    return valid & near & (z > table_z + 0.005) & (z < target[:, None, 2] - 0.01)
+
+
+def object_pixels(
+    points: Tensor, colors: Tensor, valid: Tensor, chosen: Tensor, rig: RigConfig, workspace: Workspace, stage: int,
+    pose: Tensor,
+) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """Per scene and view, ``(shown, alone)`` ``(B, V)``: the pixels the ``chosen (B, N)`` points win
+    in the render of every valid point, and the pixels they fill rendered without the others."""
+    cameras = stage_rig(workspace, rig, stage, pose if stage > 0 else None, points.shape[0], points.device)
+    full = rasterize(points, colors, cameras, valid=valid, splat_radius=rig.splat_radius)
+    index = full.point_index.clamp(min=0)
+    won = torch.gather(chosen, 1, index.flatten(1)).view_as(index) & full.mask
+    alone = rasterize(points, colors, cameras, valid=chosen, splat_radius=rig.splat_radius)
+    return won.flatten(2).sum(-1), alone.mask.flatten(2).sum(-1)
+
+
+def summarise(shown: np.ndarray, alone: np.ndarray, names: list[str]) -> dict:
+    """``shown``/``alone`` ``(S, V)`` pixel counts -> per view and for the views together: medians of
+    both and the median visible fraction (scenes whose object fills no pixel alone are left out)."""
+
+    def one(s: np.ndarray, a: np.ndarray) -> dict:
+        seen = a > 0
+        fraction = s[seen] / a[seen]
+        return {
+            "shown_pixels_median": float(np.median(s)),
+            "alone_pixels_median": float(np.median(a)),
+            "visible_median": float(np.median(fraction)) if seen.any() else None,
+            "hidden_scenes": int(((s == 0) & seen).sum()),
+        }
+
+    out = {name: one(shown[:, v], alone[:, v]) for v, name in enumerate(names)}
+    out["all_views"] = one(shown.sum(1), alone.sum(1))
+    return out
+
+
+def target_visibility(config, folder: str, decision: int, image_sizes: list[int], cache: str, radius: float,
+                      table_z: float, batch_size: int = 4) -> dict:  # fmt: skip
+    dataset = load_datasets(config, [folder], cache, keyframes_only=True, progress=False)
+    chosen = [i for i in range(len(dataset)) if dataset.decision(i) == decision]
+    workspace = Workspace(tuple(config.workspace))
+    counts: dict[tuple[int, int], list[tuple[Tensor, Tensor]]] = {}
+    object_points = []
+    names = None
+    for start in range(0, len(chosen), batch_size):
+        batch = dataset.batch(chosen[start : start + batch_size], random_instruction=False)
+        points, colors, valid, pose = batch["points"], batch["colors"], batch["valid"], batch["pose"]
+        mask = object_mask(points, valid, pose[:, :3], radius, table_z)
+        object_points.append(mask.sum(1))
+        for size in image_sizes:
+            rig = dataclasses.replace(config.rig, image_size=size)
+            for stage in range(config.num_stages):
+                counts.setdefault((size, stage), []).append(
+                    object_pixels(points, colors, valid, mask, rig, workspace, stage, pose)
+                )
+                if names is None:
+                    names = list(stage_rig(workspace, rig, 0, None, 1).names)
+    result = {"samples": len(chosen), "object_points_median": float(torch.cat(object_points).median())}
+    for (size, stage), parts in counts.items():
+        shown = torch.cat([s for s, _ in parts]).numpy()
+        alone = torch.cat([a for _, a in parts]).numpy()
+        result.setdefault(f"image_size_{size}", {})[f"stage{stage}"] = summarise(shown, alone, names)
+    return result
+
+
+def shown_alone(counts: dict) -> str:
+    return f"{counts['shown_pixels_median']:.0f}/{counts['alone_pixels_median']:.0f}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", nargs="+", required=True, help="task folders of demonstrations")
+    parser.add_argument("--policy", default="pretrained", help="whose rig, workspace and cameras (its weights unused)")
+    parser.add_argument("--image-sizes", nargs="+", type=int, default=[48, 96])
+    parser.add_argument("--decision", type=int, default=0, help="which keyframe decision (0: the first)")
+    parser.add_argument("--radius", type=float, default=0.035, help="metres, horizontally from the target")
+    parser.add_argument("--table-z", type=float, default=0.0, help="the table's height, metres")
+    parser.add_argument("--json", required=True)
+    args = parser.parse_args(argv)
+    require_folders(args.data)
+    config = make_policy(args.policy).config
+    report = {}
+    with tempfile.TemporaryDirectory() as cache:
+        for folder in args.data:
+            result = target_visibility(
+                config, folder, args.decision, args.image_sizes, cache, args.radius, args.table_z
+            )
+            report[Path(folder).name] = result
+            for size in args.image_sizes:
+                line = ", ".join(
+                    f"{stage} {shown_alone(v['all_views'])} px (top {shown_alone(v['top'])})"
+                    for stage, v in result[f"image_size_{size}"].items()
+                )
+                print(f"{Path(folder).name} at {size} px ({result['samples']} samples): shown/alone {line}", flush=True)
+    settings = {"decision": args.decision, "radius": args.radius, "table_z": args.table_z, "policy": args.policy}
+    write_json(args.json, {"data": args.data, **settings, "tasks": report})
+
+
+if __name__ == "__main__":
+    main()
