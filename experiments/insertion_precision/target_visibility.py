@@ -2,15 +2,18 @@
 to be read, or hidden behind the arm or too small?
 
     .venv/bin/python -m experiments.insertion_precision.target_visibility \\
-        --data outputs/insertion/demos70000/PlugCharger-v1 outputs/insertion/demos70000/PegInsertionSide-v1 \\
-        --image-sizes 48 96 --json experiments/insertion_precision/results/target_visibility.json
+        --data outputs/recipe-dr/demos/PlugCharger-v1 outputs/recipe-dr/demos/PegInsertionSide-v1 \\
+        --image-sizes 48 96 --json experiments/insertion_precision/results/target_visibility_training_demos.json
 
 The object is taken from the cloud by geometry: the points within ``--radius`` (horizontally) of
 the decision's target position, above the table (``--table-z`` + 5 mm) and more than 1 cm below the
 target (below the fingers of a top-down grasp). Per stage (in-hand rigs at the demonstrated target,
 as training places them before perturbing), image size and view: the pixels those points win in
 the full render (``shown``), the pixels they fill rendered alone (``alone``: what the view's
-resolution allows), and ``visible`` = shown / alone (0: hidden behind other points, e.g. the arm).
+resolution allows), ``visible`` = shown / alone per scene (0: hidden behind other points), and
+what won the pixels lost: the table, something above the object (the gripper, the arm) or other.
+The in-hand rigs at the truth cut away what lies beyond their boxes by construction; where the
+policy's own stage 0 puts them is another question (its answers are in decision_yaw.py's files).
 """
 
 from __future__ import annotations
@@ -42,34 +45,49 @@ def object_mask(points: Tensor, valid: Tensor, target: Tensor, radius: float, ta
 
 def object_pixels(
     points: Tensor, colors: Tensor, valid: Tensor, chosen: Tensor, rig: RigConfig, workspace: Workspace, stage: int,
-    pose: Tensor,
-) -> tuple[Tensor, Tensor]:  # fmt: skip
-    """Per scene and view, ``(shown, alone)`` ``(B, V)``: the pixels the ``chosen (B, N)`` points win
-    in the render of every valid point, and the pixels they fill rendered without the others."""
+    pose: Tensor, table_z: float,
+) -> dict[str, Tensor]:  # fmt: skip
+    """Per scene and view ``(B, V)`` pixel counts: ``shown``, the pixels the ``chosen (B, N)`` points
+    win in the render of every valid point; ``alone``, the pixels they fill rendered without the
+    others; and of the pixels lost (filled alone, not shown) what won them: ``lost_to_table`` (a
+    point at most 5 mm above ``table_z``), ``lost_to_above`` (a point higher than 1 cm below the
+    target ``pose[:, 2]``: the gripper, the arm) and ``lost_to_other`` (anything between, e.g. other
+    objects). The in-hand rigs stand at ``pose (B, 7)``."""
     cameras = stage_rig(workspace, rig, stage, pose if stage > 0 else None, points.shape[0], points.device)
     full = rasterize(points, colors, cameras, valid=valid, splat_radius=rig.splat_radius)
-    index = full.point_index.clamp(min=0)
-    won = torch.gather(chosen, 1, index.flatten(1)).view_as(index) & full.mask
-    alone = rasterize(points, colors, cameras, valid=chosen, splat_radius=rig.splat_radius)
-    return won.flatten(2).sum(-1), alone.mask.flatten(2).sum(-1)
+    index = full.point_index.clamp(min=0).flatten(1)  # (B, V * H * W) into the scene's N points
+    won = torch.gather(chosen, 1, index).view_as(full.mask) & full.mask
+    alone = rasterize(points, colors, cameras, valid=chosen, splat_radius=rig.splat_radius).mask
+    lost = alone & ~won & full.mask
+    winner_z = torch.gather(points[..., 2], 1, index).view_as(full.mask)
+    on_table = winner_z <= table_z + 0.005
+    above = winner_z >= pose[:, 2, None, None, None] - 0.01
+    count = lambda m: m.flatten(2).sum(-1)
+    return {
+        "shown": count(won),
+        "alone": count(alone),
+        "lost_to_table": count(lost & on_table),
+        "lost_to_above": count(lost & above & ~on_table),
+        "lost_to_other": count(lost & ~above & ~on_table),
+    }
 
 
-def summarise(shown: np.ndarray, alone: np.ndarray, names: list[str]) -> dict:
-    """``shown``/``alone`` ``(S, V)`` pixel counts -> per view and for the views together: medians of
-    both and the median visible fraction (scenes whose object fills no pixel alone are left out)."""
+def summarise(counts: dict[str, np.ndarray], names: list[str]) -> dict:
+    """Pixel counts ``(S, V)`` per kind (:func:`object_pixels`) -> per view and for the views
+    together: the median of each count over the scenes, the median of the scenes' visible fractions
+    (shown / alone, scenes whose object fills no pixel alone left out) and the scenes where it is
+    hidden (fills pixels alone, shows none)."""
 
-    def one(s: np.ndarray, a: np.ndarray) -> dict:
-        seen = a > 0
-        fraction = s[seen] / a[seen]
-        return {
-            "shown_pixels_median": float(np.median(s)),
-            "alone_pixels_median": float(np.median(a)),
-            "visible_median": float(np.median(fraction)) if seen.any() else None,
-            "hidden_scenes": int(((s == 0) & seen).sum()),
-        }
+    def one(c: dict[str, np.ndarray]) -> dict:
+        seen = c["alone"] > 0
+        fraction = c["shown"][seen] / c["alone"][seen]
+        out = {f"{kind}_pixels_median": float(np.median(v)) for kind, v in c.items()}
+        out["visible_median"] = float(np.median(fraction)) if seen.any() else None
+        out["hidden_scenes"] = int(((c["shown"] == 0) & seen).sum())
+        return out
 
-    out = {name: one(shown[:, v], alone[:, v]) for v, name in enumerate(names)}
-    out["all_views"] = one(shown.sum(1), alone.sum(1))
+    out = {name: one({k: v[:, i] for k, v in counts.items()}) for i, name in enumerate(names)}
+    out["all_views"] = one({k: v.sum(1) for k, v in counts.items()})
     return out
 
 
@@ -78,7 +96,9 @@ def target_visibility(config, folder: str, decision: int, image_sizes: list[int]
     dataset = load_datasets(config, [folder], cache, keyframes_only=True, progress=False)
     chosen = [i for i in range(len(dataset)) if dataset.decision(i) == decision]
     workspace = Workspace(tuple(config.workspace))
-    counts: dict[tuple[int, int], list[tuple[Tensor, Tensor]]] = {}
+    if not chosen:
+        raise SystemExit(f"{folder}: no sample of decision {decision}")
+    counts: dict[tuple[int, int], list[dict[str, Tensor]]] = {}
     object_points = []
     names = None
     for start in range(0, len(chosen), batch_size):
@@ -90,15 +110,14 @@ def target_visibility(config, folder: str, decision: int, image_sizes: list[int]
             rig = dataclasses.replace(config.rig, image_size=size)
             for stage in range(config.num_stages):
                 counts.setdefault((size, stage), []).append(
-                    object_pixels(points, colors, valid, mask, rig, workspace, stage, pose)
+                    object_pixels(points, colors, valid, mask, rig, workspace, stage, pose, table_z)
                 )
                 if names is None:
                     names = list(stage_rig(workspace, rig, 0, None, 1).names)
     result = {"samples": len(chosen), "object_points_median": float(torch.cat(object_points).median())}
     for (size, stage), parts in counts.items():
-        shown = torch.cat([s for s, _ in parts]).numpy()
-        alone = torch.cat([a for _, a in parts]).numpy()
-        result.setdefault(f"image_size_{size}", {})[f"stage{stage}"] = summarise(shown, alone, names)
+        joined = {kind: torch.cat([p[kind] for p in parts]).numpy() for kind in parts[0]}
+        result.setdefault(f"image_size_{size}", {})[f"stage{stage}"] = summarise(joined, names)
     return result
 
 
