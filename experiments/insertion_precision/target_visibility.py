@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import tempfile
 from pathlib import Path
 
@@ -96,8 +97,9 @@ def target_visibility(config, folder: str, decision: int, image_sizes: list[int]
     dataset = load_datasets(config, [folder], cache, keyframes_only=True, progress=False)
     chosen = [i for i in range(len(dataset)) if dataset.decision(i) == decision]
     workspace = Workspace(tuple(config.workspace))
-    if not chosen:
-        raise SystemExit(f"{folder}: no sample of decision {decision}")
+    if not chosen:  # bad input, as for a missing folder: exit code 2
+        print(f"{folder}: no sample of decision {decision}", file=sys.stderr)
+        raise SystemExit(2)
     counts: dict[tuple[int, int], list[dict[str, Tensor]]] = {}
     object_points = []
     names = None
