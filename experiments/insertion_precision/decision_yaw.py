@@ -53,10 +53,16 @@ def stage_summary(target: np.ndarray, answer: np.ndarray) -> dict:
     }
 
 
+def decision_samples(config, folder: str, decision: int, cache: str):
+    """The keyframe samples of ``folder`` (read with ``config``'s data settings) and the indices of
+    those asked at the ``decision``-th decision of their episode."""
+    dataset = load_datasets(config, [folder], cache, keyframes_only=True, progress=False)
+    return dataset, [i for i in range(len(dataset)) if dataset.decision(i) == decision]
+
+
 def decision_yaws(policy, folder: str, decision: int, cache: str, batch_size: int = 4) -> dict:
     """Every stage's answered yaw for the ``decision``-th keyframe decision of each episode."""
-    dataset = load_datasets(policy.config, [folder], cache, keyframes_only=True, progress=False)
-    chosen = [i for i in range(len(dataset)) if dataset.decision(i) == decision]
+    dataset, chosen = decision_samples(policy.config, folder, decision, cache)
     targets, answers = [], {}
     for start in range(0, len(chosen), batch_size):
         batch = dataset.batch(chosen[start : start + batch_size], random_instruction=False)

@@ -28,10 +28,10 @@ import numpy as np
 import torch
 
 from benchmarks.common import require_folders, write_json
+from experiments.insertion_precision.decision_yaw import decision_samples
 from vihe.policies.factory import make_policy
 from vihe.rendering.rasterizer import rasterize
 from vihe.rendering.rigs import RigConfig, Workspace, stage_rig
-from vihe.training.loop import load_datasets
 
 Tensor = torch.Tensor
 
@@ -94,8 +94,7 @@ def summarise(counts: dict[str, np.ndarray], names: list[str]) -> dict:
 
 def target_visibility(config, folder: str, decision: int, image_sizes: list[int], cache: str, radius: float,
                       table_z: float, batch_size: int = 4) -> dict:  # fmt: skip
-    dataset = load_datasets(config, [folder], cache, keyframes_only=True, progress=False)
-    chosen = [i for i in range(len(dataset)) if dataset.decision(i) == decision]
+    dataset, chosen = decision_samples(config, folder, decision, cache)
     workspace = Workspace(tuple(config.workspace))
     if not chosen:  # bad input, as for a missing folder: exit code 2
         print(f"{folder}: no sample of decision {decision}", file=sys.stderr)
