@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vihe.sim.variations import CUBE_COLORS, episode_instruction, sample_layout
+from vihe.sim.variations import CUBE_COLORS, episode_instruction, push_goal, sample_layout
 
 
 def _env(task):
@@ -38,7 +38,7 @@ def _check_scene(env, seed: int, colors: tuple[str, ...]) -> None:
     variation = env.spec.task_variations[seed % len(env.spec.task_variations)]
     assert base.variation == env.variation == seed % len(env.spec.task_variations)
     assert variation.colors == colors and env.instruction == variation.instruction
-    layout = sample_layout(env.task, variation, seed)
+    layout = sample_layout(env.task, seed)
     for cube, p in zip(base.cubes.values(), layout.cubes):
         np.testing.assert_allclose(_p(cube), p, atol=1e-5)
     assert [c.name for c in base.cubes.values()] == [f"{c}_cube" for c in CUBE_COLORS]
@@ -76,7 +76,11 @@ def test_push_color_cube_succeeds_with_the_named_cube_on_the_target_and_shuffles
         _check_scene(env, 1, ("blue",))
         assert base.obj is base.cubes["blue"]
         goal = _p(base.goal_region) + (0, 0, 0.02)
-        np.testing.assert_allclose(goal[:2], _p(base.obj)[:2] + (0.2, 0), atol=1e-5)  # in front of the named cube
+        layout = sample_layout("PushColorCube-v1", 1)
+        np.testing.assert_allclose(goal[:2], push_goal(layout, 1)[:2], atol=1e-5)  # on the strip, ahead of it
+        np.testing.assert_allclose(goal[1], _p(base.obj)[1], atol=1e-5)
+        # The strip lies across the row, the same whichever cube is named: it points at none.
+        np.testing.assert_allclose(_p(base.target_strip)[:2], (layout.goal[0], 0.0), atol=1e-5)
         for color in ("red", "yellow", "purple"):
             start = _p(base.cubes[color])
             _move(base.cubes[color], goal)

@@ -22,8 +22,13 @@ from vihe.sim.variations import (
     MIN_GAP,
     PATH_CLEARANCE,
     PUSH_DISTANCE,
+    PUSH_GOAL_RADIUS,
+    PUSH_ROW_JITTER,
+    SCENE_GROUP,
     episode_instruction,
+    push_goal,
     sample_layout,
+    scene_of_seed,
 )
 
 SEEDS = range(60)
@@ -117,33 +122,50 @@ def _segment_distance(p, a, b):
 
 
 @pytest.mark.parametrize("task", list(COLOR_TASKS))
-def test_layouts_keep_the_cubes_apart_and_the_distractors_off_the_chosen_path(task):
-    spec = COLOR_TASKS[task]
-    names = list(CUBE_COLORS)
+def test_layouts_keep_the_cubes_apart_and_every_path_clear_whichever_cube_is_named(task):
     firsts = []
     for seed in SEEDS:
-        variation = spec.task_variations[spec.variation_of(seed)]
-        layout = sample_layout(task, variation, seed)
-        np.testing.assert_array_equal(layout.cubes, sample_layout(task, variation, seed).cubes)  # per seed
+        layout = sample_layout(task, seed)
+        np.testing.assert_array_equal(layout.cubes, sample_layout(task, seed).cubes)  # per seed
         xy = layout.cubes[:, :2]
         (x0, x1), (y0, y1) = CUBE_REGION
-        assert ((xy >= (x0, y0)) & (xy <= (x1, y1))).all()
+        assert ((xy >= (x0 - PUSH_ROW_JITTER, y0)) & (xy <= (x1, y1))).all()
         gaps = [np.linalg.norm(xy[i] - xy[j]) for i in range(4) for j in range(i)]
         assert min(gaps) >= MIN_GAP
-        chosen = [names.index(c) for c in variation.colors]
-        start = xy[chosen[0]]
-        if task == "PickColorCube-v1":
-            end = layout.goal[:2]
-            assert 0.1 <= layout.goal[2] <= 0.3
-        elif task == "PushColorCube-v1":
-            np.testing.assert_allclose(layout.goal[:2], start + (PUSH_DISTANCE, 0))
-            end = start + (PUSH_DISTANCE, 0)
-        else:
-            end = xy[chosen[1]]
-        for i in set(range(4)) - set(chosen):
-            assert _segment_distance(xy[i], start, end) >= PATH_CLEARANCE, (seed, i)
+        # Every cube a variation could name has its path clear of all the others.
+        for moved in range(4):
+            if task == "PickColorCube-v1":
+                assert 0.1 <= layout.goal[2] <= 0.3
+                paths = [(xy[moved], layout.goal[:2], set(range(4)) - {moved})]
+            elif task == "PushColorCube-v1":
+                goal = push_goal(layout, moved)
+                np.testing.assert_allclose(goal[:2], (layout.goal[0], xy[moved, 1]))  # straight ahead
+                assert layout.goal[0] - xy[moved, 0] == pytest.approx(PUSH_DISTANCE, abs=PUSH_ROW_JITTER)
+                paths = [(xy[moved] - (0.07, 0), goal[:2] + (PUSH_GOAL_RADIUS, 0), set(range(4)) - {moved})]
+            else:
+                paths = [(xy[moved], xy[base], set(range(4)) - {moved, base}) for base in range(4) if base != moved]
+            for start, end, others in paths:
+                for i in others:
+                    assert _segment_distance(xy[i], start, end) >= PATH_CLEARANCE, (seed, moved, i)
         firsts.append(xy[0])
-    assert len({tuple(np.round(p, 6)) for p in firsts}) == len(SEEDS)  # positions vary with the seed
+    assert len({tuple(np.round(p, 6)) for p in firsts}) == len(SEEDS) // SCENE_GROUP  # a scene per group of seeds
+
+
+@pytest.mark.parametrize("task", list(COLOR_TASKS))
+def test_consecutive_seeds_share_a_scene_and_name_different_cubes(task):
+    spec = COLOR_TASKS[task]
+    assert SCENE_GROUP == 4
+    for group in (0, 7, 100000):
+        seeds = range(SCENE_GROUP * group, SCENE_GROUP * (group + 1))
+        assert {scene_of_seed(s) for s in seeds} == {group}
+        layouts = [sample_layout(task, s) for s in seeds]
+        for layout in layouts[1:]:
+            np.testing.assert_array_equal(layout.cubes, layouts[0].cubes)
+            np.testing.assert_array_equal(layout.goal, layouts[0].goal)
+        named = {spec.task_variations[spec.variation_of(s)].colors for s in seeds}
+        assert len(named) == SCENE_GROUP  # one scene, four different answers
+    other = sample_layout(task, SCENE_GROUP)
+    assert not np.array_equal(other.cubes, sample_layout(task, SCENE_GROUP - 1).cubes)
 
 
 def test_sim_tasks_lists_every_task_with_its_variations(capsys):

@@ -3,14 +3,17 @@ four colors (:data:`vihe.sim.variations.CUBE_COLORS`), the variation of the epis
 seed, :func:`~vihe.sim.variations.variation_of_seed`) names the one to act on.
 
 * ``PickColorCube-v1`` (PickCube): pick up the named cube and move it to the green target;
-* ``PushColorCube-v1`` (PushCube): push the named cube onto the target in front of it;
+* ``PushColorCube-v1`` (PushCube): push the named cube onto the striped target strip that lies in
+  front of the whole row of cubes;
 * ``StackColorCube-v1`` (StackCube): stack one named cube on another (12 ordered pairs).
 
 Each subclasses ManiSkill's own task and points its attributes (``cube``; ``obj``; ``cubeA`` and
 ``cubeB``) at the chosen cubes, so the task's success check and ManiSkill's motion-planning
 solution act on the chosen cube only. Cube positions come from
-:func:`~vihe.sim.variations.sample_layout` (no overlaps, distractors off the chosen cube's path).
-The scenes hold one environment (``num_envs=1``, as vihe runs them): one layout per seed.
+:func:`~vihe.sim.variations.sample_layout`: no overlaps, every cube's path clear of the others, and
+the same scene whichever cube the variation names (seeds ``4k .. 4k + 3`` share it), so nothing but
+the instruction says which cube is meant. The scenes hold one environment (``num_envs=1``, as vihe
+runs them).
 
 Importing this module registers the tasks (:func:`vihe.sim.maniskill._import_maniskill` does).
 """
@@ -26,7 +29,6 @@ from mani_skill.utils.building import actors
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
-from transforms3d.euler import euler2quat
 
 from vihe.sim.variations import (
     CUBE_COLORS,
@@ -34,9 +36,11 @@ from vihe.sim.variations import (
     PICK_COLOR_CUBE,
     PUSH_COLOR_CUBE,
     PUSH_GOAL_RADIUS,
+    PUSH_STRIP_HALF_LENGTH,
     STACK_COLOR_CUBE,
     Layout,
     Variation,
+    push_goal,
     sample_layout,
     variation_of_seed,
 )
@@ -76,7 +80,7 @@ class ColorCubes:
 
     def _place_cubes(self) -> Layout:
         seed = int(self._episode_seed[0])
-        layout = sample_layout(self.task_id, self.variations[self.variation], seed)
+        layout = sample_layout(self.task_id, seed)
         for (p, yaw), cube in zip(zip(layout.cubes, layout.yaws), self.cubes.values()):
             q = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])  # wxyz, about z
             cube.set_pose(Pose.create_from_pq(p=self._tensor(p), q=self._tensor(q)))
@@ -116,9 +120,29 @@ class PickColorCubeEnv(ColorCubes, PickCubeEnv):
         self.goal_site.set_pose(Pose.create_from_pq(p=self._tensor(layout.goal)))
 
 
+class GoalPoint:
+    """Where PushColorCube's named cube must go, held as a pose without a body.
+
+    PushCube's success check, observation and ManiSkill's expert read ``goal_region.pose``; a marker
+    there would point at the named cube, so the scene shows the target strip instead and this
+    point (on the strip, ahead of the named cube) has nothing to render."""
+
+    def __init__(self, pose: Pose) -> None:
+        self.pose = pose
+
+    def set_pose(self, pose: Pose) -> None:
+        self.pose = pose
+
+
+TARGET_RED = (194 / 255, 19 / 255, 22 / 255, 1.0)
+"""ManiSkill's red of its red-and-white push target."""
+
+
 @register_env("PushColorCube-v1", max_episode_steps=50)
 class PushColorCubeEnv(ColorCubes, PushCubeEnv):
-    """PushCube with four colored cubes; the named one (``self.obj``) is pushed onto the target."""
+    """PushCube with four colored cubes in a row and a red-and-white striped target strip in front of
+    all of them; the named one (``self.obj``) is pushed straight onto the strip (``goal_region``:
+    the point on it ahead of the named cube, :class:`GoalPoint`)."""
 
     task_id = "PushColorCube-v1"
     variations = PUSH_COLOR_CUBE
@@ -127,24 +151,26 @@ class PushColorCubeEnv(ColorCubes, PushCubeEnv):
         self.table_scene = TableSceneBuilder(env=self, robot_init_qpos_noise=self.robot_init_qpos_noise)
         self.table_scene.build()
         self._build_cubes()
-        self.goal_region = actors.build_red_white_target(
-            self.scene,
-            radius=PUSH_GOAL_RADIUS,
-            thickness=1e-5,
-            name="goal_region",
-            add_collision=False,
-            body_type="kinematic",
-            initial_pose=sapien.Pose(p=[0, 0, 1e-3]),
-        )
+        builder = self.scene.create_actor_builder()
+        stripes = 5  # red, white, red, white, red across the strip's width (x), as PushCube's rings
+        width = 2 * PUSH_GOAL_RADIUS / stripes
+        for i in range(stripes):
+            builder.add_box_visual(
+                pose=sapien.Pose(p=[-PUSH_GOAL_RADIUS + (i + 0.5) * width, 0.0, 0.0]),
+                half_size=[width / 2, PUSH_STRIP_HALF_LENGTH, 5e-6],
+                material=sapien.render.RenderMaterial(base_color=list(TARGET_RED if i % 2 == 0 else (1, 1, 1, 1))),
+            )
+        builder.initial_pose = sapien.Pose(p=[0.0, 0.0, 1e-3])
+        self.target_strip = builder.build_kinematic(name="target_strip")
+        self.goal_region = GoalPoint(Pose.create_from_pq(p=self._tensor([0.0, 0.0, 1e-3])))
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         (self.obj,) = self._choose()
         super()._initialize_episode(env_idx, options)
         layout = self._place_cubes()
-        goal = layout.goal + (0.0, 0.0, 1e-3)
-        self.goal_region.set_pose(
-            Pose.create_from_pq(p=self._tensor(goal), q=self._tensor(euler2quat(0, np.pi / 2, 0)))
-        )
+        named = list(self.cubes.values()).index(self.obj)
+        self.target_strip.set_pose(Pose.create_from_pq(p=self._tensor(layout.goal + (0.0, 0.0, 1e-3))))
+        self.goal_region.set_pose(Pose.create_from_pq(p=self._tensor(push_goal(layout, named) + (0.0, 0.0, 1e-3))))
 
 
 @register_env("StackColorCube-v1", max_episode_steps=50)

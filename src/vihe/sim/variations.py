@@ -138,19 +138,33 @@ CUBE_REGION = ((-0.1, 0.1), (-0.2, 0.2))
 MIN_GAP = 0.1
 """Least distance between two cubes' centres: an open gripper descending on one never touches another."""
 PATH_CLEARANCE = 0.07
-"""Least distance from a distractor's centre to the path the chosen cube travels (in xy)."""
+"""Least distance from a cube's centre to the path any other cube could travel (in xy)."""
 PUSH_DISTANCE = 0.2
-"""How far in +x PushColorCube's target lies from the chosen cube (PushCube's 0.1 + goal radius)."""
+"""How far in +x PushColorCube's target strip lies from the row of cubes (PushCube's 0.1 + goal radius)."""
 PUSH_GOAL_RADIUS = 0.1
+PUSH_ROW_JITTER = 0.02
+"""How far (x, metres) each of PushColorCube's cubes may stand off the row's line."""
+PUSH_STRIP_HALF_LENGTH = 0.3
+"""Half the length (y) of PushColorCube's target strip: it spans the whole row of cubes."""
 PICK_GOAL_HEIGHT = (0.1, 0.3)
 """Height range of PickColorCube's target above the table (ManiSkill's starts at the table: a low
 target next to a distractor would make the carried cube sweep through it)."""
+SCENE_GROUP = 4
+"""Consecutive seeds that share one scene: seeds ``4k .. 4k + 3`` show the same cubes and target
+and (their variations differing) name different cubes, so a policy that learns from them cannot
+tell the cubes apart by the scene alone."""
+
+
+def scene_of_seed(seed: int) -> int:
+    """The scene a seed shows (:data:`SCENE_GROUP`): the seed its layout is drawn from."""
+    return int(seed) // SCENE_GROUP
 
 
 @dataclass(frozen=True)
 class Layout:
     """Cube positions ``(N, 3)`` (centres, in :data:`CUBE_COLORS` order), yaws ``(N,)`` (radians)
-    and the goal ``(3,)`` (PickColorCube's sphere, PushColorCube's target centre; zeros for stacking)."""
+    and the goal ``(3,)``: PickColorCube's sphere; PushColorCube's target strip's centre (the named
+    cube's own target is the strip in front of it, :func:`push_goal`); zeros for stacking."""
 
     cubes: np.ndarray
     yaws: np.ndarray
@@ -164,36 +178,60 @@ def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
     return np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
 
 
-def sample_layout(task: str, variation: Variation, seed: int, tries: int = 10_000) -> Layout:
-    """The scene of ``task`` (a color task id) for ``variation``, drawn from ``seed``: cubes
-    :data:`MIN_GAP` apart, every distractor :data:`PATH_CLEARANCE` away from the chosen cube's path
-    (to the goal, or to the cube it is stacked on) and, for pushing, off the target."""
-    rng = np.random.default_rng(seed)
-    names = list(CUBE_COLORS)
-    chosen = [names.index(c) for c in variation.colors]
+def push_goal(layout: Layout, cube: int) -> np.ndarray:
+    """Where PushColorCube's cube ``cube`` (index in :data:`CUBE_COLORS`) must go: the strip's centre
+    line, straight ahead of it. ``-> (3,)``."""
+    return np.array([layout.goal[0], layout.cubes[cube, 1], 0.0])
+
+
+def _paths_clear(task: str, xy: np.ndarray, goal: np.ndarray) -> bool:
+    """Whether every cube the task could move has its path clear of every other cube (by
+    :data:`PATH_CLEARANCE`): the layout then suits each variation alike."""
+    n = len(xy)
+    for i in range(n):
+        others = xy[np.arange(n) != i]
+        if task == "PickColorCube-v1":
+            ends = [goal[:2]]
+        elif task == "PushColorCube-v1":  # from behind the pusher to the strip's far edge
+            ends = [np.array([goal[0] + PUSH_GOAL_RADIUS, xy[i, 1]])]
+        else:  # stacking: onto any other cube (the base itself is the path's end, not in the way)
+            ends = [xy[j] for j in range(n) if j != i]
+        start = xy[i] - (0.07, 0.0) if task == "PushColorCube-v1" else xy[i]
+        for end in ends:
+            keep = np.linalg.norm(others - end, axis=1) > 1e-9  # the base a stacked cube goes on
+            if keep.any() and _segment_distance(others[keep], start, end).min() < PATH_CLEARANCE:
+                return False
+    return True
+
+
+def sample_layout(task: str, seed: int, tries: int = 10_000) -> Layout:
+    """The scene of ``task`` (a color task id) for ``seed``, the same for every variation (drawn from
+    :func:`scene_of_seed`): cubes :data:`MIN_GAP` apart and every cube's path (to the goal, to the
+    strip ahead of it, or to any other cube it could be stacked on) clear of every other cube.
+    PushColorCube's cubes stand in a row across the table with the target strip in front of all of
+    them, so the strip does not point at the named cube."""
+    rng = np.random.default_rng(scene_of_seed(seed))
+    n = len(CUBE_COLORS)
     (x0, x1), (y0, y1) = CUBE_REGION
     for _ in range(tries):
-        xy = rng.uniform((x0, y0), (x1, y1), size=(len(names), 2))
-        gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(names))
+        if task == "PushColorCube-v1":
+            row = rng.uniform(x0, x1 - PUSH_DISTANCE / 2)
+            xy = np.column_stack([row + rng.uniform(-PUSH_ROW_JITTER, PUSH_ROW_JITTER, n), rng.uniform(y0, y1, n)])
+        else:
+            xy = rng.uniform((x0, y0), (x1, y1), size=(n, 2))
+        gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(n)
         if gaps.min() < MIN_GAP:
             continue
-        start = xy[chosen[0]]
-        goal = np.zeros(3)
         if task == "PickColorCube-v1":
             goal = np.array([*rng.uniform(-0.1, 0.1, size=2), rng.uniform(*PICK_GOAL_HEIGHT)])
-            path = (start, goal[:2])
         elif task == "PushColorCube-v1":
-            goal = np.array([start[0] + PUSH_DISTANCE, start[1], 0.0])
-            path = (start - (0.07, 0.0), goal[:2] + (PUSH_GOAL_RADIUS, 0.0))  # from behind the pusher to the far rim
+            goal = np.array([row + PUSH_DISTANCE, 0.0, 0.0])
         elif task == "StackColorCube-v1":
-            path = (start, xy[chosen[1]])
+            goal = np.zeros(3)
         else:
             raise ConfigError(f"no color-task layout for {task!r}")
-        others = np.array([i for i in range(len(names)) if i not in chosen])
-        if _segment_distance(xy[others], *path).min() < PATH_CLEARANCE:
+        if not _paths_clear(task, xy, goal):
             continue
-        if task == "PushColorCube-v1" and np.linalg.norm(xy[others] - goal[:2], axis=1).min() < PUSH_GOAL_RADIUS + 0.03:
-            continue
-        yaws = rng.uniform(-np.pi, np.pi, size=len(names)) if task != "PushColorCube-v1" else np.zeros(len(names))
-        return Layout(np.column_stack([xy, np.full(len(names), CUBE_HALF_SIZE)]), yaws, goal)
+        yaws = rng.uniform(-np.pi, np.pi, size=n) if task != "PushColorCube-v1" else np.zeros(n)
+        return Layout(np.column_stack([xy, np.full(n, CUBE_HALF_SIZE)]), yaws, goal)
     raise ConfigError(f"{task}: no layout of the cubes found for seed {seed} in {tries} tries")
