@@ -93,8 +93,9 @@ def language_section() -> list[str]:
         "## Language: the colour tasks (`experiments/language_grounding`)",
         "",
         (
-            f"`vihe sim eval --instructions own|shuffled|paraphrase`, 25 seeds from {seed} per task (the variation "
-            "is the seed modulo the number of variations). `own`: each episode its variation's instruction; "
+            f"`vihe sim eval --instructions own|shuffled|paraphrase`, 25 seeds from {seed} per task (the seed decides "
+            "the variation; four consecutive seeds share a scene and name four different cubes to move). "
+            "`own`: each episode its variation's instruction; "
             "`shuffled`: another variation's (a policy that follows the words moves the cube they name, the wrong one, "
             "and fails; one that ignores them scores about 1 / variations whatever it is told); "
             "`paraphrase`: a wording never seen in training. Beside: the single-object task each colour task is "

@@ -35,8 +35,8 @@ def _success(base) -> bool:
 def _check_scene(env, seed: int, colors: tuple[str, ...]) -> None:
     """The episode of ``seed`` has its variation, names ``colors`` and shows the seed's layout."""
     base = env.env.unwrapped
-    variation = env.spec.task_variations[seed % len(env.spec.task_variations)]
-    assert base.variation == env.variation == seed % len(env.spec.task_variations)
+    variation = env.spec.task_variations[env.spec.variation_of(seed)]
+    assert base.variation == env.variation == env.spec.variation_of(seed)
     assert variation.colors == colors and env.instruction == variation.instruction
     layout = sample_layout(env.task, seed)
     for cube, p in zip(base.cubes.values(), layout.cubes):
@@ -97,7 +97,7 @@ def test_push_color_cube_succeeds_with_the_named_cube_on_the_target_and_shuffles
         )
         assert heard == [record["instruction"]] == [episode_instruction(env.spec.task_variations, 5, "shuffled")]
         assert "blue" not in record["instruction"] and env.instruction == "push the blue cube to the target"
-        assert record["variation"] == 5 % len(env.spec.task_variations) == env.variation  # the scene's, not the words'
+        assert record["variation"] == env.spec.variation_of(5) == 1 == env.variation  # the scene's, not the words'
     finally:
         env.close()
 
@@ -123,27 +123,27 @@ def test_stack_color_cube_needs_the_named_cube_on_the_named_cube_and_records_its
 
     env = _env("StackColorCube-v1")
     try:
-        env.reset(6, observe=False)  # variation 6: yellow on red
+        env.reset(6, observe=False)  # variation 7: yellow on blue
         base = env.env.unwrapped
-        _check_scene(env, 6, ("yellow", "red"))
-        assert (base.cubeA, base.cubeB) == (base.cubes["yellow"], base.cubes["red"])
+        _check_scene(env, 6, ("yellow", "blue"))
+        assert (base.cubeA, base.cubeB) == (base.cubes["yellow"], base.cubes["blue"])
         on = np.array([0, 0, 0.04])
-        top = _p(base.cubes["red"]) + on
-        _move(base.cubes["blue"], top)  # another cube on the named base
+        top = _p(base.cubes["blue"]) + on
+        _move(base.cubes["red"], top)  # another cube on the named base
         assert not _success(base)
-        _move(base.cubes["blue"], _p(base.cubes["blue"]) + (0, 0.5, 0))
+        _move(base.cubes["red"], _p(base.cubes["red"]) + (0, 0.5, 0))
         _move(base.cubes["yellow"], _p(base.cubes["purple"]) + on)  # the named cube on another base
         assert not _success(base)
         _move(base.cubes["yellow"], top)
         assert _success(base)
 
-        # A demonstration of seed 1 (red on yellow) records variation 1 and its training wordings.
+        # A demonstration of seed 1 (variation 3: blue on red) records it and its training wordings.
         attempt = generate_one(env.env, "StackColorCube-v1", 1, tmp_path, GenerateOptions(image_size=32))
         assert attempt["success"]
-        assert (base.cubeA.name, base.cubeB.name) == ("red_cube", "yellow_cube")  # what the expert stacked
+        assert (base.cubeA.name, base.cubeB.name) == ("blue_cube", "red_cube")  # what the expert stacked
         episode = open_episode(tmp_path / "StackColorCube-v1" / "episodes" / "episode1")
-        assert episode.variation == 1
-        assert episode.instructions == list(env.spec.task_variations[1].training_instructions)
-        assert episode.instructions[0] == "stack the red cube on top of the yellow cube"
+        assert episode.variation == 3
+        assert episode.instructions == list(env.spec.task_variations[3].training_instructions)
+        assert episode.instructions[0] == "stack the blue cube on top of the red cube"
     finally:
         env.close()

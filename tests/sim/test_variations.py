@@ -18,12 +18,14 @@ from vihe.sim.reach import PointReachEnv
 from vihe.sim.runner import EnvRunner
 from vihe.sim.variations import (
     CUBE_COLORS,
+    CUBE_HALF_SIZE,
     CUBE_REGION,
     MIN_GAP,
     PATH_CLEARANCE,
     PUSH_DISTANCE,
     PUSH_GOAL_RADIUS,
     PUSH_ROW_JITTER,
+    PUSH_STRIP_HALF_LENGTH,
     SCENE_GROUP,
     episode_instruction,
     push_goal,
@@ -34,14 +36,22 @@ from vihe.sim.variations import (
 SEEDS = range(60)
 
 
-def test_the_variation_is_the_seed_modulo_the_count_and_names_its_cubes():
+def test_the_variation_comes_from_the_seed_and_names_its_cubes():
     counts = {task: len(spec.task_variations) for task, spec in COLOR_TASKS.items()}
     assert counts == {"PickColorCube-v1": 4, "PushColorCube-v1": 4, "StackColorCube-v1": 12}
+    # Four variations: the seed modulo four. StackColorCube's twelve (the moved cube, then its base):
+    # seed s has (s % 4) * 3 + (s // 4) % 3, worked out by hand for seeds 0-7.
+    assert [COLOR_TASKS["PickColorCube-v1"].variation_of(s) for s in range(6)] == [0, 1, 2, 3, 0, 1]
+    assert [COLOR_TASKS["StackColorCube-v1"].variation_of(s) for s in range(8)] == [0, 3, 6, 9, 1, 4, 7, 10]
     for task, spec in COLOR_TASKS.items():
         variations = spec.task_variations
         assert len({v.instruction for v in variations}) == len(variations), task  # each one its own words
-        for seed in SEEDS:
-            assert spec.variation_of(seed) == seed % len(variations)
+        for start in (0, 5, 400001):  # any len(variations) consecutive seeds give each variation once
+            seeds = range(start, start + len(variations))
+            assert sorted(spec.variation_of(s) for s in seeds) == list(range(len(variations))), (task, start)
+        for group in range(0, 40, SCENE_GROUP):  # the seeds of one scene move four different cubes
+            moved = {variations[spec.variation_of(s)].colors[0] for s in range(group, group + SCENE_GROUP)}
+            assert moved == set(CUBE_COLORS), (task, group)
         for v in variations:
             assert all(c in CUBE_COLORS for c in v.colors)
             # Every wording names the variation's cubes, in its order (stacking: the moved one first).
@@ -59,8 +69,8 @@ def test_a_demonstration_records_its_variation_and_only_training_wordings(task):
     spec = task_spec(task)
     for seed in (0, 5, 13, 100001):
         variation, instructions = episode_language(task, seed)
-        own = spec.task_variations[seed % len(spec.task_variations)]
-        assert variation == seed % len(spec.task_variations)
+        own = spec.task_variations[spec.variation_of(seed)]
+        assert variation == spec.variation_of(seed)
         assert instructions[0] == own.instruction == episode_instruction(spec.task_variations, seed, "own")
         assert set(instructions) == set(own.training_instructions)
         assert not set(instructions) & {h for v in spec.task_variations for h in v.held_out}
@@ -75,7 +85,7 @@ def test_shuffled_gives_another_variation_and_paraphrase_a_held_out_wording(task
     training = {t for v in variations for t in v.training_instructions}
     given = {}
     for seed in range(1200):
-        own = variations[seed % len(variations)]
+        own = variations[COLOR_TASKS[task].variation_of(seed)]
         shuffled = episode_instruction(variations, seed, "shuffled")
         assert shuffled in instructions and shuffled != own.instruction, seed
         assert shuffled == episode_instruction(variations, seed, "shuffled")  # deterministic per seed
@@ -129,7 +139,10 @@ def test_layouts_keep_the_cubes_apart_and_every_path_clear_whichever_cube_is_nam
         np.testing.assert_array_equal(layout.cubes, sample_layout(task, seed).cubes)  # per seed
         xy = layout.cubes[:, :2]
         (x0, x1), (y0, y1) = CUBE_REGION
-        assert ((xy >= (x0 - PUSH_ROW_JITTER, y0)) & (xy <= (x1, y1))).all()
+        jitter = PUSH_ROW_JITTER if task == "PushColorCube-v1" else 0.0  # a row's cubes stand a little off it
+        assert ((xy >= (x0 - jitter, y0)) & (xy <= (x1, y1))).all()
+        if task == "PushColorCube-v1":  # the strip lies in front of every cube
+            assert (np.abs(xy[:, 1]) < PUSH_STRIP_HALF_LENGTH - CUBE_HALF_SIZE).all()
         gaps = [np.linalg.norm(xy[i] - xy[j]) for i in range(4) for j in range(i)]
         assert min(gaps) >= MIN_GAP
         # Every cube a variation could name has its path clear of all the others.
@@ -161,6 +174,7 @@ def test_consecutive_seeds_share_a_scene_and_name_different_cubes(task):
         layouts = [sample_layout(task, s) for s in seeds]
         for layout in layouts[1:]:
             np.testing.assert_array_equal(layout.cubes, layouts[0].cubes)
+            np.testing.assert_array_equal(layout.yaws, layouts[0].yaws)
             np.testing.assert_array_equal(layout.goal, layouts[0].goal)
         named = {spec.task_variations[spec.variation_of(s)].colors for s in seeds}
         assert len(named) == SCENE_GROUP  # one scene, four different answers

@@ -65,8 +65,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 def task_listing() -> dict[str, dict]:
     """Every task of the suite: ``{task: {"variations": [instruction, ...], "paraphrases": [[...], ...],
-    "held_out": [[...], ...]}}``, one entry per variation in variation order (a seed's variation
-    is ``seed % len(variations)``)."""
+    "held_out": [[...], ...]}}``, one entry per variation in variation order (a seed's variation:
+    :func:`vihe.sim.variations.variation_of_seed`)."""
     from vihe.sim.maniskill import SUITE
 
     return {

@@ -166,7 +166,7 @@ COLOR_TASKS = {
     "PickColorCube-v1": TaskSpec(
         "PickColorCube-v1", variations=PICK_COLOR_CUBE, held_objects=("cube",), goal="goal_site"
     ),
-    "PushColorCube-v1": TaskSpec("PushColorCube-v1", variations=PUSH_COLOR_CUBE, goal="goal_region"),
+    "PushColorCube-v1": TaskSpec("PushColorCube-v1", variations=PUSH_COLOR_CUBE, goal="target_strip"),
     "StackColorCube-v1": TaskSpec("StackColorCube-v1", variations=STACK_COLOR_CUBE, held_objects=("cubeA",)),
 }
 """vihe's own tasks (:mod:`vihe.sim.color_tasks`): four cubes of four colours, the instruction

@@ -6,8 +6,9 @@ Each variation has its instruction, training paraphrases (recorded with every de
 variation; training draws among them) and held-out paraphrases, never recorded, for evaluating
 whether a policy follows wordings it has not seen (``vihe sim eval --instructions paraphrase``).
 
-The variation of an episode is a function of its seed alone: ``seed % len(variations)``
-(:func:`variation_of_seed`), so seeds ``S .. S + N - 1`` cycle through every variation.
+The variation of an episode is a function of its seed alone (:func:`variation_of_seed`): seeds
+``S .. S + N - 1`` cycle through every variation, and the :data:`SCENE_GROUP` seeds that share a
+colour task's scene move as many different cubes as there are.
 """
 
 from __future__ import annotations
@@ -45,9 +46,24 @@ class Variation:
         return (self.instruction, *self.paraphrases)
 
 
+SCENE_GROUP = 4
+"""Consecutive seeds that share one colour-task scene: seeds ``4k .. 4k + 3`` show the same cubes and
+target and (their variations differing) name different cubes to move, so a policy that learns
+from them cannot tell the cubes apart by the scene alone."""
+
+
 def variation_of_seed(seed: int, count: int) -> int:
-    """The variation number of the episode of ``seed`` among ``count`` variations."""
-    return int(seed) % count
+    """The variation number of the episode of ``seed`` among ``count`` variations.
+
+    ``seed % count``, except where ``count = m * SCENE_GROUP`` with ``m > 1`` (StackColorCube's 12:
+    variations ordered by the cube moved, ``m`` bases each): then ``(seed % G) * m + (seed // G) % m``,
+    so each group of ``G`` seeds (one scene) moves ``G`` different cubes, and any ``count``
+    consecutive seeds still give every variation once."""
+    seed, group = int(seed), SCENE_GROUP
+    if count > group and count % group == 0:
+        m = count // group
+        return (seed % group) * m + (seed // group) % m
+    return seed % count
 
 
 def episode_instruction(variations: tuple[Variation, ...], seed: int, mode: str = "own") -> str:
@@ -149,10 +165,6 @@ PUSH_STRIP_HALF_LENGTH = 0.3
 PICK_GOAL_HEIGHT = (0.1, 0.3)
 """Height range of PickColorCube's target above the table (ManiSkill's starts at the table: a low
 target next to a distractor would make the carried cube sweep through it)."""
-SCENE_GROUP = 4
-"""Consecutive seeds that share one scene: seeds ``4k .. 4k + 3`` show the same cubes and target
-and (their variations differing) name different cubes, so a policy that learns from them cannot
-tell the cubes apart by the scene alone."""
 
 
 def scene_of_seed(seed: int) -> int:
@@ -189,17 +201,15 @@ def _paths_clear(task: str, xy: np.ndarray, goal: np.ndarray) -> bool:
     :data:`PATH_CLEARANCE`): the layout then suits each variation alike."""
     n = len(xy)
     for i in range(n):
-        others = xy[np.arange(n) != i]
         if task == "PickColorCube-v1":
-            ends = [goal[:2]]
+            paths = [(xy[i], goal[:2], [k for k in range(n) if k != i])]
         elif task == "PushColorCube-v1":  # from behind the pusher to the strip's far edge
-            ends = [np.array([goal[0] + PUSH_GOAL_RADIUS, xy[i, 1]])]
-        else:  # stacking: onto any other cube (the base itself is the path's end, not in the way)
-            ends = [xy[j] for j in range(n) if j != i]
-        start = xy[i] - (0.07, 0.0) if task == "PushColorCube-v1" else xy[i]
-        for end in ends:
-            keep = np.linalg.norm(others - end, axis=1) > 1e-9  # the base a stacked cube goes on
-            if keep.any() and _segment_distance(others[keep], start, end).min() < PATH_CLEARANCE:
+            end = np.array([goal[0] + PUSH_GOAL_RADIUS, xy[i, 1]])
+            paths = [(xy[i] - (0.07, 0.0), end, [k for k in range(n) if k != i])]
+        else:  # stacking: onto any other cube (the base is the path's end, not in its way)
+            paths = [(xy[i], xy[j], [k for k in range(n) if k not in (i, j)]) for j in range(n) if j != i]
+        for start, end, others in paths:
+            if _segment_distance(xy[others], start, end).min() < PATH_CLEARANCE:
                 return False
     return True
 
