@@ -147,3 +147,23 @@ def test_stack_color_cube_needs_the_named_cube_on_the_named_cube_and_records_its
         assert episode.instructions[0] == "stack the blue cube on top of the red cube"
     finally:
         env.close()
+
+
+@pytest.mark.needs_sim
+def test_the_four_seeds_of_a_scene_show_the_same_objects_and_name_four_cubes():
+    env = _env("PushColorCube-v1")
+    try:
+        poses, named = [], []
+        for seed in range(4, 8):  # scene 1
+            env.reset(seed, observe=False)
+            base = env.env.unwrapped
+            actors = [*base.cubes.values(), base.target_strip]
+            poses.append(np.concatenate([np.concatenate([_p(a), a.pose.q[0].cpu().numpy()]) for a in actors]))
+            named.append(base.obj.name)
+        for p in poses[1:]:
+            np.testing.assert_allclose(p, poses[0], atol=1e-6)
+        assert sorted(named) == sorted(f"{c}_cube" for c in CUBE_COLORS)
+        env.reset(8, observe=False)  # the next scene is another
+        assert not np.allclose(_p(env.env.unwrapped.cubes["red"]), poses[0][:3])
+    finally:
+        env.close()
