@@ -5,7 +5,9 @@ closest to the demonstrated one.
 
 A policy that ignores the words answers the same position whatever it is told (spread 0, the own
 instruction closest by chance); one that follows them moves its answer to the cube each
-instruction names.
+instruction names. Reported for every keyframe and for each episode's first decision alone (the
+approach to the cube to move, where only the words can decide; later decisions with the cube in
+hand have one answer whatever is said, and PickColorCube's target is the same for every variation).
 
     .venv/bin/python -m experiments.language_grounding.colour_swap --policy RUN_OR_CHECKPOINT \\
         --data outputs/recipe-dr/demos/PickColorCube-v1 outputs/recipe-dr/demos/PushColorCube-v1 \\
@@ -71,8 +73,9 @@ def main(argv: list[str] | None = None) -> None:
             texts = [v.instruction for v in variations]
             dataset = load_datasets(policy.config, [folder], cache, keyframes_only=True, progress=False)
             per_stage: dict[int, list] = {}
-            truth, own = [], []
+            truth, own, decision = [], [], []
             for idx in range(len(dataset)):
+                decision.append(dataset.decision(idx))
                 batch = dataset.batch([idx] * len(texts), random_instruction=False)
                 # the episode's first instruction is its variation's canonical one
                 own.append(texts.index(batch["instruction"][0]))
@@ -83,8 +86,13 @@ def main(argv: list[str] | None = None) -> None:
                 for r in results:
                     per_stage.setdefault(r.stage, []).append(r.pose[:, :3].cpu().numpy())
                 truth.append(batch["pose"][0, :3].numpy())
+            first = np.array(decision) == 0
             report["tasks"][task] = {
                 f"stage{s}": swap_metrics(np.stack(p), np.stack(truth), np.array(own)) for s, p in per_stage.items()
+            }
+            report["tasks"][task]["first_decision"] = {
+                f"stage{s}": swap_metrics(np.stack(p)[first], np.stack(truth)[first], np.array(own)[first])
+                for s, p in per_stage.items()
             }
             print(task, report["tasks"][task], flush=True)
     write_json(args.json, report)
