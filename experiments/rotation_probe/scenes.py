@@ -74,7 +74,7 @@ class SceneSpec:
     depth_noise: float = 0.001
 
 
-def _box_surface(center, half, colors, n_per_cm2: float, generator) -> tuple[Tensor, Tensor, Tensor]:
+def box_surface(center, half, colors, n_per_cm2: float, generator) -> tuple[Tensor, Tensor, Tensor]:
     """Points on the six faces of a box, by area: ``(N, 3)`` points, ``(N, 3)`` colours, ``(N, 3)`` normals."""
     center, half = torch.tensor(center), torch.tensor(half)
     face_colors = colors if isinstance(colors, list) else [colors] * 6
@@ -102,7 +102,7 @@ def object_cloud(kind: str, generator: torch.Generator, density: float) -> tuple
     height of its lowest point below its origin (metres, for resting it on the table)."""
     if kind not in _OBJECTS:
         raise ValueError(f"object kind: expected one of {', '.join(_OBJECTS)}, got {kind!r}")
-    parts = [_box_surface(c, h, col, density, generator) for c, h, col in _OBJECTS[kind]]
+    parts = [box_surface(c, h, col, density, generator) for c, h, col in _OBJECTS[kind]]
     bottom = max(h[2] - c[2] for c, h, _ in _OBJECTS[kind])
     return (*(torch.cat(x) for x in zip(*parts)), float(bottom))
 

@@ -1,0 +1,231 @@
+"""The colour-grounding probe: can VIHE learn to put its answer on the cube the instruction names,
+and from how many samples? Scenes whose only difficulty is the colour word.
+
+Each scene is a fused cloud (world frame, ManiSkill's workspace and table) of a table patch and the
+colour tasks' four cubes (:data:`vihe.sim.variations.CUBE_COLORS`, 4 cm, at least 10 cm apart, yaw
+uniform); the instruction is PickColorCube's, for a colour drawn per scene (training: its
+instruction or one of its training paraphrases; held out: the instruction); the target is a grasp
+straight down onto the named cube. Every training sample is a fresh scene (scene ``i`` of step
+``k`` from a generator seeded by ``(seed, k)``), so nothing is seen twice and no scene can be
+remembered: only reading the colour word finds the cube. The held-out scenes are each asked once
+per colour (the same scene, the four instructions).
+
+Per evaluation and stage: ``named``, the share of answers whose nearest cube (xy) is the named one
+(a policy deaf to the words: 0.25); ``within_3cm`` of the named cube's centre (xy); ``spread``, the
+median over scenes of the largest distance between the four instructions' answers (a deaf policy: 0).
+
+    .venv/bin/python -m experiments.language_grounding.probe --init pretrained --samples 8000 \\
+        --json experiments/language_grounding/results/colour_probe_pretrained.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import time
+
+import numpy as np
+import torch
+
+from benchmarks.common import write_json
+from experiments.rotation_probe.scenes import WORKSPACE, box_surface
+from vihe.geometry.se3 import make_transform, matrix_to_pose
+from vihe.policies.vihe.configuration import load_config
+from vihe.policies.vihe.policy import VIHEPolicy
+from vihe.sim.variations import CUBE_COLORS, CUBE_HALF_SIZE, CUBE_REGION, MIN_GAP, PICK_COLOR_CUBE
+from vihe.training.config import TRAINING_PRESETS
+from vihe.training.loop import step_generator
+from vihe.training.optim import autocast_for, build_optimizer, build_scheduler
+
+Tensor = torch.Tensor
+
+COLORS = list(CUBE_COLORS)
+EVAL_SEED = 99_991
+_DOWN = torch.diag(torch.tensor([1.0, -1.0, -1.0]))  # the fingers' z down onto the top
+
+
+def draw_scene(generator: torch.Generator, table_points: int = 12000, density: float = 6.0) -> dict:
+    """One scene: ``points (N, 3)``, ``colors (N, 3)``, the cubes' centres ``cubes (4, 3)`` and yaws
+    ``(4,)`` (in :data:`COLORS` order)."""
+    (x0, x1), (y0, y1) = CUBE_REGION
+    while True:  # rejection, as the colour tasks place their cubes
+        xy = torch.rand(4, 2, generator=generator) * torch.tensor([x1 - x0, y1 - y0]) + torch.tensor([x0, y0])
+        gaps = torch.cdist(xy, xy) + torch.eye(4)
+        if gaps.min() >= MIN_GAP:
+            break
+    yaws = (torch.rand(4, generator=generator) * 2 - 1) * math.pi
+    h = CUBE_HALF_SIZE
+    points, colors = [], []
+    for i, name in enumerate(COLORS):
+        p, c, normal = box_surface((0.0, 0.0, 0.0), (h, h, h), tuple(CUBE_COLORS[name][:3]), density, generator)
+        seen = normal[:, 2] > -0.3  # no camera sees a bottom face
+        cy, sy = math.cos(float(yaws[i])), math.sin(float(yaws[i]))
+        R = torch.tensor([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+        points.append(p[seen] @ R.T + torch.tensor([float(xy[i, 0]), float(xy[i, 1]), h]))
+        colors.append(c[seen])
+    table = torch.rand(table_points, 3, generator=generator) * torch.tensor([0.6, 0.6, 0.0]) - torch.tensor(
+        [0.25, 0.3, 0.0]
+    )
+    under = (torch.cdist(table[:, :2], xy) < h).any(-1)  # roughly the footprints
+    table = table[~under]
+    table_colors = torch.tensor([0.55, 0.45, 0.35]) + torch.rand(len(table), 3, generator=generator) * 0.08
+    cloud = torch.cat([*points, table])
+    cloud = cloud + torch.randn(cloud.shape, generator=generator) * 0.001
+    return {
+        "points": cloud.float(),
+        "colors": torch.cat([*colors, table_colors]).clamp(0, 1).float(),
+        "cubes": torch.column_stack([xy, torch.full((4,), h)]),
+        "yaws": yaws,
+    }
+
+
+def grasp_pose(cube: Tensor, yaw: float) -> Tensor:
+    """The target: fingers down onto the cube's top, turned with it. ``(3,) -> (7,)`` (xyz + xyzw)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    Rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    T = make_transform(Rz @ _DOWN, cube + torch.tensor([0.0, 0.0, CUBE_HALF_SIZE - 0.005]))
+    return matrix_to_pose(T[None])[0].float()
+
+
+def pad(scenes: list[dict]) -> dict:
+    n = max(s["points"].shape[0] for s in scenes)
+    B = len(scenes)
+    points, colors, valid = torch.zeros(B, n, 3), torch.zeros(B, n, 3), torch.zeros(B, n, dtype=torch.bool)
+    for i, s in enumerate(scenes):
+        k = s["points"].shape[0]
+        points[i, :k], colors[i, :k], valid[i, :k] = s["points"], s["colors"], True
+    return {"points": points, "colors": colors, "valid": valid}
+
+
+def training_batch(generator: torch.Generator, size: int) -> dict:
+    """``size`` fresh scenes, each with a colour drawn and one of its training wordings."""
+    scenes = [draw_scene(generator) for _ in range(size)]
+    named = torch.randint(4, (size,), generator=generator)
+    texts, poses = [], []
+    for s, k in zip(scenes, named.tolist()):
+        wordings = PICK_COLOR_CUBE[k].training_instructions
+        texts.append(wordings[int(torch.randint(len(wordings), (1,), generator=generator))])
+        poses.append(grasp_pose(s["cubes"][k], float(s["yaws"][k])))
+    return {**pad(scenes), "instruction": texts, "pose": torch.stack(poses)}
+
+
+def proprio(batch: int) -> Tensor:
+    """Gripper open, fingers apart, the first decision. ``-> (B, 4)``."""
+    return torch.tensor([[1.0, 0.04, 0.04, 1.0]]).expand(batch, 4)
+
+
+def grounding_metrics(answers: np.ndarray, cubes: np.ndarray) -> dict:
+    """``answers (S, 4, 3)``: scene s's answer to the instruction naming cube i; ``cubes (S, 4, 3)``:
+    the cubes' centres. The shares of answers nearest (xy) the named cube and within 3 cm of it, and
+    the median spread (cm) of a scene's four answers (module docstring)."""
+    dist = np.linalg.norm(answers[:, :, None, :2] - cubes[:, None, :, :2], axis=-1)  # (S, instruction, cube)
+    spread = np.linalg.norm(answers[:, :, None] - answers[:, None], axis=-1).max((1, 2)) * 100
+    i = np.arange(answers.shape[1])
+    return {
+        "named": round(float((dist.argmin(-1) == i[None]).mean()), 4),
+        "within_3cm": round(float((dist[:, i, i] < 0.03).mean()), 4),
+        "spread_cm_median": round(float(np.median(spread)), 3),
+    }
+
+
+def evaluate(policy: VIHEPolicy, scenes: list[dict]) -> dict:
+    """Every held-out scene asked once per colour (module docstring), per stage."""
+    policy.eval()
+    texts = [v.instruction for v in PICK_COLOR_CUBE]
+    answers: dict[int, list] = {}
+    with torch.no_grad():
+        for s in scenes:
+            b = pad([s] * 4)
+            for r in policy.act(b["points"], b["colors"], b["valid"], proprio(4), texts):
+                answers.setdefault(r.stage, []).append(r.pose[:, :3].cpu().numpy())  # (4 colours, 3)
+    policy.train()
+    cubes = np.stack([s["cubes"].numpy() for s in scenes])
+    return {f"stage{stage}": grounding_metrics(np.stack(a), cubes) for stage, a in answers.items()}
+
+
+def make_policy(init: str, overrides: list[str]) -> VIHEPolicy:
+    """``pretrained``: the shipped VIHE (its config, the test-time ensemble off); ``scratch``:
+    ``cpu-small`` initialised afresh."""
+    if init == "pretrained":
+        from vihe.policies.factory import make_policy as load
+
+        return load("pretrained", overrides=["action.test_time_yaws_deg=[]", *overrides])
+    return VIHEPolicy(load_config("cpu-small", [f"workspace={list(WORKSPACE)}", *overrides]), language=None)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--init", choices=("pretrained", "scratch"), default="pretrained")
+    parser.add_argument("--set", action="append", default=[], help="config overrides (key=value)")
+    parser.add_argument("--samples", type=int, default=8000)
+    parser.add_argument("--eval-every", type=int, default=2000)
+    parser.add_argument("--eval-scenes", type=int, default=48)
+    parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: cpu-small's)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--max-minutes", type=float, default=None)
+    parser.add_argument("--json", required=True)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    policy = make_policy(args.init, args.set)
+    settings = TRAINING_PRESETS["cpu-small"]
+    if args.lr is not None:
+        settings = dataclasses.replace(settings, lr=args.lr)
+    steps = math.ceil(args.samples / settings.batch_size)
+    optimizer = build_optimizer(policy.parameters(), settings)
+    scheduler = build_scheduler(optimizer, settings, steps)
+    autocast = autocast_for(settings.precision, torch.device("cpu"))
+    g = torch.Generator().manual_seed(EVAL_SEED)
+    scenes = [draw_scene(g) for _ in range(args.eval_scenes)]
+    header = {
+        "init": args.init,
+        "overrides": args.set,
+        "optimisation": {"lr": settings.lr, "batch_size": settings.batch_size, "warmup_steps": settings.warmup_steps},
+        "samples": args.samples,
+        "eval_scenes": args.eval_scenes,
+        "seed": args.seed,
+        "threads": torch.get_num_threads(),
+    }
+    curve = [{"samples": 0, "seconds": 0.0, **evaluate(policy, scenes)}]
+    print(curve[-1], flush=True)
+    start, losses = time.time(), []
+    policy.train()
+    for step in range(steps):
+        gen = step_generator(args.seed, step)
+        b = training_batch(gen, settings.batch_size)
+        B = len(b["instruction"])
+        batch = {
+            **{k: b[k] for k in ("points", "colors", "valid", "pose")},
+            "proprio": proprio(B),
+            "language": policy.encode_language(b["instruction"]),
+            "open": torch.zeros(B, dtype=torch.long),
+            "collision": torch.ones(B, dtype=torch.long),
+        }
+        with autocast:
+            loss, _ = policy(batch, generator=gen)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), settings.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        losses.append(float(loss.detach()))
+        seen = (step + 1) * settings.batch_size
+        stop = args.max_minutes and time.time() - start > args.max_minutes * 60
+        if seen % args.eval_every < settings.batch_size or step == steps - 1 or stop:
+            point = {"samples": seen, "seconds": round(time.time() - start, 1)}
+            point["train_loss_last_100"] = round(sum(losses[-100:]) / len(losses[-100:]), 4)
+            point.update(evaluate(policy, scenes))
+            curve.append(point)
+            print(point, flush=True)
+            write_json(args.json, {**header, "partial": True, "curve": curve})
+        if stop:
+            print(f"stopped at {seen} samples: --max-minutes {args.max_minutes}", flush=True)
+            break
+    write_json(args.json, {**header, "minutes": round((time.time() - start) / 60, 2), "curve": curve})
+
+
+if __name__ == "__main__":
+    main()
