@@ -144,14 +144,24 @@ def evaluate(policy: VIHEPolicy, scenes: list[dict]) -> dict:
     return {f"stage{stage}": grounding_metrics(np.stack(a), cubes) for stage, a in answers.items()}
 
 
-def make_policy(init: str, overrides: list[str]) -> VIHEPolicy:
-    """``pretrained``: the shipped VIHE (its config, the test-time ensemble off); ``scratch``:
-    ``cpu-small`` initialised afresh."""
-    if init == "pretrained":
-        from vihe.policies.factory import make_policy as load
+def make_policy(init: str, overrides: list[str]) -> tuple[VIHEPolicy, list[str]]:
+    """``pretrained``: the shipped VIHE (its config, the test-time ensemble off) with ``overrides``,
+    the tensors a switch adds (for example ``network.language_film``) as initialised; ``scratch``:
+    ``cpu-small`` initialised afresh. Returns the policy and the names of the tensors not loaded."""
+    if init == "scratch":
+        config = load_config("cpu-small", [f"workspace={list(WORKSPACE)}", *overrides])
+        return VIHEPolicy(config, language=None), []
+    from vihe.config import apply_overrides
+    from vihe.policies.factory import make_policy as load
 
-        return load("pretrained", overrides=["action.test_time_yaws_deg=[]", *overrides])
-    return VIHEPolicy(load_config("cpu-small", [f"workspace={list(WORKSPACE)}", *overrides]), language=None)
+    shipped = load("pretrained", overrides=["action.test_time_yaws_deg=[]"])
+    if not overrides:
+        return shipped, []
+    policy = VIHEPolicy(apply_overrides(shipped.config, overrides), language=shipped.language)
+    missing, unexpected = policy.load_state_dict(shipped.state_dict(), strict=False)
+    if unexpected:
+        raise SystemExit(f"--set {' '.join(overrides)}: the shipped weights do not fit ({unexpected[:3]})")
+    return policy, list(missing)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -170,7 +180,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    policy = make_policy(args.init, args.set)
+    policy, fresh = make_policy(args.init, args.set)
     settings = TRAINING_PRESETS["cpu-small"]
     if args.lr is not None:
         settings = dataclasses.replace(settings, lr=args.lr)
@@ -183,6 +193,7 @@ def main(argv: list[str] | None = None) -> None:
     header = {
         "init": args.init,
         "overrides": args.set,
+        "fresh_tensors": fresh,
         "optimisation": {"lr": settings.lr, "batch_size": settings.batch_size, "warmup_steps": settings.warmup_steps},
         "samples": args.samples,
         "eval_scenes": args.eval_scenes,

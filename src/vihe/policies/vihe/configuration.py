@@ -87,6 +87,11 @@ class NetworkConfig:
             heatmap logit and features come from its own stem features and its token's
             per-pixel expansion (``benchmarks/train_throughput.py``); it learns less, per step
             and at equal compute (``experiments/training_speed``).
+        language_film: the instruction also scales and shifts every stage's per-pixel stem features
+            (FiLM, as RT-1 conditions its image tokens): a linear map of the mean instruction
+            token to a per-channel gain and bias, zero-initialised (the identity), so a word can
+            select pixels of a colour before the patches mix them. Without it the words reach
+            the image only through attention.
         rotation_reader: what the rotation/gripper/collision MLPs read of the decoder features:
             ``pooled`` only their heatmap-weighted and max-pooled values per view (the layout of
             a view is lost, so an in-plane turn of the object is hard to see), ``conv`` also a
@@ -128,6 +133,7 @@ class NetworkConfig:
     conv_kernel: int = 3
     rotation_reader: Literal["pooled", "conv", "window"] = "pooled"
     rotation_window: int = 24
+    language_film: bool = False
 
     @property
     def uses_learned_positions(self) -> bool:
@@ -575,7 +581,7 @@ Keys added since with a default that is the old behaviour (``network.gripper_pos
 ``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``,
 ``type``, ``action.refinement_rotation_head``, ``action.continuous_rotation_loss_weight``,
 ``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``,
-``network.rotation_reader``, ``network.rotation_window``) need no new version."""
+``network.rotation_reader``, ``network.rotation_window``, ``network.language_film``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

@@ -176,12 +176,16 @@ class PatchEmbedding(nn.Module):
         )
         self.fuse = nn.Linear(stem + proprio_channels, dim)
 
-    def forward(self, images: Tensor, proprio: Tensor) -> tuple[Tensor, Tensor]:
-        """``images (B, V, C, H, W), proprio (B, P) -> tokens (B, V, T, dim), stem (B*V, stem, H, W)``."""
+    def forward(self, images: Tensor, proprio: Tensor, film: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``images (B, V, C, H, W), proprio (B, P) -> tokens (B, V, T, dim), stem (B*V, stem, H, W)``;
+        ``film (B, 2 * stem)``: per-scene gain and bias of the stem's channels (``network.language_film``)."""
         B, V = images.shape[:2]
         # Channels-last: oneDNN's convolutions (and their backward) at these widths are ~1.5x
         # faster on the CPU than from NCHW (``benchmarks/results/train_throughput_amx.json``).
         stem = self.stem(images.flatten(0, 1).contiguous(memory_format=torch.channels_last))
+        if film is not None:
+            gain, bias = film.to(stem.dtype).repeat_interleave(V, 0)[:, :, None, None].chunk(2, 1)
+            stem = stem * (1 + gain) + bias
         patches = self.patches(stem).unflatten(0, (B, V))  # (B, V, T, stem)
         prop = self.proprio(proprio)[:, None, None].expand(-1, V, patches.shape[2], -1)
         return self.fuse(torch.cat((patches, prop.to(patches.dtype)), -1)), stem
@@ -244,6 +248,10 @@ class VIHENetwork(nn.Module):
             net.stem_channels, net.patch_size, net.proprio_channels, net.dim, proprio_dim(config), net.conv_kernel
         )
         self.lang_proj = nn.Linear(config.language.embedding_dim, net.dim)
+        self.lang_film = nn.Linear(config.language.embedding_dim, 2 * net.stem_channels) if net.language_film else None
+        if self.lang_film is not None:  # the identity at first: a trained policy's features unchanged
+            nn.init.zeros_(self.lang_film.weight)
+            nn.init.zeros_(self.lang_film.bias)
         self.lang_pos = nn.Parameter(torch.randn(config.language.max_tokens, net.dim) * 0.02)
         self.view_embed = nn.Parameter(torch.randn(config.num_stages, V, net.dim) * 0.02)
         patches = (config.rig.image_size // net.patch_size) ** 2
@@ -288,7 +296,7 @@ class VIHENetwork(nn.Module):
             patch_positions: ``(B, V, T, 3)`` patch locations in workspace units (for RoPE).
             proprio: ``(B, P)`` (:func:`proprio_dim`).
             language: ``(B, L, D_lang)`` instruction tokens; required where
-                :meth:`stage_has_language` (ignored elsewhere).
+                :meth:`stage_has_language`, and at every stage with ``network.language_film``.
             rig_pose: ``(B, 12)`` the in-hand rig's rotation (flattened) and centre in workspace
                 units (:func:`rig_pose_features`); required at stages > 0 with ``network.rig_pose_input``.
 
@@ -296,7 +304,12 @@ class VIHENetwork(nn.Module):
             ``heatmap (B, V, H, W)`` logits, ``features (B, V, F, H, W)``, ``pooled (B, dim)``.
         """
         B, V = images.shape[:2]
-        tokens, stem = self.patch_embed(images, proprio)  # (B, V, T, dim)
+        film = None
+        if self.lang_film is not None:
+            if language is None:
+                raise ValueError(f"stage {stage} needs the language tokens (network.language_film)")
+            film = self.lang_film(language.mean(1).to(self.lang_film.weight.dtype))
+        tokens, stem = self.patch_embed(images, proprio, film)  # (B, V, T, dim)
         T = tokens.shape[2]
         tokens = tokens + self.view_embed[stage][None, :, None].to(tokens.dtype)
         if self.patch_pos is not None:
