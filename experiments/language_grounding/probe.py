@@ -4,8 +4,8 @@ and from how many samples? Scenes whose only difficulty is the colour word.
 Each scene is a fused cloud (world frame, ManiSkill's workspace and table) of a table patch and the
 colour tasks' four cubes (:data:`vihe.sim.variations.CUBE_COLORS`, 4 cm, at least 10 cm apart, yaw
 uniform); the instruction is PickColorCube's, for a colour drawn per scene (training: its
-instruction or one of its training paraphrases; held out: the instruction); the target is a grasp
-straight down onto the named cube. Every training sample is a fresh scene (scene ``i`` of step
+instruction or one of its training paraphrases; held out: the instruction); the target is the
+pre-grasp straight above the named cube, gripper open. Every training sample is a fresh scene (scene ``i`` of step
 ``k`` from a generator seeded by ``(seed, k)``), so nothing is seen twice and no scene can be
 remembered: only reading the colour word finds the cube. The held-out scenes are each asked once
 per colour (the same scene, the four instructions).
@@ -67,7 +67,12 @@ def draw_scene(generator: torch.Generator, table_points: int = 12000, density: f
     table = torch.rand(table_points, 3, generator=generator) * torch.tensor([0.6, 0.6, 0.0]) - torch.tensor(
         [0.25, 0.3, 0.0]
     )
-    under = (torch.cdist(table[:, :2], xy) < h).any(-1)  # roughly the footprints
+    under = torch.zeros(len(table), dtype=torch.bool)
+    for i in range(4):  # the table under each cube's turned square is hidden
+        c, sn = math.cos(float(yaws[i])), math.sin(float(yaws[i]))
+        d = table[:, :2] - xy[i]
+        local = torch.stack((c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]), -1)
+        under |= local.abs().amax(-1) < h
     table = table[~under]
     table_colors = torch.tensor([0.55, 0.45, 0.35]) + torch.rand(len(table), 3, generator=generator) * 0.08
     cloud = torch.cat([*points, table])
@@ -80,11 +85,18 @@ def draw_scene(generator: torch.Generator, table_points: int = 12000, density: f
     }
 
 
+PREGRASP_HEIGHT = 0.047
+"""How far above the cube's centre the target lies: the expert's pre-grasp above it, gripper open."""
+
+
 def grasp_pose(cube: Tensor, yaw: float) -> Tensor:
-    """The target: fingers down onto the cube's top, turned with it. ``(3,) -> (7,)`` (xyz + xyzw)."""
+    """The target: the pre-grasp straight above the cube, fingers down and across a pair of its
+    faces. A cube looks the same turned by 90 degrees, so of its four grasps the one within 45
+    degrees of the expert's habit (yaw 90 degrees) is the answer. ``(3,) -> (7,)`` (xyz + xyzw)."""
+    yaw = math.pi / 2 + ((yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4)
     c, s = math.cos(yaw), math.sin(yaw)
     Rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    T = make_transform(Rz @ _DOWN, cube + torch.tensor([0.0, 0.0, CUBE_HALF_SIZE - 0.005]))
+    T = make_transform(Rz @ _DOWN, cube + torch.tensor([0.0, 0.0, PREGRASP_HEIGHT]))
     return matrix_to_pose(T[None])[0].float()
 
 
@@ -144,6 +156,11 @@ def evaluate(policy: VIHEPolicy, scenes: list[dict]) -> dict:
     return {f"stage{stage}": grounding_metrics(np.stack(a), cubes) for stage, a in answers.items()}
 
 
+FRESH_PREFIXES = ("network.lang_film.",)
+"""Tensors a ``--set`` may add to the shipped policy (they start as initialised); any other missing
+tensor stops the probe (a switch that would train a part of the network from scratch unnoticed)."""
+
+
 def make_policy(init: str, overrides: list[str]) -> tuple[VIHEPolicy, list[str]]:
     """``pretrained``: the shipped VIHE (its config, the test-time ensemble off) with ``overrides``,
     the tensors a switch adds (for example ``network.language_film``) as initialised; ``scratch``:
@@ -159,8 +176,9 @@ def make_policy(init: str, overrides: list[str]) -> tuple[VIHEPolicy, list[str]]
         return shipped, []
     policy = VIHEPolicy(apply_overrides(shipped.config, overrides), language=shipped.language)
     missing, unexpected = policy.load_state_dict(shipped.state_dict(), strict=False)
-    if unexpected:
-        raise SystemExit(f"--set {' '.join(overrides)}: the shipped weights do not fit ({unexpected[:3]})")
+    added = [m for m in missing if not m.startswith(FRESH_PREFIXES)]
+    if unexpected or added:
+        raise SystemExit(f"--set {' '.join(overrides)}: the shipped weights do not fit ({(unexpected + added)[:3]})")
     return policy, list(missing)
 
 
@@ -212,7 +230,7 @@ def main(argv: list[str] | None = None) -> None:
             **{k: b[k] for k in ("points", "colors", "valid", "pose")},
             "proprio": proprio(B),
             "language": policy.encode_language(b["instruction"]),
-            "open": torch.zeros(B, dtype=torch.long),
+            "open": torch.ones(B, dtype=torch.long),  # the pre-grasp: still open
             "collision": torch.ones(B, dtype=torch.long),
         }
         with autocast:

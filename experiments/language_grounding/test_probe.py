@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from experiments.language_grounding.probe import draw_scene, grasp_pose, grounding_metrics, training_batch
@@ -26,9 +27,16 @@ def test_scenes_hold_the_four_cubes_apart_in_their_colours_and_are_seeded():
 
 def test_the_target_is_the_named_cube_grasped_from_above_and_the_words_name_it():
     R = pose_to_matrix(grasp_pose(torch.tensor([0.1, 0.2, 0.02]), math.pi / 2)[None])[0]
-    torch.testing.assert_close(R[:3, 3], torch.tensor([0.1, 0.2, 0.035]))
+    torch.testing.assert_close(R[:3, 3], torch.tensor([0.1, 0.2, 0.067]))  # the pre-grasp above it
     torch.testing.assert_close(R[:3, 2], torch.tensor([0.0, 0.0, -1.0]), atol=1e-6, rtol=0)  # fingers down
     torch.testing.assert_close(R[:3, 0], torch.tensor([0.0, 1.0, 0.0]), atol=1e-6, rtol=0)  # turned 90 degrees
+    # A cube turned by 90 degrees (or 0, or -90) is the same cube: the same grasp; 100 degrees is 10 off it.
+    for yaw in (0.0, -math.pi / 2, math.pi):
+        torch.testing.assert_close(pose_to_matrix(grasp_pose(torch.zeros(3), yaw)[None])[0][:3, :3], R[:3, :3])
+    x = pose_to_matrix(grasp_pose(torch.zeros(3), math.radians(100))[None])[0][:3, 0]
+    assert math.degrees(math.atan2(float(x[1]), float(x[0]))) == pytest.approx(100.0, abs=1e-4)
+    x = pose_to_matrix(grasp_pose(torch.zeros(3), math.radians(140))[None])[0][:3, 0]
+    assert math.degrees(math.atan2(float(x[1]), float(x[0]))) == pytest.approx(50.0, abs=1e-4)
     b = training_batch(torch.Generator().manual_seed(0), 16)
     for text in b["instruction"]:
         k = next(i for i, v in enumerate(PICK_COLOR_CUBE) if text in v.training_instructions)

@@ -185,7 +185,7 @@ class PatchEmbedding(nn.Module):
         stem = self.stem(images.flatten(0, 1).contiguous(memory_format=torch.channels_last))
         if film is not None:
             gain, bias = film.to(stem.dtype).repeat_interleave(V, 0)[:, :, None, None].chunk(2, 1)
-            stem = stem * (1 + gain) + bias
+            stem = stem + stem * gain + bias  # not (1 + gain): in bf16 a small gain would round away
         patches = self.patches(stem).unflatten(0, (B, V))  # (B, V, T, stem)
         prop = self.proprio(proprio)[:, None, None].expand(-1, V, patches.shape[2], -1)
         return self.fuse(torch.cat((patches, prop.to(patches.dtype)), -1)), stem
