@@ -301,35 +301,41 @@ def test_the_conv_kernel_must_be_odd_and_a_kernel_1_network_trains(tiny_config):
 
 def test_language_film_starts_as_the_identity_and_scales_and_shifts_every_stem_channel(tiny_config):
     """``network.language_film``: zero-initialised it changes nothing (a trained network loads and
-    answers as before); set by hand, every stage's stem features are ``stem * (1 + gain) + bias``
-    with gain and bias the linear map of the mean instruction token, per scene; the language is
-    then needed at every stage."""
+    answers as before); with weights, every stage's stem features are ``stem * (1 + gain) + bias``
+    with gain and bias the linear map of the mean instruction token, per scene, and every stage's
+    answer moves; the language is then needed at every stage."""
     from vihe.config import apply_overrides
 
-    images, positions, proprio, language = _inputs(tiny_config, 2)
+    images, positions, proprio, language = _inputs(tiny_config, 3)
     torch.manual_seed(0)
     plain = VIHENetwork(tiny_config).eval()
-    torch.manual_seed(0)
     film = VIHENetwork(apply_overrides(tiny_config, ["network.language_film=true"])).eval()
     missing = film.load_state_dict(plain.state_dict(), strict=False).missing_keys
     assert sorted(missing) == ["lang_film.bias", "lang_film.weight"]
+    C = tiny_config.network.stem_channels
     with torch.no_grad():
-        a, b = _incremental(plain, images, positions, proprio, language), _incremental(film, *_inputs(tiny_config, 2))
-        for x, y in zip(a, b):
+        before = _incremental(plain, images, positions, proprio, language)
+        for x, y in zip(before, _incremental(film, images, positions, proprio, language)):
             torch.testing.assert_close(x["heatmap"], y["heatmap"], rtol=0, atol=0)
-        C = tiny_config.network.stem_channels
         g = torch.Generator().manual_seed(5)
         film.lang_film.weight.copy_(torch.randn(2 * C, language.shape[-1], generator=g) * 0.1)
         film.lang_film.bias.copy_(torch.randn(2 * C, generator=g) * 0.1)
-        gain_bias = language.mean(1) @ film.lang_film.weight.T + film.lang_film.bias  # (B, 2C)
+        gain_bias = language.mean(1) @ film.lang_film.weight.T + film.lang_film.bias  # (B, 2C), by hand
+        assert not torch.allclose(gain_bias[0], gain_bias[1])  # each scene its own words' gain
+        seen = []  # what every stage hands the patch embedding
+        hook = film.patch_embed.register_forward_hook(lambda m, args, out: seen.append(args[2]))
+        after = _incremental(film, images, positions, proprio, language)
+        hook.remove()
+        assert len(seen) == 3
+        for s, (x, y) in enumerate(zip(before, after)):
+            torch.testing.assert_close(seen[s], gain_bias, rtol=1e-5, atol=1e-6)
+            assert not torch.allclose(x["heatmap"], y["heatmap"]), s  # the words reach every stage
         gain, bias = gain_bias[:, :C], gain_bias[:, C:]
         V = images[1].shape[1]
         raw = film.patch_embed.stem(images[1].flatten(0, 1))  # (B * V, C, H, W), scene-major
         per_view = gain.repeat_interleave(V, 0)[:, :, None, None], bias.repeat_interleave(V, 0)[:, :, None, None]
-        want = raw * (1 + per_view[0]) + per_view[1]
         _, stem = film.patch_embed(images[1], proprio, gain_bias)
-        torch.testing.assert_close(stem, want, rtol=1e-5, atol=1e-5)
-        assert not torch.allclose(gain_bias[0], gain_bias[1])  # each scene its own words' gain
+        torch.testing.assert_close(stem, raw * (1 + per_view[0]) + per_view[1], rtol=1e-5, atol=1e-5)
         cache = StageCache()
         film.forward_stage(0, images[0], positions[0], proprio, cache, language)
         with pytest.raises(ValueError, match="language_film"):
