@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import write_json
+from experiments.rotation_probe.probe import optimisation_step
 from experiments.rotation_probe.scenes import WORKSPACE, box_surface
 from vihe.geometry.se3 import make_transform, matrix_to_pose
 from vihe.policies.vihe.configuration import load_config
@@ -233,13 +234,7 @@ def main(argv: list[str] | None = None) -> None:
             "open": torch.ones(B, dtype=torch.long),  # the pre-grasp: still open
             "collision": torch.ones(B, dtype=torch.long),
         }
-        with autocast:
-            loss, _ = policy(batch, generator=gen)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), settings.grad_clip)
-        optimizer.step()
-        scheduler.step()
+        loss, _ = optimisation_step(policy, batch, gen, optimizer, scheduler, settings, autocast)
         losses.append(float(loss.detach()))
         seen = (step + 1) * settings.batch_size
         stop = args.max_minutes and time.time() - start > args.max_minutes * 60

@@ -172,6 +172,19 @@ def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
     return out
 
 
+def optimisation_step(policy: VIHEPolicy, batch: dict, generator, optimizer, scheduler, settings, autocast):
+    """One step as training takes it: the loss under ``autocast``, backward, the gradient clipped to
+    ``settings.grad_clip``, the optimiser and its schedule. ``-> (loss, info)`` of the forward."""
+    with autocast:
+        loss, info = policy(batch, generator=generator)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), settings.grad_clip)
+    optimizer.step()
+    scheduler.step()
+    return loss, info
+
+
 def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log) -> dict:
     torch.manual_seed(args.seed)
     policy = make_policy(design + args.set)
@@ -196,13 +209,7 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
             "open": torch.zeros(B, dtype=torch.long),
             "collision": torch.ones(B, dtype=torch.long),
         }
-        with autocast:
-            loss, info = policy(batch, generator=g)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), settings.grad_clip)
-        optimizer.step()
-        scheduler.step()
+        _, info = optimisation_step(policy, batch, g, optimizer, scheduler, settings, autocast)
         losses.append({k: float(v) for k, v in info.items() if k.endswith("rotation") or k == "loss"})
         seen = (step + 1) * settings.batch_size
         if seen % args.eval_every < settings.batch_size or step == steps - 1:
