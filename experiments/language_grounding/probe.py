@@ -7,8 +7,9 @@ uniform); the instruction is PickColorCube's, for a colour drawn per scene (trai
 instruction or one of its training paraphrases; held out: the instruction); the target is the
 pre-grasp straight above the named cube, gripper open. Every training sample is a fresh scene (scene ``i`` of step
 ``k`` from a generator seeded by ``(seed, k)``), so nothing is seen twice and no scene can be
-remembered: only reading the colour word finds the cube. The held-out scenes are each asked once
-per colour (the same scene, the four instructions).
+remembered: only reading the colour word finds the cube (``--scene-pool N``: N fixed scenes
+instead, any colour asked of each, as a finite set of demonstrations holds). The held-out scenes are
+each asked once per colour (the same scene, the four instructions).
 
 Per evaluation and stage: ``named``, the share of answers whose nearest cube (xy) is the named one
 (a policy deaf to the words: 0.25); ``within_3cm`` of the named cube's centre (xy); ``spread``, the
@@ -43,6 +44,7 @@ Tensor = torch.Tensor
 
 COLORS = list(CUBE_COLORS)
 EVAL_SEED = 99_991
+POOL_SEED = 4_242
 _DOWN = torch.diag(torch.tensor([1.0, -1.0, -1.0]))  # the fingers' z down onto the top
 
 
@@ -111,9 +113,13 @@ def pad(scenes: list[dict]) -> dict:
     return {"points": points, "colors": colors, "valid": valid}
 
 
-def training_batch(generator: torch.Generator, size: int) -> dict:
-    """``size`` fresh scenes, each with a colour drawn and one of its training wordings."""
-    scenes = [draw_scene(generator) for _ in range(size)]
+def training_batch(generator: torch.Generator, size: int, pool: list[dict] | None = None) -> dict:
+    """``size`` scenes, each with a colour drawn and one of its training wordings: fresh ones, or
+    drawn from ``pool`` (a fixed set, as a finite set of demonstrations is)."""
+    if pool:
+        scenes = [pool[int(i)] for i in torch.randint(len(pool), (size,), generator=generator)]
+    else:
+        scenes = [draw_scene(generator) for _ in range(size)]
     named = torch.randint(4, (size,), generator=generator)
     texts, poses = [], []
     for s, k in zip(scenes, named.tolist()):
@@ -190,6 +196,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--samples", type=int, default=8000)
     parser.add_argument("--eval-every", type=int, default=2000)
     parser.add_argument("--eval-scenes", type=int, default=48)
+    parser.add_argument(
+        "--scene-pool", type=int, default=0, help="train on this many fixed scenes (0: a fresh scene per sample)"
+    )
     parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: cpu-small's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None)
@@ -209,23 +218,31 @@ def main(argv: list[str] | None = None) -> None:
     autocast = autocast_for(settings.precision, torch.device("cpu"))
     g = torch.Generator().manual_seed(EVAL_SEED)
     scenes = [draw_scene(g) for _ in range(args.eval_scenes)]
+    g = torch.Generator().manual_seed(POOL_SEED)
+    pool = [draw_scene(g) for _ in range(args.scene_pool)]
     header = {
         "init": args.init,
         "overrides": args.set,
         "fresh_tensors": fresh,
         "optimisation": {"lr": settings.lr, "batch_size": settings.batch_size, "warmup_steps": settings.warmup_steps},
         "samples": args.samples,
+        "scene_pool": args.scene_pool,
         "eval_scenes": args.eval_scenes,
         "seed": args.seed,
         "threads": torch.get_num_threads(),
     }
-    curve = [{"samples": 0, "seconds": 0.0, **evaluate(policy, scenes)}]
+
+    def measure() -> dict:  # held out; and on the pool's scenes themselves (can it tell them apart?)
+        out = evaluate(policy, scenes)
+        return {**out, "pool_scenes": evaluate(policy, pool[: args.eval_scenes])} if pool else out
+
+    curve = [{"samples": 0, "seconds": 0.0, **measure()}]
     print(curve[-1], flush=True)
     start, losses = time.time(), []
     policy.train()
     for step in range(steps):
         gen = step_generator(args.seed, step)
-        b = training_batch(gen, settings.batch_size)
+        b = training_batch(gen, settings.batch_size, pool)
         B = len(b["instruction"])
         batch = {
             **{k: b[k] for k in ("points", "colors", "valid", "pose")},
@@ -241,7 +258,7 @@ def main(argv: list[str] | None = None) -> None:
         if seen % args.eval_every < settings.batch_size or step == steps - 1 or stop:
             point = {"samples": seen, "seconds": round(time.time() - start, 1)}
             point["train_loss_last_100"] = round(sum(losses[-100:]) / len(losses[-100:]), 4)
-            point.update(evaluate(policy, scenes))
+            point.update(measure())
             curve.append(point)
             print(point, flush=True)
             write_json(args.json, {**header, "partial": True, "curve": curve})

@@ -54,3 +54,14 @@ def test_grounding_metrics_against_hand_computed_values():
     assert m["spread_cm_median"] == round(100 * math.hypot(0.2, 0.25), 3)
     deaf = np.repeat(cubes[:, :1], 4, axis=1)  # the same answer whatever is said
     assert grounding_metrics(deaf, cubes) == {"named": 0.25, "within_3cm": 0.25, "spread_cm_median": 0.0}
+
+
+def test_a_scene_pool_trains_on_its_scenes_only_with_any_colour_asked():
+    g = torch.Generator().manual_seed(1)
+    pool = [draw_scene(g) for _ in range(2)]
+    b = training_batch(torch.Generator().manual_seed(0), 12, pool)
+    for points, pose in zip(b["points"], b["pose"]):
+        which = [k for k, s in enumerate(pool) if torch.equal(points[: len(s["points"])], s["points"])]
+        assert len(which) == 1  # every sample is one of the pool's scenes
+        assert (pool[which[0]]["cubes"][:, :2] - pose[:2]).norm(dim=-1).min() < 1e-5  # aimed at one of its cubes
+    assert len(set(b["instruction"])) > 2  # the same scenes, asked for different cubes
