@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import write_json
-from experiments.rotation_probe.probe import optimisation_step
+from experiments.rotation_probe.probe import optimisation_step, proprio
 from experiments.rotation_probe.scenes import WORKSPACE, box_surface
 from vihe.geometry.se3 import make_transform, matrix_to_pose
 from vihe.policies.vihe.configuration import load_config
@@ -127,11 +127,6 @@ def training_batch(generator: torch.Generator, size: int, pool: list[dict] | Non
         texts.append(wordings[int(torch.randint(len(wordings), (1,), generator=generator))])
         poses.append(grasp_pose(s["cubes"][k], float(s["yaws"][k])))
     return {**pad(scenes), "instruction": texts, "pose": torch.stack(poses)}
-
-
-def proprio(batch: int) -> Tensor:
-    """Gripper open, fingers apart, the first decision. ``-> (B, 4)``."""
-    return torch.tensor([[1.0, 0.04, 0.04, 1.0]]).expand(batch, 4)
 
 
 def grounding_metrics(answers: np.ndarray, cubes: np.ndarray) -> dict:
