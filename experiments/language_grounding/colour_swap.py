@@ -49,6 +49,38 @@ def swap_metrics(positions: np.ndarray, truth: np.ndarray, own: np.ndarray) -> d
     }
 
 
+def swap_report(policy, dataset, texts: list[str], indices=None) -> dict:
+    """Act on samples ``indices`` of ``dataset`` (all by default) once per instruction of ``texts``
+    (the task's variations, canonical wordings): :func:`swap_metrics` per stage, over every sample
+    and over the first decisions alone (``first_decision``; when there are any)."""
+    per_stage: dict[int, list] = {}
+    truth, own, decision = [], [], []
+    was_training = policy.training
+    policy.eval()
+    with torch.no_grad():
+        for idx in range(len(dataset)) if indices is None else indices:
+            decision.append(dataset.decision(idx))
+            batch = dataset.batch([idx] * len(texts), random_instruction=False)
+            # the episode's first instruction is its variation's canonical one
+            own.append(texts.index(batch["instruction"][0]))
+            results = policy.act(
+                batch["points"], batch["colors"], batch["valid"], batch["proprio"], texts,
+                gripper_pose=batch["gripper_pose"],
+            )  # fmt: skip
+            for r in results:
+                per_stage.setdefault(r.stage, []).append(r.pose[:, :3].cpu().numpy())
+            truth.append(batch["pose"][0, :3].numpy())
+    policy.train(was_training)
+    first = np.array(decision) == 0
+    report = {f"stage{s}": swap_metrics(np.stack(p), np.stack(truth), np.array(own)) for s, p in per_stage.items()}
+    if first.any():
+        report["first_decision"] = {
+            f"stage{s}": swap_metrics(np.stack(p)[first], np.stack(truth)[first], np.array(own)[first])
+            for s, p in per_stage.items()
+        }
+    return report
+
+
 def main(argv: list[str] | None = None) -> None:
     from vihe.policies.factory import make_policy
     from vihe.sim.maniskill import COLOR_TASKS as TASKS
@@ -66,34 +98,12 @@ def main(argv: list[str] | None = None) -> None:
     policy = make_policy(args.policy)
     policy.eval()
     report = {"policy": args.policy, "data": args.data, "tasks": {}}
-    with tempfile.TemporaryDirectory() as cache, torch.no_grad():
+    with tempfile.TemporaryDirectory() as cache:
         for folder in args.data:
             task = Path(folder).name
-            variations = TASKS[task].task_variations
-            texts = [v.instruction for v in variations]
+            texts = [v.instruction for v in TASKS[task].task_variations]
             dataset = load_datasets(policy.config, [folder], cache, keyframes_only=True, progress=False)
-            per_stage: dict[int, list] = {}
-            truth, own, decision = [], [], []
-            for idx in range(len(dataset)):
-                decision.append(dataset.decision(idx))
-                batch = dataset.batch([idx] * len(texts), random_instruction=False)
-                # the episode's first instruction is its variation's canonical one
-                own.append(texts.index(batch["instruction"][0]))
-                results = policy.act(
-                    batch["points"], batch["colors"], batch["valid"], batch["proprio"], texts,
-                    gripper_pose=batch["gripper_pose"],
-                )  # fmt: skip
-                for r in results:
-                    per_stage.setdefault(r.stage, []).append(r.pose[:, :3].cpu().numpy())
-                truth.append(batch["pose"][0, :3].numpy())
-            first = np.array(decision) == 0
-            report["tasks"][task] = {
-                f"stage{s}": swap_metrics(np.stack(p), np.stack(truth), np.array(own)) for s, p in per_stage.items()
-            }
-            report["tasks"][task]["first_decision"] = {
-                f"stage{s}": swap_metrics(np.stack(p)[first], np.stack(truth)[first], np.array(own)[first])
-                for s, p in per_stage.items()
-            }
+            report["tasks"][task] = swap_report(policy, dataset, texts)
             print(task, report["tasks"][task], flush=True)
     write_json(args.json, report)
 

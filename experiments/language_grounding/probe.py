@@ -11,6 +11,13 @@ remembered: only reading the colour word finds the cube (``--scene-pool N``: N f
 instead, any colour asked of each, as a finite set of demonstrations holds). The held-out scenes are
 each asked once per colour (the same scene, the four instructions).
 
+Real data instead (``--data FOLDER``): the training samples are the first decisions (the frames before
+the first keyframe: the approach to the named cube) of PickColorCube-v1 demonstrations, batched and
+augmented as ``vihe train`` does, with their own proprioception and one of the episode's wordings.
+``--eval-data FOLDER ...`` adds, at every evaluation, :func:`..colour_swap.swap_report` on those
+demonstrations' first decisions (the same measure as ``colour_swap.py``): synthetic or real training,
+the same question asked of real renders.
+
 Per evaluation and stage: ``named``, the share of answers whose nearest cube (xy) is the named one
 (a policy deaf to the words: 0.25); ``within_3cm`` of the named cube's centre (xy); ``spread``, the
 median over scenes of the largest distance between the four instructions' answers (a deaf policy: 0).
@@ -24,12 +31,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from benchmarks.common import write_json
+from benchmarks.common import require_folders, write_json
+from experiments.language_grounding.colour_swap import swap_report
 from experiments.rotation_probe.probe import optimisation_step, proprio
 from experiments.rotation_probe.scenes import WORKSPACE, box_surface
 from vihe.geometry.se3 import make_transform, matrix_to_pose
@@ -37,7 +47,7 @@ from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.sim.variations import CUBE_COLORS, CUBE_HALF_SIZE, CUBE_REGION, MIN_GAP, PICK_COLOR_CUBE
 from vihe.training.config import TRAINING_PRESETS
-from vihe.training.loop import step_generator
+from vihe.training.loop import augment_batch, load_datasets, step_generator
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler
 
 Tensor = torch.Tensor
@@ -194,16 +204,37 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--scene-pool", type=int, default=0, help="train on this many fixed scenes (0: a fresh scene per sample)"
     )
+    parser.add_argument(
+        "--data", default=None, help="train on the first decisions of these PickColorCube-v1 demonstrations (a folder)"
+    )
+    parser.add_argument(
+        "--eval-data", nargs="*", default=[], help="PickColorCube-v1 folders whose first decisions each evaluation acts on"
+    )
     parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: cpu-small's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--max-minutes", type=float, default=None)
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
+    folders = ([args.data] if args.data else []) + args.eval_data
+    require_folders(folders)
+    for folder in folders:
+        if Path(folder).name != "PickColorCube-v1":
+            parser.error(f"{folder}: expected a PickColorCube-v1 folder of demonstrations")
+    if args.data and args.scene_pool:
+        parser.error("--data and --scene-pool: one source of training samples")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     policy, fresh = make_policy(args.init, args.set)
+    cache = tempfile.TemporaryDirectory()
+    real = {f: load_datasets(policy.config, [f], cache.name, keyframes_only=True, progress=False) for f in args.eval_data}
+    real_firsts = {f: [i for i in range(len(d)) if d.decision(i) == 0] for f, d in real.items()}
+    texts = [v.instruction for v in PICK_COLOR_CUBE]
+    train_set, train_firsts = None, []
+    if args.data:
+        train_set = load_datasets(policy.config, [args.data], cache.name, progress=False)
+        train_firsts = [i for i in range(len(train_set)) if train_set.decision(i) == 0]
     settings = TRAINING_PRESETS["cpu-small"]
     if args.lr is not None:
         settings = dataclasses.replace(settings, lr=args.lr)
@@ -222,6 +253,9 @@ def main(argv: list[str] | None = None) -> None:
         "optimisation": {"lr": settings.lr, "batch_size": settings.batch_size, "warmup_steps": settings.warmup_steps},
         "samples": args.samples,
         "scene_pool": args.scene_pool,
+        "data": args.data,
+        "first_decision_samples": len(train_firsts) if args.data else None,
+        "eval_data": {f: len(i) for f, i in real_firsts.items()},
         "eval_scenes": args.eval_scenes,
         "seed": args.seed,
         "threads": torch.get_num_threads(),
@@ -229,7 +263,11 @@ def main(argv: list[str] | None = None) -> None:
 
     def measure() -> dict:  # held out; and on the pool's scenes themselves (can it tell them apart?)
         out = evaluate(policy, scenes)
-        return {**out, "pool_scenes": evaluate(policy, pool[: args.eval_scenes])} if pool else out
+        if pool:
+            out["pool_scenes"] = evaluate(policy, pool[: args.eval_scenes])
+        for f, d in real.items():  # real renders' first decisions, colour_swap's measure
+            out.setdefault("real_first_decisions", {})[f] = swap_report(policy, d, texts, real_firsts[f])
+        return out
 
     curve = [{"samples": 0, "seconds": 0.0, **measure()}]
     print(curve[-1], flush=True)
@@ -237,15 +275,20 @@ def main(argv: list[str] | None = None) -> None:
     policy.train()
     for step in range(steps):
         gen = step_generator(args.seed, step)
-        b = training_batch(gen, settings.batch_size, pool)
-        B = len(b["instruction"])
-        batch = {
-            **{k: b[k] for k in ("points", "colors", "valid", "pose")},
-            "proprio": proprio(B),
-            "language": policy.encode_language(b["instruction"]),
-            "open": torch.ones(B, dtype=torch.long),  # the pre-grasp: still open
-            "collision": torch.ones(B, dtype=torch.long),
-        }
+        if train_set is not None:  # real first decisions, as `vihe train` batches and augments them
+            picks = torch.randint(len(train_firsts), (settings.batch_size,), generator=gen)
+            batch = train_set.batch([train_firsts[int(i)] for i in picks], gen)
+            augment_batch(batch, policy.config, gen)
+        else:
+            b = training_batch(gen, settings.batch_size, pool)
+            B = len(b["instruction"])
+            batch = {
+                **{k: b[k] for k in ("points", "colors", "valid", "pose")},
+                "proprio": proprio(B),
+                "language": policy.encode_language(b["instruction"]),
+                "open": torch.ones(B, dtype=torch.long),  # the pre-grasp: still open
+                "collision": torch.ones(B, dtype=torch.long),
+            }
         loss, _ = optimisation_step(policy, batch, gen, optimizer, scheduler, settings, autocast)
         losses.append(float(loss.detach()))
         seen = (step + 1) * settings.batch_size
@@ -261,6 +304,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"stopped at {seen} samples: --max-minutes {args.max_minutes}", flush=True)
             break
     write_json(args.json, {**header, "minutes": round((time.time() - start) / 60, 2), "curve": curve})
+    cache.cleanup()
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from benchmarks.common import write_json
-from experiments.rotation_probe.scenes import WORKSPACE, SceneSpec, draw_batch
+from experiments.rotation_probe.scenes import ALL_KINDS, OBJECT_KINDS, WORKSPACE, SceneSpec, draw_batch
 from vihe.data.augment import in_hand_rig_placement
 from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_6d_to_matrix, rotation_angle
 from vihe.policies.vihe.configuration import load_config
@@ -399,6 +399,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-scenes", type=int, default=96)
     parser.add_argument("--yaw-deg", type=float, default=60.0)
     parser.add_argument("--tilt-deg", type=float, default=10.0)
+    parser.add_argument(
+        "--kinds", default=",".join(OBJECT_KINDS), help=f"objects drawn, comma-separated, of {', '.join(ALL_KINDS)}"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--reference-lr", type=float, default=1e-3)
     parser.add_argument("--reference-optimizer", choices=("adamw", "lamb"), default="adamw")
@@ -413,7 +416,11 @@ def main(argv: list[str] | None = None) -> None:
     if not known:
         choices = f"vihe:<{'|'.join(DESIGNS)}> or reference:<{'|'.join(REFERENCES)}>"
         parser.error(f"--design {args.design!r}: expected {choices}")
-    spec = SceneSpec(yaw_deg=args.yaw_deg, tilt_deg=args.tilt_deg)
+    kinds = tuple(k for k in args.kinds.split(",") if k)
+    unknown = sorted(set(kinds) - set(ALL_KINDS))
+    if unknown or not kinds:
+        parser.error(f"--kinds {args.kinds!r}: expected some of {', '.join(ALL_KINDS)}")
+    spec = SceneSpec(kinds=kinds, yaw_deg=args.yaw_deg, tilt_deg=args.tilt_deg)
     g = torch.Generator().manual_seed(EVAL_SEED)
     scenes = [draw_batch(spec, g, 16) for _ in range(math.ceil(args.eval_scenes / 16))]
 

@@ -2,7 +2,7 @@
 
 Each scene is a fused point cloud (world frame, metres, the ManiSkill workspace and table frame)
 of a table patch and one object (a peg with a capped, coloured head; a plug with two prongs; a
-box with six coloured faces) at a random pose: yaw uniform over ``yaw_deg`` (PegInsertionSide and
+box with six coloured faces; or, drawn only when asked for, PlugCharger's charger) at a random pose: yaw uniform over ``yaw_deg`` (PegInsertionSide and
 PlugCharger draw their objects' yaw over +-60 degrees), roll and pitch uniform over ``tilt_deg`` (a
 peg a little turned in the hand). The target gripper pose is a fixed grasp in the object's frame
 (fingers down onto its top, closing across it), so its rotation is a function of the object's,
@@ -46,8 +46,17 @@ _OBJECTS: dict[str, list[tuple]] = {
             [(0.9, 0.2, 0.2), (0.2, 0.8, 0.3), (0.2, 0.3, 0.9), (0.9, 0.8, 0.2), (0.8, 0.3, 0.8), (0.3, 0.8, 0.8)],
         )
     ],
+    # ManiSkill's PlugCharger charger (its _base_size, _peg_size, _peg_gap): a 4 x 3 x 2.4 cm base
+    # behind two 1.6 cm prongs 1.5 mm thick, all white (the prongs metallic, greyer in a render).
+    "charger": [
+        ((-0.02, 0.0, 0.0), (0.02, 0.015, 0.012), (0.9, 0.9, 0.9)),
+        ((0.008, 0.007, 0.0), (0.008, 0.00075, 0.0032), (0.75, 0.75, 0.78)),
+        ((0.008, -0.007, 0.0), (0.008, 0.00075, 0.0032), (0.75, 0.75, 0.78)),
+    ],
 }
-OBJECT_KINDS = tuple(_OBJECTS)
+OBJECT_KINDS = ("peg", "plug", "box")
+"""The kinds drawn by default (the charger only when asked for, so earlier rows keep their scenes)."""
+ALL_KINDS = tuple(_OBJECTS)
 
 # The grasp in the object's frame: turned 180 degrees about x (the fingers' z down onto the top),
 # at the top face a little behind the centre (behind the peg's head, the plug's prongs).
@@ -110,7 +119,7 @@ def object_cloud(kind: str, generator: torch.Generator, density: float) -> tuple
 def grasp_in_object(kind: str) -> Tensor:
     """The target gripper pose in the object's frame ``(4, 4)``."""
     top = max(c[2] + h[2] for c, h, _ in _OBJECTS[kind])
-    behind = {"peg": -0.02, "plug": -0.005, "box": -0.01}[kind]
+    behind = {"peg": -0.02, "plug": -0.005, "box": -0.01, "charger": -0.02}[kind]  # the charger: over its base
     return make_transform(_GRASP_R, torch.tensor([behind, 0.0, top - 0.005]))
 
 

@@ -88,3 +88,25 @@ def test_the_crop_is_centred_on_the_targets_pixel_in_every_view_that_sees_it():
         for v in range(5):
             assert window[b, v, 0, CROP // 2, CROP // 2] == 1.0 + v
             assert window[b, v].sum() == 1.0 + v  # nothing else of the view, no other view's mark
+
+
+def test_the_charger_has_maniskills_shape_and_is_drawn_only_when_asked_for():
+    assert "charger" not in SceneSpec().kinds
+    spec = SceneSpec(kinds=("charger",), tilt_deg=0.0, depth_noise=0.0)
+    scene = draw_scene(spec, torch.Generator().manual_seed(4))
+    T_obj_world = torch.linalg.inv(scene["T_world_object"]).float()
+    local = scene["points"] @ T_obj_world[:3, :3].T + T_obj_world[:3, 3]
+    on = (local.abs() <= torch.tensor([0.05, 0.05, 0.03])).all(-1) & (scene["points"][:, 2] > 1e-4)
+    obj = local[on]
+    # the base spans x in [-4, 0] cm, y +-1.5 cm, z +-1.2 cm; the prongs reach 1.6 cm in front of it,
+    # 1.5 mm thick at y = +-7 mm, 6.4 mm tall
+    base = obj[obj[:, 0] < -1e-4]
+    assert torch.allclose(base.min(0).values, torch.tensor([-0.04, -0.015, -0.012]), atol=1.5e-3)
+    assert torch.allclose(base.max(0).values, torch.tensor([0.0, 0.015, 0.012]), atol=1.5e-3)
+    prongs = obj[obj[:, 0] > 1e-3]
+    assert len(prongs) > 0 and prongs[:, 0].max() <= 0.0165
+    assert ((prongs[:, 1].abs() - 0.007).abs() <= 0.0008).all() and (prongs[:, 2].abs() <= 0.0033).all()
+    # resting on the table, fingers down over the base's centre
+    assert abs(float(scene["T_world_object"][2, 3]) - 0.012) < 1e-5
+    grasp = grasp_in_object("charger")
+    assert torch.allclose(grasp[:3, 3], torch.tensor([-0.02, 0.0, 0.007]))
