@@ -257,3 +257,28 @@ def test_targets_outside_the_workspace_are_counted_and_a_wrong_workspace_is_name
     assert check_targets_in_bounds([episode([(0.2, 0.0, 0.8)]), episode([(0.1, 0.1, 1.7)])], rlbench) == 1
     with pytest.raises(ConfigError, match=r"2 of 3 training targets lie outside the workspace.*workspace=\["):
         check_targets_in_bounds([episode([(0.0, 0.0, 0.02), (0.1, 0.0, 0.1), (0.2, 0.0, 0.8)])], rlbench)
+
+
+def test_decision_weights_draw_early_decisions_that_much_more_often(episode_dir, tmp_path):
+    ds = SampleDataset(_cache(episode_dir, tmp_path, stride=10))
+    decision = torch.tensor([ds.decision(i) for i in range(len(ds))])
+    assert {0, 1, 2} <= set(decision.tolist())
+
+    def gen():
+        return torch.Generator().manual_seed(3)
+
+    # no weights (or all 1) is the uniform draw of every earlier run, index for index
+    uniform = torch.randint(len(ds), (64,), generator=gen())
+    assert torch.equal(ds.draw(64, gen()), uniform) and torch.equal(ds.draw(64, gen(), (1.0, 1.0)), uniform)
+    weights = (5.0, 2.0)
+    drawn = ds.draw(200_000, gen(), weights)
+    assert torch.equal(drawn, ds.draw(200_000, gen(), weights))
+    w = torch.tensor([weights[d] if d < 2 else 1.0 for d in decision.tolist()], dtype=torch.float64)
+    counts = torch.bincount(drawn, minlength=len(ds)).double()
+    share = {k: float(counts[decision == k].sum() / len(drawn)) for k in (0, 1)}
+    for k in (0, 1):
+        assert abs(share[k] - float(w[decision == k].sum() / w.sum())) < 0.01
+    # within a decision every sample alike: per sample, decision 0 five times and 1 twice a later one
+    later = counts[decision >= 2].mean()
+    assert abs(float(counts[decision == 0].mean() / later) - 5.0) < 0.3
+    assert abs(float(counts[decision == 1].mean() / later) - 2.0) < 0.15

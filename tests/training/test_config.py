@@ -33,6 +33,11 @@ def test_overrides_go_to_the_training_settings_or_to_the_policy():
         load_train_config("cpu-small", ["training.lrr=1"])
     with pytest.raises(ConfigError, match="not a preset"):
         load_train_config("cpu-smol")
+    weighted = load_train_config("cpu-small", ["training.decision_weights=[4,2.5]"]).training
+    assert weighted.decision_weights == (4.0, 2.5)
+    for bad in ("[0]", "[3,-1]"):
+        with pytest.raises(ConfigError, match="training.decision_weights: expected finite weights > 0"):
+            load_train_config("cpu-small", [f"training.decision_weights={bad}"])
 
 
 def test_a_train_config_file_and_a_policy_file_with_a_training_section_both_load(tmp_path):

@@ -276,6 +276,7 @@ class SampleDataset:
         self.index = [(e, i) for e, ep in enumerate(episodes) for i in range(len(ep))]
         self.max_points = max_points
         self.max_keyframe_steps = max_keyframe_steps
+        self._decisions: Tensor | None = None  # (len,) each sample's decision, built when a weighted draw needs it
 
     def __len__(self) -> int:
         return len(self.index)
@@ -287,6 +288,19 @@ class SampleDataset:
 
     def instructions(self) -> list[str]:
         return sorted({t for ep in self.episodes for t in ep.instructions})
+
+    def draw(self, count: int, generator: torch.Generator, decision_weights: tuple[float, ...] = ()) -> Tensor:
+        """``count`` sample indices ``(count,)``, drawn with replacement: uniformly, or each sample
+        of decision ``k`` with weight ``decision_weights[k]`` (decisions past the list: 1). Empty
+        weights (or all 1) are the uniform draw, the same indices for the same generator as ever."""
+        if all(w == 1.0 for w in decision_weights):
+            return torch.randint(len(self), (count,), generator=generator)
+        if self._decisions is None:
+            self._decisions = torch.tensor([self.decision(i) for i in range(len(self))])
+        table = torch.ones(int(self._decisions.max()) + 1, dtype=torch.float64)
+        k = min(len(decision_weights), len(table))
+        table[:k] = torch.tensor(decision_weights[:k], dtype=torch.float64)
+        return torch.multinomial(table[self._decisions], count, replacement=True, generator=generator)
 
     def batch(
         self,

@@ -46,6 +46,12 @@ class TrainingConfig:
             starts the new ones at zero, so a switch that appends features to a head's input (the
             ``conv`` and ``window`` rotation readers) starts from a policy that answers exactly as
             the source did; ``init_from.json`` lists them as ``widened``.
+        decision_weights: how likely a sample of an episode's decision 0, 1, ... is drawn against
+            a sample of any later decision (weight 1); empty (the default): every sample alike. In
+            a task whose instruction picks one of several objects, the decisions that approach the
+            object are the only ones that depend on the words (with it in hand, every instruction
+            asks for the same motion), so with uniform draws those few samples are all that teach
+            the words.
     """
 
     batch_size: int = 3
@@ -62,8 +68,13 @@ class TrainingConfig:
     save_every: int = 500
     init_from: str | None = None
     init_reshaped: Literal["error", "fresh", "widen"] = "error"
+    decision_weights: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        if not all(0 < w < float("inf") for w in self.decision_weights):
+            raise ConfigError(
+                f"training.decision_weights: expected finite weights > 0, got {list(self.decision_weights)}"
+            )
         if self.batch_size < 1:
             raise ConfigError(f"training.batch_size: expected >= 1, got {self.batch_size}")
         if self.lr <= 0:

@@ -388,7 +388,7 @@ def train(
         torch.manual_seed(
             int(torch.randint(2**62, (1,), generator=step_generator(tc.seed, step, 20_000 + info.rank)))
         )  # dropout
-        indices = torch.randint(len(train_set), (tc.batch_size * info.world,), generator=g_global)
+        indices = train_set.draw(tc.batch_size * info.world, g_global, tc.decision_weights)
         mine = range(info.rank * tc.batch_size, (info.rank + 1) * tc.batch_size)
         seeds = [int(torch.randint(2**62, (1,), generator=step_generator(tc.seed, step, 10_000 + j))) for j in mine]
         batch = train_set.batch(indices[mine.start : mine.stop], sample_seeds=seeds)
