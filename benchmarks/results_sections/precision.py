@@ -114,6 +114,22 @@ def probe_rows() -> list[dict]:
     return [r for r in runs if not r.get("partial")]
 
 
+_DEFAULT_SCENES = {"kinds": ["peg", "plug", "box"], "yaw_deg": 60.0, "tilt_deg": 10.0}
+
+
+def _scene_label(run: dict) -> str:
+    """What a run changed of the probe's default scenes and in-hand turns, for its row's label."""
+    spec, parts = run["scenes"], []
+    if spec["kinds"] != _DEFAULT_SCENES["kinds"]:
+        parts.append(", ".join(spec["kinds"]))
+    if spec["tilt_deg"] != _DEFAULT_SCENES["tilt_deg"] or spec["yaw_deg"] != _DEFAULT_SCENES["yaw_deg"]:
+        parts.append(f"yaw ±{spec['yaw_deg']:.0f}°, tilt ±{spec['tilt_deg']:.0f}°")
+    turns = [o for o in run.get("config_overrides", []) if o.startswith("augmentation.in_hand_rotation")]
+    if turns and run["design"].startswith("reference:"):  # a VIHE design's turns are in its name
+        parts.append(", ".join(f"`{o.removeprefix('augmentation.')}`" for o in turns))
+    return f" [{'; '.join(parts)}]" if parts else ""
+
+
 def rotation_probe_section(out_dir: Path) -> list[str]:
     """``experiments/rotation_probe``: held-out rotation error per stage against samples seen, per
     head design, beside plain CNNs reading the same renders."""
@@ -135,7 +151,7 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
             rot = [c[f"stage{s}"]["rotation_median_deg"] for s in range(3)]
             rows.append(
                 {
-                    "design": run["design"],
+                    "design": run["design"] + _scene_label(run),
                     "samples": last["samples"],
                     "stage 0 / 1 / 2 rotation median (deg)": " / ".join(f"{v:.1f}" for v in rot),
                     "stage 2 / stage 0": f"{rot[2] / rot[0]:.2f}",
@@ -147,18 +163,19 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                 }
             )
             stage2 = [q["chained"]["stage2"]["rotation_median_deg"] for q in curve]
-            (line,) = acting.plot(x, stage2, label=run["design"])
+            (line,) = acting.plot(x, stage2, label=run["design"] + _scene_label(run))
             reading.plot(
                 x,
                 [q["at_perturbed_truth"]["stage2"]["rotation_median_deg"] for q in curve],
                 color=line.get_color(),
-                label=run["design"],
+                label=run["design"] + _scene_label(run),
             )
         else:
             h = last["held_out"]
             rows.append(
                 {
-                    "design": f"{run['design']}: {run['regresses']} ({run.get('optimiser', 'AdamW 0.001')})",
+                    "design": f"{run['design']}: {run['regresses']} ({run.get('optimiser', 'AdamW 0.001')})"
+                    + _scene_label(run),
                     "samples": last["samples"],
                     "stage 0 / 1 / 2 rotation median (deg)": f"{h['rotation_median_deg']:.1f}",
                     "stage 2 / stage 0": "-",
@@ -167,9 +184,10 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                 }
             )
             axis = acting if run["design"].endswith("stage0") else reading
-            label = run["design"] + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "")
+            label = run["design"] + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "") + _scene_label(run)
             axis.plot(x, [q["held_out"]["rotation_median_deg"] for q in curve], "--", label=label)
-    acting.axhline(runs[0]["scene_blind_rotation_median_deg"], color="grey", lw=0.8, label="scene-blind answer")
+    base = next((r for r in runs if r["scenes"] == _DEFAULT_SCENES), runs[0])
+    acting.axhline(base["scene_blind_rotation_median_deg"], color="grey", lw=0.8, label="scene-blind answer")
     acting.set(xlabel="training samples", ylabel="median rotation error (deg)", title="acting: stage 2 (chained)")
     reading.set(xlabel="training samples", title="in-hand rig at the perturbed truth: its turn read")
     for axis in (acting, reading):
@@ -179,15 +197,16 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
     png = out_dir / "rotation_probe.png"
     fig.savefig(png, dpi=110)
     plt.close(fig)
-    spec = runs[0]["scenes"]
+    spec = base["scenes"]
     return [
         "## The rotation-reading probe (`experiments/rotation_probe`)",
         "",
         (
             f"Synthetic scenes of one asymmetric object ({', '.join(spec['kinds'])}) at yaw ±{spec['yaw_deg']:.0f}°, "
             f"roll and pitch ±{spec['tilt_deg']:.0f}°; the target a fixed grasp in the object's frame; every training "
-            f"sample a fresh scene; {runs[0]['eval_scenes']} held-out scenes. A scene-blind answer errs "
-            f"{runs[0]['scene_blind_rotation_median_deg']:.1f}° (median)."
+            f"sample a fresh scene; {base['eval_scenes']} held-out scenes. A scene-blind answer errs "
+            f"{base['scene_blind_rotation_median_deg']:.1f}° (median). A row in brackets names what it changed: "
+            "other objects (the charger: ManiSkill's PlugCharger shape), ranges, or the in-hand rigs' turns."
         ),
         "",
         f"![rotation error against samples]({png.name})",

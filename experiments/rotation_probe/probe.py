@@ -374,7 +374,7 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
     target = "the absolute rotation" if stage == 0 else f"the stage-{stage} rig's turn"
     target += f" from stage {stage}'s renders" + (f", {CROP}-pixel windows at the target" if crop else "")
     optimiser = "cpu-small's LAMB schedule" if scheduler is not None else f"AdamW {args.reference_lr}"
-    return {"regresses": target, "optimiser": optimiser, "curve": curve}
+    return {"regresses": target, "optimiser": optimiser, "config_overrides": args.set, "curve": curve}
 
 
 # -------------------------------------------------------------------------------------- main
