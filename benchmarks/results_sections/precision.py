@@ -124,9 +124,12 @@ def _scene_label(run: dict) -> str:
         parts.append(", ".join(spec["kinds"]))
     if spec["tilt_deg"] != _DEFAULT_SCENES["tilt_deg"] or spec["yaw_deg"] != _DEFAULT_SCENES["yaw_deg"]:
         parts.append(f"yaw ±{spec['yaw_deg']:.0f}°, tilt ±{spec['tilt_deg']:.0f}°")
-    turns = [o for o in run.get("config_overrides", []) if o.startswith("augmentation.in_hand_rotation")]
-    if turns and run["design"].startswith("reference:"):  # a VIHE design's turns are in its name
-        parts.append(", ".join(f"`{o.removeprefix('augmentation.')}`" for o in turns))
+    # a reference row's overrides are all its own; a VIHE row's design names its own, so only the
+    # ones added to it (``extra_overrides``; older files: none recorded)
+    reference = run["design"].startswith("reference:")
+    extra = run.get("config_overrides", []) if reference else run.get("extra_overrides", [])
+    if extra:
+        parts.append(", ".join(f"`{o}`" for o in extra))
     return f" [{'; '.join(parts)}]" if parts else ""
 
 
@@ -187,7 +190,7 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
             label = run["design"] + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "") + _scene_label(run)
             axis.plot(x, [q["held_out"]["rotation_median_deg"] for q in curve], "--", label=label)
     base = next((r for r in runs if r["scenes"] == _DEFAULT_SCENES), runs[0])
-    acting.axhline(base["scene_blind_rotation_median_deg"], color="grey", lw=0.8, label="scene-blind answer")
+    acting.axhline(base["scene_blind_rotation_median_deg"], color="grey", lw=0.8, label="scene-blind answer (default scenes)")
     acting.set(xlabel="training samples", ylabel="median rotation error (deg)", title="acting: stage 2 (chained)")
     reading.set(xlabel="training samples", title="in-hand rig at the perturbed truth: its turn read")
     for axis in (acting, reading):

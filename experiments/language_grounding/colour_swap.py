@@ -52,7 +52,8 @@ def swap_metrics(positions: np.ndarray, truth: np.ndarray, own: np.ndarray) -> d
 def swap_report(policy, dataset, texts: list[str], indices=None) -> dict:
     """Act on samples ``indices`` of ``dataset`` (all by default) once per instruction of ``texts``
     (the task's variations, canonical wordings): :func:`swap_metrics` per stage, over every sample
-    and over the first decisions alone (``first_decision``; when there are any)."""
+    and over the first decisions alone (``first_decision``; when some samples are first decisions
+    and some are not)."""
     per_stage: dict[int, list] = {}
     truth, own, decision = [], [], []
     was_training = policy.training
@@ -73,7 +74,7 @@ def swap_report(policy, dataset, texts: list[str], indices=None) -> dict:
     policy.train(was_training)
     first = np.array(decision) == 0
     report = {f"stage{s}": swap_metrics(np.stack(p), np.stack(truth), np.array(own)) for s, p in per_stage.items()}
-    if first.any():
+    if first.any() and not first.all():
         report["first_decision"] = {
             f"stage{s}": swap_metrics(np.stack(p)[first], np.stack(truth)[first], np.array(own)[first])
             for s, p in per_stage.items()

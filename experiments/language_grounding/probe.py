@@ -217,7 +217,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
     folders = ([args.data] if args.data else []) + args.eval_data
-    require_folders(folders)
+    require_folders([args.data] if args.data else [])
+    require_folders(args.eval_data, option="--eval-data")
     for folder in folders:
         if Path(folder).name != "PickColorCube-v1":
             parser.error(f"{folder}: expected a PickColorCube-v1 folder of demonstrations")

@@ -230,6 +230,7 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
     policy.config = trained
     return {
         "config_overrides": design + args.set,
+        "extra_overrides": args.set,
         "optimisation": "cpu-small preset",
         "curve": curve,
         "final_with_local_mean_decoding": local_mean,
@@ -416,7 +417,7 @@ def main(argv: list[str] | None = None) -> None:
     if not known:
         choices = f"vihe:<{'|'.join(DESIGNS)}> or reference:<{'|'.join(REFERENCES)}>"
         parser.error(f"--design {args.design!r}: expected {choices}")
-    kinds = tuple(k for k in args.kinds.split(",") if k)
+    kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
     unknown = sorted(set(kinds) - set(ALL_KINDS))
     if unknown or not kinds:
         parser.error(f"--kinds {args.kinds!r}: expected some of {', '.join(ALL_KINDS)}")

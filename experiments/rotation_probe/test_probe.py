@@ -91,7 +91,8 @@ def test_the_crop_is_centred_on_the_targets_pixel_in_every_view_that_sees_it():
 
 
 def test_the_charger_has_maniskills_shape_and_is_drawn_only_when_asked_for():
-    assert "charger" not in SceneSpec().kinds
+    # the default kinds, in their order: scene i of a seed draws its kind by index
+    assert SceneSpec().kinds == ("peg", "plug", "box")
     spec = SceneSpec(kinds=("charger",), tilt_deg=0.0, depth_noise=0.0)
     scene = draw_scene(spec, torch.Generator().manual_seed(4))
     T_obj_world = torch.linalg.inv(scene["T_world_object"]).float()

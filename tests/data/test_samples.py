@@ -273,6 +273,9 @@ def test_decision_weights_draw_early_decisions_that_much_more_often(episode_dir,
     weights = (5.0, 2.0)
     drawn = ds.draw(200_000, gen(), weights)
     assert torch.equal(drawn, ds.draw(200_000, gen(), weights))
+    # weights for decisions no episode has change nothing
+    padded = weights + (1.0,) * (int(decision.max()) - 1) + (7.0,) * 40
+    assert torch.equal(drawn, ds.draw(200_000, gen(), padded))
     w = torch.tensor([weights[d] if d < 2 else 1.0 for d in decision.tolist()], dtype=torch.float64)
     counts = torch.bincount(drawn, minlength=len(ds)).double()
     share = {k: float(counts[decision == k].sum() / len(drawn)) for k in (0, 1)}

@@ -59,6 +59,23 @@ def test_resume_continues_to_the_same_result(tiny_run_config, episode_dir, sampl
         )
 
 
+def test_training_draws_its_samples_with_the_configured_decision_weights(
+    tiny_run_config, episode_dir, sample_cache, tmp_path, monkeypatch
+):
+    from vihe.data.samples import SampleDataset
+
+    calls, draw = [], SampleDataset.draw
+
+    def recording_draw(self, count, generator, decision_weights=()):
+        calls.append((count, tuple(decision_weights)))
+        return draw(self, count, generator, decision_weights)
+
+    monkeypatch.setattr(SampleDataset, "draw", recording_draw)
+    cfg = tiny_run_config.override(["training.save_every=0", "training.val_every=0", "training.decision_weights=[3,2]"])
+    train(cfg, [episode_dir], tmp_path / "weighted", 2, cache_dir=sample_cache, progress=False)
+    assert calls == [(cfg.training.batch_size, (3.0, 2.0))] * 2
+
+
 def test_resume_with_the_autoregressive_rotation_head_continues_to_the_same_result(
     tiny_run_config, episode_dir, sample_cache, tmp_path
 ):

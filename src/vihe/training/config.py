@@ -50,8 +50,8 @@ class TrainingConfig:
             a sample of any later decision (weight 1); empty (the default): every sample alike. In
             a task whose instruction picks one of several objects, the decisions that approach the
             object are the only ones that depend on the words (with it in hand, every instruction
-            asks for the same motion), so with uniform draws those few samples are all that teach
-            the words.
+            asks for the same motion), so with uniform draws only those (a third to a half of the
+            samples) teach the words.
     """
 
     batch_size: int = 3
