@@ -190,7 +190,8 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
             label = run["design"] + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "") + _scene_label(run)
             axis.plot(x, [q["held_out"]["rotation_median_deg"] for q in curve], "--", label=label)
     base = next((r for r in runs if r["scenes"] == _DEFAULT_SCENES), runs[0])
-    acting.axhline(base["scene_blind_rotation_median_deg"], color="grey", lw=0.8, label="scene-blind answer (default scenes)")
+    blind = base["scene_blind_rotation_median_deg"]
+    acting.axhline(blind, color="grey", lw=0.8, label="scene-blind answer (default scenes)")
     acting.set(xlabel="training samples", ylabel="median rotation error (deg)", title="acting: stage 2 (chained)")
     reading.set(xlabel="training samples", title="in-hand rig at the perturbed truth: its turn read")
     for axis in (acting, reading):

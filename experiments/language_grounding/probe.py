@@ -208,7 +208,7 @@ def main(argv: list[str] | None = None) -> None:
         "--data", default=None, help="train on the first decisions of these PickColorCube-v1 demonstrations (a folder)"
     )
     parser.add_argument(
-        "--eval-data", nargs="*", default=[], help="PickColorCube-v1 folders whose first decisions each evaluation acts on"
+        "--eval-data", nargs="*", default=[], help="PickColorCube-v1 folders whose first decisions each evaluation uses"
     )
     parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default: cpu-small's)")
     parser.add_argument("--seed", type=int, default=0)
@@ -229,7 +229,9 @@ def main(argv: list[str] | None = None) -> None:
     torch.manual_seed(args.seed)
     policy, fresh = make_policy(args.init, args.set)
     cache = tempfile.TemporaryDirectory()
-    real = {f: load_datasets(policy.config, [f], cache.name, keyframes_only=True, progress=False) for f in args.eval_data}
+    real = {
+        f: load_datasets(policy.config, [f], cache.name, keyframes_only=True, progress=False) for f in args.eval_data
+    }
     real_firsts = {f: [i for i in range(len(d)) if d.decision(i) == 0] for f, d in real.items()}
     texts = [v.instruction for v in PICK_COLOR_CUBE]
     train_set, train_firsts = None, []

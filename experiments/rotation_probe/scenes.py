@@ -2,10 +2,11 @@
 
 Each scene is a fused point cloud (world frame, metres, the ManiSkill workspace and table frame)
 of a table patch and one object (a peg with a capped, coloured head; a plug with two prongs; a
-box with six coloured faces; or, drawn only when asked for, PlugCharger's charger) at a random pose: yaw uniform over ``yaw_deg`` (PegInsertionSide and
-PlugCharger draw their objects' yaw over +-60 degrees), roll and pitch uniform over ``tilt_deg`` (a
-peg a little turned in the hand). The target gripper pose is a fixed grasp in the object's frame
-(fingers down onto its top, closing across it), so its rotation is a function of the object's,
+box with six coloured faces; or, drawn only when asked for, PlugCharger's charger) at a random
+pose: yaw uniform over ``yaw_deg`` (PegInsertionSide and PlugCharger draw their objects' yaw over
++-60 degrees), roll and pitch uniform over ``tilt_deg`` (a peg a little turned in the hand).
+The target gripper pose is a fixed grasp in the object's frame (fingers down onto its top,
+closing across it), so its rotation is a function of the object's,
 as a grasp's or an insertion's is. Only faces a camera above the table could see are sampled
 (not the bottoms), with 1 mm of depth noise, as a fused RGB-D cloud would have them.
 
