@@ -147,14 +147,14 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
     rows = []
     fig, (acting, reading) = plt.subplots(1, 2, figsize=(11, 4))
     for run in runs:
-        curve, last = run["curve"], run["curve"][-1]
+        curve, last, scene = run["curve"], run["curve"][-1], _scene_label(run)
         x = [p["samples"] for p in curve]
         if "chained" in last:
             c, p = last["chained"], last["at_perturbed_truth"]
             rot = [c[f"stage{s}"]["rotation_median_deg"] for s in range(3)]
             rows.append(
                 {
-                    "design": run["design"] + _scene_label(run),
+                    "design": run["design"] + scene,
                     "samples": last["samples"],
                     "stage 0 / 1 / 2 rotation median (deg)": " / ".join(f"{v:.1f}" for v in rot),
                     "stage 2 / stage 0": f"{rot[2] / rot[0]:.2f}",
@@ -166,19 +166,18 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                 }
             )
             stage2 = [q["chained"]["stage2"]["rotation_median_deg"] for q in curve]
-            (line,) = acting.plot(x, stage2, label=run["design"] + _scene_label(run))
+            (line,) = acting.plot(x, stage2, label=run["design"] + scene)
             reading.plot(
                 x,
                 [q["at_perturbed_truth"]["stage2"]["rotation_median_deg"] for q in curve],
                 color=line.get_color(),
-                label=run["design"] + _scene_label(run),
+                label=run["design"] + scene,
             )
         else:
             h = last["held_out"]
             rows.append(
                 {
-                    "design": f"{run['design']}: {run['regresses']} ({run.get('optimiser', 'AdamW 0.001')})"
-                    + _scene_label(run),
+                    "design": f"{run['design']}: {run['regresses']} ({run.get('optimiser', 'AdamW 0.001')}){scene}",
                     "samples": last["samples"],
                     "stage 0 / 1 / 2 rotation median (deg)": f"{h['rotation_median_deg']:.1f}",
                     "stage 2 / stage 0": "-",
@@ -187,7 +186,7 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                 }
             )
             axis = acting if run["design"].endswith("stage0") else reading
-            label = run["design"] + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "") + _scene_label(run)
+            label = run["design"] + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "") + scene
             axis.plot(x, [q["held_out"]["rotation_median_deg"] for q in curve], "--", label=label)
     base = next((r for r in runs if r["scenes"] == _DEFAULT_SCENES), runs[0])
     blind = base["scene_blind_rotation_median_deg"]

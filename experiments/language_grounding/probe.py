@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import tempfile
 import time
 from pathlib import Path
 
@@ -42,6 +41,7 @@ from benchmarks.common import require_folders, write_json
 from experiments.language_grounding.colour_swap import swap_report
 from experiments.rotation_probe.probe import optimisation_step, proprio
 from experiments.rotation_probe.scenes import WORKSPACE, box_surface
+from vihe.data.samples import default_cache_dir
 from vihe.geometry.se3 import make_transform, matrix_to_pose
 from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.policy import VIHEPolicy
@@ -228,15 +228,13 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     policy, fresh = make_policy(args.init, args.set)
-    cache = tempfile.TemporaryDirectory()
-    real = {
-        f: load_datasets(policy.config, [f], cache.name, keyframes_only=True, progress=False) for f in args.eval_data
-    }
+    cache = default_cache_dir()  # `vihe train`'s preprocessing cache: clouds fused once per setting
+    real = {f: load_datasets(policy.config, [f], cache, keyframes_only=True, progress=False) for f in args.eval_data}
     real_firsts = {f: [i for i in range(len(d)) if d.decision(i) == 0] for f, d in real.items()}
     texts = [v.instruction for v in PICK_COLOR_CUBE]
     train_set, train_firsts = None, []
     if args.data:
-        train_set = load_datasets(policy.config, [args.data], cache.name, progress=False)
+        train_set = load_datasets(policy.config, [args.data], cache, progress=False)
         train_firsts = [i for i in range(len(train_set)) if train_set.decision(i) == 0]
     settings = TRAINING_PRESETS["cpu-small"]
     if args.lr is not None:
@@ -307,7 +305,6 @@ def main(argv: list[str] | None = None) -> None:
             print(f"stopped at {seen} samples: --max-minutes {args.max_minutes}", flush=True)
             break
     write_json(args.json, {**header, "minutes": round((time.time() - start) / 60, 2), "curve": curve})
-    cache.cleanup()
 
 
 if __name__ == "__main__":
