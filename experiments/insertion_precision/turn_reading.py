@@ -23,6 +23,7 @@ one, per turn and overall, the mean correction per turn, and the slope of the co
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +32,14 @@ import torch
 from benchmarks.common import named_sources, require_folders, write_json
 from experiments.insertion_precision.decision_yaw import decision_samples
 from vihe.data.samples import default_cache_dir
-from vihe.geometry.se3 import euler_to_matrix, make_transform, matrix_to_euler, matrix_to_pose, pose_to_matrix
+from vihe.geometry.se3 import (
+    euler_to_matrix,
+    make_transform,
+    matrix_to_euler,
+    matrix_to_pose,
+    pose_to_matrix,
+    rotation_angle,
+)
 from vihe.policies.factory import make_policy
 
 WINDOWS = ("truth", "decoded")
@@ -48,18 +56,71 @@ def turned_pose(pose: torch.Tensor, turn_deg: float, frame: str = "gripper") -> 
     return matrix_to_pose(make_transform(R, T[:, :3, 3]))
 
 
+def approach_tilt(poses: torch.Tensor) -> dict:
+    """How the gripper poses ``(N, 7)`` tilt: each approach axis's (z column's) angle from straight
+    down, and (circular statistics over the poses tilted by more than 2 degrees, where the tilt
+    has a direction) the tilt's azimuth less the fingers' (x column's) azimuth, degrees. A tilt
+    that follows the yaw (the same offset for every pose) is what lets a turn about the fingers
+    show in the pose itself."""
+    R = pose_to_matrix(poses.double())[:, :3, :3]
+    z, x = R[:, :, 2], R[:, :, 0]
+    tilt = np.rad2deg(np.arccos(np.clip(-z[:, 2].numpy(), -1.0, 1.0)))
+    offset = np.arctan2(z[:, 1], z[:, 0]).numpy() - np.arctan2(x[:, 1], x[:, 0]).numpy()
+    tilted = tilt > 2.0
+    row = {
+        "tilt_deg_median": float(np.median(tilt)),
+        "tilt_deg_range": [float(tilt.min()), float(tilt.max())],
+        "tilted_poses": int(tilted.sum()),
+    }
+    if tilted.any():
+        resultant = np.exp(1j * offset[tilted]).mean()
+        row["tilt_direction_minus_finger_yaw_deg_mean"] = float(np.rad2deg(np.angle(resultant)))
+        row["tilt_direction_minus_finger_yaw_deg_circular_std"] = float(
+            np.rad2deg(np.sqrt(-2.0 * np.log(max(abs(resultant), 1e-12))))
+        )
+    return row
+
+
+def demonstrated_pose(dataset, index: int):
+    """Sample ``index``'s target gripper pose (7,), without loading its cloud."""
+    e, i = dataset.index[int(index)]
+    return dataset.episodes[e].samples[i]["pose"]
+
+
 def wrapped(deg: np.ndarray) -> np.ndarray:
     return (deg + 180.0) % 360.0 - 180.0
 
 
-def read_turns(policy, batch: dict, turns: list[float], window: str, frame: str) -> dict[int, np.ndarray]:
-    """Per in-hand stage, the turn (degrees, about the axis ``frame`` names) that its correction
-    undoes, ``(T, B)``, for each turn of its rig at the demonstrated pose: the answered pose against
-    the rig's, ``-turn`` for a stage that reads the turn whole, 0 for one that keeps its rig's."""
+def z_angle_deg(R: torch.Tensor) -> np.ndarray:
+    """The extrinsic z Euler angle of rotations ``(B, 3, 3)``, degrees ``(B,)``."""
+    return np.rad2deg(matrix_to_euler(R.double().cpu())[:, 2].numpy())
+
+
+def stage_readings(R_rig: torch.Tensor, R_answer: torch.Tensor, R_gt: torch.Tensor, frame: str) -> dict:
+    """One stage's answer ``R_answer (B, 3, 3)`` on a rig at ``R_rig``, against the demonstrated
+    ``R_gt``, each about the axis ``frame`` names (right of the rotation for ``gripper``, left for
+    ``world``), degrees ``(B,)``: ``correction``, the turn the stage makes from its rig;
+    ``yaw_error``, the turn left between its answer and the demonstrated rotation; ``angle``, the
+    whole angle between them (its roll and pitch too)."""
+    if frame == "gripper":
+        correction, error = R_rig.transpose(-1, -2) @ R_answer, R_gt.transpose(-1, -2) @ R_answer
+    else:
+        correction, error = R_answer @ R_rig.transpose(-1, -2), R_answer @ R_gt.transpose(-1, -2)
+    return {
+        "correction": z_angle_deg(correction),
+        "yaw_error": z_angle_deg(error),
+        "angle": np.rad2deg(rotation_angle(R_answer.double(), R_gt.double()).cpu().numpy()),
+    }
+
+
+def read_turns(policy, batch: dict, turns: list[float], window: str, frame: str) -> dict[int, dict]:
+    """Per in-hand stage, :func:`stage_readings` ``(T, B)`` each, for every turn of its rig at the
+    demonstrated pose about the axis ``frame`` names."""
     language = policy.encode_language(batch["instruction"])
     proprio = policy.proprio_input(batch["proprio"], batch.get("gripper_pose"))
     gt = batch["pose"]
-    out: dict[int, list] = {}
+    R_gt = pose_to_matrix(gt.float())[:, :3, :3]
+    out: dict[int, dict] = {}
     for turn in turns:
         rig = turned_pose(gt, turn, frame)
         with torch.no_grad():
@@ -68,37 +129,41 @@ def read_turns(policy, batch: dict, turns: list[float], window: str, frame: str)
                 lambda _stage, _previous, rig=rig: rig, predict=True,
                 target_position=gt[:, :3] if window == "truth" else None,
             )  # fmt: skip
+        R_rig = pose_to_matrix(rig)[:, :3, :3]
         for r in results[1:]:
-            answer = pose_to_matrix(r.pose.float())[:, :3, :3]
-            # the correction in the frame the turn was made in (right of the rig for gripper turns)
-            if frame == "gripper":
-                correction = r.R_reference.transpose(-1, -2) @ answer
-            else:
-                correction = answer @ r.R_reference.transpose(-1, -2)
-            out.setdefault(r.stage, []).append(np.rad2deg(matrix_to_euler(correction.double().cpu())[:, 2].numpy()))
-    return {s: np.stack(v) for s, v in out.items()}
+            R_answer = pose_to_matrix(r.pose.float().cpu())[:, :3, :3]
+            for key, value in stage_readings(R_rig, R_answer, R_gt, frame).items():
+                out.setdefault(r.stage, {}).setdefault(key, []).append(value)
+    return {s: {k: np.stack(v) for k, v in parts.items()} for s, parts in out.items()}
 
 
-def summary(turns: list[float], corrections: np.ndarray) -> dict:
-    """``corrections (T, N)`` degrees, for turns ``(T,)``: the answered yaw's error against the
-    demonstrated one (``turn + correction``), per turn, and the slope of correction on -turn."""
+def summary(turns: list[float], readings: dict) -> dict:
+    """``readings``: :func:`stage_readings`' arrays ``(T, N)`` for turns ``(T,)``: the answered yaw's
+    error against the demonstrated one per turn and overall (median of its size), the whole
+    angle's median, the mean correction per turn, and the slope of the correction on -turn."""
     t = np.asarray(turns, dtype=np.float64)
-    error = np.abs(wrapped(t[:, None] + corrections))
+    corrections, error = readings["correction"], np.abs(readings["yaw_error"])
     x = np.repeat(-t, corrections.shape[1])
-    y = wrapped(corrections).reshape(-1)
-    slope = float(np.polyfit(x, y, 1)[0]) if np.ptp(x) > 0 else float("nan")
+    slope = float(np.polyfit(x, corrections.reshape(-1), 1)[0]) if np.ptp(x) > 0 else float("nan")
     return {
         "slope": slope,
         "yaw_err_deg_median": float(np.median(error)),
+        "angle_err_deg_median": float(np.median(readings["angle"])),
         "by_turn": [
             {
                 "turn_deg": float(turn),
                 "yaw_err_deg_median": float(np.median(error[k])),
-                "correction_deg_mean": float(wrapped(corrections[k]).mean()),
+                "correction_deg_mean": float(np.rad2deg(np.angle(np.exp(1j * np.deg2rad(corrections[k])).mean()))),
             }
             for k, turn in enumerate(turns)
         ],
     }
+
+
+def uses_target_position(config) -> bool:
+    """Whether ``run_stages``' ``target_position`` changes anything for this policy (its window
+    reader or location features read there); otherwise the two window rows would be one run."""
+    return config.network.rotation_reader == "window" or config.action.rotation_feature_weights == "location"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -114,33 +179,45 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
     require_folders(args.data)
+    names = [Path(folder).name for folder in args.data]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"error: --data folders must have different names (the report is keyed by them): {names}")
     sources = named_sources(args.policies)
     cache = args.cache or str(default_cache_dir())
     report: dict[str, dict] = {}
     for name, source in sources.items():
         policy = make_policy(source)
         policy.eval()
+        windows = args.windows if uses_target_position(policy.config) else ["decoded"]
         for folder in args.data:
             dataset, chosen = decision_samples(policy.config, folder, args.decision, cache)
+            if not chosen:
+                print(f"error: no sample of {folder} is asked at decision {args.decision}", file=sys.stderr)
+                raise SystemExit(2)
+            poses = torch.stack([torch.as_tensor(demonstrated_pose(dataset, i)) for i in chosen])
+            tilt = approach_tilt(poses)
+            print(
+                f"{Path(folder).name}: the demonstrated poses tilt {tilt['tilt_deg_median']:.1f}° (median)", flush=True
+            )
             rows: dict[str, dict] = {}
             for frame in args.frames:
-                for window in args.windows:
-                    parts: dict[int, list] = {}
+                for window in windows:
+                    parts: dict[int, dict] = {}
                     for start in range(0, len(chosen), args.batch_size):
                         batch = dataset.batch(chosen[start : start + args.batch_size], random_instruction=False)
-                        for stage, c in read_turns(policy, batch, args.turns, window, frame).items():
-                            parts.setdefault(stage, []).append(c)
-                    row = {f"stage{s}": summary(args.turns, np.concatenate(c, 1)) for s, c in parts.items()}
+                        for stage, readings in read_turns(policy, batch, args.turns, window, frame).items():
+                            for key, value in readings.items():
+                                parts.setdefault(stage, {}).setdefault(key, []).append(value)
+                    row = {
+                        f"stage{s}": summary(args.turns, {k: np.concatenate(v, 1) for k, v in readings.items()})
+                        for s, readings in parts.items()
+                    }
                     rows.setdefault(frame, {})[window] = row
                     line = ", ".join(
                         f"{s} slope {v['slope']:.2f}, median {v['yaw_err_deg_median']:.1f}°" for s, v in row.items()
                     )
-                    print(
-                        f"{name} on {Path(folder).name} ({len(chosen)} samples), {frame} turns, windows at {window}: "
-                        f"{line}",
-                        flush=True,
-                    )
-            report.setdefault(name, {})[Path(folder).name] = {"samples": len(chosen), **rows}
+                    print(f"{name} on {Path(folder).name}, {frame} turns, windows at {window}: {line}", flush=True)
+            report.setdefault(name, {})[Path(folder).name] = {"samples": len(chosen), "demonstrated_tilt": tilt, **rows}
     write_json(
         args.json,
         {

@@ -343,7 +343,10 @@ class AugmentationConfig:
         in_hand_rotation_deg: max rotation per axis (extrinsic xyz) of the in-hand perturbation,
             degrees; the default turns about one axis only (z: yaw).
         in_hand_rotation_frame: the axes of that perturbation: ``gripper`` (the gripper's own;
-            z = along the fingers, as the authors' code) or ``world``.
+            z = along the fingers, as the authors' code) or ``world``. Where demonstrations tilt the
+            gripper, a turn about its own z keeps the approach axis where the demonstration had
+            it, so a stage can learn to read the turn from its rig's pose rather than the scene;
+            stage 0's yaw classes err about the world's z, the axis ``world`` turns about.
         in_hand_rotation_distribution: ``normal`` draws each angle from a normal of std a third of its
             limit, clipped at the limit, so the most likely rig offset is none: a relative head
             that cannot (yet) read the offset from its views answers "no correction" instead of an
