@@ -80,6 +80,8 @@ def fine_tuned_keyframes_section() -> list[str]:
             "step": t.get("step", "-"),
             "rotation reader": t.get("rotation_reader") or "-",
             "started from": t["init_from"] or "scratch",
+            "in-hand turns": t.get("in_hand_turns", "-"),
+            "decision weights": ", ".join(f"{w:g}" for w in t["decision_weights"]) if "decision_weights" in t else "-",
             "tensors loaded / new / widened": _tensor_counts(t.get("tensors")),
         }
         for name, t in described.items()  # runs (the shipped policies are described above), each once

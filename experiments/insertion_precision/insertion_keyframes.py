@@ -25,8 +25,8 @@ from vihe.training.loop import load_datasets
 
 def training_record(source: str) -> dict:
     """How the checkpoint ``source`` names was trained, as far as it says: its step, the rotation
-    reader, and where its weights started (a run's ``train_config.json``; a shipped policy's
-    ``provenance.json``)."""
+    reader, where its weights started, and for a run its in-hand turns and any decision weights (a
+    run's ``train_config.json``; a shipped policy's ``provenance.json``)."""
     folder = resolve_checkpoint(resolve_policy_path(source))
     network = json.loads((folder / "config.json").read_text()).get("network", {})
     default = "pooled" if saved_policy_type(folder) == "vihe" else None  # configs older than the switch
@@ -36,6 +36,14 @@ def training_record(source: str) -> dict:
     if (folder / "train_config.json").is_file():
         training = json.loads((folder / "train_config.json").read_text()).get("training", {})
         record |= {k: training[k] for k in ("init_from", "init_reshaped", "batch_size", "lr") if k in training}
+        if any(w != 1 for w in training.get("decision_weights", [])):
+            record["decision_weights"] = training["decision_weights"]
+        aug = json.loads((folder / "config.json").read_text()).get("augmentation", {})
+        if "in_hand_rotation_deg" in aug:
+            record["in_hand_turns"] = (
+                f"{aug['in_hand_rotation_deg']}° {aug.get('in_hand_rotation_distribution', 'normal')} "
+                f"about the {aug.get('in_hand_rotation_frame', 'gripper')}"
+            )
     for init in (folder / "init_from.json", folder.parent.parent / "init_from.json"):  # a shipped copy, a run
         if init.is_file():
             counts = json.loads(init.read_text())

@@ -270,12 +270,18 @@ def test_trained_variants_show_how_each_was_trained_and_the_shipped_rows_once(tm
 
     window = {"rotation_reader": "window", "step": 800, "init_from": "pretrained", "init_reshaped": "fresh"}
     window["tensors"] = {"loaded": 81, "fresh": 24, "reshaped": 6, "widened": 0}
+    turned = window | {"in_hand_turns": "[0, 0, 60]° uniform about the world", "decision_weights": [3.0]}
     files = [tmp_path / "a.json", tmp_path / "b.json"]
-    files[0].write_text(json.dumps(result("window-800", 7.0, {"pretrained": {"step": 10000}, "window-800": window})))
+    trained = {"pretrained": {"step": 10000}, "window-800": window, "turned-800": turned}
+    files[0].write_text(json.dumps(result("window-800", 7.0, trained)))
     files[1].write_text(json.dumps(result("old", 8.0, {})))  # written before results recorded their training
     monkeypatch.setattr(precision, "result_paths", lambda pattern: files)
     text = "\n".join(precision.fine_tuned_keyframes_section())
-    assert "| `window-800` | 800 | window | pretrained | 81 / 30 / 0 |" in text  # only variants get a training row
+    # only variants get a training row; one recorded before turns and weights were shows "-" for them
+    assert "| `window-800` | 800 | window | pretrained | - | - | 81 / 30 / 0 |" in text
+    assert (
+        "| `turned-800` | 800 | window | pretrained | [0, 0, 60]° uniform about the world | 3 | 81 / 30 / 0 |" in text
+    )
     assert text.count("| `pretrained` | PegInsertion") == 1 and "| `old` | PegInsertion" in text
     assert "demos70000/PegInsertionSide-v1" in text
 
