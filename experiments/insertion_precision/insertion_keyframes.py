@@ -28,7 +28,8 @@ def training_record(source: str) -> dict:
     reader, where its weights started, and for a run its in-hand turns and any decision weights (a
     run's ``train_config.json``; a shipped policy's ``provenance.json``)."""
     folder = resolve_checkpoint(resolve_policy_path(source))
-    network = json.loads((folder / "config.json").read_text()).get("network", {})
+    config = json.loads((folder / "config.json").read_text())
+    network = config.get("network", {})
     default = "pooled" if saved_policy_type(folder) == "vihe" else None  # configs older than the switch
     record: dict = {"rotation_reader": network.get("rotation_reader", default)}
     if folder.name.startswith("step_"):
@@ -38,7 +39,7 @@ def training_record(source: str) -> dict:
         record |= {k: training[k] for k in ("init_from", "init_reshaped", "batch_size", "lr") if k in training}
         if any(w != 1 for w in training.get("decision_weights", [])):
             record["decision_weights"] = training["decision_weights"]
-        aug = json.loads((folder / "config.json").read_text()).get("augmentation", {})
+        aug = config.get("augmentation", {})
         if "in_hand_rotation_deg" in aug:
             record["in_hand_turns"] = (
                 f"{aug['in_hand_rotation_deg']}° {aug.get('in_hand_rotation_distribution', 'normal')} "

@@ -81,12 +81,6 @@ def approach_tilt(poses: torch.Tensor) -> dict:
     return row
 
 
-def demonstrated_pose(dataset, index: int):
-    """Sample ``index``'s target gripper pose (7,), without loading its cloud."""
-    e, i = dataset.index[int(index)]
-    return dataset.episodes[e].samples[i]["pose"]
-
-
 def wrapped(deg: np.ndarray) -> np.ndarray:
     return (deg + 180.0) % 360.0 - 180.0
 
@@ -181,7 +175,7 @@ def main(argv: list[str] | None = None) -> None:
     require_folders(args.data)
     names = [Path(folder).name for folder in args.data]
     if len(set(names)) != len(names):
-        raise SystemExit(f"error: --data folders must have different names (the report is keyed by them): {names}")
+        parser.error(f"--data folders must have different names (the report is keyed by them): {names}")
     sources = named_sources(args.policies)
     cache = args.cache or str(default_cache_dir())
     report: dict[str, dict] = {}
@@ -194,8 +188,10 @@ def main(argv: list[str] | None = None) -> None:
             if not chosen:
                 print(f"error: no sample of {folder} is asked at decision {args.decision}", file=sys.stderr)
                 raise SystemExit(2)
-            poses = torch.stack([torch.as_tensor(demonstrated_pose(dataset, i)) for i in chosen])
-            tilt = approach_tilt(poses)
+            # one batch list per folder: every frame and window acts on the same loaded clouds
+            starts = range(0, len(chosen), args.batch_size)
+            batches = [dataset.batch(chosen[k : k + args.batch_size], random_instruction=False) for k in starts]
+            tilt = approach_tilt(torch.cat([b["pose"] for b in batches]))
             print(
                 f"{Path(folder).name}: the demonstrated poses tilt {tilt['tilt_deg_median']:.1f}° (median)", flush=True
             )
@@ -203,8 +199,7 @@ def main(argv: list[str] | None = None) -> None:
             for frame in args.frames:
                 for window in windows:
                     parts: dict[int, dict] = {}
-                    for start in range(0, len(chosen), args.batch_size):
-                        batch = dataset.batch(chosen[start : start + args.batch_size], random_instruction=False)
+                    for batch in batches:
                         for stage, readings in read_turns(policy, batch, args.turns, window, frame).items():
                             for key, value in readings.items():
                                 parts.setdefault(stage, {}).setdefault(key, []).append(value)
