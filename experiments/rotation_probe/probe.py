@@ -13,7 +13,8 @@ Every training sample is a fresh scene (scene ``i`` of step ``k`` is drawn from 
   head read its rig's turn? Beside it the error of answering "no correction" (the turn itself).
 
 Designs (``--design``): ``vihe:<name>`` trains a ``cpu-small`` VIHE through :meth:`VIHEPolicy.forward`
-with the overrides of :data:`DESIGNS` (plus ``--set``), at the ``cpu-small`` optimisation settings;
+with the overrides of :data:`DESIGNS` (plus ``--set``), at the ``cpu-small`` optimisation settings
+(``--train-set`` overrides them, ``init_from`` included: a fine-tuning recipe's start and step size);
 ``reference:stage0`` is a small CNN reading the five stage-0 renders and regressing the absolute
 rotation as 6D (Zhou et al.), ``reference:stage1`` / ``stage2`` the same on that stage's renders at
 the perturbed truth, regressing the rig's turn; ``..._crop`` reads only a window of each view
@@ -33,7 +34,9 @@ from torch import nn
 
 from benchmarks.common import write_json
 from experiments.rotation_probe.scenes import ALL_KINDS, OBJECT_KINDS, WORKSPACE, SceneSpec, draw_batch
+from vihe.config import apply_overrides, to_dict
 from vihe.data.augment import in_hand_rig_placement
+from vihe.errors import VIHEError
 from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_6d_to_matrix, rotation_angle
 from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.heads import crop_windows
@@ -41,8 +44,8 @@ from vihe.policies.vihe.modeling import stage_input
 from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.rendering.rasterizer import rasterize
 from vihe.rendering.rigs import Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
-from vihe.training.config import TRAINING_PRESETS
-from vihe.training.loop import step_generator
+from vihe.training.config import TRAINING_PRESETS, TrainingConfig
+from vihe.training.loop import initialise_from, step_generator
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler
 
 Tensor = torch.Tensor
@@ -185,10 +188,19 @@ def optimisation_step(policy: VIHEPolicy, batch: dict, generator, optimizer, sch
     return loss, info
 
 
+def training_settings(overrides: list[str]) -> TrainingConfig:
+    """``cpu-small``'s optimisation settings with ``--train-set`` overrides (``key=value``, checked and typed)."""
+    return apply_overrides(TRAINING_PRESETS["cpu-small"], overrides)
+
+
 def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log) -> dict:
     torch.manual_seed(args.seed)
     policy = make_policy(design + args.set)
-    settings = TRAINING_PRESETS["cpu-small"]
+    settings = training_settings(args.train_set)
+    init = None
+    if settings.init_from:
+        report = initialise_from(policy, settings.init_from, settings.init_reshaped)
+        init = {k: report[k] if not isinstance(report[k], list) else len(report[k]) for k in report}
     steps = math.ceil(args.samples / settings.batch_size)
     optimizer = build_optimizer(policy.parameters(), settings)
     scheduler = build_scheduler(optimizer, settings, steps)
@@ -231,7 +243,9 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
     return {
         "config_overrides": design + args.set,
         "extra_overrides": args.set,
-        "optimisation": "cpu-small preset",
+        "optimisation": "cpu-small preset" + (f" with {args.train_set}" if args.train_set else ""),
+        "training_settings": to_dict(settings),
+        "init_from": init,
         "curve": curve,
         "final_with_local_mean_decoding": local_mean,
     }
@@ -395,6 +409,13 @@ def main(argv: list[str] | None = None) -> None:
         "--design", required=True, help=f"vihe:<{'|'.join(DESIGNS)}> or reference:<{'|'.join(REFERENCES)}>"
     )
     parser.add_argument("--set", action="append", default=[], help="more config overrides (key=value)")
+    parser.add_argument(
+        "--train-set",
+        action="append",
+        default=[],
+        help="VIHE designs: overrides of cpu-small's optimisation settings (key=value, e.g. lr=1e-3, "
+        "batch_size=8, init_from=pretrained, init_reshaped=fresh)",
+    )
     parser.add_argument("--samples", type=int, default=8000)
     parser.add_argument("--eval-every", type=int, default=2000)
     parser.add_argument("--eval-scenes", type=int, default=96)
@@ -417,6 +438,13 @@ def main(argv: list[str] | None = None) -> None:
     if not known:
         choices = f"vihe:<{'|'.join(DESIGNS)}> or reference:<{'|'.join(REFERENCES)}>"
         parser.error(f"--design {args.design!r}: expected {choices}")
+    if args.train_set:
+        if kind != "vihe":
+            parser.error("--train-set: only VIHE designs train with VIHE's optimisation settings")
+        try:
+            training_settings(args.train_set)
+        except VIHEError as exc:
+            parser.error(f"--train-set: {exc}")
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
     unknown = sorted(set(kinds) - set(ALL_KINDS))
     if unknown or not kinds:
@@ -439,7 +467,10 @@ def main(argv: list[str] | None = None) -> None:
 
     start = time.time()
     if kind == "vihe":
-        result = train_vihe(args, DESIGNS[name], spec, scenes, log)
+        try:
+            result = train_vihe(args, DESIGNS[name], spec, scenes, log)
+        except VIHEError as exc:  # e.g. an init_from that names no policy
+            parser.error(str(exc))
     else:
         result = train_reference(args, name, spec, scenes, log)
     write_json(

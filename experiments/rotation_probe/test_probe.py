@@ -4,11 +4,21 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
-from experiments.rotation_probe.probe import CROP, crop_at_target, pose_errors, scene_blind_error, summarise
+from experiments.rotation_probe.probe import (
+    CROP,
+    crop_at_target,
+    main,
+    pose_errors,
+    scene_blind_error,
+    summarise,
+    training_settings,
+)
 from experiments.rotation_probe.scenes import WORKSPACE, SceneSpec, draw_batch, draw_scene, grasp_in_object
 from vihe.geometry.se3 import euler_to_matrix, make_transform, matrix_to_pose, pose_to_matrix
+from vihe.training.config import TRAINING_PRESETS
 
 
 def test_the_target_is_the_fixed_grasp_in_the_objects_frame():
@@ -111,3 +121,26 @@ def test_the_charger_has_maniskills_shape_and_is_drawn_only_when_asked_for():
     assert abs(float(scene["T_world_object"][2, 3]) - 0.012) < 1e-5
     grasp = grasp_in_object("charger")
     assert torch.allclose(grasp[:3, 3], torch.tensor([-0.02, 0.0, 0.007]))
+
+
+def test_train_set_overrides_cpu_smalls_optimisation_and_rejects_what_it_cannot_apply(tmp_path, capsys):
+    settings = training_settings(["lr=1e-3", "batch_size=8", "init_from=pretrained", "init_reshaped=fresh"])
+    assert (settings.lr, settings.batch_size, settings.init_from, settings.init_reshaped) == (
+        1e-3,
+        8,
+        "pretrained",
+        "fresh",
+    )
+    # everything not overridden stays cpu-small's
+    assert settings.warmup_steps == TRAINING_PRESETS["cpu-small"].warmup_steps == training_settings([]).warmup_steps
+    out = str(tmp_path / "probe.json")
+    for argv, says in (
+        (["--design", "vihe:window", "--train-set", "learning_rate=1e-3"], "learning_rate"),
+        (["--design", "vihe:window", "--train-set", "batch_size=zero"], "batch_size"),
+        (["--design", "reference:stage2_crop", "--train-set", "lr=1e-3"], "only VIHE designs"),
+        (["--design", "vihe:window", "--eval-scenes", "16", "--train-set", f"init_from={tmp_path}/none"], "init_from"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, "--json", out])
+        assert exit_info.value.code == 2
+        assert says in capsys.readouterr().err
