@@ -8,6 +8,7 @@ from pathlib import Path
 
 from benchmarks.common import markdown_table
 from benchmarks.results_sections.common import load, result_paths
+from vihe.training.config import TRAINING_PRESETS
 
 
 def insertion_keyframes_rows(result: dict) -> list[dict]:
@@ -132,6 +133,18 @@ def _scene_label(run: dict) -> str:
     extra = run.get("config_overrides", []) if reference else run.get("extra_overrides", [])
     if extra:
         parts.append(", ".join(f"`{o}`" for o in extra))
+    # a VIHE row trained otherwise than at cpu-small's settings (the probe's --train-set)
+    if run.get("init_from"):
+        parts.append(f"from `{run['init_from']['init_from']}`")
+    preset = TRAINING_PRESETS["cpu-small"]
+    trained = run.get("training_settings") or {}
+    changed = [
+        f"{k} {trained[k]:g}"
+        for k in ("lr", "batch_size", "warmup_steps")
+        if trained.get(k, getattr(preset, k)) != getattr(preset, k)
+    ]
+    if changed:
+        parts.append(", ".join(changed))
     return f" [{'; '.join(parts)}]" if parts else ""
 
 
