@@ -3,6 +3,7 @@ learning curves (``experiments/rotation_probe``), read from their result files."
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -121,7 +122,8 @@ _DEFAULT_SCENES = {"kinds": ["peg", "plug", "box"], "yaw_deg": 60.0, "tilt_deg":
 
 
 def _scene_label(run: dict) -> str:
-    """What a run changed of the probe's default scenes and in-hand turns, for its row's label."""
+    """What a run changed of the probe's default scenes, in-hand turns and training (its start and
+    optimisation settings), for its row's label."""
     spec, parts = run["scenes"], []
     if spec["kinds"] != _DEFAULT_SCENES["kinds"]:
         parts.append(", ".join(spec["kinds"]))
@@ -134,14 +136,15 @@ def _scene_label(run: dict) -> str:
     if extra:
         parts.append(", ".join(f"`{o}`" for o in extra))
     # a VIHE row trained otherwise than at cpu-small's settings (the probe's --train-set)
-    if run.get("init_from"):
-        parts.append(f"from `{run['init_from']['init_from']}`")
-    preset = TRAINING_PRESETS["cpu-small"]
-    trained = run.get("training_settings") or {}
+    init, trained = run.get("init_from"), run.get("training_settings") or {}
+    if init:
+        mode = trained.get("init_reshaped", "error")
+        parts.append(f"from `{init['init_from']}` ({init.get('reshaped', 0)} reshaped tensors: {mode})")
+    preset = json.loads(json.dumps(dataclasses.asdict(TRAINING_PRESETS["cpu-small"])))  # tuples as JSON lists
     changed = [
-        f"{k} {trained[k]:g}"
-        for k in ("lr", "batch_size", "warmup_steps")
-        if trained.get(k, getattr(preset, k)) != getattr(preset, k)
+        f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
+        for k, v in trained.items()
+        if k in preset and k not in ("init_from", "init_reshaped") and v != preset[k]
     ]
     if changed:
         parts.append(", ".join(changed))

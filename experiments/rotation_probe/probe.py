@@ -36,7 +36,7 @@ from benchmarks.common import write_json
 from experiments.rotation_probe.scenes import ALL_KINDS, OBJECT_KINDS, WORKSPACE, SceneSpec, draw_batch
 from vihe.config import apply_overrides, to_dict
 from vihe.data.augment import in_hand_rig_placement
-from vihe.errors import VIHEError
+from vihe.errors import ConfigError, VIHEError
 from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_6d_to_matrix, rotation_angle
 from vihe.policies.vihe.configuration import load_config
 from vihe.policies.vihe.heads import crop_windows
@@ -45,7 +45,7 @@ from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.rendering.rasterizer import rasterize
 from vihe.rendering.rigs import Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
 from vihe.training.config import TRAINING_PRESETS, TrainingConfig
-from vihe.training.loop import initialise_from, step_generator
+from vihe.training.loop import init_weights_path, initialise_from, step_generator
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler
 
 Tensor = torch.Tensor
@@ -188,8 +188,33 @@ def optimisation_step(policy: VIHEPolicy, batch: dict, generator, optimizer, sch
     return loss, info
 
 
+TRAIN_SET_KEYS = (
+    "lr",
+    "batch_size",
+    "warmup_steps",
+    "weight_decay",
+    "final_lr_fraction",
+    "optimizer",
+    "grad_clip",
+    "precision",
+    "init_from",
+    "init_reshaped",
+)
+"""The training settings the probe's VIHE rows act on (the others, such as ``seed`` or
+``decision_weights``, belong to ``vihe train``'s data and logging)."""
+
+
 def training_settings(overrides: list[str]) -> TrainingConfig:
-    """``cpu-small``'s optimisation settings with ``--train-set`` overrides (``key=value``, checked and typed)."""
+    """``cpu-small``'s optimisation settings with ``--train-set`` overrides (``key=value``, keys of
+    :data:`TRAIN_SET_KEYS`; values checked and typed as ``vihe train --set training.KEY=VALUE``)."""
+    for item in overrides:
+        key = item.partition("=")[0].strip()
+        if key not in TRAIN_SET_KEYS:
+            raise ConfigError(
+                f"{item!r}: {key!r} is not a setting the probe trains with; expected one of "
+                f"{', '.join(TRAIN_SET_KEYS)} (no 'training.' prefix)",
+                param="train_set",
+            )
     return apply_overrides(TRAINING_PRESETS["cpu-small"], overrides)
 
 
@@ -243,7 +268,7 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
     return {
         "config_overrides": design + args.set,
         "extra_overrides": args.set,
-        "optimisation": "cpu-small preset" + (f" with {args.train_set}" if args.train_set else ""),
+        "optimisation": "cpu-small preset" + (f" with {' '.join(args.train_set)}" if args.train_set else ""),
         "training_settings": to_dict(settings),
         "init_from": init,
         "curve": curve,
@@ -413,8 +438,8 @@ def main(argv: list[str] | None = None) -> None:
         "--train-set",
         action="append",
         default=[],
-        help="VIHE designs: overrides of cpu-small's optimisation settings (key=value, e.g. lr=1e-3, "
-        "batch_size=8, init_from=pretrained, init_reshaped=fresh)",
+        help="VIHE designs: overrides of cpu-small's optimisation settings (key=value without vihe train's "
+        "'training.' prefix, e.g. lr=1e-3, batch_size=8, init_from=pretrained, init_reshaped=fresh)",
     )
     parser.add_argument("--samples", type=int, default=8000)
     parser.add_argument("--eval-every", type=int, default=2000)
@@ -442,7 +467,9 @@ def main(argv: list[str] | None = None) -> None:
         if kind != "vihe":
             parser.error("--train-set: only VIHE designs train with VIHE's optimisation settings")
         try:
-            training_settings(args.train_set)
+            settings = training_settings(args.train_set)
+            if settings.init_from:
+                init_weights_path(settings.init_from)  # a wrong name fails before any scene is drawn
         except VIHEError as exc:
             parser.error(f"--train-set: {exc}")
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
@@ -467,10 +494,7 @@ def main(argv: list[str] | None = None) -> None:
 
     start = time.time()
     if kind == "vihe":
-        try:
-            result = train_vihe(args, DESIGNS[name], spec, scenes, log)
-        except VIHEError as exc:  # e.g. an init_from that names no policy
-            parser.error(str(exc))
+        result = train_vihe(args, DESIGNS[name], spec, scenes, log)
     else:
         result = train_reference(args, name, spec, scenes, log)
     write_json(

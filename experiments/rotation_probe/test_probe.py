@@ -137,8 +137,10 @@ def test_train_set_overrides_cpu_smalls_optimisation_and_rejects_what_it_cannot_
     for argv, says in (
         (["--design", "vihe:window", "--train-set", "learning_rate=1e-3"], "learning_rate"),
         (["--design", "vihe:window", "--train-set", "batch_size=zero"], "batch_size"),
+        (["--design", "vihe:window", "--train-set", "training.lr=1e-3"], "no 'training.' prefix"),
+        (["--design", "vihe:window", "--train-set", "seed=1"], "not a setting the probe trains with"),
         (["--design", "reference:stage2_crop", "--train-set", "lr=1e-3"], "only VIHE designs"),
-        (["--design", "vihe:window", "--eval-scenes", "16", "--train-set", f"init_from={tmp_path}/none"], "init_from"),
+        (["--design", "vihe:window", "--train-set", f"init_from={tmp_path}/none"], "init_from"),
     ):
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, "--json", out])

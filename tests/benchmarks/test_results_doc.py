@@ -389,16 +389,16 @@ def test_a_probe_row_says_what_it_changed_of_the_scenes_and_of_the_training():
 
     default = {"design": "vihe:window", "scenes": {"kinds": ["peg", "plug", "box"], "yaw_deg": 60.0, "tilt_deg": 10.0}}
     assert _scene_label(default) == ""
-    preset = {"lr": 3e-3, "batch_size": 4, "warmup_steps": 100}
+    preset = {"lr": 3e-3, "batch_size": 4, "warmup_steps": 100, "decision_weights": []}
     assert _scene_label({**default, "training_settings": preset, "init_from": None}) == ""
     fine_tuned = {
         "design": "vihe:window",
         "scenes": {"kinds": ["charger"], "yaw_deg": 60.0, "tilt_deg": 0.0},
         "extra_overrides": ["augmentation.in_hand_rotation_distribution=uniform"],
-        "init_from": {"init_from": "pretrained", "loaded": 81},
-        "training_settings": {"lr": 1e-3, "batch_size": 8, "warmup_steps": 200},
+        "init_from": {"init_from": "pretrained", "loaded": 81, "reshaped": 6},
+        "training_settings": {"lr": 1e-3, "batch_size": 8, "warmup_steps": 200, "init_reshaped": "fresh"},
     }
     assert _scene_label(fine_tuned) == (
         " [charger; yaw ±60°, tilt ±0°; `augmentation.in_hand_rotation_distribution=uniform`; "
-        "from `pretrained`; lr 0.001, batch_size 8, warmup_steps 200]"
+        "from `pretrained` (6 reshaped tensors: fresh); lr 0.001, batch_size 8, warmup_steps 200]"
     )

@@ -204,7 +204,7 @@ def initialise_from(policy: VIHEPolicy, name_or_path: str, reshaped: str = "erro
 
     from vihe.checkpoint import load_matching
 
-    path = _init_weights_path(name_or_path)
+    path = init_weights_path(name_or_path)
     directory = path.parent
     source_config = json.loads((directory / "config.json").read_text()) if (directory / "config.json").is_file() else {}
     net, act = policy.config.network, policy.config.action
@@ -239,7 +239,9 @@ def initialise_from(policy: VIHEPolicy, name_or_path: str, reshaped: str = "erro
     }
 
 
-def _init_weights_path(name_or_path: str) -> Path:
+def init_weights_path(name_or_path: str) -> Path:
+    """The ``model.safetensors`` that ``training.init_from=name_or_path`` loads (a clear
+    :class:`VIHEError` when it names none), so a caller can check the name before loading data."""
     from vihe.checkpoint import resolve_policy_path
 
     try:
@@ -308,7 +310,7 @@ def train(
     elif (out / "latest").exists():
         raise VIHEError(f"{out}: already holds a run; pass --resume to continue it or choose another --out")
     elif tc.init_from:
-        _init_weights_path(tc.init_from)  # a wrong name fails before the data loads
+        init_weights_path(tc.init_from)  # a wrong name fails before the data loads
 
     if info.main:
         for partial in remove_partial_checkpoints(out):
