@@ -154,12 +154,6 @@ def summary(turns: list[float], readings: dict) -> dict:
     }
 
 
-def uses_target_position(config) -> bool:
-    """Whether ``run_stages``' ``target_position`` changes anything for this policy (its window
-    reader or location features read there); otherwise the two window rows would be one run."""
-    return config.network.rotation_reader == "window" or config.action.rotation_feature_weights == "location"
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--policies", nargs="+", default=["pretrained"], help="SOURCE or NAME=SOURCE")
@@ -182,7 +176,8 @@ def main(argv: list[str] | None = None) -> None:
     for name, source in sources.items():
         policy = make_policy(source)
         policy.eval()
-        windows = args.windows if uses_target_position(policy.config) else ["decoded"]
+        # without a reader at the position both window rows would be the same run
+        windows = args.windows if policy.config.reads_at_position() else ["decoded"]
         for folder in args.data:
             dataset, chosen = decision_samples(policy.config, folder, args.decision, cache)
             if not chosen:

@@ -519,6 +519,11 @@ class VIHEConfig:
             return 360.0
         return float(self.action.refinement_rotation_span_deg[stage - 1])
 
+    def reads_at_position(self) -> bool:
+        """Whether the rotation head reads the views at a 3D position (the window reader's crops,
+        or ``location`` feature weights), so that a given ``target_position`` changes its answer."""
+        return self.network.rotation_reader == "window" or self.action.rotation_feature_weights == "location"
+
     def continuous_rotation(self, stage: int) -> bool:
         """Whether ``stage`` reads its rotation from its head's 6D output
         (``action.refinement_rotation_head=continuous``, relative stages only)."""

@@ -257,7 +257,7 @@ class VIHEPolicy(nn.Module):
             weights, decoded, window = None, None, None
             at_location = cfg.action.rotation_feature_weights == "location"
             reads_window = cfg.network.rotation_reader == "window"
-            if at_location or reads_window:
+            if cfg.reads_at_position():
                 with torch.no_grad(), full_precision(points.device):
                     where = target_position
                     if where is None:
