@@ -27,9 +27,14 @@ from vihe.policies.factory import make_policy
 from vihe.training.loop import load_datasets
 
 
+def z_angle_deg(R: torch.Tensor) -> np.ndarray:
+    """The extrinsic z Euler angle of rotations ``(B, 3, 3)``, degrees ``(B,)``."""
+    return np.rad2deg(matrix_to_euler(R.double().cpu())[:, 2].numpy())
+
+
 def yaw_deg(quaternions: torch.Tensor) -> np.ndarray:
     """(B, 4) xyzw -> (B,) extrinsic z angle, degrees."""
-    return torch.rad2deg(matrix_to_euler(quat_to_matrix(quaternions.double())))[:, 2].numpy()
+    return z_angle_deg(quat_to_matrix(quaternions.double()))
 
 
 def circular_correlation(a_deg: np.ndarray, b_deg: np.ndarray) -> float:

@@ -30,12 +30,11 @@ import numpy as np
 import torch
 
 from benchmarks.common import named_sources, require_folders, write_json
-from experiments.insertion_precision.decision_yaw import decision_samples
+from experiments.insertion_precision.decision_yaw import decision_samples, z_angle_deg
 from vihe.data.samples import default_cache_dir
 from vihe.geometry.se3 import (
     euler_to_matrix,
     make_transform,
-    matrix_to_euler,
     matrix_to_pose,
     pose_to_matrix,
     rotation_angle,
@@ -83,11 +82,6 @@ def approach_tilt(poses: torch.Tensor) -> dict:
 
 def wrapped(deg: np.ndarray) -> np.ndarray:
     return (deg + 180.0) % 360.0 - 180.0
-
-
-def z_angle_deg(R: torch.Tensor) -> np.ndarray:
-    """The extrinsic z Euler angle of rotations ``(B, 3, 3)``, degrees ``(B,)``."""
-    return np.rad2deg(matrix_to_euler(R.double().cpu())[:, 2].numpy())
 
 
 def stage_readings(R_rig: torch.Tensor, R_answer: torch.Tensor, R_gt: torch.Tensor, frame: str) -> dict:
