@@ -2,7 +2,9 @@
 only difficulty is orientation (:mod:`.scenes`), for VIHE head designs and two plain reference learners.
 
 Every training sample is a fresh scene (scene ``i`` of step ``k`` is drawn from a generator seeded by
-``(seed, k)``), so "samples seen" is the x axis and nothing is seen twice. At every
+``(seed, k)``), so "samples seen" is the x axis and nothing is seen twice; or (``--train-scenes N``)
+one of a fixed pool of N scenes, as a demonstration set's scenes recur in ``vihe train``, with
+(``--scene-augmentation``) ``vihe train``'s scene augmentations of the design's config. At every
 ``--eval-every`` samples the model answers the same held-out scenes (drawn from another seed):
 
 * ``chained``: as it acts, each in-hand rig at the previous stage's prediction. Per stage: median,
@@ -33,7 +35,7 @@ import torch
 from torch import nn
 
 from benchmarks.common import write_json
-from experiments.rotation_probe.scenes import ALL_KINDS, OBJECT_KINDS, WORKSPACE, SceneSpec, draw_batch
+from experiments.rotation_probe.scenes import ALL_KINDS, OBJECT_KINDS, WORKSPACE, ScenePool, SceneSpec, draw_batch
 from vihe.config import apply_overrides, to_dict
 from vihe.data.augment import in_hand_rig_placement
 from vihe.errors import ConfigError, VIHEError
@@ -45,7 +47,7 @@ from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.rendering.rasterizer import rasterize
 from vihe.rendering.rigs import Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
 from vihe.training.config import TRAINING_PRESETS, TrainingConfig
-from vihe.training.loop import init_weights_path, initialise_from, step_generator
+from vihe.training.loop import augment_batch, init_weights_path, initialise_from, step_generator
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler
 
 Tensor = torch.Tensor
@@ -88,6 +90,8 @@ REFERENCES = ("stage0", "stage1", "stage2", "stage0_crop", "stage1_crop", "stage
 """Reference learners: the stage whose renders a plain CNN reads, whole or in windows at the target."""
 
 EVAL_SEED = 99_991
+POOL_SEED = 424_243
+"""``--train-scenes``' pool is drawn from ``POOL_SEED + --seed`` (never the held-out scenes' seed)."""
 LANGUAGE_SEED = 7
 
 
@@ -101,6 +105,15 @@ def language_tokens(config, batch: int) -> Tensor:
 def proprio(batch: int) -> Tensor:
     """Gripper open, fingers apart, the first decision. ``-> (B, 4)``."""
     return torch.tensor([[1.0, 0.04, 0.04, 1.0]]).expand(batch, 4)
+
+
+def training_source(args, spec: SceneSpec):
+    """Where training batches come from: ``(generator, size) -> batch`` of fresh scenes, or of
+    ``--train-scenes``' fixed pool."""
+    if not args.train_scenes:
+        return lambda g, size: draw_batch(spec, g, size)
+    pool = ScenePool(spec, args.train_scenes, POOL_SEED + args.seed)
+    return pool.batch
 
 
 def make_policy(overrides: list[str]) -> VIHEPolicy:
@@ -220,6 +233,7 @@ def training_settings(overrides: list[str]) -> TrainingConfig:
 
 def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log) -> dict:
     torch.manual_seed(args.seed)
+    next_batch = training_source(args, spec)
     policy = make_policy(design + args.set)
     settings = training_settings(args.train_set)
     init = None
@@ -234,7 +248,7 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
     policy.train()
     for step in range(steps):
         g = step_generator(args.seed, step)
-        b = draw_batch(spec, g, settings.batch_size)
+        b = next_batch(g, settings.batch_size)
         B = b["pose"].shape[0]
         batch = {
             "points": b["points"],
@@ -246,6 +260,8 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
             "open": torch.zeros(B, dtype=torch.long),
             "collision": torch.ones(B, dtype=torch.long),
         }
+        if args.scene_augmentation:
+            augment_batch(batch, policy.config, g)
         _, info = optimisation_step(policy, batch, g, optimizer, scheduler, settings, autocast)
         losses.append({k: float(v) for k, v in info.items() if k.endswith("rotation") or k == "loss"})
         seen = (step + 1) * settings.batch_size
@@ -332,6 +348,7 @@ class ReferenceCNN(nn.Module):
 
 def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) -> dict:
     torch.manual_seed(args.seed)
+    next_batch = training_source(args, spec)
     config = make_policy(args.set).config
     stage, _, crop = which.partition("_")
     stage = int(stage.removeprefix("stage"))
@@ -387,7 +404,7 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
     curve, losses, start = [], [], time.time()
     for step in range(steps):
         g = step_generator(args.seed, step)
-        b = draw_batch(spec, g, batch_size)
+        b = next_batch(g, batch_size)
         x, target = inputs_and_target(b, g)
         loss = ((model(x) - target) ** 2).sum((-1, -2)).mean()  # chordal: smooth, as 6D regressors train
         optimizer.zero_grad(set_to_none=True)
@@ -450,6 +467,18 @@ def main(argv: list[str] | None = None) -> None:
         "--kinds", default=",".join(OBJECT_KINDS), help=f"objects drawn, comma-separated, of {', '.join(ALL_KINDS)}"
     )
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--train-scenes",
+        type=int,
+        default=0,
+        help="train on a fixed pool of this many scenes, drawn with replacement (0: every sample a fresh scene)",
+    )
+    parser.add_argument(
+        "--scene-augmentation",
+        action="store_true",
+        help="VIHE designs: vihe train's scene augmentations (the design's augmentation.scene*, colour noise) "
+        "on every training batch",
+    )
     parser.add_argument("--reference-lr", type=float, default=1e-3)
     parser.add_argument("--reference-optimizer", choices=("adamw", "lamb"), default="adamw")
     parser.add_argument("--threads", type=int, default=None)
@@ -472,6 +501,10 @@ def main(argv: list[str] | None = None) -> None:
                 init_weights_path(settings.init_from)  # a wrong name fails before any scene is drawn
         except VIHEError as exc:
             parser.error(f"--train-set: {exc}")
+    if args.train_scenes < 0:
+        parser.error(f"--train-scenes: expected a number of scenes >= 0, got {args.train_scenes}")
+    if args.scene_augmentation and kind != "vihe":
+        parser.error("--scene-augmentation: only VIHE designs train with vihe train's augmentations")
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
     unknown = sorted(set(kinds) - set(ALL_KINDS))
     if unknown or not kinds:
@@ -505,6 +538,8 @@ def main(argv: list[str] | None = None) -> None:
             "samples": args.samples,
             "eval_scenes": sum(s["pose"].shape[0] for s in scenes),
             "seed": args.seed,
+            "train_scenes": args.train_scenes or "fresh",
+            "scene_augmentation": args.scene_augmentation,
             "threads": torch.get_num_threads(),
             "scene_blind_rotation_median_deg": scene_blind_error(spec, scenes),
             "minutes": round((time.time() - start) / 60, 2),

@@ -166,7 +166,29 @@ def draw_scene(spec: SceneSpec, generator: torch.Generator) -> dict:
 def draw_batch(spec: SceneSpec, generator: torch.Generator, size: int) -> dict:
     """``size`` scenes padded to one cloud size: points, colors ``(B, N, 3)``, valid ``(B, N)``,
     pose ``(B, 7)``, kinds (list)."""
-    scenes = [draw_scene(spec, generator) for _ in range(size)]
+    return pad_scenes([draw_scene(spec, generator) for _ in range(size)])
+
+
+class ScenePool:
+    """A fixed set of ``size`` scenes, drawn once from ``seed``, that training batches are drawn from
+    with replacement: a demonstration set's worth of distinct scenes (``vihe train`` sees its
+    demonstrations again and again), where :func:`draw_batch` never repeats one."""
+
+    def __init__(self, spec: SceneSpec, size: int, seed: int) -> None:
+        if size < 1:
+            raise ValueError(f"a scene pool needs at least one scene, got {size}")
+        g = torch.Generator().manual_seed(seed)
+        self.scenes = [draw_scene(spec, g) for _ in range(size)]
+
+    def batch(self, generator: torch.Generator, size: int) -> dict:
+        """``size`` scenes of the pool, chosen uniformly with replacement; as :func:`draw_batch`."""
+        chosen = torch.randint(len(self.scenes), (size,), generator=generator)
+        return pad_scenes([self.scenes[int(i)] for i in chosen])
+
+
+def pad_scenes(scenes: list[dict]) -> dict:
+    """Scenes padded to one cloud size (see :func:`draw_batch`)."""
+    size = len(scenes)
     n = max(s["points"].shape[0] for s in scenes)
     points = torch.zeros(size, n, 3)
     colors = torch.zeros(size, n, 3)

@@ -15,8 +15,16 @@ from experiments.rotation_probe.probe import (
     scene_blind_error,
     summarise,
     training_settings,
+    training_source,
 )
-from experiments.rotation_probe.scenes import WORKSPACE, SceneSpec, draw_batch, draw_scene, grasp_in_object
+from experiments.rotation_probe.scenes import (
+    WORKSPACE,
+    ScenePool,
+    SceneSpec,
+    draw_batch,
+    draw_scene,
+    grasp_in_object,
+)
 from vihe.geometry.se3 import euler_to_matrix, make_transform, matrix_to_pose, pose_to_matrix
 from vihe.training.config import TRAINING_PRESETS
 
@@ -141,6 +149,48 @@ def test_train_set_overrides_cpu_smalls_optimisation_and_rejects_what_it_cannot_
         (["--design", "vihe:window", "--train-set", "seed=1"], "not a setting the probe trains with"),
         (["--design", "reference:stage2_crop", "--train-set", "lr=1e-3"], "only VIHE designs"),
         (["--design", "vihe:window", "--train-set", f"init_from={tmp_path}/none"], "init_from"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, "--json", out])
+        assert exit_info.value.code == 2
+        assert says in capsys.readouterr().err
+
+
+def test_a_scene_pool_repeats_its_own_scenes_only_and_fresh_batches_never_repeat():
+    import argparse
+
+    spec = SceneSpec(kinds=("charger",))
+    pool = ScenePool(spec, 3, seed=11)
+    assert [s["pose"].tolist() for s in pool.scenes] == [
+        s["pose"].tolist() for s in ScenePool(spec, 3, seed=11).scenes
+    ]  # the same pool on every machine
+    seen = set()
+    for step in range(8):
+        b = pool.batch(torch.Generator().manual_seed(step), 4)
+        assert b["pose"].shape == (4, 7) and b["points"].shape[0] == 4
+        for i in range(4):
+            k = int(b["valid"][i].sum())
+            match = [j for j, s in enumerate(pool.scenes) if torch.equal(s["pose"], b["pose"][i])]
+            assert len(match) == 1 and torch.equal(b["points"][i, :k], pool.scenes[match[0]]["points"])
+            seen.add(match[0])
+    assert seen == {0, 1, 2}
+    # the probe's sources: a pool of --train-scenes scenes, else every batch fresh
+    args = argparse.Namespace(train_scenes=2, seed=0)
+    source = training_source(args, spec)
+    poses = {tuple(source(torch.Generator().manual_seed(s), 4)["pose"][i].tolist()) for s in range(6) for i in range(4)}
+    assert len(poses) == 2
+    fresh = training_source(argparse.Namespace(train_scenes=0, seed=0), spec)
+    poses = {tuple(fresh(torch.Generator().manual_seed(s), 4)["pose"][i].tolist()) for s in range(3) for i in range(4)}
+    assert len(poses) == 12
+    with pytest.raises(ValueError, match="at least one scene"):
+        ScenePool(spec, 0, seed=0)
+
+
+def test_pool_and_augmentation_options_are_checked_before_any_scene_is_drawn(tmp_path, capsys):
+    out = str(tmp_path / "probe.json")
+    for argv, says in (
+        (["--design", "vihe:window", "--train-scenes", "-1"], "--train-scenes"),
+        (["--design", "reference:stage2_crop", "--scene-augmentation"], "only VIHE designs"),
     ):
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, "--json", out])
