@@ -2,7 +2,7 @@
 only difficulty is orientation (:mod:`.scenes`), for VIHE head designs and two plain reference learners.
 
 Every training sample is a fresh scene (scene ``i`` of step ``k`` is drawn from a generator seeded by
-``(seed, k)``), so "samples seen" is the x axis and nothing is seen twice; or (``--train-scenes N``)
+``(seed, k)``), so "samples seen" is the x axis and nothing is seen twice; or (``--scene-pool N``)
 one of a fixed pool of N scenes, as a demonstration set's scenes recur in ``vihe train``, with
 (``--scene-augmentation``) ``vihe train``'s scene augmentations of the design's config. At every
 ``--eval-every`` samples the model answers the same held-out scenes (drawn from another seed):
@@ -91,7 +91,7 @@ REFERENCES = ("stage0", "stage1", "stage2", "stage0_crop", "stage1_crop", "stage
 
 EVAL_SEED = 99_991
 POOL_SEED = 424_243
-"""``--train-scenes``' pool is drawn from ``POOL_SEED + --seed`` (never the held-out scenes' seed)."""
+"""``--scene-pool``' pool is drawn from ``POOL_SEED + --seed`` (never the held-out scenes' seed)."""
 LANGUAGE_SEED = 7
 
 
@@ -109,10 +109,10 @@ def proprio(batch: int) -> Tensor:
 
 def training_source(args, spec: SceneSpec):
     """Where training batches come from: ``(generator, size) -> batch`` of fresh scenes, or of
-    ``--train-scenes``' fixed pool."""
-    if not args.train_scenes:
+    ``--scene-pool``' fixed pool."""
+    if not args.scene_pool:
         return lambda g, size: draw_batch(spec, g, size)
-    pool = ScenePool(spec, args.train_scenes, POOL_SEED + args.seed)
+    pool = ScenePool(spec, args.scene_pool, POOL_SEED + args.seed)
     return pool.batch
 
 
@@ -468,7 +468,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--train-scenes",
+        "--scene-pool",
         type=int,
         default=0,
         help="train on a fixed pool of this many scenes, drawn with replacement (0: every sample a fresh scene)",
@@ -501,8 +501,8 @@ def main(argv: list[str] | None = None) -> None:
                 init_weights_path(settings.init_from)  # a wrong name fails before any scene is drawn
         except VIHEError as exc:
             parser.error(f"--train-set: {exc}")
-    if args.train_scenes < 0:
-        parser.error(f"--train-scenes: expected a number of scenes >= 0, got {args.train_scenes}")
+    if args.scene_pool < 0:
+        parser.error(f"--scene-pool: expected a number of scenes >= 0, got {args.scene_pool}")
     if args.scene_augmentation and kind != "vihe":
         parser.error("--scene-augmentation: only VIHE designs train with vihe train's augmentations")
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
@@ -538,7 +538,7 @@ def main(argv: list[str] | None = None) -> None:
             "samples": args.samples,
             "eval_scenes": sum(s["pose"].shape[0] for s in scenes),
             "seed": args.seed,
-            "train_scenes": args.train_scenes or "fresh",
+            "scene_pool": args.scene_pool or "fresh",
             "scene_augmentation": args.scene_augmentation,
             "threads": torch.get_num_threads(),
             "scene_blind_rotation_median_deg": scene_blind_error(spec, scenes),

@@ -174,12 +174,12 @@ def test_a_scene_pool_repeats_its_own_scenes_only_and_fresh_batches_never_repeat
             assert len(match) == 1 and torch.equal(b["points"][i, :k], pool.scenes[match[0]]["points"])
             seen.add(match[0])
     assert seen == {0, 1, 2}
-    # the probe's sources: a pool of --train-scenes scenes, else every batch fresh
-    args = argparse.Namespace(train_scenes=2, seed=0)
+    # the probe's sources: a pool of --scene-pool scenes, else every batch fresh
+    args = argparse.Namespace(scene_pool=2, seed=0)
     source = training_source(args, spec)
     poses = {tuple(source(torch.Generator().manual_seed(s), 4)["pose"][i].tolist()) for s in range(6) for i in range(4)}
     assert len(poses) == 2
-    fresh = training_source(argparse.Namespace(train_scenes=0, seed=0), spec)
+    fresh = training_source(argparse.Namespace(scene_pool=0, seed=0), spec)
     poses = {tuple(fresh(torch.Generator().manual_seed(s), 4)["pose"][i].tolist()) for s in range(3) for i in range(4)}
     assert len(poses) == 12
     with pytest.raises(ValueError, match="at least one scene"):
@@ -189,7 +189,7 @@ def test_a_scene_pool_repeats_its_own_scenes_only_and_fresh_batches_never_repeat
 def test_pool_and_augmentation_options_are_checked_before_any_scene_is_drawn(tmp_path, capsys):
     out = str(tmp_path / "probe.json")
     for argv, says in (
-        (["--design", "vihe:window", "--train-scenes", "-1"], "--train-scenes"),
+        (["--design", "vihe:window", "--scene-pool", "-1"], "--scene-pool"),
         (["--design", "reference:stage2_crop", "--scene-augmentation"], "only VIHE designs"),
     ):
         with pytest.raises(SystemExit) as exit_info:
