@@ -128,3 +128,21 @@ def test_workers_give_the_serial_records():
 class RaisesValueError(Raising):
     def __init__(self):
         super().__init__(ValueError("bad shape"))
+
+
+class SizeRecordingEnv(PointReachEnv):
+    built_with: list[int] = []
+
+    def __init__(self, task: str = TASK, image_size: int = 0, video: bool = False) -> None:
+        super().__init__(task, image_size, video)
+        SizeRecordingEnv.built_with.append(image_size)
+
+
+def test_the_cameras_resolution_reaches_every_env_and_the_report():
+    SizeRecordingEnv.built_with = []
+    report = EnvRunner([TASK], 2, seed=3, image_size=64, progress=False, env_class=SizeRecordingEnv).run(ReachGoal())
+    assert SizeRecordingEnv.built_with and set(SizeRecordingEnv.built_with) == {64}
+    assert report["image_size"] == 64
+    assert runner(1).run(ReachGoal())["image_size"] == 128  # the default, as the demonstrations'
+    with pytest.raises(ConfigError, match="image_size"):
+        runner(1, image_size=0)

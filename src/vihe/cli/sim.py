@@ -44,6 +44,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         args.tasks,
         args.episodes,
         seed=args.seed,
+        image_size=args.image_size,
         device=args.device,
         video_dir=args.video,
         max_keyframe_steps=args.max_keyframe_steps,
@@ -126,6 +127,13 @@ def add_sim_commands(sub) -> None:
     e.add_argument("--episodes", type=int, default=25)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel processes (default: 1 per core)")
+    e.add_argument(
+        "--image-size",
+        type=int,
+        default=128,
+        help="the cameras' resolution (default 128; a policy trained on demonstrations of another "
+        "`vihe sim generate --image-size` sees best at theirs)",
+    )
     add_device(e)
     e.add_argument("--json", help="also write the report as JSON")
     e.add_argument("--video", help="write one video per episode into this folder")

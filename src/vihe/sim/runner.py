@@ -102,6 +102,8 @@ class EnvRunner:
             )
         if workers < 1:
             raise ConfigError(f"workers: expected >= 1, got {workers}", param="workers")
+        if image_size < 1:
+            raise ConfigError(f"image_size: expected >= 1 pixel, got {image_size}", param="image_size")
         if instructions not in INSTRUCTION_MODES:
             raise ConfigError(
                 f"instructions: expected one of {', '.join(INSTRUCTION_MODES)}, got {instructions!r}",
@@ -139,6 +141,7 @@ class EnvRunner:
         report = {
             "policy": name or policy_name,
             "seed": self.seed,
+            "image_size": self.image_size,
             "max_keyframe_steps": self.max_keyframe_steps,
             "instructions": self.instructions,
             "perturb": [str(p) for p in self.perturbations],
