@@ -4,6 +4,7 @@ rollout exceptions the env declares against a policy's bugs, worker processes.""
 from __future__ import annotations
 
 import re
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -131,7 +132,7 @@ class RaisesValueError(Raising):
 
 
 class SizeRecordingEnv(PointReachEnv):
-    built_with: list[int] = []
+    built_with: ClassVar[list[int]] = []
 
     def __init__(self, task: str = TASK, image_size: int = 0, video: bool = False) -> None:
         super().__init__(task, image_size, video)
