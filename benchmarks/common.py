@@ -259,15 +259,22 @@ def named_sources(items: list[str]) -> dict[str, str]:
     return dict(item.partition("=")[::2] if "=" in item else (item, item) for item in items)
 
 
-def require_folders(folders: list[str], option: str = "--data") -> None:
+def require_folders(folders: list[str], option: str = "--data", distinct_names: bool = False) -> None:
     """Stop (exit code 2, as for any bad input), naming it, at the first of ``folders`` (given by
-    ``option``) that is not a folder."""
+    ``option``) that is not a folder; with ``distinct_names``, also where two share a name (a report
+    keyed by folder name would keep only the last)."""
     import sys
 
     for folder in folders:
         if not Path(folder).is_dir():
             print(f"{option} {folder}: no such folder", file=sys.stderr)
             raise SystemExit(2)
+    names = [Path(folder).name for folder in folders]
+    if distinct_names and len(set(names)) != len(names):
+        print(
+            f"{option}: the folders must have different names (the report is keyed by them): {names}", file=sys.stderr
+        )
+        raise SystemExit(2)
 
 
 def add_study_policy_arguments(parser, shipped: dict) -> None:

@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--decision", type=int, default=0, help="which keyframe decision (0: the first)")
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
-    require_folders(args.data)
+    require_folders(args.data, distinct_names=True)
     sources = named_sources(args.policies)
     report: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as cache:

@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
-    require_folders(args.data)
+    require_folders(args.data, distinct_names=True)
     sources = named_sources(args.policies)
     trained = {}
     for name, source in sources.items():

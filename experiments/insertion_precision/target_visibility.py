@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--table-z", type=float, default=0.0, help="the table's height, metres")
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
-    require_folders(args.data)
+    require_folders(args.data, distinct_names=True)
     config = make_policy(args.policy).config
     report = {}
     with tempfile.TemporaryDirectory() as cache:

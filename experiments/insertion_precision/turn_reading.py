@@ -160,10 +160,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--cache", default=None, help="preprocessing cache (default: vihe train's)")
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
-    require_folders(args.data)
-    names = [Path(folder).name for folder in args.data]
-    if len(set(names)) != len(names):
-        parser.error(f"--data folders must have different names (the report is keyed by them): {names}")
+    require_folders(args.data, distinct_names=True)
     sources = named_sources(args.policies)
     cache = args.cache or str(default_cache_dir())
     report: dict[str, dict] = {}

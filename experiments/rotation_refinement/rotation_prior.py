@@ -26,7 +26,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
 
-from benchmarks.common import EPISODES, write_json
+from benchmarks.common import EPISODES, require_folders, write_json
 from benchmarks.learning_protocol import TEST, TRAIN
 
 
@@ -82,6 +82,7 @@ def main() -> None:
     if args.data:
         from vihe.training.loop import load_training_config
 
+        require_folders(args.data, distinct_names=True)
         result = {}
         for folder in args.data:  # each folder with the workspace and cameras it declares
             declared = load_training_config("cpu-small", [folder])[0].policy

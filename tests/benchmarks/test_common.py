@@ -105,3 +105,19 @@ def test_a_report_with_a_digest_matches_by_weights_not_by_name(tmp_path):
     with pytest.raises(SystemExit):  # the same name, since retrained
         run_missing_evaluations([(_eval_command(str(tmp_path / "run"), out), out)])
     run_missing_evaluations([(_eval_command(str(tmp_path / "copy"), out), out)])  # its weights, another name
+
+
+def test_require_folders_names_a_missing_folder_and_with_distinct_names_a_shared_name(tmp_path, capsys):
+    from benchmarks.common import require_folders
+
+    a, b = tmp_path / "one" / "PlugCharger-v1", tmp_path / "two" / "PlugCharger-v1"
+    a.mkdir(parents=True)
+    b.mkdir(parents=True)
+    require_folders([str(a), str(b)])  # two folders: fine where the report is not keyed by name
+    with pytest.raises(SystemExit) as exit_info:
+        require_folders([str(a), str(b)], distinct_names=True)
+    assert exit_info.value.code == 2 and "different names" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        require_folders([str(a), str(tmp_path / "none")], option="--demos")
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and f"--demos {tmp_path / 'none'}: no such folder" in err
