@@ -3,8 +3,11 @@ only difficulty is orientation (:mod:`.scenes`), for VIHE head designs and two p
 
 Every training sample is a fresh scene (scene ``i`` of step ``k`` is drawn from a generator seeded by
 ``(seed, k)``), so "samples seen" is the x axis and nothing is seen twice; or (``--scene-pool N``)
-one of a fixed pool of N scenes, as a demonstration set's scenes recur in ``vihe train``, with
-(``--scene-augmentation``) ``vihe train``'s scene augmentations of the design's config. At every
+one of a fixed pool of N scenes, as a demonstration set's scenes recur in ``vihe train``; or
+(``--data FOLDER``) the keyframe samples of one decision (``--decision``, default the first) of
+real demonstrations, held out on another folder's (``--eval-data``): the task's own scenes, with
+the probe's question. ``--scene-augmentation`` adds ``vihe train``'s scene augmentations of the
+design's config. At every
 ``--eval-every`` samples the model answers the same held-out scenes (drawn from another seed):
 
 * ``chained``: as it acts, each in-hand rig at the previous stage's prediction. Per stage: median,
@@ -29,15 +32,17 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import tempfile
 import time
 
 import torch
 from torch import nn
 
-from benchmarks.common import write_json
+from benchmarks.common import require_folders, write_json
 from experiments.rotation_probe.scenes import ALL_KINDS, OBJECT_KINDS, WORKSPACE, ScenePool, SceneSpec, draw_batch
 from vihe.config import apply_overrides, to_dict
 from vihe.data.augment import in_hand_rig_placement
+from vihe.data.episodes import declared_settings
 from vihe.errors import ConfigError, VIHEError
 from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_6d_to_matrix, rotation_angle
 from vihe.policies.vihe.configuration import load_config
@@ -47,7 +52,7 @@ from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.rendering.rasterizer import rasterize
 from vihe.rendering.rigs import Workspace, cube_rig, in_hand_frame, stage_half_size, workspace_rig
 from vihe.training.config import TRAINING_PRESETS, TrainingConfig
-from vihe.training.loop import augment_batch, init_weights_path, initialise_from, step_generator
+from vihe.training.loop import augment_batch, init_weights_path, initialise_from, load_datasets, step_generator
 from vihe.training.optim import autocast_for, build_optimizer, build_scheduler
 
 Tensor = torch.Tensor
@@ -107,9 +112,37 @@ def proprio(batch: int) -> Tensor:
     return torch.tensor([[1.0, 0.04, 0.04, 1.0]]).expand(batch, 4)
 
 
-def training_source(args, spec: SceneSpec):
-    """Where training batches come from: ``(generator, size) -> batch`` of fresh scenes, or of
-    ``--scene-pool``' fixed pool."""
+class DemonstrationScenes:
+    """The keyframe samples of one decision of real demonstrations (``folders``, read with
+    ``config``'s data settings) as the probe's scenes: points, colors, valid, pose and the samples'
+    own proprio."""
+
+    def __init__(self, config, folders: list[str], decision: int, cache: str) -> None:
+        self.dataset = load_datasets(config, folders, cache, keyframes_only=True, progress=False)
+        self.indices = [i for i in range(len(self.dataset)) if self.dataset.decision(i) == decision]
+        if not self.indices:
+            raise ConfigError(f"{', '.join(folders)}: no keyframe sample at decision {decision}", param="data")
+
+    def _batch(self, indices: list[int]) -> dict:
+        b = self.dataset.batch(indices, random_instruction=False)
+        keys = ("points", "colors", "valid", "pose", "proprio")
+        return {**{k: b[k] for k in keys}, "kinds": ["demonstration"] * len(indices)}
+
+    def batch(self, generator: torch.Generator, size: int) -> dict:
+        """``size`` samples chosen uniformly with replacement."""
+        chosen = torch.randint(len(self.indices), (size,), generator=generator)
+        return self._batch([self.indices[int(i)] for i in chosen])
+
+    def held_out(self, size: int = 16) -> list[dict]:
+        """Every sample once, in order, in batches of ``size``."""
+        return [self._batch(self.indices[i : i + size]) for i in range(0, len(self.indices), size)]
+
+
+def training_source(args, spec: SceneSpec, demonstrations: DemonstrationScenes | None = None):
+    """Where training batches come from: ``(generator, size) -> batch`` of fresh scenes, of
+    ``--scene-pool``' fixed pool, or of the ``--data`` demonstrations."""
+    if demonstrations is not None:
+        return demonstrations.batch
     if not args.scene_pool:
         return lambda g, size: draw_batch(spec, g, size)
     pool = ScenePool(spec, args.scene_pool, POOL_SEED + args.seed)
@@ -160,7 +193,8 @@ def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
         for i, b in enumerate(scenes):
             B = b["pose"].shape[0]
             lang = language_tokens(policy.config, B)
-            results = policy.act(b["points"], b["colors"], b["valid"], proprio(B), lang)
+            state = b.get("proprio", proprio(B))
+            results = policy.act(b["points"], b["colors"], b["valid"], state, lang)
             for s, r in enumerate(results):
                 chained[s].append(pose_errors(r.pose, b["pose"]))
             place = policy.in_hand_rig_pose(b["pose"], torch.Generator().manual_seed(EVAL_SEED + i))
@@ -171,7 +205,7 @@ def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
                 return rigs[stage]
 
             results = policy.run_stages(
-                b["points"], b["colors"], b["valid"], policy.proprio_input(proprio(B), None), lang, stages, at_truth
+                b["points"], b["colors"], b["valid"], policy.proprio_input(state, None), lang, stages, at_truth
             )
             for s, r in enumerate(results):
                 perturbed[s].append(pose_errors(r.pose, b["pose"]))
@@ -231,9 +265,9 @@ def training_settings(overrides: list[str]) -> TrainingConfig:
     return apply_overrides(TRAINING_PRESETS["cpu-small"], overrides)
 
 
-def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log) -> dict:
+def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log, demonstrations=None) -> dict:
     torch.manual_seed(args.seed)
-    next_batch = training_source(args, spec)
+    next_batch = training_source(args, spec, demonstrations)
     policy = make_policy(design + args.set)
     settings = training_settings(args.train_set)
     init = None
@@ -254,7 +288,7 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
             "points": b["points"],
             "colors": b["colors"],
             "valid": b["valid"],
-            "proprio": proprio(B),
+            "proprio": b.get("proprio", proprio(B)),
             "language": language_tokens(policy.config, B),
             "pose": b["pose"],
             "open": torch.zeros(B, dtype=torch.long),
@@ -346,9 +380,9 @@ class ReferenceCNN(nn.Module):
         return rotation_6d_to_matrix(self.mlp(self.encoder(x.flatten(0, 1)).reshape(B, -1)))
 
 
-def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) -> dict:
+def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log, demonstrations=None) -> dict:
     torch.manual_seed(args.seed)
-    next_batch = training_source(args, spec)
+    next_batch = training_source(args, spec, demonstrations)
     config = make_policy(args.set).config
     stage, _, crop = which.partition("_")
     stage = int(stage.removeprefix("stage"))
@@ -405,6 +439,8 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
     for step in range(steps):
         g = step_generator(args.seed, step)
         b = next_batch(g, batch_size)
+        if args.scene_augmentation:
+            augment_batch(b, config, g)
         x, target = inputs_and_target(b, g)
         loss = ((model(x) - target) ** 2).sum((-1, -2)).mean()  # chordal: smooth, as 6D regressors train
         optimizer.zero_grad(set_to_none=True)
@@ -435,10 +471,14 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log) 
 
 
 # -------------------------------------------------------------------------------------- main
-def scene_blind_error(spec: SceneSpec, scenes: list[dict]) -> float:
-    """Median rotation error of one fixed answer (the chordal mean of 512 training targets)."""
-    b = draw_batch(spec, torch.Generator().manual_seed(12345), 512)
-    M = pose_to_matrix(b["pose"])[:, :3, :3].double().mean(0)
+def scene_blind_error(spec: SceneSpec, scenes: list[dict], demonstrations: DemonstrationScenes | None = None) -> float:
+    """Median rotation error of one fixed answer (the chordal mean of 512 training targets, or of
+    every ``--data`` sample's)."""
+    if demonstrations is not None:
+        poses = torch.cat([b["pose"] for b in demonstrations.held_out(64)])
+    else:
+        poses = draw_batch(spec, torch.Generator().manual_seed(12345), 512)["pose"]
+    M = pose_to_matrix(poses)[:, :3, :3].double().mean(0)
     U, _, Vh = torch.linalg.svd(M)
     mean = U @ torch.diag(torch.tensor([1.0, 1.0, float(torch.det(U @ Vh))], dtype=torch.float64)) @ Vh
     truth = torch.cat([pose_to_matrix(s["pose"])[:, :3, :3] for s in scenes]).double()
@@ -476,9 +516,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--scene-augmentation",
         action="store_true",
-        help="VIHE designs: vihe train's scene augmentations (the design's augmentation.scene*, colour noise) "
-        "on every training batch",
+        help="vihe train's scene augmentations (the design's augmentation.scene*, colour noise) on every "
+        "training batch",
     )
+    parser.add_argument("--data", nargs="+", help="train on these demonstrations' samples of --decision")
+    parser.add_argument("--eval-data", nargs="+", help="with --data: the held-out demonstrations")
+    parser.add_argument("--decision", type=int, default=0, help="with --data: which decision (0: the first)")
     parser.add_argument("--reference-lr", type=float, default=1e-3)
     parser.add_argument("--reference-optimizer", choices=("adamw", "lamb"), default="adamw")
     parser.add_argument("--threads", type=int, default=None)
@@ -503,15 +546,35 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"--train-set: {exc}")
     if args.scene_pool < 0:
         parser.error(f"--scene-pool: expected a number of scenes >= 0, got {args.scene_pool}")
-    if args.scene_augmentation and kind != "vihe":
-        parser.error("--scene-augmentation: only VIHE designs train with vihe train's augmentations")
+    if bool(args.data) != bool(args.eval_data):
+        parser.error("--data and --eval-data: give both (training and held-out demonstrations) or neither")
+    if args.data and args.scene_pool:
+        parser.error("--data and --scene-pool: one source of training scenes")
+    if args.data:
+        require_folders(args.data + args.eval_data)
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
     unknown = sorted(set(kinds) - set(ALL_KINDS))
     if unknown or not kinds:
         parser.error(f"--kinds {args.kinds!r}: expected some of {', '.join(ALL_KINDS)}")
     spec = SceneSpec(kinds=kinds, yaw_deg=args.yaw_deg, tilt_deg=args.tilt_deg)
-    g = torch.Generator().manual_seed(EVAL_SEED)
-    scenes = [draw_batch(spec, g, 16) for _ in range(math.ceil(args.eval_scenes / 16))]
+    demonstrations = None
+    with tempfile.TemporaryDirectory() as cache:
+        if args.data:  # read with the cameras they declare and the design's data settings (--set data.*)
+            design = DESIGNS[name] if kind == "vihe" else []
+            config = make_policy(declared_settings(args.data + args.eval_data) + design + args.set).config
+            try:
+                demonstrations = DemonstrationScenes(config, args.data, args.decision, cache)
+                scenes = DemonstrationScenes(config, args.eval_data, args.decision, cache).held_out()
+            except VIHEError as exc:
+                parser.error(str(exc))
+        else:
+            g = torch.Generator().manual_seed(EVAL_SEED)
+            scenes = [draw_batch(spec, g, 16) for _ in range(math.ceil(args.eval_scenes / 16))]
+        run(args, kind, name, spec, scenes, demonstrations)
+
+
+def run(args, kind: str, name: str, spec: SceneSpec, scenes: list[dict], demonstrations) -> None:
+    """Train the design on its source, evaluate on ``scenes`` along the way, write the report."""
 
     partial: list[dict] = []
 
@@ -527,21 +590,25 @@ def main(argv: list[str] | None = None) -> None:
 
     start = time.time()
     if kind == "vihe":
-        result = train_vihe(args, DESIGNS[name], spec, scenes, log)
+        result = train_vihe(args, DESIGNS[name], spec, scenes, log, demonstrations)
     else:
-        result = train_reference(args, name, spec, scenes, log)
+        result = train_reference(args, name, spec, scenes, log, demonstrations)
     write_json(
         args.json,
         {
             "design": args.design,
-            "scenes": {"yaw_deg": spec.yaw_deg, "tilt_deg": spec.tilt_deg, "kinds": list(spec.kinds)},
+            "scenes": (
+                {"data": args.data, "eval_data": args.eval_data, "decision": args.decision}
+                if demonstrations is not None
+                else {"yaw_deg": spec.yaw_deg, "tilt_deg": spec.tilt_deg, "kinds": list(spec.kinds)}
+            ),
             "samples": args.samples,
             "eval_scenes": sum(s["pose"].shape[0] for s in scenes),
             "seed": args.seed,
-            "scene_pool": args.scene_pool or "fresh",
+            "scene_pool": None if demonstrations is not None else args.scene_pool or "fresh",
             "scene_augmentation": args.scene_augmentation,
             "threads": torch.get_num_threads(),
-            "scene_blind_rotation_median_deg": scene_blind_error(spec, scenes),
+            "scene_blind_rotation_median_deg": scene_blind_error(spec, scenes, demonstrations),
             "minutes": round((time.time() - start) / 60, 2),
             **result,
         },

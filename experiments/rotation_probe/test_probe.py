@@ -9,6 +9,7 @@ import torch
 
 from experiments.rotation_probe.probe import (
     CROP,
+    DemonstrationScenes,
     crop_at_target,
     main,
     pose_errors,
@@ -25,6 +26,7 @@ from experiments.rotation_probe.scenes import (
     draw_scene,
     grasp_in_object,
 )
+from tests.conftest import rlbench_data  # noqa: F401  (the fixture: the real RLBench episodes)
 from vihe.geometry.se3 import euler_to_matrix, make_transform, matrix_to_pose, pose_to_matrix
 from vihe.training.config import TRAINING_PRESETS
 
@@ -190,9 +192,36 @@ def test_pool_and_augmentation_options_are_checked_before_any_scene_is_drawn(tmp
     out = str(tmp_path / "probe.json")
     for argv, says in (
         (["--design", "vihe:window", "--scene-pool", "-1"], "--scene-pool"),
-        (["--design", "reference:stage2_crop", "--scene-augmentation"], "only VIHE designs"),
+        (["--design", "vihe:window", "--data", str(tmp_path)], "--eval-data"),
+        (["--design", "vihe:window", "--data", str(tmp_path), "--eval-data", str(tmp_path / "no")], "no such folder"),
+        (
+            ["--design", "vihe:window", "--data", str(tmp_path), "--eval-data", str(tmp_path), "--scene-pool", "4"],
+            "one source of training scenes",
+        ),
     ):
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, "--json", out])
         assert exit_info.value.code == 2
         assert says in capsys.readouterr().err
+
+
+def test_demonstration_scenes_are_one_decisions_keyframe_samples_each_held_out_once(rlbench_data, tmp_path):  # noqa: F811
+    from vihe.errors import ConfigError
+    from vihe.policies.vihe.configuration import load_config
+
+    folder = str(rlbench_data / "open_drawer" / "all_variations" / "episodes")
+    config = load_config("cpu-small")
+    scenes = DemonstrationScenes(config, [folder], 1, str(tmp_path))
+    dataset = scenes.dataset
+    assert scenes.indices == [i for i in range(len(dataset)) if dataset.decision(i) == 1]
+    assert len(scenes.indices) == len(dataset.episodes)  # one keyframe sample of decision 1 per episode
+    held = scenes.held_out(4)
+    expected = dataset.batch(scenes.indices, random_instruction=False)["pose"]
+    assert [b["pose"].shape[0] for b in held] == [4, len(scenes.indices) - 4]
+    assert torch.equal(torch.cat([b["pose"] for b in held]), expected)
+    assert set(held[0]) >= {"points", "colors", "valid", "pose", "proprio"}
+    drawn = scenes.batch(torch.Generator().manual_seed(0), 3)
+    assert drawn["points"].shape[0] == 3 and drawn["proprio"].shape == (3, 4)
+    assert all(any(torch.equal(p, q) for q in expected) for p in drawn["pose"])
+    with pytest.raises(ConfigError, match="no keyframe sample at decision 99"):
+        DemonstrationScenes(config, [folder], 99, str(tmp_path))
