@@ -125,10 +125,20 @@ def _scene_label(run: dict) -> str:
     """What a run changed of the probe's default scenes, in-hand turns and training (its start and
     optimisation settings), for its row's label."""
     spec, parts = run["scenes"], []
-    if spec["kinds"] != _DEFAULT_SCENES["kinds"]:
-        parts.append(", ".join(spec["kinds"]))
-    if spec["tilt_deg"] != _DEFAULT_SCENES["tilt_deg"] or spec["yaw_deg"] != _DEFAULT_SCENES["yaw_deg"]:
-        parts.append(f"yaw ±{spec['yaw_deg']:.0f}°, tilt ±{spec['tilt_deg']:.0f}°")
+    if "data" in spec:  # trained and held out on real demonstrations (the probe's --data)
+        parts.append(
+            f"decision {spec['decision']} of demonstrations {', '.join(spec['data'])}, "
+            f"held out on {', '.join(spec['eval_data'])}"
+        )
+    else:
+        if spec["kinds"] != _DEFAULT_SCENES["kinds"]:
+            parts.append(", ".join(spec["kinds"]))
+        if spec["tilt_deg"] != _DEFAULT_SCENES["tilt_deg"] or spec["yaw_deg"] != _DEFAULT_SCENES["yaw_deg"]:
+            parts.append(f"yaw ±{spec['yaw_deg']:.0f}°, tilt ±{spec['tilt_deg']:.0f}°")
+        if run.get("scene_pool") not in (None, "fresh"):
+            parts.append(f"a pool of {run['scene_pool']} scenes")
+    if run.get("scene_augmentation"):
+        parts.append("scene augmentation")
     # a reference row's overrides are all its own; a VIHE row's design names its own, so only the
     # ones added to it (``extra_overrides``; older files: none recorded)
     reference = run["design"].startswith("reference:")
