@@ -402,3 +402,14 @@ def test_a_probe_row_says_what_it_changed_of_the_scenes_and_of_the_training():
         " [charger; yaw ±60°, tilt ±0°; `augmentation.in_hand_rotation_distribution=uniform`; "
         "from `pretrained` (6 reshaped tensors: fresh); lr 0.001, batch_size 8, warmup_steps 200]"
     )
+    # a pool of scenes, or real demonstrations, and scene augmentation are named too
+    pooled = {**default, "scene_pool": 40, "scene_augmentation": True}
+    assert _scene_label(pooled) == " [a pool of 40 scenes; scene augmentation]"
+    assert _scene_label({**default, "scene_pool": "fresh", "scene_augmentation": False}) == ""
+    real = {
+        "design": "reference:stage2_crop",
+        "scenes": {"data": ["demos/PlugCharger-v1"], "eval_data": ["unseen/PlugCharger-v1"], "decision": 0},
+        "scene_pool": None,
+    }
+    expected = " [decision 0 of demonstrations demos/PlugCharger-v1, held out on unseen/PlugCharger-v1]"
+    assert _scene_label(real) == expected
