@@ -216,7 +216,8 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
             axis = acting if run["design"].endswith("stage0") else reading
             label = run["design"] + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "") + scene
             axis.plot(x, [q["held_out"]["rotation_median_deg"] for q in curve], "--", label=label)
-    base = next((r for r in runs if r["scenes"] == _DEFAULT_SCENES), runs[0])
+    synthetic = [r for r in runs if "kinds" in r["scenes"]] or runs
+    base = next((r for r in synthetic if r["scenes"] == _DEFAULT_SCENES), synthetic[0])
     blind = base["scene_blind_rotation_median_deg"]
     acting.axhline(blind, color="grey", lw=0.8, label="scene-blind answer (default scenes)")
     acting.set(xlabel="training samples", ylabel="median rotation error (deg)", title="acting: stage 2 (chained)")
@@ -228,16 +229,17 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
     png = out_dir / "rotation_probe.png"
     fig.savefig(png, dpi=110)
     plt.close(fig)
-    spec = base["scenes"]
+    spec = {**_DEFAULT_SCENES, **base["scenes"]}
     return [
         "## The rotation-reading probe (`experiments/rotation_probe`)",
         "",
         (
             f"Synthetic scenes of one asymmetric object ({', '.join(spec['kinds'])}) at yaw ±{spec['yaw_deg']:.0f}°, "
             f"roll and pitch ±{spec['tilt_deg']:.0f}°; the target a fixed grasp in the object's frame; every training "
-            f"sample a fresh scene; {base['eval_scenes']} held-out scenes. A scene-blind answer errs "
-            f"{base['scene_blind_rotation_median_deg']:.1f}° (median). A row in brackets names what it changed: "
-            "other objects (the charger: ManiSkill's PlugCharger shape), ranges, or the in-hand rigs' turns."
+            f"sample a fresh scene unless a row says otherwise; {base['eval_scenes']} held-out scenes. A scene-blind "
+            f"answer errs {base['scene_blind_rotation_median_deg']:.1f}° (median). A row in brackets names what it "
+            "changed: other objects (the charger: ManiSkill's PlugCharger shape), ranges, the in-hand rigs' turns, "
+            "a fixed pool of scenes, or real demonstrations' samples of one decision instead of synthetic scenes."
         ),
         "",
         f"![rotation error against samples]({png.name})",

@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import tempfile
 import time
 
@@ -95,6 +96,8 @@ REFERENCES = ("stage0", "stage1", "stage2", "stage0_crop", "stage1_crop", "stage
 """Reference learners: the stage whose renders a plain CNN reads, whole or in windows at the target."""
 
 EVAL_SEED = 99_991
+SYNTHETIC_OPTIONS = ("kinds", "yaw_deg", "tilt_deg", "eval_scenes")
+"""The synthetic scenes' options (refused with ``--data``)."""
 POOL_SEED = 424_243
 """``--scene-pool``' pool is drawn from ``POOL_SEED + --seed`` (never the held-out scenes' seed)."""
 LANGUAGE_SEED = 7
@@ -123,18 +126,20 @@ class DemonstrationScenes:
         if not self.indices:
             raise ConfigError(f"{', '.join(folders)}: no keyframe sample at decision {decision}", param="data")
 
-    def _batch(self, indices: list[int]) -> dict:
-        b = self.dataset.batch(indices, random_instruction=False)
+    def _batch(self, indices: list[int], sample_seeds: list[int] | None = None) -> dict:
+        b = self.dataset.batch(indices, random_instruction=False, sample_seeds=sample_seeds)
         keys = ("points", "colors", "valid", "pose", "proprio")
         return {**{k: b[k] for k in keys}, "kinds": ["demonstration"] * len(indices)}
 
     def batch(self, generator: torch.Generator, size: int) -> dict:
-        """``size`` samples chosen uniformly with replacement."""
+        """``size`` samples chosen uniformly with replacement, each with a point subset of its own
+        draw (``data.max_points``), as ``vihe train`` draws them."""
         chosen = torch.randint(len(self.indices), (size,), generator=generator)
-        return self._batch([self.indices[int(i)] for i in chosen])
+        seeds = torch.randint(2**62, (size,), generator=generator).tolist()
+        return self._batch([self.indices[int(i)] for i in chosen], seeds)
 
     def held_out(self, size: int = 16) -> list[dict]:
-        """Every sample once, in order, in batches of ``size``."""
+        """Every sample once, in order, in batches of ``size`` (the same point subsets every call)."""
         return [self._batch(self.indices[i : i + size]) for i in range(0, len(self.indices), size)]
 
 
@@ -268,7 +273,7 @@ def training_settings(overrides: list[str]) -> TrainingConfig:
 def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log, demonstrations=None) -> dict:
     torch.manual_seed(args.seed)
     next_batch = training_source(args, spec, demonstrations)
-    policy = make_policy(design + args.set)
+    policy = make_policy(args.declared + design + args.set)
     settings = training_settings(args.train_set)
     init = None
     if settings.init_from:
@@ -316,6 +321,7 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
     local_mean = evaluate_vihe(policy, scenes)["chained"]
     policy.config = trained
     return {
+        "samples_trained": seen,  # fewer than --samples where --max-minutes stopped the run
         "config_overrides": design + args.set,
         "extra_overrides": args.set,
         "optimisation": "cpu-small preset" + (f" with {' '.join(args.train_set)}" if args.train_set else ""),
@@ -383,7 +389,7 @@ class ReferenceCNN(nn.Module):
 def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log, demonstrations=None) -> dict:
     torch.manual_seed(args.seed)
     next_batch = training_source(args, spec, demonstrations)
-    config = make_policy(args.set).config
+    config = make_policy(args.declared + args.set).config
     stage, _, crop = which.partition("_")
     stage = int(stage.removeprefix("stage"))
     model = ReferenceCNN(CROP if crop else config.rig.image_size)
@@ -440,6 +446,7 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log, 
         g = step_generator(args.seed, step)
         b = next_batch(g, batch_size)
         if args.scene_augmentation:
+            b.setdefault("proprio", proprio(batch_size))  # augment_batch's time jitter shifts it
             augment_batch(b, config, g)
         x, target = inputs_and_target(b, g)
         loss = ((model(x) - target) ** 2).sum((-1, -2)).mean()  # chordal: smooth, as 6D regressors train
@@ -467,7 +474,13 @@ def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log, 
     target = "the absolute rotation" if stage == 0 else f"the stage-{stage} rig's turn"
     target += f" from stage {stage}'s renders" + (f", {CROP}-pixel windows at the target" if crop else "")
     optimiser = "cpu-small's LAMB schedule" if scheduler is not None else f"AdamW {args.reference_lr}"
-    return {"regresses": target, "optimiser": optimiser, "config_overrides": args.set, "curve": curve}
+    return {
+        "regresses": target,
+        "optimiser": optimiser,
+        "config_overrides": args.set,
+        "samples_trained": seen,
+        "curve": curve,
+    }
 
 
 # -------------------------------------------------------------------------------------- main
@@ -516,8 +529,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--scene-augmentation",
         action="store_true",
-        help="vihe train's scene augmentations (the design's augmentation.scene*, colour noise) on every "
-        "training batch",
+        help="vihe train's augmentations (the design's augmentation.scene*, colour noise, time jitter) on "
+        "every training batch",
     )
     parser.add_argument("--data", nargs="+", help="train on these demonstrations' samples of --decision")
     parser.add_argument("--eval-data", nargs="+", help="with --data: the held-out demonstrations")
@@ -552,16 +565,25 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--data and --scene-pool: one source of training scenes")
     if args.data:
         require_folders(args.data + args.eval_data)
+        if set(map(os.path.realpath, args.data)) & set(map(os.path.realpath, args.eval_data)):
+            parser.error("--data and --eval-data: the held-out demonstrations must not be the training ones")
+        synthetic = [f"--{k.replace('_', '-')}" for k in SYNTHETIC_OPTIONS if getattr(args, k) != parser.get_default(k)]
+        if synthetic:
+            parser.error(f"{', '.join(synthetic)}: the synthetic scenes' options do nothing with --data")
+    elif args.decision != 0:
+        parser.error("--decision: only with --data (the synthetic scenes have one decision)")
     kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
     unknown = sorted(set(kinds) - set(ALL_KINDS))
     if unknown or not kinds:
         parser.error(f"--kinds {args.kinds!r}: expected some of {', '.join(ALL_KINDS)}")
     spec = SceneSpec(kinds=kinds, yaw_deg=args.yaw_deg, tilt_deg=args.tilt_deg)
     demonstrations = None
+    # demonstrations are read, and the design trained, with the workspace and cameras they declare
+    args.declared = declared_settings(args.data + args.eval_data) if args.data else []
     with tempfile.TemporaryDirectory() as cache:
-        if args.data:  # read with the cameras they declare and the design's data settings (--set data.*)
+        if args.data:  # ... and the design's data settings (--set data.*)
             design = DESIGNS[name] if kind == "vihe" else []
-            config = make_policy(declared_settings(args.data + args.eval_data) + design + args.set).config
+            config = make_policy(args.declared + design + args.set).config
             try:
                 demonstrations = DemonstrationScenes(config, args.data, args.decision, cache)
                 scenes = DemonstrationScenes(config, args.eval_data, args.decision, cache).held_out()

@@ -190,6 +190,8 @@ def test_a_scene_pool_repeats_its_own_scenes_only_and_fresh_batches_never_repeat
 
 def test_pool_and_augmentation_options_are_checked_before_any_scene_is_drawn(tmp_path, capsys):
     out = str(tmp_path / "probe.json")
+    held = tmp_path / "held_out"
+    held.mkdir()
     for argv, says in (
         (["--design", "vihe:window", "--scene-pool", "-1"], "--scene-pool"),
         (["--design", "vihe:window", "--data", str(tmp_path)], "--eval-data"),
@@ -198,6 +200,15 @@ def test_pool_and_augmentation_options_are_checked_before_any_scene_is_drawn(tmp
             ["--design", "vihe:window", "--data", str(tmp_path), "--eval-data", str(tmp_path), "--scene-pool", "4"],
             "one source of training scenes",
         ),
+        (
+            ["--design", "vihe:window", "--data", str(tmp_path), "--eval-data", str(tmp_path)],
+            "must not be the training",
+        ),
+        (
+            ["--design", "vihe:window", "--data", str(tmp_path), "--eval-data", str(held), "--kinds", "peg"],
+            "--kinds: the synthetic scenes' options do nothing with --data",
+        ),
+        (["--design", "vihe:window", "--decision", "1"], "--decision: only with --data"),
     ):
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, "--json", out])
@@ -223,5 +234,25 @@ def test_demonstration_scenes_are_one_decisions_keyframe_samples_each_held_out_o
     drawn = scenes.batch(torch.Generator().manual_seed(0), 3)
     assert drawn["points"].shape[0] == 3 and drawn["proprio"].shape == (3, 4)
     assert all(any(torch.equal(p, q) for q in expected) for p in drawn["pose"])
+    again = scenes.held_out(4)  # held out: the same point subsets every call
+    assert all(torch.equal(a["points"], b["points"]) for a, b in zip(held, again))
     with pytest.raises(ConfigError, match="no keyframe sample at decision 99"):
         DemonstrationScenes(config, [folder], 99, str(tmp_path))
+
+
+def test_scene_augmentation_moves_a_probe_batch_as_vihe_train_moves_its_own():
+    from experiments.rotation_probe.probe import make_policy, proprio
+    from vihe.training.loop import augment_batch
+
+    config = make_policy(["augmentation.time_jitter=1"]).config
+    b = draw_batch(SceneSpec(kinds=("charger",)), torch.Generator().manual_seed(0), 3)
+    before = {k: b[k].clone() for k in ("points", "pose")}
+    b.setdefault("proprio", proprio(3))  # as the probe gives a reference's batches one
+    augment_batch(b, config, torch.Generator().manual_seed(1))
+    assert not torch.equal(b["points"], before["points"]) and not torch.equal(b["pose"], before["pose"])
+    # scene and target move together: each target keeps its distance to its own cloud's points
+    for i in range(3):
+        d0 = (before["points"][i] - before["pose"][i, :3]).norm(dim=-1)
+        d1 = (b["points"][i] - b["pose"][i, :3]).norm(dim=-1)
+        kept = b["valid"][i]
+        assert torch.allclose(d0[kept], d1[kept], atol=1e-4)
