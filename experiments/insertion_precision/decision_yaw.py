@@ -62,7 +62,7 @@ def decision_samples(config, folder: str, decision: int, cache: str):
     """The keyframe samples of ``folder`` (read with ``config``'s data settings) and the indices of
     those asked at the ``decision``-th decision of their episode."""
     dataset = load_datasets(config, [folder], cache, keyframes_only=True, progress=False)
-    return dataset, [i for i in range(len(dataset)) if dataset.decision(i) == decision]
+    return dataset, dataset.indices_at_decision(decision)
 
 
 def decision_yaws(policy, folder: str, decision: int, cache: str, batch_size: int = 4) -> dict:

@@ -40,7 +40,7 @@ import torch
 from benchmarks.common import require_folders, write_json
 from experiments.language_grounding.colour_swap import swap_report
 from experiments.rotation_probe.probe import optimisation_step, proprio
-from experiments.rotation_probe.scenes import WORKSPACE, box_surface
+from experiments.rotation_probe.scenes import WORKSPACE, ScenePool, box_surface, pad_clouds
 from vihe.data.samples import default_cache_dir
 from vihe.geometry.se3 import make_transform, matrix_to_pose
 from vihe.policies.vihe.configuration import load_config
@@ -113,21 +113,11 @@ def grasp_pose(cube: Tensor, yaw: float) -> Tensor:
     return matrix_to_pose(T[None])[0].float()
 
 
-def pad(scenes: list[dict]) -> dict:
-    n = max(s["points"].shape[0] for s in scenes)
-    B = len(scenes)
-    points, colors, valid = torch.zeros(B, n, 3), torch.zeros(B, n, 3), torch.zeros(B, n, dtype=torch.bool)
-    for i, s in enumerate(scenes):
-        k = s["points"].shape[0]
-        points[i, :k], colors[i, :k], valid[i, :k] = s["points"], s["colors"], True
-    return {"points": points, "colors": colors, "valid": valid}
-
-
-def training_batch(generator: torch.Generator, size: int, pool: list[dict] | None = None) -> dict:
+def training_batch(generator: torch.Generator, size: int, pool: ScenePool | None = None) -> dict:
     """``size`` scenes, each with a colour drawn and one of its training wordings: fresh ones, or
     drawn from ``pool`` (a fixed set, as a finite set of demonstrations is)."""
-    if pool:
-        scenes = [pool[int(i)] for i in torch.randint(len(pool), (size,), generator=generator)]
+    if pool is not None:
+        scenes = pool.choose(generator, size)
     else:
         scenes = [draw_scene(generator) for _ in range(size)]
     named = torch.randint(4, (size,), generator=generator)
@@ -136,7 +126,7 @@ def training_batch(generator: torch.Generator, size: int, pool: list[dict] | Non
         wordings = PICK_COLOR_CUBE[k].training_instructions
         texts.append(wordings[int(torch.randint(len(wordings), (1,), generator=generator))])
         poses.append(grasp_pose(s["cubes"][k], float(s["yaws"][k])))
-    return {**pad(scenes), "instruction": texts, "pose": torch.stack(poses)}
+    return {**pad_clouds(scenes), "instruction": texts, "pose": torch.stack(poses)}
 
 
 def grounding_metrics(answers: np.ndarray, cubes: np.ndarray) -> dict:
@@ -160,7 +150,7 @@ def evaluate(policy: VIHEPolicy, scenes: list[dict]) -> dict:
     answers: dict[int, list] = {}
     with torch.no_grad():
         for s in scenes:
-            b = pad([s] * 4)
+            b = pad_clouds([s] * 4)
             for r in policy.act(b["points"], b["colors"], b["valid"], proprio(4), texts):
                 answers.setdefault(r.stage, []).append(r.pose[:, :3].cpu().numpy())  # (4 colours, 3)
     policy.train()
@@ -230,12 +220,12 @@ def main(argv: list[str] | None = None) -> None:
     policy, fresh = make_policy(args.init, args.set)
     cache = default_cache_dir()  # `vihe train`'s preprocessing cache: clouds fused once per setting
     real = {f: load_datasets(policy.config, [f], cache, keyframes_only=True, progress=False) for f in args.eval_data}
-    real_firsts = {f: [i for i in range(len(d)) if d.decision(i) == 0] for f, d in real.items()}
+    real_firsts = {f: d.indices_at_decision(0) for f, d in real.items()}
     texts = [v.instruction for v in PICK_COLOR_CUBE]
     train_set, train_firsts = None, []
     if args.data:
         train_set = load_datasets(policy.config, [args.data], cache, progress=False)
-        train_firsts = [i for i in range(len(train_set)) if train_set.decision(i) == 0]
+        train_firsts = train_set.indices_at_decision(0)
     settings = TRAINING_PRESETS["cpu-small"]
     if args.lr is not None:
         settings = dataclasses.replace(settings, lr=args.lr)
@@ -245,8 +235,7 @@ def main(argv: list[str] | None = None) -> None:
     autocast = autocast_for(settings.precision, torch.device("cpu"))
     g = torch.Generator().manual_seed(EVAL_SEED)
     scenes = [draw_scene(g) for _ in range(args.eval_scenes)]
-    g = torch.Generator().manual_seed(POOL_SEED)
-    pool = [draw_scene(g) for _ in range(args.scene_pool)]
+    pool = ScenePool(draw_scene, args.scene_pool, torch.Generator().manual_seed(POOL_SEED)) if args.scene_pool else None
     header = {
         "init": args.init,
         "overrides": args.set,
@@ -264,8 +253,8 @@ def main(argv: list[str] | None = None) -> None:
 
     def measure() -> dict:  # held out; and on the pool's scenes themselves (can it tell them apart?)
         out = evaluate(policy, scenes)
-        if pool:
-            out["pool_scenes"] = evaluate(policy, pool[: args.eval_scenes])
+        if pool is not None:
+            out["pool_scenes"] = evaluate(policy, pool.scenes[: args.eval_scenes])
         for f, d in real.items():  # real renders' first decisions, colour_swap's measure
             out.setdefault("real_first_decisions", {})[f] = swap_report(policy, d, texts, real_firsts[f])
         return out

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from experiments.language_grounding.probe import draw_scene, grasp_pose, grounding_metrics, training_batch
+from experiments.rotation_probe.scenes import ScenePool
 from vihe.geometry.se3 import pose_to_matrix
 from vihe.sim.variations import CUBE_COLORS, MIN_GAP, PICK_COLOR_CUBE
 
@@ -58,10 +59,10 @@ def test_grounding_metrics_against_hand_computed_values():
 
 def test_a_scene_pool_trains_on_its_scenes_only_with_any_colour_asked():
     g = torch.Generator().manual_seed(1)
-    pool = [draw_scene(g) for _ in range(2)]
+    pool = ScenePool(draw_scene, 2, g)
     b = training_batch(torch.Generator().manual_seed(0), 12, pool)
     for points, pose in zip(b["points"], b["pose"]):
-        which = [k for k, s in enumerate(pool) if torch.equal(points[: len(s["points"])], s["points"])]
+        which = [k for k, s in enumerate(pool.scenes) if torch.equal(points[: len(s["points"])], s["points"])]
         assert len(which) == 1  # every sample is one of the pool's scenes
-        assert (pool[which[0]]["cubes"][:, :2] - pose[:2]).norm(dim=-1).min() < 1e-5  # aimed at one of its cubes
+        assert (pool.scenes[which[0]]["cubes"][:, :2] - pose[:2]).norm(dim=-1).min() < 1e-5  # aimed at one of its cubes
     assert len(set(b["instruction"])) > 2  # the same scenes, asked for different cubes

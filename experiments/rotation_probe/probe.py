@@ -40,13 +40,22 @@ import torch
 from torch import nn
 
 from benchmarks.common import require_folders, write_json
-from experiments.rotation_probe.scenes import ALL_KINDS, OBJECT_KINDS, WORKSPACE, ScenePool, SceneSpec, draw_batch
+from experiments.rotation_probe.scenes import (
+    ALL_KINDS,
+    OBJECT_KINDS,
+    WORKSPACE,
+    ScenePool,
+    SceneSpec,
+    draw_batch,
+    draw_scene,
+    pad_scenes,
+)
 from vihe.config import apply_overrides, to_dict
 from vihe.data.augment import in_hand_rig_placement
 from vihe.data.episodes import declared_settings
 from vihe.errors import ConfigError, VIHEError
 from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_6d_to_matrix, rotation_angle
-from vihe.policies.vihe.configuration import load_config
+from vihe.policies.vihe.configuration import VIHEConfig, load_config
 from vihe.policies.vihe.heads import crop_windows
 from vihe.policies.vihe.modeling import stage_input
 from vihe.policies.vihe.policy import VIHEPolicy
@@ -122,7 +131,7 @@ class DemonstrationScenes:
 
     def __init__(self, config, folders: list[str], decision: int, cache: str) -> None:
         self.dataset = load_datasets(config, folders, cache, keyframes_only=True, progress=False)
-        self.indices = [i for i in range(len(self.dataset)) if self.dataset.decision(i) == decision]
+        self.indices = self.dataset.indices_at_decision(decision)
         if not self.indices:
             raise ConfigError(f"{', '.join(folders)}: no keyframe sample at decision {decision}", param="data")
 
@@ -150,13 +159,16 @@ def training_source(args, spec: SceneSpec, demonstrations: DemonstrationScenes |
         return demonstrations.batch
     if not args.scene_pool:
         return lambda g, size: draw_batch(spec, g, size)
-    pool = ScenePool(spec, args.scene_pool, POOL_SEED + args.seed)
-    return pool.batch
+    pool = ScenePool(
+        lambda g: draw_scene(spec, g), args.scene_pool, torch.Generator().manual_seed(POOL_SEED + args.seed)
+    )
+    return lambda g, size: pad_scenes(pool.choose(g, size))
 
 
-def make_policy(overrides: list[str]) -> VIHEPolicy:
-    config = load_config("cpu-small", [f"workspace={list(WORKSPACE)}", *overrides])
-    return VIHEPolicy(config, language=None)
+def probe_config(overrides: list[str]) -> VIHEConfig:
+    """``cpu-small`` in the probe's workspace with ``overrides`` (a demonstration folder's declared
+    workspace and cameras among them replace the probe's)."""
+    return load_config("cpu-small", [f"workspace={list(WORKSPACE)}", *overrides])
 
 
 # ----------------------------------------------------------------------------------- metrics
@@ -270,10 +282,10 @@ def training_settings(overrides: list[str]) -> TrainingConfig:
     return apply_overrides(TRAINING_PRESETS["cpu-small"], overrides)
 
 
-def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log, demonstrations=None) -> dict:
+def train_vihe(args, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], log, demonstrations=None) -> dict:
     torch.manual_seed(args.seed)
     next_batch = training_source(args, spec, demonstrations)
-    policy = make_policy(args.declared + design + args.set)
+    policy = VIHEPolicy(config, language=None)
     settings = training_settings(args.train_set)
     init = None
     if settings.init_from:
@@ -322,7 +334,6 @@ def train_vihe(args, design: list[str], spec: SceneSpec, scenes: list[dict], log
     policy.config = trained
     return {
         "samples_trained": seen,  # fewer than --samples where --max-minutes stopped the run
-        "config_overrides": design + args.set,
         "extra_overrides": args.set,
         "optimisation": "cpu-small preset" + (f" with {' '.join(args.train_set)}" if args.train_set else ""),
         "training_settings": to_dict(settings),
@@ -386,10 +397,11 @@ class ReferenceCNN(nn.Module):
         return rotation_6d_to_matrix(self.mlp(self.encoder(x.flatten(0, 1)).reshape(B, -1)))
 
 
-def train_reference(args, which: str, spec: SceneSpec, scenes: list[dict], log, demonstrations=None) -> dict:
+def train_reference(
+    args, which: str, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], log, demonstrations=None
+) -> dict:
     torch.manual_seed(args.seed)
     next_batch = training_source(args, spec, demonstrations)
-    config = make_policy(args.declared + args.set).config
     stage, _, crop = which.partition("_")
     stage = int(stage.removeprefix("stage"))
     model = ReferenceCNN(CROP if crop else config.rig.image_size)
@@ -579,11 +591,14 @@ def main(argv: list[str] | None = None) -> None:
     spec = SceneSpec(kinds=kinds, yaw_deg=args.yaw_deg, tilt_deg=args.tilt_deg)
     demonstrations = None
     # demonstrations are read, and the design trained, with the workspace and cameras they declare
-    args.declared = declared_settings(args.data + args.eval_data) if args.data else []
+    # and the design's data settings (--set data.*)
+    declared = declared_settings(args.data + args.eval_data) if args.data else []
+    try:
+        config = probe_config(declared + (DESIGNS[name] if kind == "vihe" else []) + args.set)
+    except VIHEError as exc:
+        parser.error(str(exc))
     with tempfile.TemporaryDirectory() as cache:
-        if args.data:  # ... and the design's data settings (--set data.*)
-            design = DESIGNS[name] if kind == "vihe" else []
-            config = make_policy(args.declared + design + args.set).config
+        if args.data:
             try:
                 demonstrations = DemonstrationScenes(config, args.data, args.decision, cache)
                 scenes = DemonstrationScenes(config, args.eval_data, args.decision, cache).held_out()
@@ -592,10 +607,10 @@ def main(argv: list[str] | None = None) -> None:
         else:
             g = torch.Generator().manual_seed(EVAL_SEED)
             scenes = [draw_batch(spec, g, 16) for _ in range(math.ceil(args.eval_scenes / 16))]
-        run(args, kind, name, spec, scenes, demonstrations)
+        run(args, kind, name, config, spec, scenes, demonstrations)
 
 
-def run(args, kind: str, name: str, spec: SceneSpec, scenes: list[dict], demonstrations) -> None:
+def run(args, kind: str, name: str, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], demonstrations) -> None:
     """Train the design on its source, evaluate on ``scenes`` along the way, write the report."""
 
     partial: list[dict] = []
@@ -612,9 +627,12 @@ def run(args, kind: str, name: str, spec: SceneSpec, scenes: list[dict], demonst
 
     start = time.time()
     if kind == "vihe":
-        result = train_vihe(args, DESIGNS[name], spec, scenes, log, demonstrations)
+        result = {
+            "config_overrides": DESIGNS[name] + args.set,
+            **train_vihe(args, config, spec, scenes, log, demonstrations),
+        }
     else:
-        result = train_reference(args, name, spec, scenes, log, demonstrations)
+        result = train_reference(args, name, config, spec, scenes, log, demonstrations)
     write_json(
         args.json,
         {

@@ -16,6 +16,7 @@ Everything is drawn from a ``torch.Generator``: scene ``i`` of a seed is the sam
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -170,24 +171,23 @@ def draw_batch(spec: SceneSpec, generator: torch.Generator, size: int) -> dict:
 
 
 class ScenePool:
-    """A fixed set of ``size`` scenes, drawn once from ``seed``, that training batches are drawn from
-    with replacement: a demonstration set's worth of distinct scenes (``vihe train`` sees its
-    demonstrations again and again), where :func:`draw_batch` never repeats one."""
+    """A fixed set of ``size`` scenes, drawn once by ``draw(generator)`` from ``generator``, that
+    training batches are chosen from with replacement: a demonstration set's worth of distinct
+    scenes (``vihe train`` sees its demonstrations again and again), where fresh draws never
+    repeat one. Any scene function serves (this probe's :func:`draw_scene`, the language probe's)."""
 
-    def __init__(self, spec: SceneSpec, size: int, seed: int) -> None:
+    def __init__(self, draw: Callable[[torch.Generator], dict], size: int, generator: torch.Generator) -> None:
         if size < 1:
             raise ValueError(f"a scene pool needs at least one scene, got {size}")
-        g = torch.Generator().manual_seed(seed)
-        self.scenes = [draw_scene(spec, g) for _ in range(size)]
+        self.scenes = [draw(generator) for _ in range(size)]
 
-    def batch(self, generator: torch.Generator, size: int) -> dict:
-        """``size`` scenes of the pool, chosen uniformly with replacement; as :func:`draw_batch`."""
-        chosen = torch.randint(len(self.scenes), (size,), generator=generator)
-        return pad_scenes([self.scenes[int(i)] for i in chosen])
+    def choose(self, generator: torch.Generator, size: int) -> list[dict]:
+        """``size`` scenes of the pool, chosen uniformly with replacement."""
+        return [self.scenes[int(i)] for i in torch.randint(len(self.scenes), (size,), generator=generator)]
 
 
-def pad_scenes(scenes: list[dict]) -> dict:
-    """Scenes padded to one cloud size (see :func:`draw_batch`)."""
+def pad_clouds(scenes: list[dict]) -> dict:
+    """The scenes' clouds padded to one size: points, colors ``(B, N, 3)``, valid ``(B, N)``."""
     size = len(scenes)
     n = max(s["points"].shape[0] for s in scenes)
     points = torch.zeros(size, n, 3)
@@ -196,10 +196,13 @@ def pad_scenes(scenes: list[dict]) -> dict:
     for i, s in enumerate(scenes):
         k = s["points"].shape[0]
         points[i, :k], colors[i, :k], valid[i, :k] = s["points"], s["colors"], True
+    return {"points": points, "colors": colors, "valid": valid}
+
+
+def pad_scenes(scenes: list[dict]) -> dict:
+    """Scenes of :func:`draw_scene` as one batch (see :func:`draw_batch`)."""
     return {
-        "points": points,
-        "colors": colors,
-        "valid": valid,
+        **pad_clouds(scenes),
         "pose": torch.stack([s["pose"] for s in scenes]),
         "kinds": [s["kind"] for s in scenes],
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -25,6 +26,7 @@ from experiments.rotation_probe.scenes import (
     draw_batch,
     draw_scene,
     grasp_in_object,
+    pad_scenes,
 )
 from tests.conftest import rlbench_data  # noqa: F401  (the fixture: the real RLBench episodes)
 from vihe.geometry.se3 import euler_to_matrix, make_transform, matrix_to_pose, pose_to_matrix
@@ -162,13 +164,17 @@ def test_a_scene_pool_repeats_its_own_scenes_only_and_fresh_batches_never_repeat
     import argparse
 
     spec = SceneSpec(kinds=("charger",))
-    pool = ScenePool(spec, 3, seed=11)
+
+    def pool_of(size, seed):
+        return ScenePool(lambda g: draw_scene(spec, g), size, torch.Generator().manual_seed(seed))
+
+    pool = pool_of(3, 11)
     assert [s["pose"].tolist() for s in pool.scenes] == [
-        s["pose"].tolist() for s in ScenePool(spec, 3, seed=11).scenes
+        s["pose"].tolist() for s in pool_of(3, 11).scenes
     ]  # the same pool on every machine
     seen = set()
     for step in range(8):
-        b = pool.batch(torch.Generator().manual_seed(step), 4)
+        b = pad_scenes(pool.choose(torch.Generator().manual_seed(step), 4))
         assert b["pose"].shape == (4, 7) and b["points"].shape[0] == 4
         for i in range(4):
             k = int(b["valid"][i].sum())
@@ -185,7 +191,7 @@ def test_a_scene_pool_repeats_its_own_scenes_only_and_fresh_batches_never_repeat
     poses = {tuple(fresh(torch.Generator().manual_seed(s), 4)["pose"][i].tolist()) for s in range(3) for i in range(4)}
     assert len(poses) == 12
     with pytest.raises(ValueError, match="at least one scene"):
-        ScenePool(spec, 0, seed=0)
+        pool_of(0, 0)
 
 
 def test_pool_and_augmentation_options_are_checked_before_any_scene_is_drawn(tmp_path, capsys):
@@ -241,10 +247,10 @@ def test_demonstration_scenes_are_one_decisions_keyframe_samples_each_held_out_o
 
 
 def test_scene_augmentation_moves_a_probe_batch_as_vihe_train_moves_its_own():
-    from experiments.rotation_probe.probe import make_policy, proprio
+    from experiments.rotation_probe.probe import probe_config, proprio
     from vihe.training.loop import augment_batch
 
-    config = make_policy(["augmentation.time_jitter=1"]).config
+    config = probe_config(["augmentation.time_jitter=1"])
     b = draw_batch(SceneSpec(kinds=("charger",)), torch.Generator().manual_seed(0), 3)
     before = {k: b[k].clone() for k in ("points", "pose")}
     b.setdefault("proprio", proprio(3))  # as the probe gives a reference's batches one
@@ -256,3 +262,22 @@ def test_scene_augmentation_moves_a_probe_batch_as_vihe_train_moves_its_own():
         d1 = (b["points"][i] - b["pose"][i, :3]).norm(dim=-1)
         kept = b["valid"][i]
         assert torch.allclose(d0[kept], d1[kept], atol=1e-4)
+
+
+def test_a_vihe_row_and_a_reference_row_train_and_write_their_reports(tmp_path):
+    """End to end through ``main``, a few samples each: the report a row leaves."""
+    for design, extra in (("vihe:window", ["--set", "rig.image_size=32"]), ("reference:stage2_crop", [])):
+        out = tmp_path / f"{design.replace(':', '_')}.json"
+        main(
+            ["--design", design, *extra, "--samples", "4", "--eval-every", "4", "--eval-scenes", "1"]
+            + ["--threads", "1", "--json", str(out)]
+        )
+        report = json.loads(out.read_text())
+        assert report["design"] == design and report["samples"] == 4 and report["curve"][-1]["samples"] == 4
+        if design.startswith("vihe"):
+            assert report["config_overrides"] == ["network.rotation_reader=window", "rig.image_size=32"]
+            assert report["samples_trained"] == 4 and set(report["curve"][-1]["chained"]) == {
+                "stage0",
+                "stage1",
+                "stage2",
+            }

@@ -285,3 +285,22 @@ def test_decision_weights_draw_early_decisions_that_much_more_often(episode_dir,
     later = counts[decision >= 2].mean()
     assert abs(float(counts[decision == 0].mean() / later) - 5.0) < 0.3
     assert abs(float(counts[decision == 1].mean() / later) - 2.0) < 0.15
+
+
+def test_indices_at_decision_are_the_samples_between_two_keyframes(episode_dir, tmp_path):
+    (cached,) = _cache(episode_dir, tmp_path)
+    ds = SampleDataset([cached])
+    # frames 0, 40, 70, 80, 85, 120 against keyframes 70, 85, 124: a keyframe's own frame asks
+    # for the next one, so 70 and 80 are the second decision
+    assert [(s["frame"], s["keyframe"]) for s in cached.samples] == [
+        (0, 70),
+        (40, 70),
+        (70, 85),
+        (80, 85),
+        (85, 124),
+        (120, 124),
+    ]
+    assert ds.indices_at_decision(0) == [0, 1]
+    assert ds.indices_at_decision(1) == [2, 3]
+    assert ds.indices_at_decision(2) == [4, 5]
+    assert ds.indices_at_decision(3) == []

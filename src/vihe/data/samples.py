@@ -286,6 +286,11 @@ class SampleDataset:
         e, i = self.index[int(idx)]
         return int(self.episodes[e].samples[i]["step"])
 
+    def indices_at_decision(self, decision: int) -> list[int]:
+        """The indices of every episode's samples asked at its ``decision``-th keyframe decision
+        (0: the first), in index order."""
+        return [i for i in range(len(self)) if self.decision(i) == decision]
+
     def instructions(self) -> list[str]:
         return sorted({t for ep in self.episodes for t in ep.instructions})
 
