@@ -54,7 +54,14 @@ from vihe.config import apply_overrides, to_dict
 from vihe.data.augment import in_hand_rig_placement
 from vihe.data.episodes import declared_settings
 from vihe.errors import ConfigError, VIHEError
-from vihe.geometry.se3 import make_transform, matrix_to_euler, pose_to_matrix, rotation_6d_to_matrix, rotation_angle
+from vihe.geometry.se3 import (
+    make_transform,
+    matrix_to_euler,
+    matrix_to_pose,
+    pose_to_matrix,
+    rotation_6d_to_matrix,
+    rotation_angle,
+)
 from vihe.policies.vihe.configuration import VIHEConfig, load_config
 from vihe.policies.vihe.heads import crop_windows
 from vihe.policies.vihe.modeling import stage_input
@@ -150,6 +157,25 @@ class DemonstrationScenes:
     def held_out(self, size: int = 16) -> list[dict]:
         """Every sample once, in order, in batches of ``size`` (the same point subsets every call)."""
         return [self._batch(self.indices[i : i + size]) for i in range(0, len(self.indices), size)]
+
+
+TURNED_DEG = 30.0
+"""How far :func:`turned_about_target` turns the training scenes the ``--data`` rows also answer."""
+
+
+def turned_about_target(batch: dict, degrees: float) -> dict:
+    """The scenes of ``batch`` and their targets turned by ``degrees`` about the vertical through
+    each target: the same scene seen from another heading, its rig's turn (relative to the target)
+    unchanged. A head that reads the object in its views answers it as before; one that recalls a
+    training scene's target heading and subtracts it from its rig's errs by the turn."""
+    T = pose_to_matrix(batch["pose"].double())
+    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
+    Rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    pivot = T[:, None, :3, 3]
+    points = (batch["points"].double() - pivot) @ Rz.T + pivot
+    T_turned = make_transform(Rz @ T[:, :3, :3], T[:, :3, 3])
+    pose = matrix_to_pose(T_turned).to(batch["pose"].dtype)
+    return {**batch, "points": points.to(batch["points"].dtype), "pose": pose}
 
 
 def training_source(args, spec: SceneSpec, demonstrations: DemonstrationScenes | None = None):
@@ -321,6 +347,11 @@ def train_vihe(args, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], lo
             mean_loss = {k: round(sum(w[k] for w in window) / len(window), 4) for k in window[0]}
             point = {"samples": seen, "seconds": round(time.time() - start, 1), "train_loss_last_100": mean_loss}
             point.update(evaluate_vihe(policy, scenes))
+            if demonstrations is not None:  # learnt by heart, or read? (turned_about_target)
+                seen_scenes = demonstrations.held_out()
+                point["training_scenes"] = evaluate_vihe(policy, seen_scenes)
+                turned = [turned_about_target(b, TURNED_DEG) for b in seen_scenes]
+                point[f"training_scenes_turned_{TURNED_DEG:g}deg"] = evaluate_vihe(policy, turned)
             curve.append(point)
             log(point)
         if args.max_minutes and time.time() - start > args.max_minutes * 60:
@@ -624,6 +655,8 @@ def run(args, kind: str, name: str, config: VIHEConfig, spec: SceneSpec, scenes:
             for mode in ("chained", "at_perturbed_truth", "held_out"):
                 if mode in point:
                     print(f"  {mode}: {point[mode]}", flush=True)
+            for seen in (k for k in point if k.startswith("training_scenes")):
+                print(f"  {seen}, at the perturbed truth: {point[seen]['at_perturbed_truth']}", flush=True)
 
     start = time.time()
     if kind == "vihe":

@@ -281,3 +281,47 @@ def test_a_vihe_row_and_a_reference_row_train_and_write_their_reports(tmp_path):
                 "stage1",
                 "stage2",
             }
+
+
+def test_turning_a_scene_about_its_target_keeps_the_scene_in_the_targets_frame():
+    from experiments.rotation_probe.probe import turned_about_target
+
+    pose = matrix_to_pose(
+        make_transform(euler_to_matrix(torch.tensor([[0.3, -0.2, 1.0]])), torch.tensor([[0.1, 0.2, 0.3]]))
+    )
+    points = torch.tensor([[[0.2, 0.2, 0.3], [0.1, 0.2, 0.5], [0.1, -0.1, 0.3]]])
+    batch = {"points": points, "pose": pose, "valid": torch.ones(1, 3, dtype=torch.bool)}
+    turned = turned_about_target(batch, 90.0)
+    # by hand: about the vertical through (0.1, 0.2, 0.3), +x becomes +y, +y becomes -x
+    expected = torch.tensor([[[0.1, 0.3, 0.3], [0.1, 0.2, 0.5], [0.4, 0.2, 0.3]]])
+    torch.testing.assert_close(turned["points"], expected)
+    torch.testing.assert_close(turned["pose"][:, :3], pose[:, :3])
+    assert torch.equal(turned["valid"], batch["valid"])
+
+    # the points in the target's frame are the same: a reading head's answer relative to its rig is too
+    def in_target(b):
+        T = pose_to_matrix(b["pose"].double())
+        return (b["points"].double() - T[:, None, :3, 3]) @ T[:, :3, :3]
+
+    torch.testing.assert_close(in_target(turned), in_target(batch))
+    Rz = pose_to_matrix(turned["pose"].double())[0, :3, :3] @ pose_to_matrix(pose.double())[0, :3, :3].T
+    torch.testing.assert_close(
+        Rz, torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    )
+
+
+def test_a_vihe_row_on_demonstrations_also_answers_its_training_scenes_turned(rlbench_data, tmp_path):  # noqa: F811
+    from vihe.data.pointcloud import DEFAULT_BOUNDS
+
+    episodes = rlbench_data / "open_drawer" / "all_variations" / "episodes"
+    train, held = ([str(episodes / f"episode{i}") for i in chosen] for chosen in ((0, 1, 2), (3, 4, 5)))
+    out = tmp_path / "row.json"
+    main(
+        ["--design", "vihe:window", "--set", "rig.image_size=32", "--set", f"workspace={list(DEFAULT_BOUNDS)}"]
+        + ["--data", *train, "--eval-data", *held]
+        + ["--samples", "4", "--eval-every", "4", "--threads", "1", "--json", str(out)]
+    )
+    point = json.loads(out.read_text())["curve"][-1]
+    for key in ("chained", "training_scenes", "training_scenes_turned_30deg"):
+        assert key in point
+    assert set(point["training_scenes_turned_30deg"]["at_perturbed_truth"]) == {"stage1", "stage2"}
