@@ -100,6 +100,9 @@ DESIGNS: dict[str, list[str]] = {
     "window_all_axes": ["network.rotation_reader=window", "augmentation.in_hand_rotation_deg=[15,15,45]"],
     # ... and the relative stages' continuous correction read from the windows alone
     "window_residual": ["network.rotation_reader=window", "action.refinement_rotation_head=continuous"],
+    # ... and the in-hand stages' rotation classes from a reader of the windows' renders alone (what
+    # the reference CNN reads; none of the transformer's tokens or features)
+    "window_renders": ["network.rotation_reader=window", "network.in_hand_rotation_from_renders=true"],
     "conv_reader_continuous_all_axes": [
         "network.rotation_reader=conv",
         "action.refinement_rotation_head=continuous",

@@ -196,3 +196,45 @@ def test_widening_refuses_a_continuous_correction_that_would_read_the_new_window
     with pytest.raises(VIHEError, match="continuous .*init_reshaped=fresh"):
         initialise_from(_window_policy(continuous), str(tmp_path / "source"), reshaped="widen")
     initialise_from(_window_policy(continuous), str(tmp_path / "source"), reshaped="fresh")
+
+
+RENDERS = ["network.in_hand_rotation_from_renders=true"]
+
+
+def test_in_hand_rotation_from_renders_reads_the_windows_render_channels_alone():
+    from vihe.policies.vihe.modeling import INPUT_CHANNELS
+
+    policy = _window_policy(RENDERS)
+    assert policy.heads[0].render_rotation is None  # stage 0 keeps the shared MLP's rotation
+    assert all(h.render_rotation is not None for h in policy.heads[1:])
+    head = policy.heads[1].eval()
+    F, w = policy.config.network.feature_channels, policy.config.network.rotation_window
+    g = torch.Generator().manual_seed(0)
+    heatmap, features = torch.randn(2, 5, 16, 16, generator=g), torch.randn(2, 5, F, 16, 16, generator=g)
+    pooled = torch.randn(2, policy.config.network.dim, generator=g)
+    window = torch.randn(2, 5, INPUT_CHANNELS + F, w, w, generator=g)
+    with torch.no_grad():
+        base = head(heatmap, features, pooled, window=window)
+        # everything but the renders changed: the decoder features, their windows, the pooled tokens
+        other = window.clone()
+        other[:, :, INPUT_CHANNELS:] += 1.0
+        moved = head(heatmap.flip(-1), features * 2 + 1, pooled + 1, window=other)
+        torch.testing.assert_close(moved["rotation"], base["rotation"], atol=0, rtol=0)
+        assert not torch.equal(moved["open"], base["open"])  # the shared MLP still reads them
+        renders = window.clone()
+        renders[:, :, :INPUT_CHANNELS] += 1.0
+        assert not torch.equal(head(heatmap, features, pooled, window=renders)["rotation"], base["rotation"])
+    # it trains: the render reader gets gradient from the rotation loss
+    policy.train()
+    loss, _ = policy(_fake_batch(policy.config), generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    grads = [p.grad for p in policy.heads[2].render_rotation.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads) and any(g.abs().sum() > 0 for g in grads)
+
+
+def test_in_hand_rotation_from_renders_is_refused_where_it_cannot_be():
+    with pytest.raises(ConfigError, match="in_hand_rotation_from_renders.*rotation_reader=window"):
+        load_config("cpu-small", [*TINY_POLICY, *RENDERS])
+    for other in ("action.rotation_head=autoregressive", "action.refinement_rotation_head=continuous"):
+        with pytest.raises(ConfigError, match="in_hand_rotation_from_renders.*independent"):
+            load_config("cpu-small", [*TINY_POLICY, *WINDOW, *RENDERS, other])

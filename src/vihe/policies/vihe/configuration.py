@@ -105,6 +105,13 @@ class NetworkConfig:
             windows reads an in-hand rig's turn to under 2 degrees within 8000 samples, one on the
             whole views not at all).
         rotation_window: pixels per side of the ``window`` reader's windows (at most the image size).
+        in_hand_rotation_from_renders: at the in-hand stages, the rotation classes come from a head
+            of their own reading only the rendered input channels of the ``window`` reader's
+            windows (no decoder features, none of the pooled tokens), as a plain CNN reads a rig's
+            turn; gripper open and collision stay with the shared MLP. The transformer's tokens
+            carry world positions and, on a few demonstrations, can learn each scene's answer by
+            heart; a reader of the rig-frame renders alone has only the object's look to go by.
+            Needs ``rotation_reader=window`` and the independent class head.
     """
 
     stem_channels: int = 64
@@ -134,6 +141,7 @@ class NetworkConfig:
     rotation_reader: Literal["pooled", "conv", "window"] = "pooled"
     rotation_window: int = 24
     language_film: bool = False
+    in_hand_rotation_from_renders: bool = False
 
     @property
     def uses_learned_positions(self) -> bool:
@@ -159,6 +167,11 @@ class NetworkConfig:
             raise ConfigError(f"network.rotation_reader: expected pooled, conv or window, got {self.rotation_reader!r}")
         if self.rotation_window < 1:
             raise ConfigError(f"network.rotation_window: expected >= 1 pixel, got {self.rotation_window}")
+        if self.in_hand_rotation_from_renders and self.rotation_reader != "window":
+            raise ConfigError(
+                "network.in_hand_rotation_from_renders: reads the window reader's windows; "
+                f"set network.rotation_reader=window (got {self.rotation_reader!r})"
+            )
 
 
 @dataclass(frozen=True)
@@ -502,6 +515,13 @@ class VIHEConfig:
                 f"network.rotation_window: {self.network.rotation_window} pixels exceed rig.image_size "
                 f"{self.rig.image_size}"
             )
+        if self.network.in_hand_rotation_from_renders and (
+            self.action.rotation_head != "independent" or self.action.refinement_rotation_head != "classes"
+        ):
+            raise ConfigError(
+                "network.in_hand_rotation_from_renders: gives the in-hand stages' rotation classes; it needs "
+                "action.rotation_head=independent and action.refinement_rotation_head=classes"
+            )
         if self.num_stages > 1 and len(self.augmentation.in_hand_translation) < self.num_stages - 1:
             raise ConfigError(
                 f"augmentation.in_hand_translation: expected one value per in-hand stage ({self.num_stages - 1})"
@@ -589,7 +609,8 @@ Keys added since with a default that is the old behaviour (``network.gripper_pos
 ``network.head_input_norm``, ``network.time_input``, ``network.conv_kernel``, ``augmentation.time_jitter``,
 ``type``, ``action.refinement_rotation_head``, ``action.continuous_rotation_loss_weight``,
 ``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``,
-``network.rotation_reader``, ``network.rotation_window``, ``network.language_film``) need no new version."""
+``network.rotation_reader``, ``network.rotation_window``, ``network.language_film``,
+``network.in_hand_rotation_from_renders``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

@@ -244,7 +244,10 @@ class ActionHead(nn.Module):
     (and after ``input_norm``, which standardises the pooled inputs only); with ``"window"`` the
     reader reads ``window_channels``-channel windows of ``window_size`` pixels instead
     (:func:`crop_windows`, given to :meth:`forward`), and a ``residual_rotation`` reads the
-    windows' reading alone.
+    windows' reading alone. With ``render_rotation_channels`` > 0 (an in-hand stage under
+    ``network.in_hand_rotation_from_renders``) the rotation logits come from a head of their own:
+    a :class:`LayoutReader` of the windows' first ``render_rotation_channels`` channels (the
+    rendered inputs) and an MLP; the shared MLP gives open and collision only.
     """
 
     def __init__(
@@ -262,6 +265,7 @@ class ActionHead(nn.Module):
         image_size: int | None = None,
         window_size: int = 24,
         window_channels: int = 0,
+        render_rotation_channels: int = 0,
     ) -> None:
         super().__init__()
         self.n_bins = n_bins
@@ -297,6 +301,17 @@ class ActionHead(nn.Module):
             with torch.no_grad():
                 self.residual_rotation.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
         self.conditioned_rotation = AutoregressiveRotation(hidden, n_bins) if autoregressive else None
+        self.render_rotation_channels = render_rotation_channels
+        self.render_rotation: nn.Sequential | None = None
+        if render_rotation_channels:
+            if not self.reads_window or autoregressive or residual_rotation:
+                raise ValueError("rotation from the renders needs the window reader and the independent class head")
+            self.render_rotation = nn.Sequential(
+                LayoutReader(views, render_rotation_channels, window_size, hidden),
+                nn.Linear(hidden, hidden),
+                nn.GELU(),
+                nn.Linear(hidden, 3 * n_bins),
+            )
 
     def forward(
         self,
@@ -346,6 +361,9 @@ class ActionHead(nn.Module):
                 "open": out[:, 3 * nb : 3 * nb + 2],
                 "collision": out[:, 3 * nb + 2 :],
             }
+        if self.render_rotation is not None:  # the renders alone decide the rotation (class docstring)
+            renders = window[:, :, : self.render_rotation_channels].to(features.dtype)
+            logits["rotation"] = self.render_rotation(renders).float().view(-1, 3, nb)
         if residual is not None:
             logits["rotation_6d"] = residual
         return logits

@@ -122,6 +122,7 @@ class VIHEPolicy(nn.Module):
                 image_size=config.rig.image_size,
                 window_size=net.rotation_window,
                 window_channels=INPUT_CHANNELS + net.feature_channels,
+                render_rotation_channels=INPUT_CHANNELS if stage > 0 and net.in_hand_rotation_from_renders else 0,
             )
             for stage in range(config.num_stages)
         )
