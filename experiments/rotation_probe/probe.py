@@ -234,7 +234,7 @@ def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
     """Both evaluation modes (module docstring) on the held-out ``scenes`` (batches)."""
     policy.eval()
     stages = policy.config.num_stages
-    chained, perturbed, no_correction = ([[] for _ in range(stages)] for _ in range(3))
+    chained, perturbed, no_correction, centred = ([[] for _ in range(stages)] for _ in range(4))
     with torch.no_grad():
         for i, b in enumerate(scenes):
             B = b["pose"].shape[0]
@@ -257,6 +257,19 @@ def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
                 perturbed[s].append(pose_errors(r.pose, b["pose"]))
                 if s:
                     no_correction[s].append(pose_errors(rigs[s], b["pose"]))
+            if policy.config.reads_at_position():  # ... and reading its windows at the true position
+                results = policy.run_stages(
+                    b["points"],
+                    b["colors"],
+                    b["valid"],
+                    policy.proprio_input(state, None),
+                    lang,
+                    stages,
+                    at_truth,
+                    target_position=b["pose"][:, :3],
+                )
+                for s, r in enumerate(results):
+                    centred[s].append(pose_errors(r.pose, b["pose"]))
     policy.train()
     out = {"chained": {}, "at_perturbed_truth": {}}
     for s in range(stages):
@@ -265,6 +278,10 @@ def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
             entry = summarise(cat_errors(perturbed[s]))
             entry["no_correction_rotation_median_deg"] = summarise(cat_errors(no_correction[s]))["rotation_median_deg"]
             out["at_perturbed_truth"][f"stage{s}"] = entry
+            if centred[s]:
+                out.setdefault("at_perturbed_truth_windows_at_truth", {})[f"stage{s}"] = summarise(
+                    cat_errors(centred[s])
+                )
     return out
 
 

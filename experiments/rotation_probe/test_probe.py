@@ -322,6 +322,6 @@ def test_a_vihe_row_on_demonstrations_also_answers_its_training_scenes_turned(rl
         + ["--samples", "4", "--eval-every", "4", "--threads", "1", "--json", str(out)]
     )
     point = json.loads(out.read_text())["curve"][-1]
-    for key in ("chained", "training_scenes", "training_scenes_turned_30deg"):
+    for key in ("chained", "at_perturbed_truth_windows_at_truth", "training_scenes", "training_scenes_turned_30deg"):
         assert key in point
     assert set(point["training_scenes_turned_30deg"]["at_perturbed_truth"]) == {"stage1", "stage2"}
