@@ -362,7 +362,9 @@ def train_vihe(args, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], lo
         _, info = optimisation_step(policy, batch, g, optimizer, scheduler, settings, autocast)
         losses.append({k: float(v) for k, v in info.items() if k.endswith("rotation") or k == "loss"})
         seen = (step + 1) * settings.batch_size
-        if seen % args.eval_every < settings.batch_size or step == steps - 1:
+        out_of_time = bool(args.max_minutes) and time.time() - start > args.max_minutes * 60
+        # every --eval-every samples, at the end, and where --max-minutes stops the run
+        if seen % args.eval_every < settings.batch_size or step == steps - 1 or out_of_time:
             window = losses[-100:]
             mean_loss = {k: round(sum(w[k] for w in window) / len(window), 4) for k in window[0]}
             point = {"samples": seen, "seconds": round(time.time() - start, 1), "train_loss_last_100": mean_loss}
@@ -374,7 +376,7 @@ def train_vihe(args, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], lo
                 point[f"training_scenes_turned_{TURNED_DEG:g}deg"] = evaluate_vihe(policy, turned)
             curve.append(point)
             log(point)
-        if args.max_minutes and time.time() - start > args.max_minutes * 60:
+        if out_of_time:
             log(f"stopped at {seen} samples: --max-minutes {args.max_minutes}")
             break
     # The same weights acting with sub-pixel translation decoding (how much of the position error
@@ -522,7 +524,8 @@ def train_reference(
             scheduler.step()
         losses.append(float(loss.detach()))
         seen = (step + 1) * batch_size
-        if seen % args.eval_every < batch_size or step == steps - 1:
+        out_of_time = bool(args.max_minutes) and time.time() - start > args.max_minutes * 60
+        if seen % args.eval_every < batch_size or step == steps - 1 or out_of_time:  # (as train_vihe)
             point = {
                 "samples": seen,
                 "seconds": round(time.time() - start, 1),
@@ -531,7 +534,7 @@ def train_reference(
             }
             curve.append(point)
             log(point)
-        if args.max_minutes and time.time() - start > args.max_minutes * 60:
+        if out_of_time:
             log(f"stopped at {seen} samples: --max-minutes {args.max_minutes}")
             break
     target = "the absolute rotation" if stage == 0 else f"the stage-{stage} rig's turn"
