@@ -103,6 +103,9 @@ DESIGNS: dict[str, list[str]] = {
     # ... and the in-hand stages' rotation classes from a reader of the windows' renders alone (what
     # the reference CNN reads; none of the transformer's tokens or features)
     "window_renders": ["network.rotation_reader=window", "network.in_hand_rotation_from_renders=true"],
+    # ... and the windows centred off the truth in training by as much as the decoded position errs
+    # (std 0.05 of each stage's half size per axis; stage 2's decoded median error is ~0.06 of it)
+    "window_jitter": ["network.rotation_reader=window", "augmentation.position_jitter=0.05"],
     "conv_reader_continuous_all_axes": [
         "network.rotation_reader=conv",
         "action.refinement_rotation_head=continuous",

@@ -238,3 +238,40 @@ def test_in_hand_rotation_from_renders_is_refused_where_it_cannot_be():
     for other in ("action.rotation_head=autoregressive", "action.refinement_rotation_head=continuous"):
         with pytest.raises(ConfigError, match="in_hand_rotation_from_renders.*independent"):
             load_config("cpu-small", [*TINY_POLICY, *WINDOW, *RENDERS, other])
+
+
+def test_position_jitter_moves_each_stages_reading_position_by_its_share_of_the_half_size():
+    policy = _window_policy(["augmentation.position_jitter=0.1"])
+    truth = torch.tensor([[0.1, -0.2, 0.3]]).expand(20000, 3)
+    at = policy.reading_positions(truth, torch.Generator().manual_seed(4))
+    for stage, half in ((0, 0.5), (2, 0.125)):
+        moved = at(stage, half)
+        std = (moved - truth).std(0)
+        torch.testing.assert_close(std, torch.full((3,), 0.1 * half), rtol=0.03, atol=0)
+        assert (moved - truth).mean(0).abs().max() < 0.1 * half * 0.05  # centred on the truth
+    expected = truth + torch.randn(truth.shape, generator=torch.Generator().manual_seed(4)) * 0.1 * 0.5
+    torch.testing.assert_close(policy.reading_positions(truth, torch.Generator().manual_seed(4))(0, 0.5), expected)
+    plain = _window_policy()
+    assert plain.reading_positions(truth, None) is truth  # off: the exact truth, as ever
+    with pytest.raises(ConfigError, match="position_jitter"):
+        load_config("cpu-small", ["augmentation.position_jitter=-0.1"])
+
+
+def test_training_with_position_jitter_reads_windows_off_the_true_position():
+    torch.manual_seed(0)
+    policy = _window_policy(["augmentation.position_jitter=0.2"])
+    batch = _fake_batch(policy.config)
+    captured = []
+    hook = policy.heads[0].reader.register_forward_hook(lambda m, args, out: captured.append(args[0]))
+    policy(batch, generator=torch.Generator().manual_seed(1))
+    hook.remove()
+    results = policy.run_stages(
+        batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"], 1, None, predict=False
+    )
+    S, c = policy.config.rig.image_size, policy.config.network.rotation_window // 2
+    uv, depth = results[0].cameras.project(batch["pose"][:, None, :3])
+    seen = results[0].cameras.in_view(uv, depth)[..., 0]
+    centre = captured[0].view(2, 5, -1, 2 * c, 2 * c)[:, :, 8:10, c, c].float()
+    at_truth = uv[:, :, 0].round().clamp(0, S - 1) * 2 / (S - 1) - 1
+    # 0.2 of the workspace's half size: about 10 cm, several pixels of a 16-pixel view
+    assert seen.any() and (centre[seen] - at_truth[seen]).abs().max() > 2.5 * 2 / (S - 1)

@@ -379,6 +379,13 @@ class AugmentationConfig:
             uniformly from ``[-time_jitter, time_jitter]`` (clipped to the time's range; 0 = off).
             Closed loop a policy takes more or fewer decisions than its demonstrations did, so a
             time read as "which keypose is next" misleads it; jittered, the scene must say it.
+        position_jitter: where the rotation heads read at a position (the ``window`` reader, or
+            ``action.rotation_feature_weights=location``), training centres them at the true
+            position moved by a normal of this std per axis, as a fraction of the stage's cube
+            half size (stage 0: the workspace's; 0 = off, the exact truth). Acting reads at the
+            stage's own decoded position, which errs by a few percent of the half size; a reader
+            trained on exactly centred windows reads an off-centre one much worse (RVT-2 jitters
+            the conditioning of its rotation head for the same reason).
     """
 
     scene: bool = True
@@ -394,8 +401,14 @@ class AugmentationConfig:
     in_hand_rotation_distribution: Literal["normal", "uniform"] = "normal"
     in_hand_own_prediction: float = 0.0
     time_jitter: int = 0
+    position_jitter: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.position_jitter < 1.0:
+            raise ConfigError(
+                f"augmentation.position_jitter: expected a fraction of the half size, 0 .. 1, "
+                f"got {self.position_jitter}"
+            )
         if self.scene_pivot not in ("action", "workspace"):
             raise ConfigError(f"augmentation.scene_pivot: expected 'action' or 'workspace', got {self.scene_pivot!r}")
         if self.in_hand_rotation_frame not in ("gripper", "world"):
@@ -610,7 +623,7 @@ Keys added since with a default that is the old behaviour (``network.gripper_pos
 ``type``, ``action.refinement_rotation_head``, ``action.continuous_rotation_loss_weight``,
 ``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``,
 ``network.rotation_reader``, ``network.rotation_window``, ``network.language_film``,
-``network.in_hand_rotation_from_renders``) need no new version."""
+``network.in_hand_rotation_from_renders``, ``augmentation.position_jitter``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

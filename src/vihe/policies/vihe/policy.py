@@ -191,7 +191,7 @@ class VIHEPolicy(nn.Module):
         next_rig_pose: Callable[[int, StageResult], Tensor],
         predict: bool = True,
         on_lap: Callable[[str], None] | None = None,
-        target_position: Tensor | None = None,
+        target_position: Tensor | Callable[[int, float], Tensor] | None = None,
         rotation_condition: Callable[[int, Tensor], Tensor] | None = None,
     ) -> list[StageResult]:
         """Run stages ``0 .. num_stages - 1``.
@@ -204,7 +204,8 @@ class VIHEPolicy(nn.Module):
             predict: compute each stage's pose (argmax); training can skip it.
             target_position: ``(B, 3)`` the ground-truth position (training), where the heads pool
                 their features under ``action.rotation_feature_weights=location`` and where the
-                ``window`` rotation reader reads; acting uses each stage's decoded position instead.
+                ``window`` rotation reader reads, or ``(stage, half_size) -> (B, 3)`` a position
+                per stage (:meth:`reading_positions`); acting uses each stage's decoded position.
             rotation_condition: ``(stage, R_reference (B, 3, 3)) -> (B, 2)`` int64, the x and y
                 classes the autoregressive rotation head conditions on in training
                 (:meth:`rotation_conditioning`); None: on its own argmax (acting).
@@ -260,7 +261,7 @@ class VIHEPolicy(nn.Module):
             reads_window = cfg.network.rotation_reader == "window"
             if cfg.reads_at_position():
                 with torch.no_grad(), full_precision(points.device):
-                    where = target_position
+                    where = target_position(stage, half) if callable(target_position) else target_position
                     if where is None:
                         where = decoded = self.decode_position(stage, out["heatmap"].float(), T_world_rig, half)
                     action = cfg.action
@@ -356,6 +357,20 @@ class VIHEPolicy(nn.Module):
             return place
         return own_prediction_placement(place, aug.in_hand_own_prediction, generator)
 
+    def reading_positions(self, position: Tensor, generator: torch.Generator | None) -> Tensor | Callable:
+        """Where training's rotation heads read (:meth:`run_stages`' ``target_position``): the true
+        ``position (B, 3)``, or with ``augmentation.position_jitter`` a callable giving each stage
+        the truth moved by a normal of that std per axis times the stage's half size."""
+        jitter = self.config.augmentation.position_jitter
+        if jitter == 0:
+            return position
+
+        def at(stage: int, half: float) -> Tensor:
+            noise = torch.randn(position.shape, generator=generator).to(position.device)  # CPU generator
+            return position + noise * (jitter * half)
+
+        return at
+
     def rotation_conditioning(
         self, gt_pose: Tensor, generator: torch.Generator | None
     ) -> Callable[[int, Tensor], Tensor] | None:
@@ -401,7 +416,7 @@ class VIHEPolicy(nn.Module):
             self.config.num_stages,
             self.in_hand_rig_pose(batch["pose"], generator),
             predict=self.config.augmentation.in_hand_own_prediction > 0,  # rigs at own predictions need them
-            target_position=batch["pose"][:, :3],
+            target_position=self.reading_positions(batch["pose"][:, :3], generator),
             rotation_condition=self.rotation_conditioning(batch["pose"], generator),
         )
         total, info = 0.0, {}
