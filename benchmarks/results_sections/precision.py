@@ -191,6 +191,12 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                         f"{p[s]['rotation_median_deg']:.1f} ({p[s]['no_correction_rotation_median_deg']:.1f})"
                         for s in ("stage1", "stage2")
                     ),
+                    # the same with the windows read at the true position, as the reference CNNs crop
+                    "the same, windows at the true position": " / ".join(
+                        f"{w[s]['rotation_median_deg']:.1f}" for s in ("stage1", "stage2")
+                    )
+                    if (w := last.get("at_perturbed_truth_windows_at_truth"))
+                    else "-",
                 }
             )
             stage2 = [q["chained"]["stage2"]["rotation_median_deg"] for q in curve]
@@ -201,6 +207,14 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                 color=line.get_color(),
                 label=run["design"] + scene,
             )
+            if all("at_perturbed_truth_windows_at_truth" in q for q in curve):
+                reading.plot(
+                    x,
+                    [q["at_perturbed_truth_windows_at_truth"]["stage2"]["rotation_median_deg"] for q in curve],
+                    ":",
+                    color=line.get_color(),
+                    label=run["design"] + scene + ", windows at the truth",
+                )
         else:
             h = last["held_out"]
             rows.append(
@@ -211,6 +225,7 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                     "stage 2 / stage 0": "-",
                     "stage 2 translation median (cm)": "-",
                     "rig at perturbed truth: stage 1 / 2 (no correction)": "-",
+                    "the same, windows at the true position": "-",
                 }
             )
             axis = acting if run["design"].endswith("stage0") else reading
