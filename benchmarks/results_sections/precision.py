@@ -173,16 +173,18 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
     import matplotlib.pyplot as plt
 
     rows = []
-    fig, (acting, reading) = plt.subplots(1, 2, figsize=(11, 4))
-    for run in runs:
+    fig, (acting, reading) = plt.subplots(1, 2, figsize=(12, 8))
+    for number, run in enumerate(runs, 1):
+        # the plot's legend names a run by its number and design; the table row of that number says the rest
         curve, last, scene = run["curve"], run["curve"][-1], _scene_label(run)
+        tag = f"[{number}] {run['design']}"
         x = [p["samples"] for p in curve]
         if "chained" in last:
             c, p = last["chained"], last["at_perturbed_truth"]
             rot = [c[f"stage{s}"]["rotation_median_deg"] for s in range(3)]
             rows.append(
                 {
-                    "design": run["design"] + scene,
+                    "design": f"[{number}] " + run["design"] + scene,
                     "samples": last["samples"],
                     "stage 0 / 1 / 2 rotation median (deg)": " / ".join(f"{v:.1f}" for v in rot),
                     "stage 2 / stage 0": f"{rot[2] / rot[0]:.2f}",
@@ -200,12 +202,12 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                 }
             )
             stage2 = [q["chained"]["stage2"]["rotation_median_deg"] for q in curve]
-            (line,) = acting.plot(x, stage2, label=run["design"] + scene)
+            (line,) = acting.plot(x, stage2, label=tag)
             reading.plot(
                 x,
                 [q["at_perturbed_truth"]["stage2"]["rotation_median_deg"] for q in curve],
                 color=line.get_color(),
-                label=run["design"] + scene,
+                label=tag,
             )
             if all("at_perturbed_truth_windows_at_truth" in q for q in curve):
                 reading.plot(
@@ -213,13 +215,14 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                     [q["at_perturbed_truth_windows_at_truth"]["stage2"]["rotation_median_deg"] for q in curve],
                     ":",
                     color=line.get_color(),
-                    label=run["design"] + scene + ", windows at the truth",
+                    label=tag + ", windows at the truth",
                 )
         else:
             h = last["held_out"]
             rows.append(
                 {
-                    "design": f"{run['design']}: {run['regresses']} ({run.get('optimiser', 'AdamW 0.001')}){scene}",
+                    "design": f"[{number}] {run['design']}: {run['regresses']} "
+                    f"({run.get('optimiser', 'AdamW 0.001')}){scene}",
                     "samples": last["samples"],
                     "stage 0 / 1 / 2 rotation median (deg)": f"{h['rotation_median_deg']:.1f}",
                     "stage 2 / stage 0": "-",
@@ -229,7 +232,7 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
                 }
             )
             axis = acting if run["design"].endswith("stage0") else reading
-            label = run["design"] + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "") + scene
+            label = tag + (" (LAMB)" if "LAMB" in run.get("optimiser", "") else "")
             axis.plot(x, [q["held_out"]["rotation_median_deg"] for q in curve], "--", label=label)
     synthetic = [r for r in runs if "kinds" in r["scenes"]] or runs
     base = next((r for r in synthetic if r["scenes"] == _DEFAULT_SCENES), synthetic[0])
@@ -239,7 +242,7 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
     reading.set(xlabel="training samples", title="in-hand rig at the perturbed truth: its turn read")
     for axis in (acting, reading):
         axis.set_ylim(bottom=0)
-        axis.legend(fontsize=7)
+        axis.legend(fontsize=6, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.12))
     fig.tight_layout()
     png = out_dir / "rotation_probe.png"
     fig.savefig(png, dpi=110)
