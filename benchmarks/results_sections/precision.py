@@ -114,7 +114,7 @@ def _tensor_counts(counts: dict | None) -> str:
 
 def probe_rows() -> list[dict]:
     """Finished probe runs (a stopped run's file holds its curve so far, marked ``partial``)."""
-    runs = [json.loads(p.read_text()) for p in result_paths("probe_*.json")]
+    runs = [{**json.loads(p.read_text()), "file": p.name} for p in result_paths("probe_*.json")]
     return [r for r in runs if not r.get("partial")]
 
 
@@ -184,7 +184,7 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
             rot = [c[f"stage{s}"]["rotation_median_deg"] for s in range(3)]
             rows.append(
                 {
-                    "design": f"[{number}] " + run["design"] + scene,
+                    "design": f"[{number}] " + run["design"] + scene + f" (`{run['file']}`)",
                     "samples": last["samples"],
                     "stage 0 / 1 / 2 rotation median (deg)": " / ".join(f"{v:.1f}" for v in rot),
                     "stage 2 / stage 0": f"{rot[2] / rot[0]:.2f}",
@@ -222,7 +222,7 @@ def rotation_probe_section(out_dir: Path) -> list[str]:
             rows.append(
                 {
                     "design": f"[{number}] {run['design']}: {run['regresses']} "
-                    f"({run.get('optimiser', 'AdamW 0.001')}){scene}",
+                    f"({run.get('optimiser', 'AdamW 0.001')}){scene} (`{run['file']}`)",
                     "samples": last["samples"],
                     "stage 0 / 1 / 2 rotation median (deg)": f"{h['rotation_median_deg']:.1f}",
                     "stage 2 / stage 0": "-",

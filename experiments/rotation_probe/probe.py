@@ -103,8 +103,9 @@ DESIGNS: dict[str, list[str]] = {
     # ... and the in-hand stages' rotation classes from a reader of the windows' renders alone (what
     # the reference CNN reads; none of the transformer's tokens or features)
     "window_renders": ["network.rotation_reader=window", "network.in_hand_rotation_from_renders=true"],
-    # ... and the windows centred off the truth in training by as much as the decoded position errs
-    # (std 0.05 of each stage's half size per axis; stage 2's decoded median error is ~0.06 of it)
+    # ... and the windows centred off the truth in training by about as much as the decoded position
+    # errs (std 0.05 of each stage's half size per axis, a median offset of ~0.08 of it in 3D; stage
+    # 2's decoded median error on PlugCharger's first decisions is ~0.06 of it)
     "window_jitter": ["network.rotation_reader=window", "augmentation.position_jitter=0.05"],
     "conv_reader_continuous_all_axes": [
         "network.rotation_reader=conv",
@@ -268,7 +269,7 @@ def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
                     policy.proprio_input(state, None),
                     lang,
                     stages,
-                    at_truth,
+                    lambda stage, _prev, rigs=rigs: rigs[stage],  # the same rigs as above
                     target_position=b["pose"][:, :3],
                 )
                 for s, r in enumerate(results):

@@ -279,13 +279,14 @@ def test_a_vihe_row_and_a_reference_row_train_and_write_their_reports(tmp_path):
             assert report["samples_trained"] == 4
             assert set(report["curve"][-1]["chained"]) == {"stage0", "stage1", "stage2"}
     # stopped by --max-minutes: the point it stopped at is evaluated too
-    out = tmp_path / "stopped.json"
-    main(
-        ["--design", "reference:stage2_crop", "--samples", "400", "--eval-every", "200", "--eval-scenes", "1"]
-        + ["--max-minutes", "1e-9", "--threads", "1", "--json", str(out)]
-    )
-    report = json.loads(out.read_text())
-    assert report["samples_trained"] == 4 and [p["samples"] for p in report["curve"]] == [4]
+    for design, extra in (("reference:stage2_crop", []), ("vihe:window", ["--set", "rig.image_size=32"])):
+        out = tmp_path / "stopped.json"
+        main(
+            ["--design", design, *extra, "--samples", "400", "--eval-every", "200", "--eval-scenes", "1"]
+            + ["--max-minutes", "1e-9", "--threads", "1", "--json", str(out)]
+        )
+        report = json.loads(out.read_text())
+        assert report["samples_trained"] == 4 and [p["samples"] for p in report["curve"]] == [4], design
 
 
 def test_turning_a_scene_about_its_target_keeps_the_scene_in_the_targets_frame():

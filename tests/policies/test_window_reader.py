@@ -255,6 +255,8 @@ def test_position_jitter_moves_each_stages_reading_position_by_its_share_of_the_
     assert plain.reading_positions(truth, None) is truth  # off: the exact truth, as ever
     with pytest.raises(ConfigError, match="position_jitter"):
         load_config("cpu-small", ["augmentation.position_jitter=-0.1"])
+    with pytest.raises(ConfigError, match="position_jitter.*read at no position"):
+        load_config("cpu-small", [*TINY_POLICY, "augmentation.position_jitter=0.1"])  # the pooled reader
 
 
 def test_training_with_position_jitter_reads_windows_off_the_true_position():
@@ -275,3 +277,15 @@ def test_training_with_position_jitter_reads_windows_off_the_true_position():
     at_truth = uv[:, :, 0].round().clamp(0, S - 1) * 2 / (S - 1) - 1
     # 0.2 of the workspace's half size: about 10 cm, several pixels of a 16-pixel view
     assert seen.any() and (centre[seen] - at_truth[seen]).abs().max() > 2.5 * 2 / (S - 1)
+
+
+def test_widening_refuses_a_source_without_the_render_rotation_head(tmp_path):
+    from vihe.errors import VIHEError
+    from vihe.training.loop import initialise_from
+
+    torch.manual_seed(3)
+    VIHEPolicy(load_config("cpu-small", list(TINY_POLICY))).save_pretrained(tmp_path / "source")
+    with pytest.raises(VIHEError, match="in_hand_rotation_from_renders.*init_reshaped=fresh"):
+        initialise_from(_window_policy(RENDERS), str(tmp_path / "source"), reshaped="widen")
+    report = initialise_from(_window_policy(RENDERS), str(tmp_path / "source"), reshaped="fresh")
+    assert any("render_rotation" in name for name in report["fresh"])

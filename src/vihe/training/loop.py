@@ -221,6 +221,17 @@ def initialise_from(policy: VIHEPolicy, name_or_path: str, reshaped: str = "erro
             "policy's answers under network.rotation_reader=window with action.refinement_rotation_head=continuous "
             "(the correction then reads the windows); use training.init_reshaped=fresh"
         )
+    if (
+        reshaped == "widen"
+        and net.in_hand_rotation_from_renders
+        and not source_config.get("network", {}).get("in_hand_rotation_from_renders", False)
+    ):
+        # the in-hand stages' rotation then comes from a new head: the source's answers cannot be kept
+        raise VIHEError(
+            f"training.init_from={name_or_path}: training.init_reshaped=widen cannot keep the source's answers "
+            "under network.in_hand_rotation_from_renders (the in-hand rotation comes from a new head); "
+            "use training.init_reshaped=fresh"
+        )
     report = load_matching(policy, load_weights(path), f"training.init_from={name_or_path} ({path})", reshaped)
     if source_config.get("name") not in (None, policy.config.name):
         logger.warning(

@@ -109,8 +109,8 @@ class NetworkConfig:
             of their own reading only the rendered input channels of the ``window`` reader's
             windows (no decoder features, none of the pooled tokens), as a plain CNN reads a rig's
             turn; gripper open and collision stay with the shared MLP. The transformer's tokens
-            carry world positions and, on a few demonstrations, can learn each scene's answer by
-            heart; a reader of the rig-frame renders alone has only the object's look to go by.
+            carry world positions and the other stages' tokens; a reader of the renders alone sees
+            only what the rig shows (in the rig's frame with ``xyz_frame=rig``, the default).
             Needs ``rotation_reader=window`` and the independent class head.
     """
 
@@ -527,6 +527,11 @@ class VIHEConfig:
             raise ConfigError(
                 f"network.rotation_window: {self.network.rotation_window} pixels exceed rig.image_size "
                 f"{self.rig.image_size}"
+            )
+        if self.augmentation.position_jitter > 0 and not self.reads_at_position():
+            raise ConfigError(
+                "augmentation.position_jitter: moves where the rotation heads read, and these read at no position; "
+                "set network.rotation_reader=window or action.rotation_feature_weights=location"
             )
         if self.network.in_hand_rotation_from_renders and (
             self.action.rotation_head != "independent" or self.action.refinement_rotation_head != "classes"
