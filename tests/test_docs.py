@@ -182,16 +182,19 @@ def check_command(parser: argparse.ArgumentParser, command: Command) -> list[str
     return problems
 
 
-def doc_settings(path: Path, root: Path = REPO) -> list[tuple[str, str, str]]:
+def doc_settings(path: Path, root: Path = REPO) -> list[tuple[str, str, str, tuple[str, ...]]]:
     """Every config setting ``key=value`` a doc names: each ``--set`` argument of its commands, and
-    each inline code span that is one setting with a dotted key (``rig.zoom=1``) or a top-level
-    policy key (``inference_stages=1``), or a ``--set key=value`` span. As (where, key, value)."""
+    each inline code span of settings with a dotted key (``rig.zoom=1``) or a top-level policy key
+    (``inference_stages=1``), or a ``--set key=value`` span. As (where, key, value, alongside):
+    ``alongside`` the other settings of the same command or span, which it is checked with (a
+    setting may need another, ``network.rotation_reader=window network.in_hand_rotation_from_renders=true``)."""
     from vihe.policies.vihe.configuration import VIHEConfig
 
     top_level = {f.name for f in dataclasses.fields(VIHEConfig)}
     found = []
     for command in doc_commands(path, root):
-        found += [(str(command), a) for flag, a in itertools.pairwise(command.args) if flag == "--set"]
+        group = tuple(a for flag, a in itertools.pairwise(command.args) if flag == "--set")
+        found += [(str(command), a, group) for a in group]
     text = FENCE.sub(lambda m: "\n" * m.group(0).count("\n"), path.read_text())
     for span in INLINE.finditer(text):
         try:
@@ -200,15 +203,23 @@ def doc_settings(path: Path, root: Path = REPO) -> list[tuple[str, str, str]]:
             continue
         where = f"{path.relative_to(root)}:{text.count(chr(10), 0, span.start()) + 1}"
         if tokens[:1] == ["--set"]:
-            found += [(where, a) for flag, a in itertools.pairwise(tokens) if flag == "--set"]
-        elif len(tokens) == 1:
-            found.append((where, tokens[0]))
+            group = tuple(a for flag, a in itertools.pairwise(tokens) if flag == "--set")
+            found += [(where, a, group) for a in group]
+        elif len(tokens) == 1 or tokens and all(SETTING.match(t) and "." in t.partition("=")[0] for t in tokens):
+            found += [(where, t, tuple(tokens)) for t in tokens]
     settings = []
-    for where, setting in found:
+    for where, setting, group in found:
         match = SETTING.match(setting)
         if match and ("." in match.group(1) or match.group(1) in top_level):
-            settings.append((where, match.group(1), match.group(2)))
+            alongside = tuple(
+                g for g in group if g != setting and SETTING.match(g) and not _is_placeholder(SETTING.match(g).group(2))
+            )
+            settings.append((where, match.group(1), match.group(2), alongside))
     return settings
+
+
+def _is_placeholder(value: str) -> bool:
+    return "|" in value or bool(PLACEHOLDER.search(value))
 
 
 @functools.cache
@@ -218,9 +229,10 @@ def _preset(name: str):
     return load_train_config(name)
 
 
-def check_setting(key: str, value: str) -> str | None:
-    """Why ``--set key=value`` is refused by every preset (None when one accepts it). A placeholder
-    or a list of alternatives (``S``, ``on|off``) is checked as the key alone, with its default."""
+def check_setting(key: str, value: str, alongside: tuple[str, ...] = ()) -> str | None:
+    """Why ``--set key=value`` (after the settings ``alongside`` it) is refused by every preset (None
+    when one accepts it). A placeholder or a list of alternatives (``S``, ``on|off``) is checked as
+    the key alone, with its default."""
     from vihe.config import to_dict
     from vihe.errors import ConfigError
     from vihe.training.config import PRESETS
@@ -229,13 +241,13 @@ def check_setting(key: str, value: str) -> str | None:
     for preset in PRESETS:
         config = _preset(preset)
         text = value
-        if "|" in value or PLACEHOLDER.search(value):
+        if _is_placeholder(value):
             node = {"training": to_dict(config.training), **to_dict(config.policy)}
             for part in key.split("."):
                 node = node.get(part, "?") if isinstance(node, dict) else "?"
             text = json.dumps(node)
         try:
-            config.override([f"{key}={text}"])
+            config.override([*alongside, f"{key}={text}"])
             return None
         except ConfigError as exc:
             refusals.append(f"{preset}: {exc}")
@@ -301,10 +313,10 @@ def test_extraction_joins_continuations_splits_chains_and_drops_comments(tmp_pat
 
 def test_every_documented_config_setting_exists_and_takes_its_value():
     settings = [s for doc in DOCS for s in doc_settings(doc)]
-    assert len({k for _, k, _ in settings}) >= 30, "the ablation table and the --set examples were not found"
+    assert len({k for _, k, _, _ in settings}) >= 30, "the ablation table and the --set examples were not found"
     problems = []
-    for where, key, value in settings:
-        why = check_setting(key, value)
+    for where, key, value, alongside in settings:
+        why = check_setting(key, value, alongside)
         if (key, value) in DOCUMENTED_MISTAKES:
             expected = DOCUMENTED_MISTAKES[key, value]
             if why is None or expected not in why:
@@ -316,6 +328,9 @@ def test_every_documented_config_setting_exists_and_takes_its_value():
 
 def test_the_setting_check_refuses_a_misspelt_key_and_a_bad_value():
     assert check_setting("rig.zoom", "1") is None and check_setting("network.learned_positions", "on|off") is None
+    # a setting that needs another is checked with the settings beside it in its command or span
+    assert "rotation_reader=window" in check_setting("network.in_hand_rotation_from_renders", "true")
+    assert check_setting("network.in_hand_rotation_from_renders", "true", ("network.rotation_reader=window",)) is None
     assert "did you mean" in check_setting("network.dpeth", "4")
     assert check_setting("rig.in_hand_placement", "sideways") is not None
 
