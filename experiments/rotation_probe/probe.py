@@ -55,6 +55,7 @@ from vihe.data.augment import in_hand_rig_placement
 from vihe.data.episodes import declared_settings
 from vihe.errors import ConfigError, VIHEError
 from vihe.geometry.se3 import (
+    euler_to_matrix,
     make_transform,
     matrix_to_euler,
     matrix_to_pose,
@@ -176,8 +177,7 @@ def turned_about_target(batch: dict, degrees: float) -> dict:
     unchanged. A head that reads the object in its views answers it as before; one that recalls a
     training scene's target heading and subtracts it from its rig's errs by the turn."""
     T = pose_to_matrix(batch["pose"].double())
-    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
-    Rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    Rz = euler_to_matrix(torch.tensor([0.0, 0.0, math.radians(degrees)], dtype=torch.float64))
     pivot = T[:, None, :3, 3]
     points = (batch["points"].double() - pivot) @ Rz.T + pivot
     T_turned = make_transform(Rz @ T[:, :3, :3], T[:, :3, 3])
@@ -345,6 +345,10 @@ def train_vihe(args, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], lo
     optimizer = build_optimizer(policy.parameters(), settings)
     scheduler = build_scheduler(optimizer, settings, steps)
     autocast = autocast_for(settings.precision, torch.device("cpu"))
+    seen_scenes, turned_scenes = [], []
+    if demonstrations is not None:  # read once: the training scenes every evaluation also answers
+        seen_scenes = demonstrations.held_out()
+        turned_scenes = [turned_about_target(b, TURNED_DEG) for b in seen_scenes]
     curve, losses, start = [], [], time.time()
     policy.train()
     for step in range(steps):
@@ -374,10 +378,8 @@ def train_vihe(args, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], lo
             point = {"samples": seen, "seconds": round(time.time() - start, 1), "train_loss_last_100": mean_loss}
             point.update(evaluate_vihe(policy, scenes))
             if demonstrations is not None:  # learnt by heart, or read? (turned_about_target)
-                seen_scenes = demonstrations.held_out()
                 point["training_scenes"] = evaluate_vihe(policy, seen_scenes)
-                turned = [turned_about_target(b, TURNED_DEG) for b in seen_scenes]
-                point[f"training_scenes_turned_{TURNED_DEG:g}deg"] = evaluate_vihe(policy, turned)
+                point[f"training_scenes_turned_{TURNED_DEG:g}deg"] = evaluate_vihe(policy, turned_scenes)
             curve.append(point)
             log(point)
         if out_of_time:
