@@ -108,6 +108,14 @@ DESIGNS: dict[str, list[str]] = {
     # errs (std 0.05 of each stage's half size per axis, a median offset of ~0.08 of it in 3D; stage
     # 2's decoded median error on PlugCharger's first decisions is ~0.06 of it)
     "window_jitter": ["network.rotation_reader=window", "augmentation.position_jitter=0.05"],
+    # ... and the reader's maps averaged over positions, not flattened (a reading that does not
+    # move when the object sits a pixel or two off the window's centre), without / with the jitter
+    "window_average": ["network.rotation_reader=window", "network.rotation_reader_pool=average"],
+    "window_average_jitter": [
+        "network.rotation_reader=window",
+        "network.rotation_reader_pool=average",
+        "augmentation.position_jitter=0.05",
+    ],
     "conv_reader_continuous_all_axes": [
         "network.rotation_reader=conv",
         "action.refinement_rotation_head=continuous",

@@ -160,3 +160,50 @@ def test_rotation_reader_setting_is_checked():
         load_config("cpu-small", ["network.rotation_reader=flat"])
     assert load_config("rvt", CONV).network.rotation_reader == "conv"
     assert NetworkConfig().rotation_reader == "pooled"
+
+
+def test_the_averaging_reader_reads_the_views_maps_averaged_over_positions():
+    """``pool="average"``: the linear layer takes 64 values per view (each map's mean), so the same
+    object shifted by the CNN's total stride (8 pixels), away from the borders, reads exactly the
+    same, where the flattened layout reads it differently."""
+    torch.manual_seed(0)
+    S = 40
+    average, flatten = LayoutReader(5, 4, S, hidden=16, pool="average"), LayoutReader(5, 4, S, hidden=16)
+    assert average.project[0].in_features == 5 * 64
+    blob = torch.zeros(2, 5, 4, S, S)
+    blob[..., 8:16, 8:14] = torch.randn(2, 5, 4, 8, 6)
+    shifted = torch.roll(blob, shifts=(8, 16), dims=(-2, -1))
+    torch.testing.assert_close(average(shifted), average(blob), atol=1e-5, rtol=1e-5)
+    assert (flatten(shifted) - flatten(blob)).abs().max() > 1e-3
+    # value check against the functional convolutions, averaged by hand
+    convs = [m for m in average.cnn if isinstance(m, torch.nn.Conv2d)]
+    per_view = []
+    for v in range(5):
+        x = blob[:, v]
+        for conv in convs:
+            x = F.gelu(F.conv2d(x, conv.weight, conv.bias, stride=conv.stride, padding=conv.padding))
+        per_view.append(x.mean((2, 3)))
+    linear = average.project[0]
+    reference = F.gelu(torch.cat(per_view, 1) @ linear.weight.T + linear.bias)
+    torch.testing.assert_close(average(blob), reference, atol=1e-5, rtol=1e-5)
+
+
+def test_the_reader_pool_reaches_every_reader_and_is_refused_without_one():
+    config = load_config("cpu-small", [*CONV, "network.rotation_reader_pool=average"])
+    policy = VIHEPolicy(config)
+    assert all(h.reader.pool == "average" and h.reader.project[0].in_features == 5 * 64 for h in policy.heads)
+    window = load_config(
+        "cpu-small",
+        [
+            "network.rotation_reader=window",
+            "network.in_hand_rotation_from_renders=true",
+            "network.rotation_reader_pool=average",
+        ],
+    )
+    heads = VIHEPolicy(window).heads
+    assert all(h.reader.pool == "average" for h in heads)
+    assert all(h.render_rotation[0].pool == "average" for h in heads[1:])
+    with pytest.raises(ConfigError, match="rotation_reader_pool.*rotation_reader=conv or window"):
+        load_config("cpu-small", ["network.rotation_reader_pool=average"])
+    with pytest.raises(ConfigError, match="rotation_reader_pool: expected"):
+        load_config("cpu-small", [*CONV, "network.rotation_reader_pool=max"])

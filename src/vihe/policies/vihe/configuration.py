@@ -105,6 +105,11 @@ class NetworkConfig:
             windows reads an in-hand rig's turn to under 2 degrees within 8000 samples, one on the
             whole views not at all).
         rotation_window: pixels per side of the ``window`` reader's windows (at most the image size).
+        rotation_reader_pool: how the ``conv`` and ``window`` readers' CNN maps reach the MLP:
+            ``flatten`` with their layout kept, ``average`` averaged over positions per view (a
+            reading that does not move when the object shifts by a pixel or two in its window, as
+            it does when the decoded position errs by that much; a reader of flattened windows
+            centred on the truth in training reads a turn several times worse a pixel or two off).
         in_hand_rotation_from_renders: at the in-hand stages, the rotation classes come from a head
             of their own reading only the rendered input channels of the ``window`` reader's
             windows (no decoder features, none of the pooled tokens), as a plain CNN reads a rig's
@@ -140,6 +145,7 @@ class NetworkConfig:
     conv_kernel: int = 3
     rotation_reader: Literal["pooled", "conv", "window"] = "pooled"
     rotation_window: int = 24
+    rotation_reader_pool: Literal["flatten", "average"] = "flatten"
     language_film: bool = False
     in_hand_rotation_from_renders: bool = False
 
@@ -167,6 +173,15 @@ class NetworkConfig:
             raise ConfigError(f"network.rotation_reader: expected pooled, conv or window, got {self.rotation_reader!r}")
         if self.rotation_window < 1:
             raise ConfigError(f"network.rotation_window: expected >= 1 pixel, got {self.rotation_window}")
+        if self.rotation_reader_pool not in ("flatten", "average"):
+            raise ConfigError(
+                f"network.rotation_reader_pool: expected flatten or average, got {self.rotation_reader_pool!r}"
+            )
+        if self.rotation_reader_pool != "flatten" and self.rotation_reader == "pooled":
+            raise ConfigError(
+                "network.rotation_reader_pool: pools the conv or window reader's maps; "
+                "set network.rotation_reader=conv or window (got 'pooled')"
+            )
         if self.in_hand_rotation_from_renders and self.rotation_reader != "window":
             raise ConfigError(
                 "network.in_hand_rotation_from_renders: reads the window reader's windows; "
@@ -628,7 +643,8 @@ Keys added since with a default that is the old behaviour (``network.gripper_pos
 ``type``, ``action.refinement_rotation_head``, ``action.continuous_rotation_loss_weight``,
 ``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``,
 ``network.rotation_reader``, ``network.rotation_window``, ``network.language_film``,
-``network.in_hand_rotation_from_renders``, ``augmentation.position_jitter``) need no new version."""
+``network.in_hand_rotation_from_renders``, ``augmentation.position_jitter``,
+``network.rotation_reader_pool``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

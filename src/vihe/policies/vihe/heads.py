@@ -182,10 +182,16 @@ class LayoutReader(nn.Module):
     each halving the side), flattened, the views concatenated, then a linear layer and a GELU.
     Max and heatmap pooling keep only a multiset of feature values per view, so an in-plane turn
     of the object in a view barely moves them; the flattened map keeps where each feature is.
+    With ``pool="average"`` (``network.rotation_reader_pool``) each view's map is averaged over its
+    positions instead of flattened: the reading no longer depends on where in the view (or window)
+    the object lies, only on what the CNN sees around each pixel (its last layer sees 17 pixels).
     ``features (B, V, F, S, S) -> (B, hidden)``; channels-last features are fine."""
 
-    def __init__(self, views: int, feature_channels: int, image_size: int, hidden: int) -> None:
+    def __init__(self, views: int, feature_channels: int, image_size: int, hidden: int, pool: str = "flatten") -> None:
         super().__init__()
+        if pool not in ("flatten", "average"):
+            raise ValueError(f"LayoutReader pool: expected flatten or average, got {pool!r}")
+        self.pool = pool
         self.cnn = nn.Sequential(
             nn.Conv2d(feature_channels, 32, 5, stride=2, padding=2),
             nn.GELU(),
@@ -197,11 +203,14 @@ class LayoutReader(nn.Module):
         side = image_size
         for _ in range(3):  # each convolution above maps a side s to ceil(s / 2)
             side = (side + 1) // 2
-        self.project = nn.Sequential(nn.Linear(views * 64 * side * side, hidden), nn.GELU())
+        cells = 1 if pool == "average" else side * side
+        self.project = nn.Sequential(nn.Linear(views * 64 * cells, hidden), nn.GELU())
 
     def forward(self, features: Tensor) -> Tensor:
         B = features.shape[0]
         maps = self.cnn(features.flatten(0, 1))  # (B V, 64, ceil(S/8), ceil(S/8))
+        if self.pool == "average":
+            maps = maps.mean((2, 3))  # (B V, 64)
         return self.project(maps.reshape(B, -1))
 
 
@@ -266,6 +275,7 @@ class ActionHead(nn.Module):
         window_size: int = 24,
         window_channels: int = 0,
         render_rotation_channels: int = 0,
+        reader_pool: str = "flatten",
     ) -> None:
         super().__init__()
         self.n_bins = n_bins
@@ -282,9 +292,9 @@ class ActionHead(nn.Module):
         if rotation_reader == "conv":
             if image_size is None:
                 raise ValueError("the conv rotation reader needs the image size")
-            self.reader = LayoutReader(views, feature_channels, image_size, hidden)
+            self.reader = LayoutReader(views, feature_channels, image_size, hidden, reader_pool)
         elif rotation_reader == "window":
-            self.reader = LayoutReader(views, window_channels, window_size, hidden)
+            self.reader = LayoutReader(views, window_channels, window_size, hidden, reader_pool)
         self.reads_window = rotation_reader == "window"
         autoregressive = rotation_head == "autoregressive"
         self.mlp = nn.Sequential(
@@ -307,7 +317,7 @@ class ActionHead(nn.Module):
             if not self.reads_window or autoregressive or residual_rotation:
                 raise ValueError("rotation from the renders needs the window reader and the independent class head")
             self.render_rotation = nn.Sequential(
-                LayoutReader(views, render_rotation_channels, window_size, hidden),
+                LayoutReader(views, render_rotation_channels, window_size, hidden, reader_pool),
                 nn.Linear(hidden, hidden),
                 nn.GELU(),
                 nn.Linear(hidden, 3 * n_bins),

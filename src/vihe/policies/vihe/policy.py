@@ -123,6 +123,7 @@ class VIHEPolicy(nn.Module):
                 window_size=net.rotation_window,
                 window_channels=INPUT_CHANNELS + net.feature_channels,
                 render_rotation_channels=INPUT_CHANNELS if stage > 0 and net.in_hand_rotation_from_renders else 0,
+                reader_pool=net.rotation_reader_pool,
             )
             for stage in range(config.num_stages)
         )
