@@ -297,6 +297,43 @@ def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
     return out
 
 
+WINDOW_OFFSETS_PX = (0.0, 1.0, 2.0, 4.0)
+"""How far off the true position :func:`evaluate_window_offsets` centres the windows, in pixels of
+each stage's views (stage 2 of ``cpu-small``: 48 pixels over 25 cm, 0.52 cm a pixel)."""
+
+
+def evaluate_window_offsets(policy: VIHEPolicy, scenes: list[dict], offsets_px=WINDOW_OFFSETS_PX) -> dict:
+    """A design that reads at a position (:meth:`VIHEConfig.reads_at_position`) answering on the
+    perturbed-truth rigs of :func:`evaluate_vihe` with its windows centred ``k`` pixels off the truth
+    in a random 3D direction per scene (fixed per scene, the same for every ``k``): how fast its
+    reading decays with the offset that acting's own decoded position brings. ``-> {"<k>px":
+    {"stage<s>": summary}}`` for the in-hand stages."""
+    policy.eval()
+    stages, S = policy.config.num_stages, policy.config.rig.image_size
+    errors = {k: [[] for _ in range(stages)] for k in offsets_px}
+    with torch.no_grad():
+        for i, b in enumerate(scenes):
+            B = b["pose"].shape[0]
+            lang = language_tokens(policy.config, B)
+            state = policy.proprio_input(b.get("proprio", proprio(B)), None)
+            direction = torch.randn(B, 3, generator=torch.Generator().manual_seed(EVAL_SEED + 7 * i + 3))
+            direction = direction / direction.norm(dim=1, keepdim=True)
+            for k in offsets_px:
+                place = policy.in_hand_rig_pose(b["pose"], torch.Generator().manual_seed(EVAL_SEED + i))
+
+                def off_truth(_stage, half, k=k, direction=direction, b=b):
+                    return b["pose"][:, :3] + direction * (k * 2.0 * half / S)
+
+                results = policy.run_stages(
+                    b["points"], b["colors"], b["valid"], state, lang, stages, place, target_position=off_truth
+                )
+                for s, r in enumerate(results):
+                    errors[k][s].append(pose_errors(r.pose, b["pose"]))
+    policy.train()
+    in_hand = range(1, stages)
+    return {f"{k:g}px": {f"stage{s}": summarise(cat_errors(errors[k][s])) for s in in_hand} for k in offsets_px}
+
+
 def optimisation_step(policy: VIHEPolicy, batch: dict, generator, optimizer, scheduler, settings, autocast):
     """One step as training takes it: the loss under ``autocast``, backward, the gradient clipped to
     ``settings.grad_clip``, the optimiser and its schedule. ``-> (loss, info)`` of the forward."""
@@ -399,6 +436,7 @@ def train_vihe(args, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], lo
     policy.config = trained.replace(action=dataclasses.replace(trained.action, translation_decoding="local_mean"))
     local_mean = evaluate_vihe(policy, scenes)["chained"]
     policy.config = trained
+    offsets = evaluate_window_offsets(policy, scenes) if trained.reads_at_position() else None
     return {
         "samples_trained": seen,  # fewer than --samples where --max-minutes stopped the run
         "extra_overrides": args.set,
@@ -407,6 +445,7 @@ def train_vihe(args, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], lo
         "init_from": init,
         "curve": curve,
         "final_with_local_mean_decoding": local_mean,
+        "final_windows_off_truth": offsets,
     }
 
 

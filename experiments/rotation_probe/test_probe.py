@@ -12,8 +12,10 @@ from experiments.rotation_probe.probe import (
     CROP,
     DemonstrationScenes,
     crop_at_target,
+    evaluate_window_offsets,
     main,
     pose_errors,
+    probe_config,
     scene_blind_error,
     summarise,
     training_settings,
@@ -30,6 +32,7 @@ from experiments.rotation_probe.scenes import (
 )
 from tests.conftest import rlbench_data  # noqa: F401  (the fixture: the real RLBench episodes)
 from vihe.geometry.se3 import euler_to_matrix, make_transform, matrix_to_pose, pose_to_matrix
+from vihe.policies.vihe.policy import VIHEPolicy
 from vihe.training.config import TRAINING_PRESETS
 
 
@@ -278,6 +281,10 @@ def test_a_vihe_row_and_a_reference_row_train_and_write_their_reports(tmp_path):
             assert report["config_overrides"] == ["network.rotation_reader=window", "rig.image_size=32"]
             assert report["samples_trained"] == 4
             assert set(report["curve"][-1]["chained"]) == {"stage0", "stage1", "stage2"}
+            # with the windows on the truth, the offsets' pass is the last point's windows-at-truth
+            offsets = report["final_windows_off_truth"]
+            assert set(offsets) == {"0px", "1px", "2px", "4px"}
+            assert offsets["0px"] == report["curve"][-1]["at_perturbed_truth_windows_at_truth"]
     # stopped by --max-minutes: the point it stopped at is evaluated too
     for design, extra in (("reference:stage2_crop", []), ("vihe:window", ["--set", "rig.image_size=32"])):
         out = tmp_path / "stopped.json"
@@ -331,3 +338,41 @@ def test_a_vihe_row_on_demonstrations_also_answers_its_training_scenes_turned(rl
     for key in ("chained", "at_perturbed_truth_windows_at_truth", "training_scenes", "training_scenes_turned_30deg"):
         assert key in point
     assert set(point["training_scenes_turned_30deg"]["at_perturbed_truth"]) == {"stage1", "stage2"}
+
+
+def test_the_offset_windows_sit_k_pixels_of_each_stage_off_the_truth(monkeypatch):
+    """Every pass reads at the truth moved by ``k`` pixels of the stage's views (2 half / S each),
+    in one direction per scene whatever ``k``, on the same rigs."""
+    config = probe_config(["network.rotation_reader=window", "rig.image_size=32"])
+    policy = VIHEPolicy(config, language=None)
+    spec = SceneSpec(kinds=("peg",))
+    scenes = [pad_scenes([draw_scene(spec, torch.Generator().manual_seed(i)) for i in range(2)])]
+    S, truth, seen = 32, scenes[0]["pose"][:, :3], []
+    real = policy.run_stages
+
+    def spy(*args, target_position=None, **kwargs):
+        rigs = []
+        place = args[6]
+
+        def recording(stage, previous):
+            rigs.append(place(stage, previous))
+            return rigs[-1]
+
+        positions = {h: target_position(1, h) for h in (0.25, 0.125)}
+        seen.append((positions, rigs))
+        return real(*args[:6], recording, target_position=target_position, **kwargs)
+
+    monkeypatch.setattr(policy, "run_stages", spy)
+    out = evaluate_window_offsets(policy, scenes, (0.0, 1.0, 3.0))
+    assert set(out) == {"0px", "1px", "3px"} and set(out["1px"]) == {"stage1", "stage2"}
+    directions = []
+    for (positions, _), k in zip(seen, (0.0, 1.0, 3.0)):
+        for half, where in positions.items():
+            offset = where - truth
+            torch.testing.assert_close(offset.norm(dim=1), torch.full((2,), k * 2 * half / S))
+            if k:
+                directions.append(offset / offset.norm(dim=1, keepdim=True))
+    torch.testing.assert_close(directions[0], directions[-1])
+    for _, rigs in seen[1:]:  # the same rigs in every pass
+        for r, r0 in zip(rigs, seen[0][1]):
+            torch.testing.assert_close(r, r0)
