@@ -110,6 +110,9 @@ DESIGNS: dict[str, list[str]] = {
     "window_jitter": ["network.rotation_reader=window", "augmentation.position_jitter=0.05"],
     # ... and the reader's maps averaged over positions, not flattened (a reading that does not
     # move when the object sits a pixel or two off the window's centre), without / with the jitter
+    # ... and the windows read at the stage's own decoded position in half the training samples
+    # (where acting reads), at the truth in the others
+    "window_own_position": ["network.rotation_reader=window", "augmentation.position_own_prediction=0.5"],
     "window_average": ["network.rotation_reader=window", "network.rotation_reader_pool=average"],
     "window_average_jitter": [
         "network.rotation_reader=window",
@@ -321,7 +324,7 @@ def evaluate_window_offsets(policy: VIHEPolicy, scenes: list[dict], offsets_px=W
             for k in offsets_px:
                 place = policy.in_hand_rig_pose(b["pose"], torch.Generator().manual_seed(EVAL_SEED + i))
 
-                def off_truth(_stage, half, k=k, direction=direction, b=b):
+                def off_truth(_stage, half, _decoded, k=k, direction=direction, b=b):
                     return b["pose"][:, :3] + direction * (k * 2.0 * half / S)
 
                 results = policy.run_stages(
@@ -437,6 +440,8 @@ def train_vihe(args, config: VIHEConfig, spec: SceneSpec, scenes: list[dict], lo
     local_mean = evaluate_vihe(policy, scenes)["chained"]
     policy.config = trained
     offsets = evaluate_window_offsets(policy, scenes) if trained.reads_at_position() else None
+    if args.save_policy:
+        policy.save_pretrained(args.save_policy)
     return {
         "samples_trained": seen,  # fewer than --samples where --max-minutes stopped the run
         "extra_overrides": args.set,
@@ -659,6 +664,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--max-minutes", type=float, default=None)
     parser.add_argument("--json", required=True)
+    parser.add_argument(
+        "--save-policy", help="VIHE designs: save the trained policy to this folder (as vihe train saves one)"
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -667,6 +675,8 @@ def main(argv: list[str] | None = None) -> None:
     if not known:
         choices = f"vihe:<{'|'.join(DESIGNS)}> or reference:<{'|'.join(REFERENCES)}>"
         parser.error(f"--design {args.design!r}: expected {choices}")
+    if args.save_policy and kind != "vihe":
+        parser.error("--save-policy: only VIHE designs train a policy")
     if args.train_set:
         if kind != "vihe":
             parser.error("--train-set: only VIHE designs train with VIHE's optimisation settings")

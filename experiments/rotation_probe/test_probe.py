@@ -218,6 +218,7 @@ def test_pool_and_augmentation_options_are_checked_before_any_scene_is_drawn(tmp
             "--kinds: the synthetic scenes' options do nothing with --data",
         ),
         (["--design", "vihe:window", "--decision", "1"], "--decision: only with --data"),
+        (["--design", "reference:stage2_crop", "--save-policy", str(tmp_path)], "--save-policy"),
     ):
         with pytest.raises(SystemExit) as exit_info:
             main([*argv, "--json", out])
@@ -274,6 +275,7 @@ def test_a_vihe_row_and_a_reference_row_train_and_write_their_reports(tmp_path):
         main(
             ["--design", design, *extra, "--samples", "4", "--eval-every", "4", "--eval-scenes", "1"]
             + ["--threads", "1", "--json", str(out)]
+            + (["--save-policy", str(tmp_path / "policy")] if design.startswith("vihe") else [])
         )
         report = json.loads(out.read_text())
         assert report["design"] == design and report["samples"] == 4 and report["curve"][-1]["samples"] == 4
@@ -285,6 +287,8 @@ def test_a_vihe_row_and_a_reference_row_train_and_write_their_reports(tmp_path):
             offsets = report["final_windows_off_truth"]
             assert set(offsets) == {"0px", "1px", "2px", "4px"}
             assert offsets["0px"] == report["curve"][-1]["at_perturbed_truth_windows_at_truth"]
+            saved = VIHEPolicy.from_pretrained(tmp_path / "policy")
+            assert saved.config.network.rotation_reader == "window" and saved.config.rig.image_size == 32
     # stopped by --max-minutes: the point it stopped at is evaluated too
     for design, extra in (("reference:stage2_crop", []), ("vihe:window", ["--set", "rig.image_size=32"])):
         out = tmp_path / "stopped.json"
@@ -358,7 +362,7 @@ def test_the_offset_windows_sit_k_pixels_of_each_stage_off_the_truth(monkeypatch
             rigs.append(place(stage, previous))
             return rigs[-1]
 
-        positions = {h: target_position(1, h) for h in (0.25, 0.125)}
+        positions = {h: target_position(1, h, None) for h in (0.25, 0.125)}
         seen.append((positions, rigs))
         return real(*args[:6], recording, target_position=target_position, **kwargs)
 

@@ -245,12 +245,13 @@ def test_position_jitter_moves_each_stages_reading_position_by_its_share_of_the_
     truth = torch.tensor([[0.1, -0.2, 0.3]]).expand(20000, 3)
     at = policy.reading_positions(truth, torch.Generator().manual_seed(4))
     for stage, half in ((0, 0.5), (2, 0.125)):
-        moved = at(stage, half)
+        moved = at(stage, half, None)
         std = (moved - truth).std(0)
         torch.testing.assert_close(std, torch.full((3,), 0.1 * half), rtol=0.03, atol=0)
         assert (moved - truth).mean(0).abs().max() < 0.1 * half * 0.05  # centred on the truth
     expected = truth + torch.randn(truth.shape, generator=torch.Generator().manual_seed(4)) * 0.1 * 0.5
-    torch.testing.assert_close(policy.reading_positions(truth, torch.Generator().manual_seed(4))(0, 0.5), expected)
+    at = policy.reading_positions(truth, torch.Generator().manual_seed(4))
+    torch.testing.assert_close(at(0, 0.5, None), expected)
     plain = _window_policy()
     assert plain.reading_positions(truth, None) is truth  # off: the exact truth, as ever
     with pytest.raises(ConfigError, match="position_jitter"):
@@ -277,6 +278,41 @@ def test_training_with_position_jitter_reads_windows_off_the_true_position():
     at_truth = uv[:, :, 0].round().clamp(0, S - 1) * 2 / (S - 1) - 1
     # 0.2 of the workspace's half size: about 10 cm, several pixels of a 16-pixel view
     assert seen.any() and (centre[seen] - at_truth[seen]).abs().max() > 2.5 * 2 / (S - 1)
+
+
+def test_own_position_reads_a_samples_decoded_position_with_its_probability_after_the_jitter():
+    policy = _window_policy(["augmentation.position_own_prediction=0.3", "augmentation.position_jitter=0.1"])
+    truth = torch.tensor([[0.1, -0.2, 0.3]]).expand(20000, 3)
+    decoded = torch.tensor([[-0.3, 0.0, 0.05]]).expand(20000, 3)
+    where = policy.reading_positions(truth, torch.Generator().manual_seed(4))(2, 0.125, lambda: decoded)
+    own = (where == decoded).all(1)
+    assert abs(own.float().mean().item() - 0.3) < 0.015
+    # the others keep the jitter's draw, as without the switch (the same noise, drawn first)
+    g = torch.Generator().manual_seed(4)
+    jittered = truth + torch.randn(truth.shape, generator=g) * 0.1 * 0.125
+    torch.testing.assert_close(where[~own], jittered[~own])
+    torch.testing.assert_close(own, torch.rand(20000, generator=g) < 0.3)
+    with pytest.raises(ConfigError, match="position_own_prediction"):
+        load_config("cpu-small", [*TINY_POLICY, *WINDOW, "augmentation.position_own_prediction=1.5"])
+    with pytest.raises(ConfigError, match="position_own_prediction.*read at no position"):
+        load_config("cpu-small", [*TINY_POLICY, "augmentation.position_own_prediction=0.5"])
+
+
+def test_training_with_own_position_reads_the_windows_acting_reads():
+    """``position_own_prediction=1``: stage 0 reads in training the very windows it reads when
+    acting (no dropout, so the two forwards agree), not the ones at the truth."""
+    extra = ["augmentation.position_own_prediction=1", "network.dropout=0", "augmentation.in_hand=false"]
+    policy = _window_policy(extra)
+    batch = _fake_batch(policy.config)
+    captured = []
+    hook = policy.heads[0].reader.register_forward_hook(lambda m, args, out: captured.append(args[0]))
+    policy(batch, generator=torch.Generator().manual_seed(1))
+    args = (batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"], 1, None)
+    policy.run_stages(*args, predict=False)  # acting: at the decoded position
+    policy.run_stages(*args, predict=False, target_position=batch["pose"][:, :3])  # at the truth
+    hook.remove()
+    torch.testing.assert_close(captured[0], captured[1])
+    assert (captured[0] - captured[2]).abs().max() > 1e-3
 
 
 def test_widening_refuses_a_source_without_the_render_rotation_head(tmp_path):

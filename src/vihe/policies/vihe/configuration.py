@@ -401,6 +401,11 @@ class AugmentationConfig:
             stage's own decoded position, which errs by a few percent of the half size; a reader
             trained on exactly centred windows reads an off-centre one much worse (RVT-2 jitters
             the conditioning of its rotation head for the same reason).
+        position_own_prediction: per sample and stage, the probability (0 .. 1) that training's
+            rotation heads read at the stage's own decoded position (detached; where acting reads)
+            instead of the (jittered) truth: the reader also learns the offsets, and the places,
+            its own position errors bring, not a distribution chosen beforehand. Costs decoding
+            every stage's position in training.
     """
 
     scene: bool = True
@@ -417,8 +422,14 @@ class AugmentationConfig:
     in_hand_own_prediction: float = 0.0
     time_jitter: int = 0
     position_jitter: float = 0.0
+    position_own_prediction: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.position_own_prediction <= 1.0:
+            raise ConfigError(
+                "augmentation.position_own_prediction: expected a probability, 0 .. 1, "
+                f"got {self.position_own_prediction}"
+            )
         if not 0.0 <= self.position_jitter < 1.0:
             raise ConfigError(
                 f"augmentation.position_jitter: expected a fraction of the half size, 0 .. 1, "
@@ -543,11 +554,12 @@ class VIHEConfig:
                 f"network.rotation_window: {self.network.rotation_window} pixels exceed rig.image_size "
                 f"{self.rig.image_size}"
             )
-        if self.augmentation.position_jitter > 0 and not self.reads_at_position():
-            raise ConfigError(
-                "augmentation.position_jitter: moves where the rotation heads read, and these read at no position; "
-                "set network.rotation_reader=window or action.rotation_feature_weights=location"
-            )
+        for name in ("position_jitter", "position_own_prediction"):
+            if getattr(self.augmentation, name) > 0 and not self.reads_at_position():
+                raise ConfigError(
+                    f"augmentation.{name}: moves where the rotation heads read, and these read at no position; "
+                    "set network.rotation_reader=window or action.rotation_feature_weights=location"
+                )
         if self.network.in_hand_rotation_from_renders and (
             self.action.rotation_head != "independent" or self.action.refinement_rotation_head != "classes"
         ):
@@ -644,7 +656,7 @@ Keys added since with a default that is the old behaviour (``network.gripper_pos
 ``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``,
 ``network.rotation_reader``, ``network.rotation_window``, ``network.language_film``,
 ``network.in_hand_rotation_from_renders``, ``augmentation.position_jitter``,
-``network.rotation_reader_pool``) need no new version."""
+``network.rotation_reader_pool``, ``augmentation.position_own_prediction``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {

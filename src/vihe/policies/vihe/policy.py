@@ -192,7 +192,7 @@ class VIHEPolicy(nn.Module):
         next_rig_pose: Callable[[int, StageResult], Tensor],
         predict: bool = True,
         on_lap: Callable[[str], None] | None = None,
-        target_position: Tensor | Callable[[int, float], Tensor] | None = None,
+        target_position: Tensor | Callable[[int, float, Callable[[], Tensor]], Tensor] | None = None,
         rotation_condition: Callable[[int, Tensor], Tensor] | None = None,
     ) -> list[StageResult]:
         """Run stages ``0 .. num_stages - 1``.
@@ -205,8 +205,9 @@ class VIHEPolicy(nn.Module):
             predict: compute each stage's pose (argmax); training can skip it.
             target_position: ``(B, 3)`` the ground-truth position (training), where the heads pool
                 their features under ``action.rotation_feature_weights=location`` and where the
-                ``window`` rotation reader reads, or ``(stage, half_size) -> (B, 3)`` a position
-                per stage (:meth:`reading_positions`); acting uses each stage's decoded position.
+                ``window`` rotation reader reads, or ``(stage, half_size, decoded) -> (B, 3)`` a
+                position per stage (:meth:`reading_positions`), ``decoded()`` giving the stage's own
+                decoded position ``(B, 3)`` on demand; acting uses each stage's decoded position.
             rotation_condition: ``(stage, R_reference (B, 3, 3)) -> (B, 2)`` int64, the x and y
                 classes the autoregressive rotation head conditions on in training
                 (:meth:`rotation_conditioning`); None: on its own argmax (acting).
@@ -262,9 +263,13 @@ class VIHEPolicy(nn.Module):
             reads_window = cfg.network.rotation_reader == "window"
             if cfg.reads_at_position():
                 with torch.no_grad(), full_precision(points.device):
-                    where = target_position(stage, half) if callable(target_position) else target_position
+
+                    def decode(stage=stage, heatmap=out["heatmap"], T=T_world_rig, half=half) -> Tensor:
+                        return self.decode_position(stage, heatmap.float(), T, half)
+
+                    where = target_position(stage, half, decode) if callable(target_position) else target_position
                     if where is None:
-                        where = decoded = self.decode_position(stage, out["heatmap"].float(), T_world_rig, half)
+                        where = decoded = decode()
                     action = cfg.action
                     if at_location:
                         weights = location_weights(cameras, where, action.heatmap_sigma, action.heatmap_truncate)
@@ -361,14 +366,23 @@ class VIHEPolicy(nn.Module):
     def reading_positions(self, position: Tensor, generator: torch.Generator | None) -> Tensor | Callable:
         """Where training's rotation heads read (:meth:`run_stages`' ``target_position``): the true
         ``position (B, 3)``, or with ``augmentation.position_jitter`` a callable giving each stage
-        the truth moved by a normal of that std per axis times the stage's half size."""
-        jitter = self.config.augmentation.position_jitter
-        if jitter == 0:
+        the truth moved by a normal of that std per axis times the stage's half size, and with
+        ``augmentation.position_own_prediction`` each sample's own decoded position instead with
+        that probability per stage (drawn after the jitter's noise)."""
+        aug = self.config.augmentation
+        jitter, own = aug.position_jitter, aug.position_own_prediction
+        if jitter == 0 and own == 0:
             return position
 
-        def at(stage: int, half: float) -> Tensor:
-            noise = torch.randn(position.shape, generator=generator).to(position.device)  # CPU generator
-            return position + noise * (jitter * half)
+        def at(stage: int, half: float, decoded: Callable[[], Tensor]) -> Tensor:
+            where = position
+            if jitter:
+                noise = torch.randn(position.shape, generator=generator).to(position.device)  # CPU generator
+                where = where + noise * (jitter * half)
+            if own:
+                chosen = (torch.rand(position.shape[0], generator=generator) < own).to(position.device)
+                where = torch.where(chosen[:, None], decoded().to(where.dtype), where)
+            return where
 
         return at
 
