@@ -92,29 +92,50 @@ def write_json(path: str | Path, result: dict) -> None:
     print(f"wrote {path}")
 
 
-def recorded() -> dict:
-    """Commit (``+dirty`` with uncommitted changes), machine and date of a result, so file names
-    can say what a result is and the file itself says where and when."""
-    import datetime
-    import platform
+def _git(*argv: str) -> str:
     import subprocess
 
-    def git(*argv: str) -> str:
-        try:
-            return subprocess.run(["git", *argv], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            return ""
+    try:
+        return subprocess.run(["git", *argv], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
 
-    commit = git("rev-parse", "--short", "HEAD") or "unknown"
-    if git("status", "--porcelain", "--untracked-files=no"):
-        commit += "+dirty"
-    return {
-        "commit": commit,
+
+def _commit() -> str:
+    """The checkout's commit, ``+dirty`` with uncommitted changes to tracked files."""
+    commit = _git("rev-parse", "--short", "HEAD") or "unknown"
+    return commit + "+dirty" if _git("status", "--porcelain", "--untracked-files=no") else commit
+
+
+def _now() -> str:
+    import datetime
+
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+# What the process started from: a run that outlives a commit (hours of training) still ran the code
+# it started with, so its result names that commit, not the one checked out when it writes.
+_START = {"commit": _commit(), "date": _now()}
+
+
+def recorded() -> dict:
+    """Commit (``+dirty`` with uncommitted changes) the process started from, machine, and the dates
+    it started and wrote, so file names can say what a result is and the file itself says where and
+    when; ``commit_at_write`` where the checkout moved on while it ran."""
+    import platform
+
+    out = {
+        "commit": _START["commit"],
         "machine": f"{cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}",
         "torch": torch.__version__,
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "started": _START["date"],
+        "date": _now(),
     }
+    now = _commit()
+    if now != _START["commit"]:
+        out["commit_at_write"] = now
+    return out
 
 
 def cpu_model() -> str:

@@ -21,6 +21,19 @@ def test_a_written_result_records_its_commit_machine_and_date_first(tmp_path):
     assert data["recorded"]["date"][:4].isdigit() and "cores" in data["recorded"]["machine"]
 
 
+def test_a_result_names_the_commit_its_process_started_from_and_says_if_the_checkout_moved(tmp_path, monkeypatch):
+    from benchmarks import common
+
+    write_json(tmp_path / "same.json", {})
+    same = json.loads((tmp_path / "same.json").read_text())["recorded"]
+    assert same["commit"] == common._START["commit"] and "commit_at_write" not in same
+    assert same["started"] <= same["date"]
+    monkeypatch.setattr(common, "_commit", lambda: "abc1234")  # committed while the run went on
+    write_json(tmp_path / "moved.json", {})
+    moved = json.loads((tmp_path / "moved.json").read_text())["recorded"]
+    assert moved["commit"] == common._START["commit"] and moved["commit_at_write"] == "abc1234"
+
+
 def test_results_are_found_by_name_in_benchmarks_and_in_the_studies():
     assert result_path("sim.json") == REPO / "benchmarks" / "results" / "sim.json"
     assert result_path("oracle_precision.json") == (
