@@ -118,24 +118,31 @@ def _now() -> str:
 _START = {"commit": _commit(), "date": _now()}
 
 
-def recorded() -> dict:
-    """Commit (``+dirty`` with uncommitted changes) the process started from, machine, and the dates
-    it started and wrote, so file names can say what a result is and the file itself says where and
-    when; ``commit_at_write`` where the checkout moved on while it ran."""
+def recorded(start: dict | None = None) -> dict:
+    """Commit (``+dirty`` with uncommitted changes) the run started from, machine, and the dates it
+    started and wrote, so file names can say what a result is and the file itself says where and
+    when; ``commit_at_write`` where the checkout moved on while it ran. The run is this process
+    unless ``start`` (``{"commit", "date"}``, :func:`starting_now`) says when another began."""
     import platform
 
+    start = start or _START
     out = {
-        "commit": _START["commit"],
+        "commit": start["commit"],
         "machine": f"{cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}",
         "torch": torch.__version__,
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "started": _START["date"],
+        "started": start["date"],
         "date": _now(),
     }
     now = _commit()
-    if now != _START["commit"]:
+    if now != start["commit"]:
         out["commit_at_write"] = now
     return out
+
+
+def starting_now() -> dict:
+    """The checkout's commit and the date, as a run starting now starts from (:func:`recorded`)."""
+    return {"commit": _commit(), "date": _now()}
 
 
 def cpu_model() -> str:
@@ -389,7 +396,7 @@ def run_missing_evaluations(runs: list[tuple[list[str], Path]]) -> None:
         if out.exists():
             print(f"{out.name}: there, skipped", flush=True)
             continue
-        at_start = recorded()
+        at_start = recorded(starting_now())  # the child's start, not this study's
         print("$", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True)
         write(out, {"recorded": at_start, **json.loads(out.read_text())})

@@ -10,8 +10,10 @@ the perturbed truth (the probe's rigs, replayed in every pass) and its windows
 
 If the third reads like the first, the length of the offset is what costs (a reader that tolerates no
 shift); if it reads like the second, where the decoded position lands does (it errs towards places that
-mislead the reader, or on the scenes that are hard anyway). Per stage: medians, and medians by the
-decoded offset's length in pixels of the stage's views.
+mislead the reader, or on the scenes that are hard anyway). The random direction is isotropic in 3D:
+where decoded errors lean along some views' depth (which moves no window of those views), the
+control moves those views' windows more, so "length" here includes how an offset projects. Per
+stage: medians, and medians by the decoded offset's 3D length in pixel lengths of the stage's views.
 
     .venv/bin/python -m experiments.rotation_probe.decoded_offsets --policy outputs/probe/policy_window_own_position \\
         --eval-data outputs/insertion/demos70000/PlugCharger-v1 outputs/insertion/demos71000/PlugCharger-v1 \\

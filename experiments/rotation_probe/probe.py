@@ -108,11 +108,11 @@ DESIGNS: dict[str, list[str]] = {
     # errs (std 0.05 of each stage's half size per axis, a median offset of ~0.08 of it in 3D; stage
     # 2's decoded median error on PlugCharger's first decisions is ~0.06 of it)
     "window_jitter": ["network.rotation_reader=window", "augmentation.position_jitter=0.05"],
-    # ... and the reader's maps averaged over positions, not flattened (a reading that does not
-    # move when the object sits a pixel or two off the window's centre), without / with the jitter
     # ... and the windows read at the stage's own decoded position in half the training samples
-    # (where acting reads), at the truth in the others
+    # (as acting reads), at the truth in the others
     "window_own_position": ["network.rotation_reader=window", "augmentation.position_own_prediction=0.5"],
+    # ... and the reader's maps averaged over positions, not flattened (a reading that moves much
+    # less when the object sits a pixel or two off the window's centre), without / with the jitter
     "window_average": ["network.rotation_reader=window", "network.rotation_reader_pool=average"],
     "window_average_jitter": [
         "network.rotation_reader=window",
@@ -307,8 +307,9 @@ each stage's views (stage 2 of ``cpu-small``: 48 pixels over 25 cm, 0.52 cm a pi
 
 def evaluate_window_offsets(policy: VIHEPolicy, scenes: list[dict], offsets_px=WINDOW_OFFSETS_PX) -> dict:
     """A design that reads at a position (:meth:`VIHEConfig.reads_at_position`) answering on the
-    perturbed-truth rigs of :func:`evaluate_vihe` with its windows centred ``k`` pixels off the truth
-    in a random 3D direction per scene (fixed per scene, the same for every ``k``): how fast its
+    perturbed-truth rigs of :func:`evaluate_vihe` with its windows centred off the truth by a 3D
+    offset ``k`` pixel lengths long (at most ``k`` pixels in each view, the windows cropped at the
+    nearest pixel) in a random direction per scene (fixed per scene, the same for every ``k``): how fast its
     reading decays with the offset that acting's own decoded position brings. ``-> {"<k>px":
     {"stage<s>": summary}}`` for the in-hand stages."""
     policy.eval()

@@ -6,8 +6,15 @@ from __future__ import annotations
 import pytest
 import torch
 
-from experiments.rotation_probe.decoded_offsets import main, offset_study, summary
-from experiments.rotation_probe.probe import evaluate_vihe, probe_config
+from experiments.rotation_probe.decoded_offsets import PASSES, main, offset_study, summary
+from experiments.rotation_probe.probe import (
+    EVAL_SEED,
+    evaluate_vihe,
+    language_tokens,
+    pose_errors,
+    probe_config,
+    proprio,
+)
 from experiments.rotation_probe.scenes import SceneSpec, draw_scene, pad_scenes
 from vihe.policies.vihe.policy import VIHEPolicy
 
@@ -23,8 +30,9 @@ def test_the_passes_read_where_they_say_and_the_truth_pass_is_the_probes():
     scenes = _scenes()
     per_scene = offset_study(policy, scenes)
     assert set(per_scene) == {"stage1", "stage2"}
+    keys = ("offset_px", "random_offset_px", *PASSES)
     for entry in per_scene.values():
-        assert len(entry["offset_px"]) == 3 and all(len(entry[p]) == 3 for p in ("decoded", "truth"))
+        assert all(len(entry[k]) == 3 for k in keys)
         torch.testing.assert_close(torch.tensor(entry["random_offset_px"]), torch.tensor(entry["offset_px"]))
     # the probe's own decoded and windows-at-truth passes, on the same rigs, answer alike
     probe = evaluate_vihe(policy, scenes)
@@ -34,6 +42,41 @@ def test_the_passes_read_where_they_say_and_the_truth_pass_is_the_probes():
             assert probe[key][s]["rotation_median_deg"] == pytest.approx(median, abs=1e-3)
     rows = summary(per_scene)
     assert sum(band["scenes"] for band in rows["stage2"]["by_offset"].values()) == 3
+
+
+def test_the_random_pass_answers_as_a_pass_at_the_positions_it_read_at():
+    torch.manual_seed(0)
+    policy = VIHEPolicy(probe_config(["network.rotation_reader=window", "rig.image_size=32"]), language=None)
+    scenes = _scenes()
+    positions, real = {}, policy.run_stages
+
+    def recording_positions(*args, target_position=None, **kwargs):
+        if not callable(target_position):
+            return real(*args, target_position=target_position, **kwargs)
+
+        def recording(stage, half, decoded):
+            positions[stage] = target_position(stage, half, decoded)
+            return positions[stage]
+
+        return real(*args, target_position=recording, **kwargs)
+
+    policy.run_stages = recording_positions
+    per_scene = offset_study(policy, scenes)
+    policy.run_stages = real
+    b, rigs = scenes[0], {}
+    place = policy.in_hand_rig_pose(b["pose"], torch.Generator().manual_seed(EVAL_SEED))
+
+    def place_once(stage, previous):
+        rigs[stage] = place(stage, previous)
+        return rigs[stage]
+
+    state = policy.proprio_input(proprio(3), None)
+    args = (b["points"], b["colors"], b["valid"], state, language_tokens(policy.config, 3), 3)
+    policy.run_stages(*args, place_once)
+    again = policy.run_stages(*args, lambda s, _p: rigs[s], target_position=lambda s, _h, _d: positions[s])
+    for s in (1, 2):
+        errors = pose_errors(again[s].pose, b["pose"])["rotation_deg"]
+        torch.testing.assert_close(errors, torch.tensor(per_scene[f"stage{s}"]["random_direction"]))
 
 
 def test_a_policy_that_reads_at_no_position_is_refused(tmp_path, capsys):

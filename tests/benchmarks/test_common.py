@@ -34,6 +34,17 @@ def test_a_result_names_the_commit_its_process_started_from_and_says_if_the_chec
     assert moved["commit"] == common._START["commit"] and moved["commit_at_write"] == "abc1234"
 
 
+def test_a_studys_child_run_names_the_commit_it_started_from_not_the_studys(tmp_path, monkeypatch):
+    import sys
+
+    from benchmarks import common
+
+    monkeypatch.setattr(common, "_commit", lambda: "child12")  # the checkout moved after the study began
+    out = tmp_path / "child.json"
+    common.run_missing_evaluations([([sys.executable, "-c", f"open({str(out)!r}, 'w').write('{{}}')"], out)])
+    assert json.loads(out.read_text())["recorded"]["commit"] == "child12"
+
+
 def test_results_are_found_by_name_in_benchmarks_and_in_the_studies():
     assert result_path("sim.json") == REPO / "benchmarks" / "results" / "sim.json"
     assert result_path("oracle_precision.json") == (

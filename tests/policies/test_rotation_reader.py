@@ -170,9 +170,12 @@ def test_the_averaging_reader_reads_the_views_maps_averaged_over_positions():
     S = 40
     average, flatten = LayoutReader(5, 4, S, hidden=16, pool="average"), LayoutReader(5, 4, S, hidden=16)
     assert average.project[0].in_features == 5 * 64
+    for module in average.cnn:  # large biases: a border cell that saw the object would not cancel out
+        if isinstance(module, torch.nn.Conv2d):
+            torch.nn.init.normal_(module.bias, std=1.0)
     blob = torch.zeros(2, 5, 4, S, S)
-    blob[..., 8:16, 8:14] = torch.randn(2, 5, 4, 8, 6)
-    shifted = torch.roll(blob, shifts=(8, 16), dims=(-2, -1))
+    blob[..., 9:15, 9:15] = torch.randn(2, 5, 4, 6, 6)  # inside the interior cells of the 5 x 5 map
+    shifted = torch.roll(blob, shifts=(8, 8), dims=(-2, -1))
     torch.testing.assert_close(average(shifted), average(blob), atol=1e-5, rtol=1e-5)
     assert (flatten(shifted) - flatten(blob)).abs().max() > 1e-3
     # value check against the functional convolutions, averaged by hand

@@ -107,9 +107,9 @@ class NetworkConfig:
         rotation_window: pixels per side of the ``window`` reader's windows (at most the image size).
         rotation_reader_pool: how the ``conv`` and ``window`` readers' CNN maps reach the MLP:
             ``flatten`` with their layout kept, ``average`` averaged over positions per view (a
-            reading that does not move when the object shifts by a pixel or two in its window, as
-            it does when the decoded position errs by that much; a reader of flattened windows
-            centred on the truth in training reads a turn several times worse a pixel or two off).
+            reading that moves much less when the object shifts by a pixel or two in its window, as
+            it does when the decoded position errs by that much). Also the pool of the
+            ``in_hand_rotation_from_renders`` head's reader.
         in_hand_rotation_from_renders: at the in-hand stages, the rotation classes come from a head
             of their own reading only the rendered input channels of the ``window`` reader's
             windows (no decoder features, none of the pooled tokens), as a plain CNN reads a rig's
@@ -402,7 +402,7 @@ class AugmentationConfig:
             trained on exactly centred windows reads an off-centre one much worse (RVT-2 jitters
             the conditioning of its rotation head for the same reason).
         position_own_prediction: per sample and stage, the probability (0 .. 1) that training's
-            rotation heads read at the stage's own decoded position (detached; where acting reads)
+            rotation heads read at the stage's own decoded position (detached; as acting reads)
             instead of the (jittered) truth: the reader also learns the offsets, and the places,
             its own position errors bring, not a distribution chosen beforehand. Costs decoding
             every stage's position in training.

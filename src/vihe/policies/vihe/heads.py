@@ -183,8 +183,9 @@ class LayoutReader(nn.Module):
     Max and heatmap pooling keep only a multiset of feature values per view, so an in-plane turn
     of the object in a view barely moves them; the flattened map keeps where each feature is.
     With ``pool="average"`` (``network.rotation_reader_pool``) each view's map is averaged over its
-    positions instead of flattened: the reading no longer depends on where in the view (or window)
-    the object lies, only on what the CNN sees around each pixel (its last layer sees 17 pixels).
+    positions instead of flattened: where in the view (or window) the object lies matters much less
+    than what the CNN sees around each pixel (its last layer sees 17 pixels; the strides and the
+    zero padding keep it from exact invariance to a shift of a pixel or two).
     ``features (B, V, F, S, S) -> (B, hidden)``; channels-last features are fine."""
 
     def __init__(self, views: int, feature_channels: int, image_size: int, hidden: int, pool: str = "flatten") -> None:
