@@ -116,6 +116,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--policy", required=True, help="a policy probe.py --save-policy wrote")
     parser.add_argument("--eval-data", nargs="+", required=True, help="held-out demonstrations")
     parser.add_argument("--decision", type=int, default=0)
+    parser.add_argument(
+        "--set", action="append", default=[], help="acting overrides (e.g. action.translation_decoding=local_mean)"
+    )
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--json", required=True)
     args = parser.parse_args(argv)
@@ -123,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
     require_folders(args.eval_data, "--eval-data")
     try:
-        policy = VIHEPolicy.from_pretrained(args.policy)
+        policy = VIHEPolicy.from_pretrained(args.policy, overrides=args.set)
     except VIHEError as exc:
         parser.error(str(exc))
     if not policy.config.reads_at_position():
@@ -134,7 +137,7 @@ def main(argv: list[str] | None = None) -> None:
         except VIHEError as exc:
             parser.error(str(exc))
         per_scene = offset_study(policy, scenes)
-    report = {"policy": args.policy, "eval_data": args.eval_data, "decision": args.decision}
+    report = {"policy": args.policy, "overrides": args.set, "eval_data": args.eval_data, "decision": args.decision}
     report |= {"summary": summary(per_scene), "per_scene": per_scene}
     write_json(args.json, report)
     for stage, row in report["summary"].items():
