@@ -111,6 +111,9 @@ DESIGNS: dict[str, list[str]] = {
     # ... and the windows read at the stage's own decoded position in half the training samples
     # (as acting reads), at the truth in the others
     "window_own_position": ["network.rotation_reader=window", "augmentation.position_own_prediction=0.5"],
+    # ... and the in-hand windows centred where the rig is attached (placed alike in training and
+    # acting, never where the stage itself misplaces the target)
+    "window_rig_centre": ["network.rotation_reader=window", "network.rotation_window_centre=rig"],
     # ... and the reader's maps averaged over positions, not flattened (a reading that moves much
     # less when the object sits a pixel or two off the window's centre), without / with the jitter
     "window_average": ["network.rotation_reader=window", "network.rotation_reader_pool=average"],

@@ -91,6 +91,40 @@ def test_training_reads_windows_at_the_true_position_and_acting_at_the_decoded_o
         h.remove()
 
 
+def test_rig_centred_windows_sit_where_each_in_hand_rig_is_attached_whatever_the_target():
+    policy = _window_policy(["network.rotation_window_centre=rig"])
+    policy.eval()
+    batch = _fake_batch(policy.config)
+    captured = []
+    hooks = [h.reader.register_forward_hook(lambda m, args, out: captured.append(args[0])) for h in policy.heads]
+    acted = policy.act(batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"])
+    S, c = policy.config.rig.image_size, policy.config.network.rotation_window // 2
+    for stage, anchor in ((0, acted[0].pose), (1, acted[0].pose), (2, acted[1].pose)):
+        # stage 0 at its own decoded position; stage s >= 1 where its rig hangs (stage s-1's answer)
+        uv, depth = acted[stage].cameras.project(anchor[:, None, :3])
+        seen = acted[stage].cameras.in_view(uv, depth)[..., 0]
+        centre = captured[stage].view(2, 5, -1, 2 * c, 2 * c)[:, :, 8:10, c, c].float()
+        expected = uv[:, :, 0].round().clamp(0, S - 1) * 2 / (S - 1) - 1
+        assert seen.any()
+        torch.testing.assert_close(centre[seen], expected[seen], atol=1e-5, rtol=0)
+    # in training too: a target position moves stage 0's windows and none of the in-hand stages'
+    args = (batch["points"], batch["colors"], batch["valid"], batch["proprio"], batch["language"], 3)
+    rig = batch["pose"].clone()
+    answers = []
+    for target in (batch["pose"][:, :3], batch["pose"][:, :3] + 0.05):
+        captured.clear()
+        policy.run_stages(*args, lambda _s, _p: rig, predict=False, target_position=target)
+        answers.append(list(captured))
+    first = answers[0]
+    assert (captured[0] - first[0]).abs().max() > 1e-3
+    for stage in (1, 2):
+        torch.testing.assert_close(captured[stage], first[stage])
+    for h in hooks:
+        h.remove()
+    with pytest.raises(ConfigError, match="rotation_window_centre.*rotation_reader=window"):
+        load_config("cpu-small", [*TINY_POLICY, "network.rotation_window_centre=rig"])
+
+
 def test_a_tiny_window_policy_trains_and_its_readers_learn():
     policy = _window_policy(["action.refinement_rotation_head=continuous"])
     batch = _fake_batch(policy.config)

@@ -110,6 +110,11 @@ class NetworkConfig:
             reading that moves much less when the object shifts by a pixel or two in its window, as
             it does when the decoded position errs by that much). Also the pool of the
             ``in_hand_rotation_from_renders`` head's reader.
+        rotation_window_centre: where the in-hand stages' ``window`` reader centres its windows:
+            ``position`` at the stage's position (the truth in training, its own decoded position
+            acting), ``rig`` at the pose its rig is attached to (the perturbed truth in training,
+            the previous stage's answer acting): windows placed alike in training and acting, and
+            never where the stage itself misplaces the target. Stage 0 reads at its position.
         in_hand_rotation_from_renders: at the in-hand stages, the rotation classes come from a head
             of their own reading only the rendered input channels of the ``window`` reader's
             windows (no decoder features, none of the pooled tokens), as a plain CNN reads a rig's
@@ -146,6 +151,7 @@ class NetworkConfig:
     rotation_reader: Literal["pooled", "conv", "window"] = "pooled"
     rotation_window: int = 24
     rotation_reader_pool: Literal["flatten", "average"] = "flatten"
+    rotation_window_centre: Literal["position", "rig"] = "position"
     language_film: bool = False
     in_hand_rotation_from_renders: bool = False
 
@@ -176,6 +182,15 @@ class NetworkConfig:
         if self.rotation_reader_pool not in ("flatten", "average"):
             raise ConfigError(
                 f"network.rotation_reader_pool: expected flatten or average, got {self.rotation_reader_pool!r}"
+            )
+        if self.rotation_window_centre not in ("position", "rig"):
+            raise ConfigError(
+                f"network.rotation_window_centre: expected position or rig, got {self.rotation_window_centre!r}"
+            )
+        if self.rotation_window_centre != "position" and self.rotation_reader != "window":
+            raise ConfigError(
+                "network.rotation_window_centre: centres the window reader's windows; "
+                f"set network.rotation_reader=window (got {self.rotation_reader!r})"
             )
         if self.rotation_reader_pool != "flatten" and self.rotation_reader == "pooled":
             raise ConfigError(
@@ -656,7 +671,8 @@ Keys added since with a default that is the old behaviour (``network.gripper_pos
 ``augmentation.in_hand_own_prediction``, ``action.rotation_head``, ``action.rotation_conditioning_jitter``,
 ``network.rotation_reader``, ``network.rotation_window``, ``network.language_film``,
 ``network.in_hand_rotation_from_renders``, ``augmentation.position_jitter``,
-``network.rotation_reader_pool``, ``augmentation.position_own_prediction``) need no new version."""
+``network.rotation_reader_pool``, ``augmentation.position_own_prediction``,
+``network.rotation_window_centre``) need no new version."""
 
 LEGACY_BEHAVIOUR = {
     1: {
