@@ -31,9 +31,10 @@ from benchmarks.common import require_folders, write_json
 from experiments.rotation_probe.probe import (
     EVAL_SEED,
     DemonstrationScenes,
-    language_tokens,
+    HeldOutRigs,
+    held_out_inputs,
     pose_errors,
-    proprio,
+    random_directions,
 )
 from vihe.errors import VIHEError
 from vihe.policies.vihe.policy import VIHEPolicy
@@ -55,32 +56,19 @@ def offset_study(policy: VIHEPolicy, scenes: list[dict]) -> dict:
     out = {f"stage{s}": {k: [] for k in ("offset_px", "random_offset_px", *PASSES)} for s in range(1, stages)}
     with torch.no_grad():
         for i, b in enumerate(scenes):
-            B, truth = b["pose"].shape[0], b["pose"][:, :3]
-            lang = language_tokens(cfg, B)
-            state = policy.proprio_input(b.get("proprio", proprio(B)), None)
-            place = policy.in_hand_rig_pose(b["pose"], torch.Generator().manual_seed(EVAL_SEED + i))
-            rigs: dict[int, Tensor] = {}
-
-            def first(stage, previous, place=place, rigs=rigs):
-                rigs[stage] = place(stage, previous)
-                return rigs[stage]
-
-            def replay(stage, _previous, rigs=rigs):
-                return rigs[stage]
-
-            args = (b["points"], b["colors"], b["valid"], state, lang, stages)
-            decoded = policy.run_stages(*args, first)
-            at_truth = policy.run_stages(*args, replay, target_position=truth)
+            truth = b["pose"][:, :3]
+            args, rigs = held_out_inputs(policy, b), HeldOutRigs(policy, b["pose"], i)
+            decoded = policy.run_stages(*args, rigs.place)
+            at_truth = policy.run_stages(*args, rigs.replay, target_position=truth)
             lengths = {r.stage: (r.pose[:, :3] - truth).norm(dim=1) for r in decoded}
-            direction = torch.randn(B, 3, generator=torch.Generator().manual_seed(EVAL_SEED + 11 * i + 5))
-            direction = direction / direction.norm(dim=1, keepdim=True)
+            direction = random_directions(truth.shape[0], EVAL_SEED + 11 * i + 5)
             used: dict[int, Tensor] = {}
 
             def moved(stage, half, _decoded, used=used, lengths=lengths, direction=direction, truth=truth):
                 used[stage] = truth + direction * lengths[stage][:, None]
                 return used[stage]
 
-            randomised = policy.run_stages(*args, replay, target_position=moved)
+            randomised = policy.run_stages(*args, rigs.replay, target_position=moved)
             for s in range(1, stages):
                 pixel = 2.0 * decoded[s].half_size / S
                 entry = out[f"stage{s}"]

@@ -248,6 +248,36 @@ def cat_errors(parts: list[dict]) -> dict[str, Tensor]:
 
 
 # --------------------------------------------------------------------------------------- VIHE
+class HeldOutRigs:
+    """The in-hand rigs every held-out pass over batch ``index`` of the held-out scenes shares: the
+    first pass draws each stage's rig as training places it, from a fixed generator (:meth:`place`),
+    the others replay them (:meth:`replay`); ``rigs[stage]`` the drawn ``(B, 7)``."""
+
+    def __init__(self, policy: VIHEPolicy, pose: Tensor, index: int) -> None:
+        self._place = policy.in_hand_rig_pose(pose, torch.Generator().manual_seed(EVAL_SEED + index))
+        self.rigs: dict[int, Tensor] = {}
+
+    def place(self, stage: int, previous) -> Tensor:
+        self.rigs[stage] = self._place(stage, previous)
+        return self.rigs[stage]
+
+    def replay(self, stage: int, _previous) -> Tensor:
+        return self.rigs[stage]
+
+
+def random_directions(count: int, seed: int) -> Tensor:
+    """``count`` unit vectors ``(count, 3)`` uniform on the sphere, from a generator seeded ``seed``."""
+    direction = torch.randn(count, 3, generator=torch.Generator().manual_seed(seed))
+    return direction / direction.norm(dim=1, keepdim=True)
+
+
+def held_out_inputs(policy: VIHEPolicy, b: dict) -> tuple:
+    """:meth:`VIHEPolicy.run_stages`' first six arguments for a held-out batch ``b`` (all stages)."""
+    B = b["pose"].shape[0]
+    state = policy.proprio_input(b.get("proprio", proprio(B)), None)
+    return b["points"], b["colors"], b["valid"], state, language_tokens(policy.config, B), policy.config.num_stages
+
+
 def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
     """Both evaluation modes (module docstring) on the held-out ``scenes`` (batches)."""
     policy.eval()
@@ -255,38 +285,18 @@ def evaluate_vihe(policy: VIHEPolicy, scenes: list[dict]) -> dict:
     chained, perturbed, no_correction, centred = ([[] for _ in range(stages)] for _ in range(4))
     with torch.no_grad():
         for i, b in enumerate(scenes):
-            B = b["pose"].shape[0]
-            lang = language_tokens(policy.config, B)
-            state = b.get("proprio", proprio(B))
-            results = policy.act(b["points"], b["colors"], b["valid"], state, lang)
+            args = held_out_inputs(policy, b)
+            state = b.get("proprio", proprio(b["pose"].shape[0]))
+            results = policy.act(b["points"], b["colors"], b["valid"], state, args[4])
             for s, r in enumerate(results):
                 chained[s].append(pose_errors(r.pose, b["pose"]))
-            place = policy.in_hand_rig_pose(b["pose"], torch.Generator().manual_seed(EVAL_SEED + i))
-            rigs = {}
-
-            def at_truth(stage, _prev, place=place, rigs=rigs):
-                rigs[stage] = place(stage, _prev)
-                return rigs[stage]
-
-            results = policy.run_stages(
-                b["points"], b["colors"], b["valid"], policy.proprio_input(state, None), lang, stages, at_truth
-            )
-            for s, r in enumerate(results):
+            rigs = HeldOutRigs(policy, b["pose"], i)
+            for s, r in enumerate(policy.run_stages(*args, rigs.place)):
                 perturbed[s].append(pose_errors(r.pose, b["pose"]))
                 if s:
-                    no_correction[s].append(pose_errors(rigs[s], b["pose"]))
+                    no_correction[s].append(pose_errors(rigs.rigs[s], b["pose"]))
             if policy.config.reads_at_position():  # ... and reading its windows at the true position
-                results = policy.run_stages(
-                    b["points"],
-                    b["colors"],
-                    b["valid"],
-                    policy.proprio_input(state, None),
-                    lang,
-                    stages,
-                    lambda stage, _prev, rigs=rigs: rigs[stage],  # the same rigs as above
-                    target_position=b["pose"][:, :3],
-                )
-                for s, r in enumerate(results):
+                for s, r in enumerate(policy.run_stages(*args, rigs.replay, target_position=b["pose"][:, :3])):
                     centred[s].append(pose_errors(r.pose, b["pose"]))
     policy.train()
     out = {"chained": {}, "at_perturbed_truth": {}}
@@ -320,21 +330,15 @@ def evaluate_window_offsets(policy: VIHEPolicy, scenes: list[dict], offsets_px=W
     errors = {k: [[] for _ in range(stages)] for k in offsets_px}
     with torch.no_grad():
         for i, b in enumerate(scenes):
-            B = b["pose"].shape[0]
-            lang = language_tokens(policy.config, B)
-            state = policy.proprio_input(b.get("proprio", proprio(B)), None)
-            direction = torch.randn(B, 3, generator=torch.Generator().manual_seed(EVAL_SEED + 7 * i + 3))
-            direction = direction / direction.norm(dim=1, keepdim=True)
-            for k in offsets_px:
-                place = policy.in_hand_rig_pose(b["pose"], torch.Generator().manual_seed(EVAL_SEED + i))
+            args, rigs = held_out_inputs(policy, b), HeldOutRigs(policy, b["pose"], i)
+            direction = random_directions(b["pose"].shape[0], EVAL_SEED + 7 * i + 3)
+            for n, k in enumerate(offsets_px):
 
                 def off_truth(_stage, half, _decoded, k=k, direction=direction, b=b):
                     return b["pose"][:, :3] + direction * (k * 2.0 * half / S)
 
-                results = policy.run_stages(
-                    b["points"], b["colors"], b["valid"], state, lang, stages, place, target_position=off_truth
-                )
-                for s, r in enumerate(results):
+                place = rigs.replay if n else rigs.place  # every offset on the same rigs
+                for s, r in enumerate(policy.run_stages(*args, place, target_position=off_truth)):
                     errors[k][s].append(pose_errors(r.pose, b["pose"]))
     policy.train()
     in_hand = range(1, stages)

@@ -7,14 +7,7 @@ import pytest
 import torch
 
 from experiments.rotation_probe.decoded_offsets import PASSES, main, offset_study, summary
-from experiments.rotation_probe.probe import (
-    EVAL_SEED,
-    evaluate_vihe,
-    language_tokens,
-    pose_errors,
-    probe_config,
-    proprio,
-)
+from experiments.rotation_probe.probe import HeldOutRigs, evaluate_vihe, held_out_inputs, pose_errors, probe_config
 from experiments.rotation_probe.scenes import SceneSpec, draw_scene, pad_scenes
 from vihe.policies.vihe.policy import VIHEPolicy
 
@@ -63,17 +56,10 @@ def test_the_random_pass_answers_as_a_pass_at_the_positions_it_read_at():
     policy.run_stages = recording_positions
     per_scene = offset_study(policy, scenes)
     policy.run_stages = real
-    b, rigs = scenes[0], {}
-    place = policy.in_hand_rig_pose(b["pose"], torch.Generator().manual_seed(EVAL_SEED))
-
-    def place_once(stage, previous):
-        rigs[stage] = place(stage, previous)
-        return rigs[stage]
-
-    state = policy.proprio_input(proprio(3), None)
-    args = (b["points"], b["colors"], b["valid"], state, language_tokens(policy.config, 3), 3)
-    policy.run_stages(*args, place_once)
-    again = policy.run_stages(*args, lambda s, _p: rigs[s], target_position=lambda s, _h, _d: positions[s])
+    b = scenes[0]
+    args, rigs = held_out_inputs(policy, b), HeldOutRigs(policy, b["pose"], 0)
+    policy.run_stages(*args, rigs.place)
+    again = policy.run_stages(*args, rigs.replay, target_position=lambda s, _h, _d: positions[s])
     for s in (1, 2):
         errors = pose_errors(again[s].pose, b["pose"])["rotation_deg"]
         torch.testing.assert_close(errors, torch.tensor(per_scene[f"stage{s}"]["random_direction"]))

@@ -273,13 +273,13 @@ class VIHEPolicy(nn.Module):
                     action = cfg.action
                     if at_location:
                         weights = location_weights(cameras, where, action.heatmap_sigma, action.heatmap_truncate)
-                    uv, depth = cameras.project(where[:, None].float())
-                    seen = cameras.in_view(uv, depth)[..., 0]  # (B, V)
+                    window_at = where
                     if reads_window and stage > 0 and cfg.network.rotation_window_centre == "rig":
                         # where the rig is attached (the previous answer acting, the perturbed truth
                         # training), not where this stage decodes the target
-                        uv, depth = cameras.project(rig_pose[:, None, :3])
-                        seen = cameras.in_view(uv, depth)[..., 0]
+                        window_at = rig_pose[:, :3]
+                    uv, depth = cameras.project(window_at[:, None].float())
+                    seen = cameras.in_view(uv, depth)[..., 0]  # (B, V)
             if reads_window:
                 # The views' input channels and decoder features around the position: the
                 # features carry the gradient, the renders what the object looks like there.
